@@ -1,0 +1,165 @@
+"""The one interface through which the runtime drives every algorithm.
+
+The runtime never looks at an algorithm's name: it builds the algorithm with ``hydra.utils.instantiate``
+and then only calls the methods below, once per training iteration::
+
+    batch = next(collector)                 # collected with algorithm.collection_policy
+    algorithm.process(batch)                # store (replay buffer) or prepare (on-policy)
+    losses = algorithm.update()             # optimizer steps with a TorchRL loss
+    algorithm.end_iteration()               # exploration schedule, target networks, ...
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.data import TensorSpec
+from torchrl.modules import MultiAgentMLP
+
+AGENTS = "agents"
+OBS = (AGENTS, "observation")
+ACTION = (AGENTS, "action")
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "gelu": nn.GELU,
+                                           "silu": nn.SiLU, "leaky_relu": nn.LeakyReLU}
+OPTIMIZERS: dict[str, type[torch.optim.Optimizer]] = {"adam": torch.optim.Adam, "rmsprop": torch.optim.RMSprop,
+                                                      "sgd": torch.optim.SGD}
+
+
+@dataclass(frozen=True)
+class EnvInfo:
+    """What an algorithm needs to know about the environment it learns in."""
+
+    n_agents: int
+    obs_size: int
+    n_actions: int
+    action_spec: TensorSpec  # the per-agent action spec, shape [N] (unbatched over envs)
+
+    @classmethod
+    def from_env(cls, env) -> EnvInfo:
+        spec = env.full_action_spec[ACTION]
+        return cls(env.n_agents, env.obs_size, env.task.n_actions, spec[0].clone())
+
+    def with_agents(self, n_agents: int) -> EnvInfo:
+        return EnvInfo(n_agents, self.obs_size, self.n_actions, self.action_spec[:1].expand(n_agents).clone())
+
+
+def choose(key: str, value: str, allowed: Mapping[str, Any] | Sequence[str]) -> Any:
+    """Look ``value`` up in ``allowed`` or fail naming the key and the allowed values."""
+    if value not in allowed:
+        raise ValueError(f"{key}={value!r} is not valid; allowed values: {sorted(allowed)}")
+    return allowed[value] if isinstance(allowed, Mapping) else value
+
+
+def make_mlp(
+    env: EnvInfo,
+    n_outputs: int,
+    model: Mapping[str, Any],
+    share_params: bool,
+    centralized: bool = False,
+) -> MultiAgentMLP:
+    """A MultiAgentMLP: ``share_params`` is the CTDE (one shared net) vs DTDE (one net per agent) switch."""
+    return MultiAgentMLP(
+        n_agent_inputs=env.obs_size,
+        n_agent_outputs=n_outputs,
+        n_agents=env.n_agents,
+        centralized=centralized,
+        share_params=share_params,
+        depth=len(model["hidden"]),
+        num_cells=list(model["hidden"]),
+        activation_class=choose("model.activation", model["activation"], ACTIVATIONS),
+    )
+
+
+class Algorithm(ABC):
+    """Base class of every learning algorithm.
+
+    Subclasses build TorchRL modules and losses in ``__init__`` and declare the metrics they report.
+
+    Example::
+
+        algo = instantiate(cfg.algorithm, env=EnvInfo.from_env(env), mode=cfg.mode, model=cfg.model)
+        collector = Collector(env, algo.collection_policy, frames_per_batch=800, total_frames=8000)
+    """
+
+    #: Modes the algorithm supports; the runtime refuses others before any work starts.
+    supported_modes: tuple[str, ...] = ("ctde", "dtde")
+    #: Column names of :meth:`update`'s result (losses) and :meth:`exploration`'s result.
+    loss_keys: tuple[str, ...] = ()
+    exploration_keys: tuple[str, ...] = ()
+    #: Which config keys mean "minibatch size" and "optimizer steps per iteration" (for scarlib-bench).
+    bench_keys: dict[str, str] = {}
+
+    def __init__(self, *, env: EnvInfo, mode: Mapping[str, Any], model: Mapping[str, Any], name: str,
+                 device: str = "cpu", **unused: Any) -> None:
+        if mode["name"] not in self.supported_modes:
+            raise ValueError(
+                f"algorithm={name} does not support mode={mode['name']}; allowed modes for {name}: "
+                f"{list(self.supported_modes)}"
+            )
+        self.env = env
+        self.mode = mode
+        self.model = model
+        self.name = name
+        self.device = torch.device(device)
+
+    # -- acting ---------------------------------------------------------------------------------
+    @property
+    @abstractmethod
+    def collection_policy(self) -> TensorDictModuleBase:
+        """The policy the collector runs (explores under ``ExplorationType.RANDOM``)."""
+
+    def policy_for(self, n_agents: int) -> TensorDictModuleBase:
+        """A greedy-capable policy for ``n_agents`` (a shared CTDE policy runs at any N)."""
+        if n_agents == self.env.n_agents:
+            return self.collection_policy
+        if not self.mode["share_params"]:
+            raise ValueError(
+                f"a {self.mode['name']} policy has one parameter set per agent and runs only at its own "
+                f"n_agents={self.env.n_agents} (asked for n_agents={n_agents})"
+            )
+        return self._policy_at(n_agents)
+
+    def _policy_at(self, n_agents: int) -> TensorDictModuleBase:
+        raise NotImplementedError
+
+    # -- learning -------------------------------------------------------------------------------
+    @abstractmethod
+    def process(self, batch: TensorDictBase) -> None:
+        """Take one collected batch ``[B, T]`` (replay buffer extend, or advantage computation)."""
+
+    @abstractmethod
+    def update(self) -> dict[str, float]:
+        """Run this iteration's optimizer steps; return mean losses keyed by ``loss_keys``."""
+
+    def end_iteration(self) -> None:
+        """Advance schedules (exploration, ...) after an iteration."""
+
+    def exploration(self) -> dict[str, float]:
+        return {}
+
+    # -- checkpoints ----------------------------------------------------------------------------
+    @abstractmethod
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume bit-identically (params, targets, optimizers, buffers)."""
+
+    @abstractmethod
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+def clip_gradients(params, mode: str, max_value: float) -> None:
+    """Clip by value (the original) or by global norm."""
+    mode = choose("algorithm.clip_mode", mode, ("value", "norm"))
+    if max_value <= 0:
+        return
+    if mode == "value":
+        nn.utils.clip_grad_value_(params, max_value)
+    else:
+        nn.utils.clip_grad_norm_(params, max_value)

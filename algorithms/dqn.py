@@ -1,0 +1,163 @@
+"""DQN over a batched swarm: one shared Q-network (ctde) or one per agent (dtde), TorchRL parts only."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+from torchrl.modules import EGreedyModule, QValueModule
+from torchrl.objectives import DQNLoss, HardUpdate, LossModule, SoftUpdate, ValueEstimators
+
+from scarlib.algorithms.base import (
+    ACTION,
+    AGENTS,
+    OBS,
+    OPTIMIZERS,
+    Algorithm,
+    EnvInfo,
+    choose,
+    clip_gradients,
+    make_mlp,
+)
+
+ACTION_VALUE = (AGENTS, "action_value")
+CHOSEN_VALUE = (AGENTS, "chosen_action_value")
+#: The keys a transition needs; the rest of the collected batch is not stored.
+TRANSITION_KEYS = [OBS, ACTION, ("next", OBS), ("next", AGENTS, "reward"), ("next", AGENTS, "done"),
+                   ("next", AGENTS, "terminated")]
+
+
+class DQN(Algorithm):
+    """Deep Q-learning with ε-greedy exploration, a replay buffer of frames and a target network.
+
+    A stored frame holds all N agents' transitions of one env step, so one minibatch of ``batch_size``
+    frames trains on ``batch_size × N`` transitions (ctde: one shared net; dtde: each agent's net on its
+    own). Bootstrapping is masked by ``terminated`` only, so time-limit truncation still bootstraps.
+
+    Example::
+
+        algo = DQN(env=EnvInfo.from_env(env), mode={"name": "ctde", "share_params": True},
+                   model={"hidden": [64, 64], "activation": "relu"}, name="dqn")
+    """
+
+    loss_keys = ("loss_qvalue",)
+    exploration_keys = ("epsilon",)
+    bench_keys = {"minibatch_size": "batch_size", "optimizer_steps": "updates_per_iteration"}
+
+    def __init__(
+        self,
+        *,
+        lr: float = 5e-4,
+        gamma: float = 0.9,
+        optimizer: str = "rmsprop",
+        max_grad_norm: float = 1.0,
+        batch_size: int = 32,
+        buffer_size: int = 10_000,
+        updates_per_iteration: int = 50,
+        loss_function: str = "smooth_l1",
+        double_dqn: bool = False,
+        target_update: str = "hard",
+        target_update_interval: int = 100,
+        tau: float = 0.005,
+        eps_init: float = 0.9,
+        eps_end: float = 0.01,
+        eps_anneal_iterations: int = 50,
+        clip_mode: str = "value",
+        **base: Any,
+    ) -> None:
+        super().__init__(**base)
+        for key, value in (("batch_size", batch_size), ("buffer_size", buffer_size), ("lr", lr)):
+            if value <= 0:
+                raise ValueError(f"algorithm.{key} must be > 0 (got {value})")
+        choose("algorithm.loss_function", loss_function, ("l1", "l2", "smooth_l1"))
+        self.gamma, self.max_grad_norm, self.clip_mode = gamma, max_grad_norm, clip_mode
+        self.updates_per_iteration = updates_per_iteration
+        self.value_net = self._make_value_net(self.env)
+        self.exploration_module = EGreedyModule(
+            spec=self.env.action_spec, eps_init=float(eps_init), eps_end=float(eps_end),
+            annealing_num_steps=max(1, eps_anneal_iterations), action_key=ACTION, device=self.device,
+        )
+        self._policy = TensorDictSequential(self.value_net, self.exploration_module)
+        self.loss = self._make_loss(loss_function, double_dqn)
+        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+        choose("algorithm.target_update", target_update, ("hard", "soft"))
+        self.target_updater = (
+            HardUpdate(self.loss, value_network_update_interval=target_update_interval)
+            if target_update == "hard" else SoftUpdate(self.loss, tau=tau)
+        )
+        self.optimizer = choose("algorithm.optimizer", optimizer, OPTIMIZERS)(self.loss.parameters(), lr=lr)
+        self.buffer = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(buffer_size, device=self.device),
+            sampler=RandomSampler(),
+            batch_size=batch_size,
+        )
+
+    # -- modules --------------------------------------------------------------------------------
+    def _make_value_net(self, env: EnvInfo) -> TensorDictSequential:
+        net = make_mlp(env, env.n_actions, self.model, share_params=self.mode["share_params"]).to(self.device)
+        q = TensorDictModule(net, in_keys=[OBS], out_keys=[ACTION_VALUE])
+        greedy = QValueModule(
+            action_value_key=ACTION_VALUE, out_keys=[ACTION, ACTION_VALUE, CHOSEN_VALUE],
+            action_space="categorical",
+        )
+        return TensorDictSequential(q, greedy)
+
+    def _make_loss(self, loss_function: str, double_dqn: bool) -> LossModule:
+        loss = DQNLoss(self.value_net, loss_function=loss_function, delay_value=True, double_dqn=double_dqn,
+                       action_space=self.env.action_spec)
+        loss.set_keys(action_value=ACTION_VALUE, action=ACTION, value=CHOSEN_VALUE,
+                      reward=(AGENTS, "reward"), done=(AGENTS, "done"), terminated=(AGENTS, "terminated"))
+        return loss
+
+    @property
+    def collection_policy(self) -> TensorDictSequential:
+        return self._policy
+
+    def _policy_at(self, n_agents: int) -> TensorDictSequential:
+        net = self._make_value_net(self.env.with_agents(n_agents))
+        net.load_state_dict(self.value_net.state_dict())
+        return net
+
+    # -- learning -------------------------------------------------------------------------------
+    def process(self, batch: TensorDictBase) -> None:
+        self.buffer.extend(batch.select(*TRANSITION_KEYS).reshape(-1))
+
+    def update(self) -> dict[str, float]:
+        total = torch.zeros((), device=self.device)
+        for _ in range(self.updates_per_iteration):
+            sample = self.buffer.sample()
+            loss = self.loss(sample)["loss"]
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            clip_gradients(self.loss.parameters(), self.clip_mode, self.max_grad_norm)
+            self.optimizer.step()
+            self.target_updater.step()
+            total += loss.detach()
+        return {"loss_qvalue": float(total / max(1, self.updates_per_iteration))}
+
+    def end_iteration(self) -> None:
+        self.exploration_module.step()
+
+    def exploration(self) -> dict[str, float]:
+        return {"epsilon": float(self.exploration_module.eps)}
+
+    # -- checkpoints ----------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "loss": self.loss.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "exploration": self.exploration_module.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "target_updater": self.target_updater.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.exploration_module.load_state_dict(state["exploration"])
+        self.buffer.load_state_dict(state["buffer"])
+        self.target_updater.load_state_dict(state["target_updater"])

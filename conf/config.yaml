@@ -1,0 +1,22 @@
+# The default experiment: flocking (cohesion & collision), one shared DQN policy (CTDE).
+defaults:
+  - base_config
+  - task: flocking
+  - observation: ${task}
+  - algorithm: dqn
+  - mode: ctde
+  - model: mlp
+  - _self_
+  - experiment: default
+
+seed: 0
+device: cpu
+
+hydra:
+  run:
+    dir: outputs/runs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}_${task.name}_${algorithm.name}_${mode.name}
+  sweep:
+    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
+    subdir: ${hydra.job.num}_${task.name}_${algorithm.name}_${mode.name}_seed${seed}
+  job:
+    chdir: false

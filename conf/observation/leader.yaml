@@ -1,0 +1,9 @@
+# Neighbour vectors + the direction toward the leader along the aggregate gradient (2k + 2 numbers).
+defaults:
+  - base_observation
+  - _self_
+
+name: leader
+program: scarlib.envs.observation.neighbour_vectors_and_leader
+rounds_per_step: 1
+requires: [leader]

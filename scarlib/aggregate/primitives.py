@@ -1,0 +1,428 @@
+"""Field-calculus primitives. Each reads the current round's context; fields are ``[B, N, ...]`` tensors."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .engine import current
+from .field import NbrField, NbrIndex, expand_mask
+
+__all__ = [
+    "mid", "sense", "nbr", "rep", "share", "nbr_range", "nbr_vector", "mux", "branch", "foldhood",
+    "min_hood", "max_hood", "sum_hood", "mean_hood", "any_hood", "all_hood", "argmin_hood", "reify_hood",
+]
+
+INF = math.inf
+
+
+# ---- small tree helpers (tuples / lists / dicts of fields) ------------------------------------------------------
+
+
+def _flatten(x: Any) -> tuple[list[Any], Any]:
+    if isinstance(x, (tuple, list)):
+        leaves, specs = [], []
+        for item in x:
+            sub, spec = _flatten(item)
+            leaves += sub
+            specs.append((len(sub), spec))
+        return leaves, (type(x), specs)
+    if isinstance(x, dict):
+        keys = list(x)
+        leaves, spec = _flatten([x[k] for k in keys])
+        return leaves, (dict, keys, spec)
+    return [x], None
+
+
+def _unflatten(leaves: list[Any], spec: Any) -> Any:
+    if spec is None:
+        return leaves[0]
+    if spec[0] is dict:
+        _, keys, sub = spec
+        return dict(zip(keys, _unflatten(leaves, sub), strict=True))
+    kind, specs = spec
+    out, i = [], 0
+    for n, s in specs:
+        out.append(_unflatten(leaves[i : i + n], s))
+        i += n
+    return kind(out) if kind in (tuple, list) else kind(*out)
+
+
+# ---- device-local values ----------------------------------------------------------------------------------------
+
+
+def mid() -> Tensor:
+    """Each device's index in its environment, long ``[B, N]``.
+
+    Example:
+        >>> i = mid()                      # [[0, 1, ..., N-1], ...]
+        >>> is_first = mid() == 0
+        >>> distance_to(mid() == 0)
+    """
+    return current().engine._mid
+
+
+def sense(name: str) -> Tensor:
+    """The sensor field ``name`` given to :meth:`AggregateEngine.step` (``[B, N, ...]``).
+
+    Example:
+        >>> src = sense("source")          # bool [B, N]
+        >>> distance_to(src)
+        >>> step(topo, sensors={"source": src_tensor})
+    """
+    ctx = current()
+    try:
+        return ctx.sensors[name]
+    except KeyError:
+        raise KeyError(f"sensor {name!r} not given; available: {sorted(ctx.sensors)}") from None
+
+
+def mux(c: Any, a: Any, b: Any) -> Any:
+    """Pointwise choice ``a`` where ``c`` else ``b`` (both sides evaluated); trees and NbrFields supported.
+
+    Example:
+        >>> mux(sense("source"), 0.0, d)
+        >>> mux(c, (x, y), (x2, y2))       # tuples choose leaf by leaf
+        >>> mux(nbr(p) == mid(), nbr(v), 0.0)  # NbrField result
+    """
+    if isinstance(a, (tuple, list, dict)) or isinstance(b, (tuple, list, dict)):
+        la, spec = _flatten(a)
+        lb, _ = _flatten(b)
+        return _unflatten([mux(c, x, y) for x, y in zip(la, lb, strict=True)], spec)
+    if isinstance(c, NbrField) or isinstance(a, NbrField) or isinstance(b, NbrField):
+        return _mux_nbr(c, a, b)
+    return torch.where(_cond(c, a, b), a, b)
+
+
+def _cond(c: Tensor, a: Any, b: Any) -> Tensor:
+    nd = max(x.dim() if isinstance(x, Tensor) else 0 for x in (a, b))
+    return c.view(*c.shape, *([1] * (nd - c.dim()))) if nd > c.dim() else c
+
+
+def _mux_nbr(c: Any, a: Any, b: Any) -> NbrField:
+    def parts(x: Any) -> tuple[Any, Any, Tensor | None]:
+        if isinstance(x, NbrField):
+            return x.values, (lambda: x.self_value), x.mask
+        if isinstance(x, Tensor) and x.dim() >= 2:
+            return x.unsqueeze(2), (lambda: x), None
+        return x, (lambda: x), None
+
+    (cv, cs, cm), (av, as_, am), (bv, bs, bm) = parts(c), parts(a), parts(b)
+    masks = [m for m in (cm, am, bm) if m is not None]
+    mask = masks[0]
+    for m in masks[1:]:
+        mask = mask if m is mask else mask & m
+    return NbrField(
+        torch.where(_cond(cv, av, bv), av, bv),
+        mask,
+        lambda: torch.where(_cond(cs(), as_(), bs()), as_(), bs()),
+    )
+
+
+# ---- state and communication ------------------------------------------------------------------------------------
+
+
+def rep(init: Any, f: Callable[[Any], Any]) -> Any:
+    """State across rounds: ``f(previous)`` where ``previous`` is last round's result here, or ``init``.
+
+    ``init`` / the result may be a field, a scalar (broadcast) or a tuple/list/dict of them.
+
+    Example:
+        >>> rounds = rep(0, lambda r: r + 1)
+        >>> d = rep(math.inf, lambda d: mux(src, 0.0, min_hood(nbr(d) + nbr_range())))
+        >>> x, v = rep((x0, v0), lambda s: (s[0] + s[1], s[1]))
+    """
+    ctx = current()
+    key = ctx.site("rep")
+    leaves, spec = _flatten(init)
+    prev = ctx.prev.get(key)
+    b, n = ctx.b, ctx.n
+    if prev is None or len(prev[0]) != len(leaves):
+        state = [ctx.field(x) for x in leaves]
+    else:
+        values, present = prev
+        state = []
+        for x, v in zip(leaves, values, strict=True):
+            v = v.view(b, n, *v.shape[1:])
+            if present is not None:
+                p = present.view(b, n, *([1] * (v.dim() - 2)))
+                v = torch.where(p, v, x if not isinstance(x, Tensor) else ctx.field(x))
+            state.append(v)
+    out = f(_unflatten(state, spec))
+    out_leaves, _ = _flatten(out)
+    fields = [ctx.field(x) for x in out_leaves]
+    stored = tuple(x.reshape(b * n, *x.shape[2:]) for x in fields)
+    ctx.cur[key] = (stored, ctx.domain_flat)
+    return out
+
+
+def _gather(ctx: Any, key: str, e: Tensor) -> tuple[Tensor, Tensor]:
+    """Neighbours' previous-round exports at ``key`` (values [B,N,K,...], mask [B,N,K]), shaped like ``e``."""
+    topo = ctx.topology
+    b, n, k = ctx.b, ctx.n, topo.k
+    prev = ctx.prev.get(key)
+    rest = e.shape[2:]
+    if prev is None or prev[0][0].shape[1:] != rest or prev[0][0].dtype != e.dtype:
+        cache = topo._cache
+        mask = cache.get("none")
+        if mask is None:
+            mask = cache["none"] = torch.zeros_like(topo.mask)
+        return e.new_zeros((b, n, k, *rest)), mask
+    (flat,), present = prev
+    values = flat.index_select(0, topo.flat_idx).view(b, n, k, *rest)
+    if present is None:
+        return values, topo.mask
+    return values, topo.mask & present.index_select(0, topo.flat_idx).view(b, n, k)
+
+
+def nbr(e: Any) -> NbrField:
+    """Neighbours' values of ``e`` from their latest completed round (masked where they did not export here).
+
+    Example:
+        >>> nf = nbr(d)                    # NbrField: values [B,N,K], self_value = d
+        >>> min_hood(nbr(d) + nbr_range())
+        >>> any_hood(nbr(alarm))
+    """
+    ctx = current()
+    key = ctx.site("nbr")
+    e = ctx.field(e)
+    b, n = ctx.b, ctx.n
+    ctx.cur[key] = ((e.reshape(b * n, *e.shape[2:]),), ctx.domain_flat)
+    values, mask = _gather(ctx, key, e)
+    return NbrField(values, mask, e)
+
+
+def share(init: Any, f: Callable[[NbrField], Any]) -> Any:
+    """``share``: ``f`` receives the neighbours' (and own) previous results here; the result is exported.
+
+    Example:
+        >>> d = share(math.inf, lambda nd: mux(src, 0.0, min_hood(nd + nbr_range())))  # one-call gradient
+        >>> count = share(0, lambda nc: 1 + sum_hood(nc))
+        >>> heard = share(False, lambda nh: src | any_hood(nh))
+    """
+    ctx = current()
+    key = ctx.site("share")
+    b, n = ctx.b, ctx.n
+    prev = ctx.prev.get(key)
+    own = ctx.field(init)
+    if prev is not None and prev[0][0].shape[1:] == own.shape[2:]:
+        (flat,), present = prev
+        last = flat.view(b, n, *own.shape[2:])
+        own = last if present is None else torch.where(present.view(b, n, *([1] * (own.dim() - 2))), last, own)
+    values, mask = _gather(ctx, key, own)
+    out = ctx.field(f(NbrField(values, mask, own)))
+    ctx.cur[key] = ((out.reshape(b * n, *out.shape[2:]),), ctx.domain_flat)
+    return out
+
+
+def branch(c: Any, then_fn: Callable[[], Any], else_fn: Callable[[], Any]) -> Any:
+    """Aligned branching: devices where ``c`` run ``then_fn``, the others ``else_fn``; the sides never interact.
+
+    Both sides are evaluated vectorized over all devices, but each only exports (and keeps ``rep`` state) for
+    the devices of its domain, so a device only sees neighbours that took the same side.
+
+    Example:
+        >>> branch(sense("obstacle"), lambda: math.inf, lambda: distance_to(sense("source")))
+        >>> branch(mid() < 10, lambda: mid() * 1.0, lambda: -1.0)
+        >>> branch(c, lambda: (a, b), lambda: (b, a))
+    """
+    ctx = current()
+    c = ctx.field(c).bool()
+    outer = ctx.domain
+    then_dom = c if outer is None else outer & c
+    else_dom = ~c if outer is None else outer & ~c
+    saved = ctx.push(then_dom)
+    try:
+        a = then_fn()
+    finally:
+        ctx.pop(saved)
+    saved = ctx.push(else_dom)
+    try:
+        b = else_fn()
+    finally:
+        ctx.pop(saved)
+    return mux(c, _as_fields(ctx, a), _as_fields(ctx, b))
+
+
+def _as_fields(ctx: Any, x: Any) -> Any:
+    leaves, spec = _flatten(x)
+    return _unflatten([ctx.field(v) for v in leaves], spec)
+
+
+# ---- neighbourhood sensors --------------------------------------------------------------------------------------
+
+
+def nbr_range() -> NbrField:
+    """Distance to each neighbour, ``[B, N, K]`` (self value 0).
+
+    Example:
+        >>> min_hood(nbr_range())          # distance to the nearest neighbour
+        >>> nbr(d) + nbr_range()
+        >>> sum_hood(nbr_range() < 0.1)
+    """
+    topo = current().topology
+    return NbrField(topo.dist, topo.mask, lambda: _zeros(topo, topo.dist.shape[:2], topo.dist.dtype))
+
+
+def nbr_vector() -> NbrField:
+    """Vector to each neighbour (its position minus own), ``[B, N, K, 2]`` (self value 0).
+
+    Example:
+        >>> nbr_vector()[argmin_hood(nbr(g))]   # towards the neighbour closest to the source
+        >>> mean_hood(nbr_vector())             # towards the neighbours' centroid
+        >>> reify_hood(nbr_vector())            # [B, N, K, 2]
+    """
+    topo = current().topology
+    return NbrField(topo.vec, topo.mask, lambda: _zeros(topo, (*topo.vec.shape[:2], 2), topo.vec.dtype))
+
+
+def _zeros(topo: Any, shape: tuple, dtype: torch.dtype) -> Tensor:
+    key = ("zeros", tuple(shape), dtype)
+    z = topo._cache.get(key)
+    if z is None:
+        z = topo._cache[key] = torch.zeros(shape, dtype=dtype, device=topo.idx.device)
+    return z
+
+
+# ---- folds ------------------------------------------------------------------------------------------------------
+
+
+def _masked(nf: NbrField, fill: Any) -> Tensor:
+    v = nf.values
+    return torch.where(expand_mask(nf.mask, v), v, fill)
+
+
+def _extreme(dtype: torch.dtype, largest: bool) -> Any:
+    if dtype == torch.bool:
+        return largest
+    if dtype.is_floating_point:
+        return INF if largest else -INF
+    info = torch.iinfo(dtype)
+    return info.max if largest else info.min
+
+
+def foldhood(init: Any, op: Callable[[Tensor, Tensor], Tensor], nf: NbrField, include_self: bool = False) -> Tensor:
+    """Fold ``op`` over the valid neighbours' values starting from ``init`` (a loop over the K slots).
+
+    Example:
+        >>> foldhood(0.0, torch.add, nbr(x))              # like sum_hood
+        >>> foldhood(math.inf, torch.minimum, nbr(d) + nbr_range())
+        >>> foldhood(0, lambda a, v: a | v, nbr(bits), include_self=True)
+    """
+    v = nf.values
+    acc = torch.as_tensor(init, dtype=v.dtype, device=v.device).expand(*v.shape[:2], *v.shape[3:])
+    if include_self:
+        acc = op(acc, nf.self_value)
+    for k in range(v.shape[2]):
+        m = expand_mask(nf.mask[:, :, k], v[:, :, k])
+        acc = torch.where(m, op(acc, v[:, :, k]), acc)
+    return acc
+
+
+def min_hood(nf: NbrField, include_self: bool = False) -> Tensor:
+    """Minimum over valid neighbours (+inf / dtype max if none).
+
+    Example:
+        >>> min_hood(nbr(d) + nbr_range())
+        >>> min_hood(nbr_range())
+        >>> min_hood(nbr(x), include_self=True)
+    """
+    r = _masked(nf, _extreme(nf.values.dtype, True)).amin(2)
+    return torch.minimum(r, nf.self_value) if include_self else r
+
+
+def max_hood(nf: NbrField, include_self: bool = False) -> Tensor:
+    """Maximum over valid neighbours (-inf / dtype min if none).
+
+    Example:
+        >>> max_hood(nbr(x))
+        >>> max_hood(nbr(priority), include_self=True)
+        >>> max_hood(nbr_range())
+    """
+    r = _masked(nf, _extreme(nf.values.dtype, False)).amax(2)
+    return torch.maximum(r, nf.self_value) if include_self else r
+
+
+def sum_hood(nf: NbrField, include_self: bool = False) -> Tensor:
+    """Sum over valid neighbours (0 if none).
+
+    Example:
+        >>> sum_hood(nbr(1.0))             # number of (exporting) neighbours
+        >>> sum_hood(nbr(x), include_self=True)
+        >>> sum_hood(nbr_vector())         # [B, N, 2]
+    """
+    r = _masked(nf, 0).sum(2)
+    return r + nf.self_value if include_self else r
+
+
+def mean_hood(nf: NbrField, include_self: bool = False) -> Tensor:
+    """Mean over valid neighbours (0 if none).
+
+    Example:
+        >>> mean_hood(nbr(x))
+        >>> mean_hood(nbr_vector())        # towards the centroid of the neighbours
+        >>> mean_hood(nbr(x), include_self=True)
+    """
+    s = _masked(nf, 0).sum(2)
+    count = nf.mask.sum(2)
+    if include_self:
+        s, count = s + nf.self_value, count + 1
+    count = count.view(*count.shape, *([1] * (s.dim() - 2)))
+    return s / count.clamp(min=1)
+
+
+def any_hood(nf: NbrField, include_self: bool = False) -> Tensor:
+    """Whether any valid neighbour's value is true (False if none).
+
+    Example:
+        >>> any_hood(nbr(alarm))
+        >>> any_hood(nbr_range() < 0.05)
+        >>> any_hood(nbr(x), include_self=True)
+    """
+    r = (nf.values.bool() & expand_mask(nf.mask, nf.values)).any(2)
+    return r | nf.self_value.bool() if include_self else r
+
+
+def all_hood(nf: NbrField, include_self: bool = False) -> Tensor:
+    """Whether all valid neighbours' values are true (True if none).
+
+    Example:
+        >>> all_hood(nbr(ready))
+        >>> all_hood(nbr_range() > 0.1)
+        >>> all_hood(nbr(x), include_self=True)
+    """
+    r = (nf.values.bool() | ~expand_mask(nf.mask, nf.values)).all(2)
+    return r & nf.self_value.bool() if include_self else r
+
+
+def argmin_hood(nf: NbrField, include_self: bool = False) -> NbrIndex:
+    """The neighbour with the smallest value (ties: nearest, i.e. first in topology order).
+
+    With ``include_self`` the device itself is chosen when its value is <= every neighbour's.
+
+    Example:
+        >>> ix = argmin_hood(nbr(g))
+        >>> nbr_vector()[ix]               # [B, N, 2]; zeros where there is no valid neighbour
+        >>> nbr(value)[ix]
+    """
+    vals, slot = _masked(nf, _extreme(nf.values.dtype, True)).min(2)
+    valid = nf.mask.any(2)
+    if not include_self:
+        return NbrIndex(slot, valid)
+    is_self = ~valid | (nf.self_value <= vals)
+    return NbrIndex(slot, valid | is_self, is_self)
+
+
+def reify_hood(nf: NbrField, fill: Any = 0.0) -> Tensor:
+    """The neighbours' values ``[B, N, K, ...]`` in topology order (nearest first), ``fill`` where invalid.
+
+    Example:
+        >>> reify_hood(nbr_vector())       # [B, N, K, 2]
+        >>> reify_hood(nbr(x), fill=math.nan)
+        >>> reify_hood(nbr_range()).flatten(2)
+    """
+    return _masked(nf, fill)

@@ -1,0 +1,76 @@
+"""A PettingZoo ``ParallelEnv`` view of one swarm world (a :class:`SwarmEnv` with B = 1)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from scarlib.envs.swarm_env import SwarmEnv
+
+
+class SwarmParallelEnv(ParallelEnv):
+    """Agents ``agent_0 … agent_{N-1}`` act in lock-step; reward components are in ``infos``.
+
+    Example::
+
+        penv = SwarmParallelEnv(make_env("flocking", n_agents=10))
+        obs, infos = penv.reset(seed=1)
+        obs, rew, term, trunc, infos = penv.step({a: 0 for a in penv.agents})
+    """
+
+    metadata = {"name": "scarlib_swarm_v0", "render_modes": []}
+
+    def __init__(self, env: SwarmEnv) -> None:
+        if env.num_envs != 1:
+            raise ValueError(f"a PettingZoo view needs num_envs=1 (got {env.num_envs})")
+        self.env = env
+        self.possible_agents = [f"agent_{i}" for i in range(env.n_agents)]
+        self.agents: list[str] = []
+        self.render_mode = None
+        self._obs_space = {
+            a: spaces.Box(-np.inf, np.inf, shape=(env.obs_size,), dtype=np.float32) for a in self.possible_agents
+        }
+        self._act_space = {a: spaces.Discrete(env.task.n_actions) for a in self.possible_agents}
+        self._td = None
+
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self._obs_space[agent]
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return self._act_space[agent]
+
+    def _per_agent(self, tensor: torch.Tensor) -> dict[str, Any]:
+        values = tensor.detach().cpu().numpy()
+        return {a: values[i] for i, a in enumerate(self.possible_agents)}
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self.env.set_seed(seed)
+        self._td = self.env.reset()
+        self.agents = list(self.possible_agents)
+        obs = self._per_agent(self._td.get(("agents", "observation"))[0].float())
+        return obs, {a: {} for a in self.agents}
+
+    def step(self, actions: dict[str, int]):
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ValueError(f"actions missing for agents {missing[:5]}{'...' if len(missing) > 5 else ''}")
+        act = torch.tensor([int(actions[a]) for a in self.possible_agents], dtype=torch.long).view(1, -1)
+        self._td.set(("agents", "action"), act)
+        out = self.env.step(self._td).get("next")
+        self._td = out.clone()
+        obs = self._per_agent(out.get(("agents", "observation"))[0].float())
+        rewards = {a: float(r) for a, r in self._per_agent(out.get(("agents", "reward"))[0, :, 0]).items()}
+        term = {a: bool(x) for a, x in self._per_agent(out.get(("agents", "terminated"))[0, :, 0]).items()}
+        trunc = {a: bool(x) for a, x in self._per_agent(out.get(("agents", "truncated"))[0, :, 0]).items()}
+        comps = {c: self._per_agent(out.get(("agents", "info", c))[0, :, 0]) for c in self.env.task.reward_components}
+        infos = {a: {c: float(comps[c][a]) for c in comps} for a in self.possible_agents}
+        self.agents = [a for a in self.agents if not (term[a] or trunc[a])]
+        return obs, rewards, term, trunc, infos
+
+    def close(self) -> None:
+        pass

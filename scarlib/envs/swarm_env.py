@@ -1,0 +1,191 @@
+"""SwarmEnv: a batch of B swarm worlds × N agents as one TorchRL ``EnvBase``.
+
+Keys follow TorchRL's multi-agent conventions: per-agent entries live under the ``agents`` group with
+batch shape ``[B, N]`` (observation, action, reward, done/terminated/truncated, reward components under
+``agents.info``); the root carries env-level done flags ``[B, 1]``.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from scarlib.aggregate import AggregateEngine, Topology
+from scarlib.envs.observation import Observation
+from scarlib.envs.task import Task, WorldState
+
+AGENTS = "agents"
+
+
+class SwarmEnv(EnvBase):
+    """Batched swarm environment; the observation is an aggregate program run every step.
+
+    Example::
+
+        env = SwarmEnv(Flocking(n_agents=50), Observation(neighbour_vectors), num_envs=64)
+        td = env.rollout(100)          # td["next", "agents", "reward"].shape == (64, 100, 50, 1)
+    """
+
+    _has_dynamic_specs = False
+
+    def __init__(
+        self,
+        task: Task,
+        observation: Observation,
+        num_envs: int = 1,
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1 (got {num_envs})")
+        observation.check_task(task.name, task.sensors_provided)
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.task = task
+        self.observation = observation
+        self.num_envs = num_envs
+        self.n_agents = task.n_agents
+        self.generator = torch.Generator()
+        self.engine = AggregateEngine(observation.program, num_envs, task.n_devices, device=device)
+        self.state: WorldState | None = None
+        self.topology: Topology | None = None
+        self._set_seed(seed)
+        self.obs_size = self._probe_observation_size()
+        self._make_specs()
+
+    # -- specs ----------------------------------------------------------------------------------
+    def _probe_observation_size(self) -> int:
+        probe = AggregateEngine(self.observation.program, 1, self.task.n_devices, device=self.device)
+        state = self.task.spawn(1, torch.Generator().manual_seed(0), self.device)
+        out = probe.step(self.task.topology(state), self.task.sensors(state), rounds=1)
+        if out.dim() != 3:
+            raise ValueError(
+                f"observation '{self.observation.name}' must return a [B, D, F] field, got shape {tuple(out.shape)}"
+            )
+        return int(out.shape[-1])
+
+    def _make_specs(self) -> None:
+        b, n = self.num_envs, self.n_agents
+        agent_shape = (b, n)
+        info = Composite(
+            {c: Unbounded((b, n, 1), device=self.device) for c in self.task.reward_components},
+            shape=agent_shape,
+        )
+        self.observation_spec = Composite(
+            {
+                AGENTS: Composite(
+                    observation=Unbounded((b, n, self.obs_size), device=self.device),
+                    info=info,
+                    shape=agent_shape,
+                )
+            },
+            shape=(b,),
+        )
+        self.action_spec = Composite(
+            {AGENTS: Composite(action=Categorical(self.task.n_actions, shape=agent_shape), shape=agent_shape)},
+            shape=(b,),
+        )
+        self.reward_spec = Composite(
+            {AGENTS: Composite(reward=Unbounded((b, n, 1), device=self.device), shape=agent_shape)},
+            shape=(b,),
+        )
+        flag = lambda shape: Categorical(2, shape=shape, dtype=torch.bool, device=self.device)  # noqa: E731
+        self.done_spec = Composite(
+            {
+                "done": flag((b, 1)),
+                "terminated": flag((b, 1)),
+                "truncated": flag((b, 1)),
+                AGENTS: Composite(
+                    done=flag((b, n, 1)), terminated=flag((b, n, 1)), truncated=flag((b, n, 1)), shape=agent_shape
+                ),
+            },
+            shape=(b,),
+        )
+
+    # -- dynamics -------------------------------------------------------------------------------
+    def _observe(self) -> TensorDict:
+        """Advance the world's neighbour graph and run the observation program on it."""
+        self.topology = self.task.topology(self.state)
+        obs = self.engine.step(self.topology, self.task.sensors(self.state), rounds=self.observation.rounds_per_step)
+        return obs[:, : self.n_agents]
+
+    def _flags(self, truncated: torch.Tensor) -> dict:
+        b, n = self.num_envs, self.n_agents
+        terminated = torch.zeros(b, 1, dtype=torch.bool, device=self.device)
+        trunc = truncated.view(b, 1)
+        per_agent = lambda x: x.unsqueeze(1).expand(b, n, 1)  # noqa: E731
+        return {
+            "done": trunc | terminated,
+            "terminated": terminated,
+            "truncated": trunc,
+            "agents": {"done": per_agent(trunc), "terminated": per_agent(terminated), "truncated": per_agent(trunc)},
+        }
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None
+        if tensordict is not None:
+            mask = tensordict.get("_reset", None)
+            agent_mask = tensordict.get((AGENTS, "_reset"), None)
+            if mask is None and agent_mask is not None:
+                mask = agent_mask.flatten(1).any(-1)
+        fresh = self.task.spawn(self.num_envs, self.generator, self.device)
+        if mask is None or self.state is None:
+            self.state = fresh
+            self.engine.reset()
+        else:
+            mask = mask.reshape(self.num_envs).to(self.device)
+            self.state.positions = torch.where(mask[:, None, None], fresh.positions, self.state.positions)
+            self.state.step = torch.where(mask, fresh.step, self.state.step)
+            for key, value in fresh.extras.items():
+                old = self.state.extras[key]
+                self.state.extras[key] = torch.where(mask.view(-1, *([1] * (value.dim() - 1))), value, old)
+            self.engine.reset(mask)
+        obs = self._observe()
+        zeros = torch.zeros(self.num_envs, self.n_agents, 1, device=self.device)
+        agents = {"observation": obs, "info": {c: zeros for c in self.task.reward_components}}
+        flags = self._flags(torch.zeros(self.num_envs, dtype=torch.bool, device=self.device))
+        agents.update(flags.pop("agents"))
+        return TensorDict({AGENTS: TensorDict(agents, batch_size=(self.num_envs, self.n_agents)), **flags},
+                          batch_size=self.batch_size, device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        actions = tensordict.get((AGENTS, "action"))
+        self.state = self.task.move(self.state, actions, self.generator)
+        obs = self._observe()
+        components = self.task.rewards(self.state, self.topology)
+        reward = sum(components.values())
+        flags = self._flags(self.state.step >= self.task.episode_length)
+        agents = {
+            "observation": obs,
+            "reward": reward.unsqueeze(-1),
+            "info": {c: v.unsqueeze(-1) for c, v in components.items()},
+            **flags.pop("agents"),
+        }
+        return TensorDict({AGENTS: TensorDict(agents, batch_size=(self.num_envs, self.n_agents)), **flags},
+                          batch_size=self.batch_size, device=self.device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.generator.manual_seed(int(seed) if seed is not None else 0)
+
+    # -- introspection for evaluation and recording ---------------------------------------------
+    def world_metrics(self) -> dict[str, torch.Tensor]:
+        """Distance metrics ``[B]`` of the current state (as the original's exporter defines them)."""
+        return self.task.metrics(self.state, self.topology)
+
+    def state_dict(self, *args, **kwargs) -> dict:
+        """World, RNG and aggregate-engine state, so a checkpoint resumes bit-identically."""
+        s = self.state
+        return {
+            "generator": self.generator.get_state(),
+            "engine": self.engine.state_dict(),
+            "world": None if s is None else {"positions": s.positions, "step": s.step, "extras": dict(s.extras)},
+        }
+
+    def load_state_dict(self, state: dict, *args, **kwargs) -> None:
+        self.generator.set_state(state["generator"])
+        self.engine.load_state_dict(state["engine"])
+        w = state["world"]
+        if w is not None:
+            self.state = WorldState(w["positions"].clone(), w["step"].clone(), dict(w["extras"]))
+            self.topology = self.task.topology(self.state)

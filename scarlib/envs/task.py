@@ -1,0 +1,154 @@
+"""The task interface: world rules, rewards and metrics of a batched swarm, as pure tensor functions.
+
+A task never loops over agents or environments: every method works on ``[B, N, ...]`` tensors. The
+observation is not part of the task: it is an aggregate program (see :mod:`scarlib.envs.observation`)
+that reads the task's sensors over the neighbour graph.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from scarlib.aggregate import Topology, knn
+
+#: Unit move vectors: N, S, E, W, NE, NW, SE, SW (each axis moves by ``step_size``), then "stay".
+MOVES = torch.tensor(
+    [[0, 1], [0, -1], [1, 0], [-1, 0], [1, 1], [-1, 1], [1, -1], [-1, -1], [0, 0]], dtype=torch.float32
+)
+
+
+@dataclass
+class WorldState:
+    """Everything that changes in a batch of worlds: device positions and per-env step counters.
+
+    ``positions`` holds all devices ``[B, D, 2]`` (learning agents first, then scripted devices such as a
+    leader); ``extras`` holds task-specific tensors with a leading ``B`` dimension.
+    """
+
+    positions: torch.Tensor
+    step: torch.Tensor
+    extras: dict[str, torch.Tensor] = field(default_factory=dict)
+
+
+class Task:
+    """Base class of a swarm task. Subclasses set ``name``, ``n_actions`` and the reward terms.
+
+    Example::
+
+        task = Flocking(n_agents=50)
+        state = task.spawn(4, torch.Generator().manual_seed(0))
+        topo = task.topology(state)            # 5-NN graph of every env
+    """
+
+    name: str = "task"
+    n_actions: int = 8
+    reward_components: tuple[str, ...] = ()
+    #: Sensors the task offers to observation programs (besides positions).
+    sensors_provided: tuple[str, ...] = ()
+
+    def __init__(
+        self,
+        n_agents: int = 50,
+        k: int = 5,
+        delta: float = 0.2,
+        step_size: float = 0.05,
+        spawn_half_side: float = 5.0,
+        spawn_reference_n: int = 50,
+        episode_length: int = 100,
+        collision_floor: float = -10.0,
+        **unused: object,
+    ) -> None:
+        self.n_agents = n_agents
+        self.k = k
+        self.delta = delta
+        self.step_size = step_size
+        self.spawn_half_side = spawn_half_side
+        self.spawn_reference_n = spawn_reference_n
+        self.episode_length = episode_length
+        self.collision_floor = collision_floor
+        self.validate()
+
+    # -- configuration checks -------------------------------------------------------------------
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the key and the allowed values for an impossible setting."""
+        checks = [
+            ("n_agents", self.n_agents > self.k, f"must be > k={self.k} (got {self.n_agents})"),
+            ("k", self.k >= 1, f"must be >= 1 (got {self.k})"),
+            ("delta", self.delta > 0, f"must be > 0 (got {self.delta})"),
+            ("step_size", self.step_size > 0, f"must be > 0 (got {self.step_size})"),
+            ("episode_length", self.episode_length > 0, f"must be > 0 (got {self.episode_length})"),
+            ("spawn_half_side", self.spawn_half_side > 0, f"must be > 0 (got {self.spawn_half_side})"),
+            ("collision_floor", self.collision_floor < 0, f"must be < 0 (got {self.collision_floor})"),
+        ]
+        for key, ok, msg in checks:
+            if not ok:
+                raise ValueError(f"task.{key} {msg}")
+
+    # -- world rules ----------------------------------------------------------------------------
+    @property
+    def n_devices(self) -> int:
+        """Devices in the aggregate network: the learning agents plus any scripted device."""
+        return self.n_agents
+
+    @property
+    def spawn_extent(self) -> float:
+        """Half side of the spawn square; grows with sqrt(N) to keep the density of the reference N."""
+        return self.spawn_half_side * math.sqrt(self.n_agents / self.spawn_reference_n)
+
+    def spawn(self, num_envs: int, generator: torch.Generator, device: str | torch.device = "cpu") -> WorldState:
+        """Fresh worlds: devices uniform in the spawn square."""
+        s = self.spawn_extent
+        pos = (torch.rand(num_envs, self.n_devices, 2, generator=generator) * 2 - 1) * s
+        return WorldState(pos.to(device), torch.zeros(num_envs, dtype=torch.long, device=device))
+
+    def move(self, state: WorldState, actions: torch.Tensor, generator: torch.Generator) -> WorldState:
+        """Apply each agent's discrete move (``actions``: long ``[B, N]``); no bounds."""
+        delta = MOVES.to(actions.device)[actions] * self.step_size
+        pos = state.positions.clone()
+        pos[:, : self.n_agents] += delta
+        return WorldState(pos, state.step + 1, dict(state.extras))
+
+    def topology(self, state: WorldState) -> Topology:
+        """The neighbour graph the observation program and the reward see."""
+        return knn(state.positions, k=self.k)
+
+    def sensors(self, state: WorldState) -> dict[str, torch.Tensor]:
+        """Sensor fields ``[B, D, ...]`` for the observation program."""
+        return {}
+
+    def evaluation_overrides(self) -> dict[str, object]:
+        """Config changes that turn the training world into the evaluation world (none by default)."""
+        return {}
+
+    # -- rewards and metrics --------------------------------------------------------------------
+    def collision(self, d_min: torch.Tensor) -> torch.Tensor:
+        """2·ln(d_min/δ) when closer than δ, else 0; floored so it never reaches -inf."""
+        ratio = (d_min / self.delta).clamp_min(1e-12)
+        return torch.where(d_min < self.delta, 2 * torch.log(ratio), 0.0).clamp_min(self.collision_floor)
+
+    def cohesion(self, d_max: torch.Tensor) -> torch.Tensor:
+        """-(d_max - δ) when the farthest of the k neighbours is beyond δ, else 0."""
+        return torch.where(d_max > self.delta, -(d_max - self.delta), 0.0)
+
+    def rewards(self, state: WorldState, topo: Topology) -> dict[str, torch.Tensor]:
+        """Per-agent reward components ``[B, N]``; the reward is their sum."""
+        raise NotImplementedError
+
+    def metric_names(self) -> tuple[str, ...]:
+        return ("nn_dist_mean", "nn_dist_min", "min_pair_distance", "collision_fraction")
+
+    def metrics(self, state: WorldState, topo: Topology) -> dict[str, torch.Tensor]:
+        """Per-env distance metrics ``[B]`` as the original's exporter defines them."""
+        dist = topo.dist[:, : self.n_agents]
+        mask = topo.mask[:, : self.n_agents]
+        d_i = (dist * mask).sum(-1) / mask.sum(-1).clamp_min(1)
+        nearest = dist[..., 0]
+        return {
+            "nn_dist_mean": d_i.mean(-1),
+            "nn_dist_min": d_i.min(-1).values,
+            "min_pair_distance": nearest.min(-1).values,
+            "collision_fraction": (nearest < self.delta / 2).float().mean(-1),
+        }

@@ -1,0 +1,142 @@
+"""``scarlib-bench``: throughput of the aggregate engine, the env and end-to-end training.
+
+Each benchmark prints one JSON object per line with ``--json``, a readable table otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process so far, in MiB."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def bench_env(task: str = "flocking", n_agents: int = 50, num_envs: int = 64, steps: int = 200,
+              warmup: int = 10, seed: int = 0) -> dict[str, Any]:
+    """Random-action agent-steps/s of ``SwarmEnv.step`` (world + knn + observation program + reward)."""
+    from torchrl.envs.utils import step_mdp
+
+    from scarlib import make_env
+
+    env = make_env(task, num_envs=num_envs, n_agents=n_agents, seed=seed)
+    gen = torch.Generator().manual_seed(seed)
+    actions = torch.randint(0, env.task.n_actions, (steps + warmup, num_envs, n_agents), generator=gen)
+    td = env.reset()
+    for i in range(steps + warmup):
+        if i == warmup:
+            start = time.perf_counter()
+        td.set(("agents", "action"), actions[i])
+        td = step_mdp(env.step(td))
+        if bool(td.get("done").any()):
+            td = env.reset()
+    elapsed = time.perf_counter() - start
+    return {"bench": "env", "task": task, "n_agents": n_agents, "num_envs": num_envs, "steps": steps,
+            "agent_steps_per_s": steps * num_envs * n_agents / elapsed, "step_ms": 1e3 * elapsed / steps,
+            "peak_rss_mb": peak_rss_mb()}
+
+
+def bench_train(algorithm: str = "dqn", mode: str = "ctde", task: str = "flocking", n_agents: int = 50,
+                num_envs: int = 8, frames_per_batch: int | None = None, minibatch_size: int | None = None,
+                optimizer_steps: int | None = None, hidden: Sequence[int] | None = None,
+                iterations: int = 5, extra: Sequence[str] = ()) -> dict[str, Any]:
+    """End-to-end training agent-steps/s with the collect/train split (no evaluation, no logging)."""
+    from scarlib.runtime.config import compose_config
+    from scarlib.runtime.trainer import Trainer
+
+    overrides = [f"algorithm={algorithm}", f"mode={mode}", f"task={task}", f"task.n_agents={n_agents}",
+                 f"trainer.num_envs={num_envs}", f"trainer.iterations={iterations}", "trainer.eval_every=0",
+                 "trainer.checkpoint_every=0", "logger=[csv]", "progress=false"]
+    if frames_per_batch:
+        overrides.append(f"trainer.frames_per_batch={frames_per_batch}")
+    if hidden:
+        overrides.append(f"model.hidden=[{','.join(str(h) for h in hidden)}]")
+    cfg = compose_config([*overrides, *extra])
+    if minibatch_size or optimizer_steps:
+        # The algorithm declares which of its keys mean "minibatch size" and "optimizer steps".
+        from hydra.utils import get_class
+
+        keys = get_class(cfg.algorithm._target_).bench_keys
+        if minibatch_size:
+            cfg.algorithm[keys["minibatch_size"]] = minibatch_size
+        if optimizer_steps:
+            cfg.algorithm[keys["optimizer_steps"]] = optimizer_steps
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(cfg, Path(tmp), command="scarlib-bench train")
+        trainer.run()
+        rows = (Path(tmp) / "timings.csv").read_text().splitlines()[1:]
+    # The first iteration pays one-off costs (lazy buffer allocation, warm caches): report the rest.
+    body = [list(map(float, r.split(","))) for r in rows[1:]] or [list(map(float, rows[0].split(",")))]
+    collect_s = sum(r[2] for r in body)
+    train_s = sum(r[3] for r in body)
+    fpb = cfg.trainer.frames_per_batch
+    agent_steps = len(body) * fpb * n_agents
+    return {"bench": "train", "algorithm": algorithm, "mode": mode, "task": task, "n_agents": n_agents,
+            "num_envs": num_envs, "frames_per_batch": fpb, "iterations": iterations,
+            "hidden": list(cfg.model.hidden), "agent_steps_per_s": agent_steps / (collect_s + train_s),
+            "collect_agent_steps_per_s": agent_steps / collect_s, "collect_s": collect_s, "train_s": train_s,
+            "peak_rss_mb": peak_rss_mb()}
+
+
+def _print(result: dict[str, Any], as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(result), flush=True)
+    else:
+        print("  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in result.items()), flush=True)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="scarlib-bench", description=__doc__)
+    sub = parser.add_subparsers(dest="bench", required=True)
+    agg = sub.add_parser("aggregate", help="gradient device-rounds/s")
+    agg.add_argument("--n", type=int, default=1000)
+    agg.add_argument("--num-envs", type=int, default=64)
+    agg.add_argument("--rounds", type=int, default=100)
+    env = sub.add_parser("env", help="random-action agent-steps/s, observation program included")
+    env.add_argument("--task", default="flocking")
+    env.add_argument("--n-agents", type=int, default=50)
+    env.add_argument("--num-envs", type=int, default=64)
+    env.add_argument("--steps", type=int, default=200)
+    env.add_argument("--sweep-n", default=None, help="comma-separated N values, one line each")
+    tr = sub.add_parser("train", help="end-to-end training agent-steps/s")
+    tr.add_argument("--algorithm", default="dqn")
+    tr.add_argument("--mode", default="ctde")
+    tr.add_argument("--task", default="flocking")
+    tr.add_argument("--n-agents", type=int, default=50)
+    tr.add_argument("--num-envs", type=int, default=8)
+    tr.add_argument("--frames-per-batch", type=int, default=None)
+    tr.add_argument("--minibatch-size", type=int, default=None)
+    tr.add_argument("--optimizer-steps", type=int, default=None)
+    tr.add_argument("--hidden", default=None, help="e.g. 256,256")
+    tr.add_argument("--iterations", type=int, default=5)
+    tr.add_argument("overrides", nargs="*", help="extra Hydra overrides")
+    for p in (agg, env, tr):
+        p.add_argument("--json", action="store_true")
+        p.add_argument("--threads", type=int, default=0, help="torch threads (0: one per core)")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads or os.cpu_count() or 1)
+    if args.bench == "aggregate":
+        from scarlib.aggregate.bench import bench_gradient
+
+        _print(bench_gradient(n=args.n, num_envs=args.num_envs, rounds=args.rounds), args.json)
+    elif args.bench == "env":
+        ns = [int(x) for x in args.sweep_n.split(",")] if args.sweep_n else [args.n_agents]
+        for n in ns:
+            _print(bench_env(args.task, n, args.num_envs, args.steps), args.json)
+    else:
+        hidden = [int(h) for h in args.hidden.split(",")] if args.hidden else None
+        _print(bench_train(args.algorithm, args.mode, args.task, args.n_agents, args.num_envs,
+                           args.frames_per_batch, args.minibatch_size, args.optimizer_steps, hidden,
+                           args.iterations, args.overrides), args.json)
+    return 0

@@ -1,0 +1,87 @@
+"""Assembling an experiment from its configuration: compose, validate, instantiate."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from scarlib.runtime.schema import register_configs
+
+CONFIG_MODULE = "scarlib.conf"
+
+
+def compose_config(overrides: Sequence[str] = (), config_name: str = "config") -> DictConfig:
+    """Compose the packaged configuration with Hydra's compose API (outside ``scarlib-train``).
+
+    Example::
+
+        cfg = compose_config(["task=leader", "experiment=tiny"])
+        cfg.task.n_agents      # 8
+    """
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    register_configs()
+    if GlobalHydra.instance().is_initialized():
+        return compose(config_name=config_name, overrides=list(overrides))
+    with initialize_config_module(config_module=CONFIG_MODULE, version_base=None):
+        return compose(config_name=config_name, overrides=list(overrides))
+
+
+def to_container(node: Any) -> Any:
+    return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
+
+
+def build_task(task_cfg: DictConfig, **overrides: Any):
+    """Instantiate a task (validates its numbers before any work)."""
+    return instantiate(task_cfg, **overrides)
+
+
+def build_env(task_cfg: DictConfig, observation_cfg: DictConfig, num_envs: int, seed: int,
+              device: str = "cpu", **task_overrides: Any):
+    """A :class:`~scarlib.envs.SwarmEnv` from the task and observation config nodes."""
+    from scarlib.envs.swarm_env import SwarmEnv
+
+    task = build_task(task_cfg, **task_overrides)
+    observation = instantiate(observation_cfg)
+    return SwarmEnv(task, observation, num_envs=num_envs, seed=seed, device=device)
+
+
+def build_algorithm(cfg: DictConfig, env):
+    """Instantiate the configured algorithm for ``env``; checks mode support and the model input size."""
+    from scarlib.algorithms.base import EnvInfo
+
+    info = EnvInfo.from_env(env)
+    expected = cfg.model.get("input_size")
+    if expected is not None and expected != info.obs_size:
+        raise ValueError(
+            f"model.input_size={expected} does not match the observation size {info.obs_size} of "
+            f"observation={cfg.observation.name} on task={cfg.task.name}; set model.input_size=null or {info.obs_size}"
+        )
+    # Partial first: the env info holds specs, which are not config values.
+    factory = instantiate(cfg.algorithm, _partial_=True, _convert_="all")
+    return factory(env=info, mode=to_container(cfg.mode), model=to_container(cfg.model), device=cfg.device)
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Checks that span groups, before any work starts (each group validates its own numbers too)."""
+    allowed_devices = ("cpu", "cuda")
+    if str(cfg.device).split(":")[0] not in allowed_devices:
+        raise ValueError(f"device={cfg.device!r} is not valid; allowed values: cpu, cuda, cuda:<index>")
+    if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device={cfg.device} was asked for but CUDA is not available; use device=cpu")
+    t = cfg.trainer
+    for key in ("iterations", "num_envs", "frames_per_batch", "eval_envs", "keep_checkpoints"):
+        if t[key] <= 0:
+            raise ValueError(f"trainer.{key} must be > 0 (got {t[key]})")
+    for key in ("eval_every", "checkpoint_every"):
+        if t[key] < 0:
+            raise ValueError(f"trainer.{key} must be >= 0 (got {t[key]})")
+    if t.frames_per_batch % t.num_envs:
+        raise ValueError(
+            f"trainer.frames_per_batch={t.frames_per_batch} must be a multiple of trainer.num_envs={t.num_envs}"
+        )

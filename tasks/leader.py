@@ -1,0 +1,100 @@
+"""Follow the leader (thesis 6.2): agents learn to approach a scripted leader they only know by gradient."""
+
+from __future__ import annotations
+
+
+import torch
+
+from scarlib.aggregate import Topology
+from scarlib.envs.task import MOVES, Task, WorldState
+
+
+class FollowTheLeader(Task):
+    """A scripted leader device (index ``N``, after the learners) and N followers.
+
+    The leader is still while training; with ``leader_moves=True`` (evaluation) it picks one of the 8
+    moves at random every ``change_every`` (h) steps. Reward = collision − distance to the leader.
+
+    Example::
+
+        task = FollowTheLeader(n_agents=50)
+        state = task.spawn(1, torch.Generator().manual_seed(0))
+        task.sensors(state)["leader"].sum()      # tensor(1): only the leader device senses it
+    """
+
+    name = "leader"
+    n_actions = 9
+    reward_components = ("collision", "distance_to_leader")
+    sensors_provided = ("leader",)
+
+    def __init__(
+        self,
+        leader_moves: bool = False,
+        change_every: int = 10,
+        leader_step_size: float | None = None,
+        collision_weight: float = 1.0,
+        leader_distance_weight: float = 1.0,
+        **kwargs,
+    ) -> None:
+        self.leader_moves = leader_moves
+        self.change_every = change_every
+        self.leader_step_size = leader_step_size
+        self.collision_weight = collision_weight
+        self.leader_distance_weight = leader_distance_weight
+        super().__init__(**kwargs)
+
+    def validate(self) -> None:
+        super().validate()
+        if self.change_every <= 0:
+            raise ValueError(f"task.change_every must be > 0 (got {self.change_every})")
+
+    @property
+    def n_devices(self) -> int:
+        return self.n_agents + 1
+
+    def spawn(self, num_envs: int, generator: torch.Generator, device: str | torch.device = "cpu") -> WorldState:
+        state = super().spawn(num_envs, generator, device)
+        state.extras["heading"] = torch.zeros(num_envs, dtype=torch.long, device=device)
+        return state
+
+    def move(self, state: WorldState, actions: torch.Tensor, generator: torch.Generator) -> WorldState:
+        new = super().move(state, actions, generator)
+        if self.leader_moves:
+            heading = state.extras["heading"]
+            draw = torch.randint(0, 8, heading.shape, generator=generator).to(heading.device)
+            heading = torch.where(state.step % self.change_every == 0, draw, heading)
+            step = self.leader_step_size or self.step_size
+            new.positions[:, self.n_agents] += MOVES.to(heading.device)[heading] * step
+            new.extras["heading"] = heading
+        return new
+
+    def sensors(self, state: WorldState) -> dict[str, torch.Tensor]:
+        b, d = state.positions.shape[:2]
+        leader = torch.zeros(b, d, dtype=torch.bool, device=state.positions.device)
+        leader[:, self.n_agents] = True
+        return {"leader": leader}
+
+    def leader_distance(self, state: WorldState) -> torch.Tensor:
+        """Euclidean distance of each follower to the leader ``[B, N]``."""
+        pos = state.positions
+        return (pos[:, : self.n_agents] - pos[:, self.n_agents : self.n_agents + 1]).norm(dim=-1)
+
+    def rewards(self, state: WorldState, topo: Topology) -> dict[str, torch.Tensor]:
+        d_min = topo.dist[:, : self.n_agents, 0]
+        return {
+            "collision": self.collision_weight * self.collision(d_min),
+            "distance_to_leader": -self.leader_distance_weight * self.leader_distance(state),
+        }
+
+    def evaluation_overrides(self) -> dict[str, object]:
+        return {"leader_moves": True}  # still while training, moving in evaluation (as the original)
+
+    def metric_names(self) -> tuple[str, ...]:
+        return (*super().metric_names(), "leader_distance_mean")
+
+    def metrics(self, state: WorldState, topo: Topology) -> dict[str, torch.Tensor]:
+        out = super().metrics(state, topo)
+        out["leader_distance_mean"] = self.leader_distance(state).mean(-1)
+        return out
+
+
