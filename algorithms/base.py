@@ -98,7 +98,7 @@ class Algorithm(ABC):
     bench_keys: dict[str, str] = {}
 
     def __init__(self, *, env: EnvInfo, mode: Mapping[str, Any], model: Mapping[str, Any], name: str,
-                 device: str = "cpu", **unused: Any) -> None:
+                 device: str = "cpu") -> None:
         if mode["name"] not in self.supported_modes:
             raise ValueError(
                 f"algorithm={name} does not support mode={mode['name']}; allowed modes for {name}: "
@@ -139,7 +139,7 @@ class Algorithm(ABC):
     def update(self) -> dict[str, float]:
         """Run this iteration's optimizer steps; return mean losses keyed by ``loss_keys``."""
 
-    def end_iteration(self) -> None:
+    def end_iteration(self) -> None:  # noqa: B027 - optional hook, a no-op by default
         """Advance schedules (exploration, ...) after an iteration."""
 
     def exploration(self) -> dict[str, float]:

@@ -13,10 +13,13 @@ seed: 0
 device: cpu
 
 hydra:
+  help:
+    app_name: scarlib-train
+  job:
+    name: scarlib-train
+    chdir: false
   run:
     dir: outputs/runs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}_${task.name}_${algorithm.name}_${mode.name}
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
     subdir: ${hydra.job.num}_${task.name}_${algorithm.name}_${mode.name}_seed${seed}
-  job:
-    chdir: false

@@ -37,13 +37,29 @@ def _train(cfg: DictConfig) -> float | None:
 
     hc = HydraConfig.get()
     run_dir = Path(hc.runtime.output_dir)
+    command = command_line(list(hc.overrides.task))
     try:
-        trainer = Trainer(cfg, run_dir, command=command_line(list(hc.overrides.task)))
+        if cfg.resume:  # continue the checkpoint's own run, in its own directory, with its config
+            from omegaconf import OmegaConf
+
+            from scarlib.runtime.checkpoint import load_checkpoint, resolve_checkpoint
+
+            state = load_checkpoint(cfg.resume)
+            _remove_if_empty_run(run_dir)
+            resume = str(resolve_checkpoint(cfg.resume))
+            run_dir = Path(resume).parent.parent
+            cfg = OmegaConf.create(state["config"])
+            command = state.get("command", command)
+            del state
+            cfg.resume = None
+        else:
+            resume = None
+        trainer = Trainer(cfg, run_dir, command=command)
     except (ValueError, CheckpointError) as err:
         _remove_if_empty_run(run_dir)
         _fail(str(err))
     try:
-        summary = trainer.run(resume=cfg.resume)
+        summary = trainer.run(resume=resume)
     except (CheckpointError, NumericError) as err:
         _fail(str(err), code=3)
     print(f"run directory: {run_dir}")
@@ -56,19 +72,18 @@ def train() -> None:
     _train()
 
 
-def _not_yet(name: str) -> None:
-    print(f"{name} is not yet available in this version of scarlib", file=sys.stderr)
-    sys.exit(1)
-
-
 def evaluate() -> None:
     """``scarlib-eval run_dir=PATH [n_agents=[50,100,200]] [seeds=16] [steps=100] [render=false]``."""
-    _not_yet("scarlib-eval")
+    from scarlib.runtime.eval_cli import main
+
+    sys.exit(main(sys.argv[1:]))
 
 
 def report() -> None:
     """``scarlib-report path=PATH``."""
-    _not_yet("scarlib-report")
+    from scarlib.report.cli import main
+
+    sys.exit(main(sys.argv[1:]))
 
 
 def bench() -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import torch
 
 from scarlib.aggregate import Topology
@@ -47,6 +46,8 @@ class FollowTheLeader(Task):
         super().validate()
         if self.change_every <= 0:
             raise ValueError(f"task.change_every must be > 0 (got {self.change_every})")
+        if self.leader_step_size is not None and self.leader_step_size <= 0:
+            raise ValueError(f"task.leader_step_size must be > 0 or null (got {self.leader_step_size})")
 
     @property
     def n_devices(self) -> int:
@@ -63,7 +64,7 @@ class FollowTheLeader(Task):
             heading = state.extras["heading"]
             draw = torch.randint(0, 8, heading.shape, generator=generator).to(heading.device)
             heading = torch.where(state.step % self.change_every == 0, draw, heading)
-            step = self.leader_step_size or self.step_size
+            step = self.step_size if self.leader_step_size is None else self.leader_step_size
             new.positions[:, self.n_agents] += MOVES.to(heading.device)[heading] * step
             new.extras["heading"] = heading
         return new

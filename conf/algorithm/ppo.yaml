@@ -1,4 +1,18 @@
-# PPO with GAE; critic: local (IPPO) or centralized (MAPPO).
+# PPO with GAE; critic: local (IPPO, each agent's value from its own observation) or centralized (MAPPO).
+# minibatch_size is in frames (one env step, all agents), clamped to the collected batch.
 defaults:
   - base_ppo
   - _self_
+
+lr: 3.0e-4
+gamma: 0.99
+optimizer: adam
+lmbda: 0.95
+clip_epsilon: 0.2
+entropy_coef: 0.01
+critic_coef: 1.0
+epochs: 4
+minibatch_size: 400
+critic: local
+normalize_advantage: true
+max_grad_norm: 1.0

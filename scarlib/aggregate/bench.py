@@ -15,8 +15,11 @@ from .topology import knn
 __all__ = ["bench_gradient"]
 
 
-def bench_gradient(n: int = 1000, num_envs: int = 64, rounds: int = 100, k: int = 5, warmup: int = 10) -> dict:
-    """Time ``rounds`` gradient rounds (topology built once, random positions, fixed seed); sets nothing global.
+def bench_gradient(
+    n: int = 1000, num_envs: int = 64, rounds: int = 100, k: int = 5, warmup: int = 10
+) -> dict:
+    """Time ``rounds`` gradient rounds (topology built once, random positions, fixed seed); sets nothing
+    global.
 
     Example:
         >>> r = bench_gradient(n=1000, num_envs=64)

@@ -1,10 +1,11 @@
 """The aggregate engine: runs a field-calculus program for all devices of all environments, round by round.
 
 State lives in two dictionaries keyed by *call site* (a stable string built from the Python call stack between
-the engine's round and the primitive, plus an occurrence counter): ``_prev`` holds what every device exported /
-remembered in its latest completed round, and the round being evaluated writes into a fresh ``_cur``. A value is
-stored flat, ``[B*N, ...]``, with a ``present`` mask ``[B*N]`` (``None`` = every device) telling which devices
-exported at that site: a neighbour that did not is masked out of ``nbr``, and ``rep`` restarts from ``init`` there.
+the engine's round and the primitive, plus an occurrence counter): ``_prev`` holds what every device exported
+/ remembered in its latest completed round, and the round being evaluated writes into a fresh ``_cur``. A
+value is stored flat, ``[B*N, ...]``, with a ``present`` mask ``[B*N]`` (``None`` = every device) telling
+which devices exported at that site: a neighbour that did not is masked out of ``nbr``, and ``rep`` restarts
+from ``init`` there.
 """
 
 from __future__ import annotations
@@ -38,7 +39,17 @@ class _Round:
     """The context a program's primitives read: topology, sensors, alignment domain, state in and out."""
 
     __slots__ = (
-        "engine", "topology", "sensors", "root", "domain", "domain_flat", "counts", "prev", "cur", "b", "n",
+        "engine",
+        "topology",
+        "sensors",
+        "root",
+        "domain",
+        "domain_flat",
+        "counts",
+        "prev",
+        "cur",
+        "b",
+        "n",
     )
 
     def __init__(self, engine: AggregateEngine) -> None:
@@ -69,7 +80,7 @@ class _Round:
         return self.engine._key(p, count)
 
     def field(self, x: Any) -> Tensor:
-        """``x`` as a field ``[B, N, ...]``: tensors already shaped so pass through, scalars/values broadcast."""
+        """``x`` as a field ``[B, N, ...]``: shaped tensors pass, others broadcast."""
         dev = self.engine.device
         if isinstance(x, Tensor):
             if x.dim() >= 2 and x.shape[0] == self.b and x.shape[1] == self.n:
@@ -87,7 +98,8 @@ class _Round:
 
 
 class AggregateEngine:
-    """Runs ``program`` (a zero-argument function over fields) in synchronous rounds for B environments × N devices.
+    """Runs ``program`` (a zero-argument function over fields) in synchronous rounds for B environments × N
+    devices.
 
     Example:
         >>> eng = AggregateEngine(lambda: distance_to(sense("source")), num_envs=4, n=100)
@@ -106,7 +118,7 @@ class AggregateEngine:
         self._key_owner: dict[str, tuple] = {}
         self._mid = torch.arange(self.n, device=self.device).expand(self.num_envs, self.n)
 
-    # ---- alignment keys -------------------------------------------------------------------------------------
+    # ---- alignment keys ------------------------------------------------------------------------------------
 
     def _key(self, path: tuple, count: int) -> str:
         key = self._keys.get((path, count))
@@ -117,19 +129,22 @@ class AggregateEngine:
                 for c, lasti in reversed(frames)
             )
             key = f"{tag}|{text}#{count}"
-            while key in self._key_owner and self._key_owner[key] != (path, count):  # distinct sites, same text
+            while key in self._key_owner and self._key_owner[key] != (
+                path,
+                count,
+            ):  # distinct sites, same text
                 key += "'"
             self._key_owner[key] = (path, count)
             self._keys[(path, count)] = key
         return key
 
-    # ---- running --------------------------------------------------------------------------------------------
+    # ---- running -------------------------------------------------------------------------------------------
 
     def step(self, topology: Topology, sensors: dict[str, Tensor] | None = None, rounds: int = 1) -> Any:
-        """Run ``rounds`` synchronous rounds on ``topology`` and return the program's value of the last round."""
+        """Run ``rounds`` synchronous rounds on ``topology``; return the last round's value."""
         if topology.idx.shape[:2] != (self.num_envs, self.n):
             raise ValueError(
-                f"topology is for [B={topology.num_envs}, N={topology.n}], engine for [{self.num_envs}, {self.n}]"
+                f"topology is [B={topology.num_envs}, N={topology.n}], engine [{self.num_envs}, {self.n}]"
             )
         ctx = self._ctx
         ctx.topology = topology
@@ -154,7 +169,7 @@ class AggregateEngine:
         self.round_count += 1
         return out
 
-    # ---- state ----------------------------------------------------------------------------------------------
+    # ---- state ---------------------------------------------------------------------------------------------
 
     def reset(self, env_mask: Tensor | None = None) -> None:
         """Forget all ``rep``/``nbr`` state of the devices of the selected environments (``None`` = all).

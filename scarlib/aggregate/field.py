@@ -43,7 +43,8 @@ SelfValue = Tensor | Callable[[], Tensor]
 
 
 class NbrField:
-    """A neighbouring field, with elementwise arithmetic against NbrFields, fields (broadcast over K), scalars.
+    """A neighbouring field, with elementwise arithmetic against NbrFields, fields (broadcast over K),
+    scalars.
 
     Example:
         >>> nf = nbr(d) + nbr_range()           # NbrField: values [B,N,K], mask [B,N,K]
@@ -88,14 +89,18 @@ class NbrField:
             out = torch.where(is_self, self.self_value, out)
         return out
 
-    # ---- elementwise operators ------------------------------------------------------------------------------
+    # ---- elementwise operators -----------------------------------------------------------------------------
 
     def _binary(self, other: Any, op: Callable[[Any, Any], Any], reverse: bool = False) -> NbrField:
         if isinstance(other, NbrField):
             mask = self.mask if other.mask is self.mask else self.mask & other.mask
             if reverse:
-                return NbrField(op(other.values, self.values), mask, lambda: op(other.self_value, self.self_value))
-            return NbrField(op(self.values, other.values), mask, lambda: op(self.self_value, other.self_value))
+                return NbrField(
+                    op(other.values, self.values), mask, lambda: op(other.self_value, self.self_value)
+                )
+            return NbrField(
+                op(self.values, other.values), mask, lambda: op(self.self_value, other.self_value)
+            )
         ov = other.unsqueeze(2) if isinstance(other, Tensor) and other.dim() >= 2 else other
         if reverse:
             return NbrField(op(ov, self.values), self.mask, lambda: op(other, self.self_value))
@@ -168,4 +173,6 @@ class NbrField:
         return self.map(torch.abs)
 
     def __repr__(self) -> str:
-        return f"NbrField(values={tuple(self.values.shape)}, valid={int(self.mask.sum())}/{self.mask.numel()})"
+        return (
+            f"NbrField(values={tuple(self.values.shape)}, valid={int(self.mask.sum())}/{self.mask.numel()})"
+        )

@@ -1,7 +1,8 @@
-"""The aggregate standard library (G, C, S, T blocks and friends), written only with the field-calculus primitives.
+"""The aggregate standard library (G, C, S, T blocks and friends), written only with the field-calculus
+primitives.
 
-All blocks are self-stabilising: under a constant topology and constant inputs they converge to a value that does
-not depend on their history (``rep`` state), only on the inputs.
+All blocks are self-stabilising: under a constant topology and constant inputs they converge to a value that
+does not depend on their history (``rep`` state), only on the inputs.
 """
 
 from __future__ import annotations
@@ -15,13 +16,34 @@ from torch import Tensor
 
 from .field import NbrField
 from .primitives import (
-    all_hood, any_hood, argmin_hood, max_hood, mid, min_hood, mux, nbr, nbr_range, nbr_vector, reify_hood, rep,
+    all_hood,
+    any_hood,
+    argmin_hood,
+    max_hood,
+    mid,
+    min_hood,
+    mux,
+    nbr,
+    nbr_range,
+    nbr_vector,
+    reify_hood,
+    rep,
     sum_hood,
 )
 
 __all__ = [
-    "hop_metric", "distance_to", "gradient", "broadcast", "collect", "elect_leaders", "timer", "decay", "dilate",
-    "channel", "sorted_neighbour_vectors", "direction_to",
+    "hop_metric",
+    "distance_to",
+    "gradient",
+    "broadcast",
+    "collect",
+    "elect_leaders",
+    "timer",
+    "decay",
+    "dilate",
+    "channel",
+    "sorted_neighbour_vectors",
+    "direction_to",
 ]
 
 INF = math.inf
@@ -80,7 +102,8 @@ _COLLECT_OPS: dict[str, tuple[Callable[..., Tensor], Callable[[Tensor, Tensor], 
 
 
 def collect(potential: Tensor, local: Any, op: str = "sum") -> Tensor:
-    """C: accumulate ``local`` down the ``potential`` toward its minimum (the source); exact at the tree's root.
+    """C: accumulate ``local`` down the ``potential`` toward its minimum (the source); exact at the tree's
+    root.
 
     Each device's parent is its neighbour with the smallest potential, if smaller than its own; a device
     combines its ``local`` with its children's accumulated values. Needs a symmetric topology (a child must be
@@ -100,47 +123,55 @@ def collect(potential: Tensor, local: Any, op: str = "sum") -> Tensor:
 
 
 def _default_priority() -> Tensor:
-    """A deterministic pseudo-random priority per device, unique for ids < 2**32 (odd multiplier mod 2**32)."""
+    """A deterministic pseudo-random priority per device, unique for ids < 2**32."""
     return ((mid() * 2654435761) % 4294967296).double()
 
 
-def _best(d: Tensor, key: Tensor) -> tuple[Tensor, Tensor]:
-    """Smallest ``d`` per device and, among the candidates reaching it, the largest ``key`` (-inf if none)."""
-    m = d.amin(-1)
-    k = torch.where((d == m[..., None]) & (d < INF), key, -INF).amax(-1)
-    return m, k
+def _leaders_heard(leader: Tensor, key: Tensor, metric: Metric, bound: float, capacity: int) -> Tensor:
+    """Per device, the Pareto front of (distance, key) of the ``leader`` devices closer than ``bound``.
 
-
-def _two_nearest_sources(source: Tensor, key: Tensor, metric: Metric, bound: float) -> tuple[Tensor, ...]:
-    """Distance and key of the nearest and second-nearest distinct sources closer than ``bound``.
-
-    Top-2 propagation is exact: every device on a shortest path to the i-th nearest source has it among its own
-    two nearest. Entries at distance >= ``bound`` are dropped, so stale information dies out.
+    An entry is kept unless another leader is both at most as far and of higher key. Front propagation is
+    exact (a leader dominated somewhere on a shortest path is dominated at its end too) while a device's
+    front has at most ``capacity`` entries; the nearest ``capacity`` are kept. Returns the front's keys ``[B,
+    N, capacity]`` (-inf in unused slots); entries beyond ``bound`` are dropped, so stale information dies
+    out.
     """
-    none = torch.full_like(key, -INF)
+    nowhere = mux(leader, INF, INF)[..., None].expand(*leader.shape, capacity)
+    nobody = torch.full_like(nowhere, -INF)
 
-    def step(s: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
-        d1, k1, d2, k2 = s
-        w = metric()
-        cand_d = torch.cat(
-            [mux(source, 0.0, INF)[..., None], reify_hood(nbr(d1) + w, INF), reify_hood(nbr(d2) + w, INF)], -1
-        )
-        cand_k = torch.cat([key[..., None], reify_hood(nbr(k1), -INF), reify_hood(nbr(k2), -INF)], -1)
+    def step(s: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+        d, k = s
+        w = metric().map(lambda v: v[..., None])
+        cand_d = torch.cat([mux(leader, 0.0, INF)[..., None], reify_hood(nbr(d) + w, INF).flatten(2)], -1)
+        cand_k = torch.cat([key[..., None], reify_hood(nbr(k), -INF).flatten(2)], -1)
         cand_d = mux(cand_d < bound, cand_d, INF)
-        d1, k1 = _best(cand_d, cand_k)
-        d2, k2 = _best(mux(cand_k == k1[..., None], INF, cand_d), cand_k)
-        return d1, k1, d2, k2
+        # order by distance, ties by higher key first
+        order = cand_k.argsort(dim=-1, descending=True, stable=True)
+        cand_d, cand_k = cand_d.gather(-1, order), cand_k.gather(-1, order)
+        order = cand_d.argsort(dim=-1, stable=True)
+        cand_d, cand_k = cand_d.gather(-1, order), cand_k.gather(-1, order)
+        best_before = torch.cat(
+            [torch.full_like(cand_k[..., :1], -INF), cand_k.cummax(-1).values[..., :-1]], -1
+        )
+        front = (cand_k > best_before) & (cand_d < INF)
+        first = (~front).to(torch.uint8).argsort(dim=-1, stable=True)[..., :capacity]
+        kept = front.gather(-1, first)
+        return mux(kept, cand_d.gather(-1, first), INF), mux(kept, cand_k.gather(-1, first), -INF)
 
-    return rep((INF, none, INF, none), step)
+    return rep((nowhere, nobody), step)[1]
 
 
-def elect_leaders(grain: float, metric: Metric = nbr_range, priority: Tensor | None = None) -> Tensor:
+def elect_leaders(
+    grain: float, metric: Metric = nbr_range, priority: Tensor | None = None, capacity: int = 4
+) -> Tensor:
     """S: sparse choice. Returns a bool field of leaders.
 
-    Rule: a device is a leader unless the nearest *other* leader is closer than ``grain`` and has a higher
-    priority. Guarantee (at convergence, constant topology, unique priorities, no exact distance ties): leaders are
-    pairwise at shortest-path distance >= ``grain``, and every device is at distance < ``grain`` from a leader
-    (itself included), i.e. a maximal ``grain``-independent set. ``priority`` defaults to a hash of the id.
+    Rule: a device is a leader iff it hears of no leader of higher priority closer than ``grain``
+    (shortest-path distance under ``metric``). Guarantee, at convergence under a constant topology, with
+    unique priorities and while no device hears of more than ``capacity`` non-dominated leaders: the leaders
+    are exactly the greedy maximal ``grain``-independent set in decreasing priority, hence pairwise at
+    distance >= ``grain``, and every device is at distance < ``grain`` from a leader (itself included).
+    ``priority`` defaults to a hash of the id.
 
     Example:
         >>> leaders = elect_leaders(0.5)
@@ -148,14 +179,10 @@ def elect_leaders(grain: float, metric: Metric = nbr_range, priority: Tensor | N
         >>> elect_leaders(3, metric=hop_metric)
     """
     key = _default_priority() if priority is None else priority.double()
-
-    def step(leader: Tensor) -> Tensor:
-        d1, k1, d2, k2 = _two_nearest_sources(leader, key, metric, grain)
-        mine = k1 == key
-        other_d, other_k = mux(mine, d2, d1), mux(mine, k2, k1)
-        return ~((other_d < grain) & (other_k > key))
-
-    return rep(True, step)
+    return rep(
+        True,
+        lambda leader: ~((_leaders_heard(leader, key, metric, grain, capacity) > key[..., None]).any(-1)),
+    )
 
 
 def decay(value: Any, rate: float) -> Tensor:
@@ -194,7 +221,8 @@ def dilate(region: Tensor, width: float, metric: Metric = nbr_range) -> Tensor:
 def channel(
     source: Tensor, destination: Tensor, width: float, metric: Metric = nbr_range, eps: float = 1e-5
 ) -> Tensor:
-    """The channel of thesis listing 2.1: devices within ``width`` of a near-shortest path source -> destination.
+    """The channel of thesis listing 2.1: devices within ``width`` of a near-shortest path source ->
+    destination.
 
     ``dilate(distance_to(source) + distance_to(destination) <= distance(source, destination) + eps, width)``,
     where ``distance(source, destination)`` is the destination's gradient read at the source and broadcast.

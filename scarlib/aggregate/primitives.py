@@ -13,14 +13,30 @@ from .engine import current
 from .field import NbrField, NbrIndex, expand_mask
 
 __all__ = [
-    "mid", "sense", "nbr", "rep", "share", "nbr_range", "nbr_vector", "mux", "branch", "foldhood",
-    "min_hood", "max_hood", "sum_hood", "mean_hood", "any_hood", "all_hood", "argmin_hood", "reify_hood",
+    "mid",
+    "sense",
+    "nbr",
+    "rep",
+    "share",
+    "nbr_range",
+    "nbr_vector",
+    "mux",
+    "branch",
+    "foldhood",
+    "min_hood",
+    "max_hood",
+    "sum_hood",
+    "mean_hood",
+    "any_hood",
+    "all_hood",
+    "argmin_hood",
+    "reify_hood",
 ]
 
 INF = math.inf
 
 
-# ---- small tree helpers (tuples / lists / dicts of fields) ------------------------------------------------------
+# ---- small tree helpers (tuples / lists / dicts of fields) -------------------------------------------------
 
 
 def _flatten(x: Any) -> tuple[list[Any], Any]:
@@ -52,7 +68,7 @@ def _unflatten(leaves: list[Any], spec: Any) -> Any:
     return kind(out) if kind in (tuple, list) else kind(*out)
 
 
-# ---- device-local values ----------------------------------------------------------------------------------------
+# ---- device-local values -----------------------------------------------------------------------------------
 
 
 def mid() -> Tensor:
@@ -123,7 +139,7 @@ def _mux_nbr(c: Any, a: Any, b: Any) -> NbrField:
     )
 
 
-# ---- state and communication ------------------------------------------------------------------------------------
+# ---- state and communication -------------------------------------------------------------------------------
 
 
 def rep(init: Any, f: Callable[[Any], Any]) -> Any:
@@ -212,7 +228,9 @@ def share(init: Any, f: Callable[[NbrField], Any]) -> Any:
     if prev is not None and prev[0][0].shape[1:] == own.shape[2:]:
         (flat,), present = prev
         last = flat.view(b, n, *own.shape[2:])
-        own = last if present is None else torch.where(present.view(b, n, *([1] * (own.dim() - 2))), last, own)
+        own = (
+            last if present is None else torch.where(present.view(b, n, *([1] * (own.dim() - 2))), last, own)
+        )
     values, mask = _gather(ctx, key, own)
     out = ctx.field(f(NbrField(values, mask, own)))
     ctx.cur[key] = ((out.reshape(b * n, *out.shape[2:]),), ctx.domain_flat)
@@ -220,7 +238,8 @@ def share(init: Any, f: Callable[[NbrField], Any]) -> Any:
 
 
 def branch(c: Any, then_fn: Callable[[], Any], else_fn: Callable[[], Any]) -> Any:
-    """Aligned branching: devices where ``c`` run ``then_fn``, the others ``else_fn``; the sides never interact.
+    """Aligned branching: devices where ``c`` run ``then_fn``, the others ``else_fn``; the sides never
+    interact.
 
     Both sides are evaluated vectorized over all devices, but each only exports (and keeps ``rep`` state) for
     the devices of its domain, so a device only sees neighbours that took the same side.
@@ -253,7 +272,7 @@ def _as_fields(ctx: Any, x: Any) -> Any:
     return _unflatten([ctx.field(v) for v in leaves], spec)
 
 
-# ---- neighbourhood sensors --------------------------------------------------------------------------------------
+# ---- neighbourhood sensors ---------------------------------------------------------------------------------
 
 
 def nbr_range() -> NbrField:
@@ -288,7 +307,7 @@ def _zeros(topo: Any, shape: tuple, dtype: torch.dtype) -> Tensor:
     return z
 
 
-# ---- folds ------------------------------------------------------------------------------------------------------
+# ---- folds -------------------------------------------------------------------------------------------------
 
 
 def _masked(nf: NbrField, fill: Any) -> Tensor:
@@ -305,7 +324,9 @@ def _extreme(dtype: torch.dtype, largest: bool) -> Any:
     return info.max if largest else info.min
 
 
-def foldhood(init: Any, op: Callable[[Tensor, Tensor], Tensor], nf: NbrField, include_self: bool = False) -> Tensor:
+def foldhood(
+    init: Any, op: Callable[[Tensor, Tensor], Tensor], nf: NbrField, include_self: bool = False
+) -> Tensor:
     """Fold ``op`` over the valid neighbours' values starting from ``init`` (a loop over the K slots).
 
     Example:

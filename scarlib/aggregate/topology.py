@@ -1,10 +1,10 @@
 """Neighbourhood topologies: who each device can talk to, per environment in a batch.
 
-A :class:`Topology` holds, for every device of every environment, a fixed number ``K`` of neighbour slots sorted by
-distance ascending (ties broken by the lower device index), with a validity mask. The search is done row-chunked,
-so memory grows as ``B * chunk * N`` rather than ``B * N * N``; the chunk size is chosen automatically from the
-problem size, and a single chunk is the plain brute force. A grid/cell-list search can later replace
-:func:`_candidate_distances` behind the same public functions.
+A :class:`Topology` holds, for every device of every environment, a fixed number ``K`` of neighbour slots
+sorted by distance ascending (ties broken by the lower device index), with a validity mask. The search is
+done row-chunked, so memory grows as ``B * chunk * N`` rather than ``B * N * N``; the chunk size is chosen
+automatically from the problem size, and a single chunk is the plain brute force. A grid/cell-list search can
+later replace :func:`_candidate_distances` behind the same public functions.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ class Topology:
         return Topology(self.idx.to(device), self.mask.to(device), self.vec.to(device), self.dist.to(device))
 
 
-# ----------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 # pairwise distances, chunked by rows
 
 
@@ -115,8 +115,10 @@ def _finish(positions: Tensor, idx: Tensor, mask: Tensor) -> Topology:
     return Topology(idx=idx, mask=mask, vec=vec, dist=dist)
 
 
-def _from_edges(positions: Tensor, env: Tensor, src: Tensor, dst: Tensor, d2: Tensor, k: int | None) -> Topology:
-    """Build a padded topology from directed edges ``src -> dst`` (dst is a neighbour of src), deduplicated."""
+def _from_edges(
+    positions: Tensor, env: Tensor, src: Tensor, dst: Tensor, d2: Tensor, k: int | None
+) -> Topology:
+    """Build a padded topology from directed edges ``src -> dst`` (dst heard by src), deduplicated."""
     b, n, _ = positions.shape
     key = (env * n + src) * n + dst
     key, first = _unique_first(key)
@@ -146,11 +148,13 @@ def _unique_first(key: Tensor) -> tuple[Tensor, Tensor]:
     return sorted_key[new], perm[new]
 
 
-# ----------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 # public constructors
 
 
-def knn(positions: Tensor, k: int = 5, symmetric: bool = False, chunk_elements: int | None = None) -> Topology:
+def knn(
+    positions: Tensor, k: int = 5, symmetric: bool = False, chunk_elements: int | None = None
+) -> Topology:
     """Each device's ``k`` nearest other devices (directed), per environment; masked padding when N-1 < k.
 
     With ``symmetric=True`` the edge set is closed under reversal (i hears j if either is among the other's k
@@ -186,7 +190,12 @@ def knn(positions: Tensor, k: int = 5, symmetric: bool = False, chunk_elements: 
     # recompute squared distances from coordinates so forward and reverse edges agree bit-for-bit
     d2 = _pair_d2(positions, env, src, dst)
     return _from_edges(
-        positions, torch.cat([env, env]), torch.cat([src, dst]), torch.cat([dst, src]), torch.cat([d2, d2]), None
+        positions,
+        torch.cat([env, env]),
+        torch.cat([src, dst]),
+        torch.cat([dst, src]),
+        torch.cat([d2, d2]),
+        None,
     )
 
 
@@ -198,7 +207,8 @@ def _pair_d2(positions: Tensor, env: Tensor, a: Tensor, b: Tensor) -> Tensor:
 def radius(
     positions: Tensor, r: float, max_neighbors: int | None = None, chunk_elements: int | None = None
 ) -> Topology:
-    """All other devices within range ``r`` (inclusive), nearest first; K = ``max_neighbors`` or the max degree.
+    """All other devices within range ``r`` (inclusive), nearest first; K = ``max_neighbors`` or the max
+    degree.
 
     With ``max_neighbors`` smaller than a device's degree, its nearest ``max_neighbors`` are kept.
 
@@ -218,4 +228,6 @@ def radius(
         srcs.append(i + start)
         dsts.append(j)
         d2s.append(d2[e, i, j])
-    return _from_edges(positions, torch.cat(envs), torch.cat(srcs), torch.cat(dsts), torch.cat(d2s), max_neighbors)
+    return _from_edges(
+        positions, torch.cat(envs), torch.cat(srcs), torch.cat(dsts), torch.cat(d2s), max_neighbors
+    )

@@ -59,8 +59,10 @@ class Task:
         spawn_reference_n: int = 50,
         episode_length: int = 100,
         collision_floor: float = -10.0,
-        **unused: object,
+        name: str | None = None,
     ) -> None:
+        if name is not None and name != self.name:
+            raise ValueError(f"task.name={name!r} does not match the task class {type(self).__name__} ({self.name!r})")
         self.n_agents = n_agents
         self.k = k
         self.delta = delta

@@ -36,9 +36,21 @@ def to_container(node: Any) -> Any:
     return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
 
 
+def _instantiate(node: DictConfig, **kwargs: Any) -> Any:
+    """``hydra.utils.instantiate`` that lets the target's own ``ValueError`` (naming the key) through."""
+    from hydra.errors import InstantiationException
+
+    try:
+        return instantiate(node, **kwargs)
+    except InstantiationException as err:
+        if isinstance(err.__cause__, (ValueError, TypeError)):
+            raise ValueError(str(err.__cause__)) from None
+        raise
+
+
 def build_task(task_cfg: DictConfig, **overrides: Any):
     """Instantiate a task (validates its numbers before any work)."""
-    return instantiate(task_cfg, **overrides)
+    return _instantiate(task_cfg, **overrides)
 
 
 def build_env(task_cfg: DictConfig, observation_cfg: DictConfig, num_envs: int, seed: int,
@@ -47,7 +59,7 @@ def build_env(task_cfg: DictConfig, observation_cfg: DictConfig, num_envs: int, 
     from scarlib.envs.swarm_env import SwarmEnv
 
     task = build_task(task_cfg, **task_overrides)
-    observation = instantiate(observation_cfg)
+    observation = _instantiate(observation_cfg)
     return SwarmEnv(task, observation, num_envs=num_envs, seed=seed, device=device)
 
 
@@ -63,7 +75,7 @@ def build_algorithm(cfg: DictConfig, env):
             f"observation={cfg.observation.name} on task={cfg.task.name}; set model.input_size=null or {info.obs_size}"
         )
     # Partial first: the env info holds specs, which are not config values.
-    factory = instantiate(cfg.algorithm, _partial_=True, _convert_="all")
+    factory = _instantiate(cfg.algorithm, _partial_=True, _convert_="all")
     return factory(env=info, mode=to_container(cfg.mode), model=to_container(cfg.model), device=cfg.device)
 
 

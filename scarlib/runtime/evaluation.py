@@ -11,7 +11,9 @@ from torchrl.envs.utils import step_mdp
 
 
 @torch.no_grad()
-def greedy_rollout(policy: TensorDictModuleBase | None, env, steps: int, recorder: Any = None) -> dict[str, torch.Tensor]:
+def greedy_rollout(
+    policy: TensorDictModuleBase | None, env, steps: int, recorder: Any = None
+) -> dict[str, torch.Tensor]:
     """Run ``steps`` steps from a fresh reset; return each metric per step ``[steps + 1, B]``.
 
     ``policy=None`` draws random actions (a baseline). Row 0 is the spawn layout. ``recorder`` (optional)

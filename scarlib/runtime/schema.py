@@ -120,6 +120,7 @@ class PPOConfig(AlgorithmConfig):
     minibatch_size: int = 400  # frames
     critic: str = "local"  # local (IPPO) | centralized (MAPPO)
     normalize_advantage: bool = True
+    loss_critic_type: str = "smooth_l1"  # l1 | l2 | smooth_l1
 
 
 # -- trainer budget (set by experiment presets) --------------------------------------------------

@@ -104,8 +104,24 @@ class Trainer:
                          exploration_type=ExplorationType.RANDOM, trust_policy=True)
 
     def evaluate(self) -> dict[str, float]:
+        """Greedy policy on the fixed evaluation layouts (the eval env is re-seeded every time)."""
         policy = self.algorithm.policy_for(self.n_agents)
-        return final_metrics(greedy_rollout(policy, self.eval_env, self.eval_steps))
+        self.eval_env.set_seed(self.cfg.trainer.eval_seed)
+        recorder = None
+        if self.cfg.trainer.record_eval:
+            from scarlib.logging.mcap_recorder import McapRecorder
+
+            path = self.run_dir / "recordings" / f"eval_iter{self.iteration:06d}.mcap"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            meta = {"config": OmegaConf.to_yaml(self.cfg), "seed": str(self.cfg.seed),
+                    "eval_seed": str(self.cfg.trainer.eval_seed), "iteration": str(self.iteration)}
+            recorder = McapRecorder(path, metadata=meta, delta=float(self.env.task.delta))
+        try:
+            series = greedy_rollout(policy, self.eval_env, self.eval_steps, recorder=recorder)
+        finally:
+            if recorder is not None:
+                recorder.close()
+        return final_metrics(series)
 
     def state_dict(self, collector: Collector) -> dict[str, Any]:
         return {
@@ -115,7 +131,7 @@ class Trainer:
             "env": self.env.state_dict(),
             "carrier": collector._carrier.clone() if getattr(collector, "_carrier", None) is not None else None,
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
-            "last_eval": self.last_eval,
+            "last_eval": self.last_eval, "command": self.command,
         }
 
     def load_state_dict(self, state: dict[str, Any], collector: Collector) -> None:
@@ -123,7 +139,7 @@ class Trainer:
         self.algorithm.load_state_dict(state["algorithm"])
         self.env.load_state_dict(state["env"])
         if state.get("carrier") is not None:
-            collector._carrier.update_(state["carrier"])
+            collector._carrier.update(state["carrier"])
         torch.set_rng_state(state["rng"]["torch"])
         np.random.set_state(state["rng"]["numpy"])
         random.setstate(state["rng"]["python"])
@@ -187,9 +203,9 @@ class Trainer:
                 self.wall_s += wall
                 for sink in sinks:
                     sink.log(row, step=self.iteration)
+                agent_steps = batch.numel() * agent_steps_per_frame
                 timings.log({"iteration": self.iteration, "wall_s": wall, "collect_s": collect_s, "train_s": train_s,
-                             "eval_s": eval_s,
-                             "agent_steps_per_s": batch.numel() * agent_steps_per_frame / max(1e-9, collect_s + train_s)},
+                             "eval_s": eval_s, "agent_steps_per_s": agent_steps / max(1e-9, collect_s + train_s)},
                             step=self.iteration)
                 self.final = row
                 progress.update(1, reward=f"{row['reward_mean']:.3f}",

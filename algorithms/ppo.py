@@ -1,0 +1,182 @@
+"""PPO over a batched swarm: categorical actor + value critic; IPPO (local critic) or MAPPO (centralized).
+
+TorchRL parts only: ``ProbabilisticActor`` over MultiAgentMLP logits, ``ClipPPOLoss`` with ``GAE`` keyed to
+the agents group, and on-policy minibatches drawn without replacement from the collected batch.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers import SamplerWithoutReplacement
+from torchrl.envs import ExplorationType
+from torchrl.modules import ProbabilisticActor
+from torchrl.objectives import ClipPPOLoss, ValueEstimators
+
+from scarlib.algorithms.base import (
+    ACTION,
+    AGENTS,
+    OBS,
+    OPTIMIZERS,
+    Algorithm,
+    EnvInfo,
+    choose,
+    clip_gradients,
+    make_mlp,
+)
+
+LOGITS = (AGENTS, "logits")
+LOG_PROB = (AGENTS, "action_log_prob")
+VALUE = (AGENTS, "state_value")
+ADVANTAGE = (AGENTS, "advantage")
+VALUE_TARGET = (AGENTS, "value_target")
+#: What a minibatch needs once the advantage is computed; the rest of the collected batch is not kept.
+MINIBATCH_KEYS = [OBS, ACTION, LOG_PROB, ADVANTAGE, VALUE_TARGET]
+CRITICS = ("local", "centralized")
+
+
+class PPO(Algorithm):
+    """Clipped PPO with GAE, per agent: each agent's advantage comes from its own reward and value.
+
+    ``critic=local`` gives every agent a value of its own observation (IPPO); ``critic=centralized`` gives
+    every agent a value of all agents' observations (MAPPO; training only, the actor stays decentralized).
+    ctde shares one actor and one critic among the agents (the actor runs at any N); dtde gives each agent
+    its own. Each iteration runs ``epochs`` passes over the collected frames in minibatches of
+    ``minibatch_size`` frames (one frame = one env step, all N agents), clamped to the batch size.
+
+    Example::
+
+        algo = PPO(env=EnvInfo.from_env(env), mode={"name": "ctde", "share_params": True},
+                   model={"hidden": [64, 64], "activation": "tanh"}, name="ppo", critic="centralized")
+    """
+
+    loss_keys = ("loss_objective", "loss_critic", "loss_entropy")
+    exploration_keys = ("entropy",)
+    bench_keys = {"minibatch_size": "minibatch_size", "optimizer_steps": "epochs"}
+
+    def __init__(
+        self,
+        *,
+        lr: float = 3e-4,
+        gamma: float = 0.99,
+        optimizer: str = "adam",
+        max_grad_norm: float = 1.0,
+        lmbda: float = 0.95,
+        clip_epsilon: float = 0.2,
+        entropy_coef: float = 0.01,
+        critic_coef: float = 1.0,
+        epochs: int = 4,
+        minibatch_size: int = 400,
+        critic: str = "local",
+        normalize_advantage: bool = True,
+        loss_critic_type: str = "smooth_l1",
+        **base: Any,
+    ) -> None:
+        super().__init__(**base)
+        for key, value in (("lr", lr), ("epochs", epochs), ("minibatch_size", minibatch_size),
+                           ("clip_epsilon", clip_epsilon)):
+            if value <= 0:
+                raise ValueError(f"algorithm.{key} must be > 0 (got {value})")
+        if not 0.0 <= lmbda <= 1.0 or not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"algorithm.gamma and algorithm.lmbda must be in [0, 1] (got {gamma}, {lmbda})")
+        self.critic_kind = choose("algorithm.critic", critic, CRITICS)
+        choose("algorithm.loss_critic_type", loss_critic_type, ("l1", "l2", "smooth_l1"))
+        self.epochs, self.minibatch_size, self.max_grad_norm = epochs, minibatch_size, max_grad_norm
+        self.actor = self._make_actor(self.env)
+        critic_net = make_mlp(self.env, 1, self.model, share_params=self.mode["share_params"],
+                              centralized=self.critic_kind == "centralized").to(self.device)
+        self.critic = TensorDictModule(critic_net, in_keys=[OBS], out_keys=[VALUE])
+        self.loss = ClipPPOLoss(
+            self.actor, self.critic, clip_epsilon=clip_epsilon, entropy_bonus=True,
+            entropy_coeff=entropy_coef, critic_coeff=critic_coef, loss_critic_type=loss_critic_type,
+            normalize_advantage=normalize_advantage,
+            # Advantages are [frames, N, 1]: ctde standardizes over all agents' experience (only the
+            # trailing 1 is excluded), dtde over each agent's own (the agent dim is excluded too).
+            normalize_advantage_exclude_dims=(-1,) if self.mode["share_params"] else (-2, -1),
+        )
+        self.loss.set_keys(
+            reward=(AGENTS, "reward"), done=(AGENTS, "done"), terminated=(AGENTS, "terminated"),
+            action=ACTION, sample_log_prob=LOG_PROB, value=VALUE,
+            advantage=ADVANTAGE, value_target=VALUE_TARGET,
+        )
+        self.loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda)
+        self.optimizer = choose("algorithm.optimizer", optimizer, OPTIMIZERS)(self.loss.parameters(), lr=lr)
+        self.buffer: ReplayBuffer | None = None  # sized by the first batch
+        self._frames = 0
+        self._fresh = False
+        self._entropy = float("nan")
+
+    # -- modules --------------------------------------------------------------------------------
+    def _make_actor(self, env: EnvInfo) -> ProbabilisticActor:
+        net = make_mlp(env, env.n_actions, self.model, share_params=self.mode["share_params"]).to(self.device)
+        return ProbabilisticActor(
+            TensorDictModule(net, in_keys=[OBS], out_keys=[LOGITS]),
+            in_keys={"logits": LOGITS}, out_keys=[ACTION], distribution_class=torch.distributions.Categorical,
+            return_log_prob=True, log_prob_key=LOG_PROB, default_interaction_type=ExplorationType.RANDOM,
+        )
+
+    @property
+    def collection_policy(self) -> ProbabilisticActor:
+        return self.actor
+
+    def _policy_at(self, n_agents: int) -> ProbabilisticActor:
+        actor = self._make_actor(self.env.with_agents(n_agents))
+        actor.load_state_dict(self.actor.state_dict())
+        return actor
+
+    # -- learning -------------------------------------------------------------------------------
+    def process(self, batch: TensorDictBase) -> None:
+        """GAE over the ``[B, T]`` batch with the current critic, then keep its frames for minibatching."""
+        with torch.no_grad():
+            self.loss.value_estimator(batch, params=self.loss.critic_network_params,
+                                      target_params=self.loss.target_critic_network_params)
+            self._entropy = float(self.actor.get_dist(batch).entropy().mean())
+        frames = batch.select(*MINIBATCH_KEYS).reshape(-1).detach()
+        if self.buffer is None or frames.numel() != self._frames:
+            self._frames = frames.numel()
+            self.buffer = ReplayBuffer(
+                storage=LazyTensorStorage(self._frames, device=self.device),
+                sampler=SamplerWithoutReplacement(drop_last=True),
+                batch_size=min(self.minibatch_size, self._frames),
+            )
+        # Emptied every iteration: on-policy data never outlives its iteration (so nothing to checkpoint), and
+        # the sampler restarts from a fresh permutation.
+        self.buffer.empty()
+        self.buffer.extend(frames)
+        self._fresh = True
+
+    def update(self) -> dict[str, float]:
+        if not self._fresh:
+            raise RuntimeError("PPO.update() needs a new batch: call process(batch) first")
+        minibatches = max(1, self._frames // min(self.minibatch_size, self._frames))
+        totals = dict.fromkeys(self.loss_keys, torch.zeros((), device=self.device))
+        for _ in range(self.epochs):
+            for _ in range(minibatches):  # drop_last: each epoch is one fresh permutation of the frames
+                out = self.loss(self.buffer.sample())
+                loss = sum(out[k] for k in self.loss_keys)
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                clip_gradients(self.loss.parameters(), "norm", self.max_grad_norm)
+                self.optimizer.step()
+                totals = {k: totals[k] + out[k].detach() for k in self.loss_keys}
+        steps = self.epochs * minibatches
+        self._fresh = False
+        return {k: float(v / steps) for k, v in totals.items()}
+
+    def exploration(self) -> dict[str, float]:
+        """Mean entropy of the behaviour policy over the last collected batch (all agents, all steps)."""
+        return {"entropy": self._entropy}
+
+    # -- checkpoints ----------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "entropy": self._entropy}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self._entropy = state["entropy"]

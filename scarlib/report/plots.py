@@ -1,0 +1,113 @@
+"""Matplotlib (Agg) figures for evaluation and reports."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _arr(values: Any) -> np.ndarray:
+    return np.array([np.nan if v is None else v for v in values], dtype=float)
+
+
+def _band(ax, x, mean, std, label, **kw) -> None:
+    line = ax.plot(x, mean, label=label, **kw)[0]
+    ax.fill_between(x, mean - std, mean + std, alpha=0.2, color=line.get_color(), linewidth=0)
+
+
+def plot_eval(
+    result: Mapping[str, Any], mean_series: Mapping[str, Mapping[str, Any]], out_dir: Path
+) -> list[Path]:
+    """Per N: min and mean ``d_i`` over time (mean ± std over seeds, δ marked); leader distance if present.
+
+    ``mean_series[N][who][metric] = {"mean": [...], "std": [...]}``
+    with ``who`` in policy / random / stand_still.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    delta = float(result["delta"])
+    written: list[Path] = []
+    for n, by_who in mean_series.items():
+        pol = by_who["policy"]
+        steps = np.arange(len(pol["nn_dist_mean"]["mean"]))
+        fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+        for key, label, color in (
+            ("nn_dist_mean", "mean $d_i$", "tab:blue"),
+            ("nn_dist_min", "min $d_i$", "tab:orange"),
+        ):
+            _band(ax, steps, _arr(pol[key]["mean"]), _arr(pol[key]["std"]), f"policy: {label}", color=color)
+            for who, style in (("random", ":"), ("stand_still", "--")):
+                if who in by_who:
+                    ax.plot(
+                        steps,
+                        _arr(by_who[who][key]["mean"]),
+                        style,
+                        color=color,
+                        alpha=0.6,
+                        linewidth=1,
+                        label=f"{who}: {label}",
+                    )
+        ax.axhline(delta, color="k", linestyle="-.", linewidth=1, label=f"δ = {delta:g}")
+        ax.axhline(2 * delta, color="grey", linestyle="-.", linewidth=0.8, label="2δ")
+        ax.set_xlabel("step")
+        ax.set_ylabel("mean distance to the k nearest neighbours")
+        ax.set_title(f"{result['task']} — N = {n} (mean ± std over {result.get('seeds', '?')} seeds)")
+        ax.legend(fontsize=7, ncol=2)
+        ax.grid(alpha=0.3)
+        path = out_dir / f"nn_dist_n{n}.png"
+        fig.tight_layout()
+        fig.savefig(path)
+        plt.close(fig)
+        written.append(path)
+        if "leader_distance_mean" in pol:
+            fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+            d = pol["leader_distance_mean"]
+            _band(ax, steps, _arr(d["mean"]), _arr(d["std"]), "policy", color="tab:green")
+            for who, style in (("random", ":"), ("stand_still", "--")):
+                if who in by_who:
+                    ax.plot(
+                        steps,
+                        _arr(by_who[who]["leader_distance_mean"]["mean"]),
+                        style,
+                        color="tab:green",
+                        alpha=0.6,
+                        label=who,
+                    )
+            ax.set_xlabel("step")
+            ax.set_ylabel("mean distance to the leader")
+            ax.set_title(f"{result['task']} — N = {n}")
+            ax.legend(fontsize=8)
+            ax.grid(alpha=0.3)
+            path = out_dir / f"leader_distance_n{n}.png"
+            fig.tight_layout()
+            fig.savefig(path)
+            plt.close(fig)
+            written.append(path)
+    return written
+
+
+def plot_learning_curve(
+    curves: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]], column: str, path: Path
+) -> Path:
+    """One line per group: ``curves[label] = (iterations, mean, std)`` of ``column`` over seeds."""
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    for label, (x, mean, std) in curves.items():
+        _band(ax, x, mean, std, label)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(column)
+    ax.set_title(f"{column} (mean ± std over seeds)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

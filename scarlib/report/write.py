@@ -1,0 +1,232 @@
+"""Build ``report.md`` (+ its PNGs), ``report.json`` and ``marl_eval.json`` for a set of runs."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import shlex
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from scarlib.report import aggregate as agg
+from scarlib.report.collect import Run, find_runs
+from scarlib.report.marl_eval import to_marl_eval
+from scarlib.report.plots import plot_learning_curve
+
+
+def fmt(x: Any) -> str:
+    if isinstance(x, float):
+        return "nan" if math.isnan(x) else f"{x:.6g}"
+    return str(x)
+
+
+def _cell(v: Any) -> str:
+    return str(v).replace("|", "\\|").replace("\n", " ")
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def _rel(path: Path, root: Path) -> str:
+    try:
+        rel = str(path.resolve().relative_to(root.resolve()))
+        return rel if rel != "." else path.name
+    except ValueError:
+        return str(path)
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
+    lines = ["| " + " | ".join(_cell(h) for h in header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for row in rows]
+    return lines + [""]
+
+
+def build_report(path: str | Path, out_dir: str | Path | None = None) -> dict[str, Any]:
+    """Collect the runs under ``path``, write the report files into ``out_dir`` (default ``path``)."""
+    root = Path(path)
+    runs = find_runs(root)
+    out = Path(out_dir) if out_dir is not None else root
+    out.mkdir(parents=True, exist_ok=True)
+    fig_dir = out / "report_figures"
+    groups = agg.group_runs(runs)
+    varying, fixed = agg.config_table(runs)
+    data: dict[str, Any] = {"path": str(root), "groups": []}
+    md: list[str] = [f"# scarlib report — {root.resolve().name}", ""]
+    md += [
+        f"{len(runs)} run(s) in {len(groups)} group(s), grouped by (task, algorithm, mode, observation) "
+        "and any other setting that varies, across seeds. Statistics over seeds: mean ± sample std (ddof=1); "
+        "95% CI = mean ± t(0.975, n−1)·std/√n.",
+        "",
+    ]
+
+    md += ["## Groups", ""]
+    md += _table(
+        ["group", "seeds", "runs"],
+        [
+            [g.label, ", ".join(str(s) for s in g.seeds), "<br>".join(_rel(r.path, root) for r in g.runs)]
+            for g in groups
+        ],
+    )
+
+    md += ["## Configuration", "", "### What varies across runs", ""]
+    if varying:
+        keys = list(varying)
+        md += _table(
+            ["run", *keys],
+            [[_rel(r.path, root), *(fmt(varying[k][i]) for k in keys)] for i, r in enumerate(runs)],
+        )
+    else:
+        md += ["Nothing: a single configuration.", ""]
+    md += ["### What is fixed", ""]
+    md += _table(["key", "value"], [[k, fmt(v)] for k, v in fixed.items()])
+
+    md += ["## Learning curves (mean ± std over seeds)", ""]
+    for col in agg.curve_columns(runs):
+        curves = {g.label: c for g in groups if (c := agg.learning_curve(g, col)) is not None}
+        if not curves:
+            continue
+        png = plot_learning_curve(curves, col, fig_dir / f"curve_{col}.png")
+        md += [f"![{col}]({_rel(png, out)})", ""]
+        rows = [
+            [label, fmt(float(c[1][-1])), fmt(float(c[2][-1])), int(c[0][-1])] for label, c in curves.items()
+        ]
+        md += [f"Final `{col}`:", ""] + _table(["group", "mean", "std", "iteration"], rows)
+
+    md += ["## Evaluation", ""]
+    for g in groups:
+        table, sources = agg.eval_table(g)
+        gdata: dict[str, Any] = {
+            "label": g.label,
+            "identity": list(g.identity),
+            "extra": g.extra,
+            "seeds": g.seeds,
+            "runs": [str(r.path) for r in g.runs],
+            "eval": table,
+            "eval_sources": sources,
+            "timings": agg.timing_stats(g),
+            "curves": {},
+        }
+        for col in agg.curve_columns(g.runs):
+            c = agg.learning_curve(g, col)
+            if c is not None:
+                gdata["curves"][col] = {
+                    "iteration": c[0].tolist(),
+                    "mean": c[1].tolist(),
+                    "std": c[2].tolist(),
+                }
+        data["groups"].append(gdata)
+        md += [f"### {g.label}", "", f"Source per run: {', '.join(sorted(set(sources)))}.", ""]
+        if not table:
+            md += ["No evaluation data.", ""]
+        for n, metrics in table.items():
+            rows = []
+            for k in [*agg.EVAL_METRICS, *sorted(set(metrics) - set(agg.EVAL_METRICS))]:
+                if k not in metrics:
+                    continue
+                s = metrics[k]
+                ci = (
+                    "—"
+                    if math.isnan(s["ci95"])
+                    else f"[{fmt(s['mean'] - s['ci95'])}, {fmt(s['mean'] + s['ci95'])}]"
+                )
+                rows.append([k, f"{fmt(s['mean'])} ± {fmt(s['std'])}", ci, s["n"]])
+            md += [f"N = {n}:", ""] + _table(["metric", "mean ± std", "95% CI", "seeds"], rows)
+        base_rows = _baseline_rows(g.runs)
+        if base_rows:
+            md += ["Baselines (eval/eval.json, mean over runs of each run's mean over eval seeds):", ""]
+            md += _table(["baseline", "N", "nn_dist_mean", "nn_dist_min", "collision_fraction"], base_rows)
+        first = next((r for r in g.runs if r.eval), None)
+        for p in first.eval.get("plots", []) if first else []:
+            md += [f"![{p} (seed {first.seed})]({os.path.relpath(first.path / p, out)})", ""]
+
+    md += [
+        "## Wall time and throughput",
+        "",
+        "From timings.csv (per run: total seconds, mean agent-steps/s).",
+        "",
+    ]
+    rows = []
+    for g in groups:
+        t = agg.timing_stats(g)
+        rows.append(
+            [
+                g.label,
+                *(
+                    f"{fmt(t[k]['mean'])} ± {fmt(t[k]['std'])}" if k in t else "—"
+                    for k in ("wall_s", "collect_s", "train_s", "eval_s", "agent_steps_per_s")
+                ),
+            ]
+        )
+    md += _table(["group", "wall_s", "collect_s", "train_s", "eval_s", "agent_steps_per_s"], rows)
+
+    md += ["## Environment", ""]
+    env_rows = []
+    versions = [r.summary.get("versions", {}) for r in runs]
+    for key in ("python", "torch", "torchrl", "tensordict", "hydra", "scarlib"):
+        vals = sorted({str(v.get(key, "?")) for v in versions})
+        env_rows.append([key, ", ".join(vals)])
+    env_rows.append(["git commit", ", ".join(sorted({str(r.summary.get("git_commit", "?")) for r in runs}))])
+    env_rows.append(["CPU (this machine)", cpu_model()])
+    env_rows.append(["platform (this machine)", platform.platform()])
+    md += _table(["item", "value"], env_rows)
+    data["environment"] = dict(env_rows)
+
+    md += ["## Commands that regenerate every number", "", "```sh"]
+    for r in runs:
+        cmd = r.summary.get("command")
+        if cmd:
+            md.append(f"{cmd}  # -> {_rel(r.path, root)}")
+        if r.eval and r.eval.get("command"):
+            md.append(r.eval["command"])
+    md.append(f"scarlib-report path={shlex.quote(str(root))}")
+    md += ["```", ""]
+    md += ["Files: `report.json` (the numbers above), `marl_eval.json` (marl-eval raw-data format).", ""]
+
+    (out / "report.md").write_text("\n".join(md))
+    (out / "report.json").write_text(json.dumps(_clean(data), indent=1, allow_nan=False))
+    (out / "marl_eval.json").write_text(json.dumps(_clean(to_marl_eval(groups)), indent=1, allow_nan=False))
+    return data
+
+
+def _baseline_rows(runs: Sequence[Run]) -> list[list[Any]]:
+    acc: dict[tuple[str, str], dict[str, list[float]]] = {}
+    for r in runs:
+        for name, b in ((r.eval or {}).get("baselines") or {}).items():
+            for n, s in b.get("summary", {}).items():
+                for k in ("nn_dist_mean", "nn_dist_min", "collision_fraction"):
+                    if k in s:
+                        acc.setdefault((name, n), {}).setdefault(k, []).append(s[k]["mean"])
+    rows = []
+    for (name, n), m in sorted(acc.items(), key=lambda kv: (kv[0][0], agg._n_key(kv[0][1]))):
+        rows.append(
+            [
+                name,
+                n,
+                *(
+                    fmt(agg.stats(m.get(k, []))["mean"])
+                    for k in ("nn_dist_mean", "nn_dist_min", "collision_fraction")
+                ),
+            ]
+        )
+    return rows
+
+
+def _clean(obj: Any) -> Any:
+    """NaN/inf → None so the JSON is strict."""
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj

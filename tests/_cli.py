@@ -1,0 +1,17 @@
+"""Run the console scripts of this environment from tests."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+
+
+def run_cli(script: str, *args: str, cwd: Path | None = None, timeout: int = 240) -> subprocess.CompletedProcess:
+    """Run a console script of this environment; returns the completed process (never raises on rc)."""
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0"}
+    return subprocess.run([str(BIN / script), *args], cwd=cwd, capture_output=True, text=True, timeout=timeout,
+                          env=env)

@@ -1,0 +1,185 @@
+"""DQN, VDN and PPO through the real trainer (experiment=tiny), and what makes each what it is."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch.nn import functional as F  # noqa: N812
+
+from scarlib.algorithms.base import ACTION, AGENTS, OBS, EnvInfo
+from scarlib.runtime.config import build_algorithm, build_env, compose_config
+from scarlib.runtime.trainer import Trainer
+
+# One torch thread: the tests stay fast on a shared 2-core machine (no intra-op oversubscription).
+FAST = ["experiment=tiny", "logger=[csv]", "progress=false", "trainer.record_eval=false", "threads=1"]
+#: Fewer optimizer steps per iteration for the replay-based algorithms (the default 50 is for real runs).
+FEW_UPDATES = {"dqn": ["algorithm.updates_per_iteration=10"], "vdn": ["algorithm.updates_per_iteration=10"]}
+
+# Every valid {algorithm, mode, critic} combination; each runs on both tasks.
+COMBOS = [
+    ("dqn", "ctde", []),
+    ("dqn", "dtde", []),
+    ("vdn", "ctde", []),
+    ("ppo", "ctde", []),
+    ("ppo", "dtde", []),
+    ("ppo", "ctde", ["algorithm.critic=centralized"]),
+    ("ppo", "dtde", ["algorithm.critic=centralized"]),
+]
+
+
+def _cfg(*overrides: str):
+    return compose_config([*FAST, *overrides])
+
+
+def _rows(run_dir: Path) -> list[dict[str, str]]:
+    with open(run_dir / "metrics.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("task", ["flocking", "leader"])
+@pytest.mark.parametrize(("algorithm", "mode", "extra"), COMBOS,
+                         ids=["-".join([a, m, *e]).replace("algorithm.critic=", "") for a, m, e in COMBOS])
+def test_trains_through_the_trainer(tmp_path, task, algorithm, mode, extra):
+    cfg = _cfg(f"task={task}", f"algorithm={algorithm}", f"mode={mode}", *extra,
+               *FEW_UPDATES.get(algorithm, []))
+    trainer = Trainer(cfg, tmp_path)
+    summary = trainer.run()
+    rows = _rows(tmp_path)
+    assert len(rows) == cfg.trainer.iterations
+    assert [int(r["iteration"]) for r in rows] == list(range(1, cfg.trainer.iterations + 1))
+    keys = [*trainer.algorithm.loss_keys, *trainer.algorithm.exploration_keys]
+    assert keys and all(k in rows[0] for k in keys)
+    for row in rows:
+        for k in keys:
+            assert math.isfinite(float(row[k])), (k, row[k])
+    assert math.isfinite(float(rows[-1]["eval_nn_dist_mean"]))
+    assert (tmp_path / "checkpoints" / "last.pt").exists()
+    assert summary["frames"] == cfg.trainer.iterations * cfg.trainer.frames_per_batch
+
+
+def test_vdn_refuses_dtde():
+    cfg = _cfg("algorithm=vdn", "mode=dtde")
+    with pytest.raises(ValueError, match=r"mode=dtde.*\['ctde'\]"):
+        Trainer(cfg, Path("/nonexistent-never-written"))
+
+
+def test_ppo_rejects_an_unknown_critic():
+    cfg = _cfg("algorithm=ppo", "algorithm.critic=global")
+    with pytest.raises(ValueError, match=r"algorithm.critic='global'.*centralized.*local"):
+        Trainer(cfg, Path("/nonexistent-never-written"))
+
+
+@pytest.mark.parametrize("algorithm", ["ppo", "vdn"])
+def test_same_config_and_seed_give_identical_metrics(tmp_path, algorithm):
+    cfg = _cfg(f"algorithm={algorithm}", "seed=3", *FEW_UPDATES.get(algorithm, []))
+    Trainer(cfg, tmp_path / "a").run()
+    Trainer(cfg, tmp_path / "b").run()
+    a, b = ((tmp_path / d / "metrics.csv").read_bytes() for d in "ab")
+    assert a == b
+
+
+def _built(*overrides: str):
+    cfg = _cfg(*overrides)
+    torch.manual_seed(0)
+    env = build_env(cfg.task, cfg.observation, cfg.trainer.num_envs, seed=0)
+    return cfg, env, build_algorithm(cfg, env)
+
+
+def test_vdn_loss_is_the_mixed_team_td_loss():
+    cfg, env, algo = _built("algorithm=vdn")
+    batch = env.rollout(10, algo.collection_policy, break_when_any_done=False)
+    algo.process(batch)
+    sample = algo.buffer.sample()
+    n = env.n_agents
+    assert sample.get(("next", "reward")).shape == (cfg.algorithm.batch_size, 1)
+
+    # The mixer's output is the sum of the chosen per-agent Q values.
+    td = algo.loss.global_value_network(sample.clone())
+    chosen = td.get((AGENTS, "chosen_action_value"))
+    assert chosen.shape == (cfg.algorithm.batch_size, n, 1)
+    torch.testing.assert_close(td.get("chosen_action_value"), chosen.sum(-2))
+
+    # The loss is smooth-L1 between Σ_i Q(o_i, a_i) and r_team + γ (1 - term) Σ_i max_a Q_target(o'_i, a).
+    with torch.no_grad():
+        q = algo.value_net(sample.clone()).get((AGENTS, "action_value"))
+        pred = q.gather(-1, sample.get(ACTION).unsqueeze(-1)).sum(dim=(-2, -1))
+        with algo.loss.target_local_value_network_params.to_module(algo.value_net):
+            q_next = algo.value_net(sample.get("next").clone()).get((AGENTS, "action_value"))
+        not_term = (~sample.get(("next", "terminated"))).float().squeeze(-1)
+        bootstrap = q_next.max(-1).values.sum(-1)
+        target = sample.get(("next", "reward")).squeeze(-1) + cfg.algorithm.gamma * not_term * bootstrap
+        expected = F.smooth_l1_loss(pred, target)
+        torch.testing.assert_close(algo.loss(sample.clone())["loss"], expected)
+        # and it is not the independent (per-agent) DQN loss
+        per_agent_reward = batch.get(("next", AGENTS, "reward")).reshape(-1, n)
+        assert not torch.allclose(sample.get(("next", "reward")).squeeze(-1)[:1], per_agent_reward[:1, 0])
+
+
+def _values(algo, obs: torch.Tensor) -> torch.Tensor:
+    td = TensorDict({AGENTS: TensorDict({"observation": obs}, obs.shape[:2])}, obs.shape[:1])
+    with torch.no_grad():
+        return algo.critic(td).get((AGENTS, "state_value")).squeeze(-1)
+
+
+@pytest.mark.parametrize("mode", ["ctde", "dtde"])
+@pytest.mark.parametrize("critic", ["local", "centralized"])
+def test_ppo_centralized_critic_sees_all_agents(mode, critic):
+    _, env, algo = _built("algorithm=ppo", f"mode={mode}", f"algorithm.critic={critic}")
+    obs = env.reset().get(OBS)  # [B, N, F]
+    base = _values(algo, obs)
+    changed = obs.clone()
+    changed[:, 1] += 1.0  # move agent 1's observation only
+    after = _values(algo, changed)
+    others = [i for i in range(env.n_agents) if i != 1]
+    assert not torch.allclose(after[:, 1], base[:, 1])
+    if critic == "centralized":
+        assert not torch.allclose(after[:, others], base[:, others])
+    else:
+        torch.testing.assert_close(after[:, others], base[:, others])
+
+
+def test_ppo_policy_runs_at_other_n_and_is_greedy_under_deterministic():
+    from torchrl.envs import ExplorationType, set_exploration_type
+
+    _, env, algo = _built("algorithm=ppo")
+    policy = algo.policy_for(2 * env.n_agents)
+    obs = torch.randn(3, 2 * env.n_agents, env.obs_size)
+    td = TensorDict({AGENTS: TensorDict({"observation": obs}, obs.shape[:2])}, [3])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = policy(td)
+    assert out.get(ACTION).shape == (3, 2 * env.n_agents)
+    torch.testing.assert_close(out.get(ACTION), out.get((AGENTS, "logits")).argmax(-1))
+
+
+def test_ppo_minibatches_are_clamped_and_count_optimizer_steps(monkeypatch):
+    _, env, algo = _built("algorithm=ppo", "algorithm.epochs=3", "algorithm.minibatch_size=7")
+    batch = env.rollout(10, algo.collection_policy, break_when_any_done=False)  # [B=2, T=10] = 20 frames
+    algo.process(batch)
+    steps = []
+    monkeypatch.setattr(algo.optimizer, "step", lambda *a, **k: steps.append(1))
+    losses = algo.update()
+    assert len(steps) == 3 * (20 // 7)
+    assert set(losses) == set(algo.loss_keys)
+    algo.minibatch_size = 1000  # larger than the batch: one full-batch step per epoch
+    algo.process(batch)
+    steps.clear()
+    algo.update()
+    assert len(steps) == 3
+    assert math.isfinite(algo.exploration()["entropy"])
+    assert EnvInfo.from_env(env).n_actions > 1
+
+
+@pytest.mark.parametrize("algorithm", ["ppo", "vdn"])
+def test_resume_from_a_checkpoint_matches_the_uninterrupted_run(tmp_path, algorithm):
+    common = [f"algorithm={algorithm}", "trainer.eval_every=2", "trainer.checkpoint_every=2",
+              *FEW_UPDATES.get(algorithm, [])]
+    full = _cfg(*common, "trainer.iterations=4")
+    Trainer(full, tmp_path / "full").run()
+    Trainer(_cfg(*common, "trainer.iterations=2"), tmp_path / "cut").run()
+    Trainer(full, tmp_path / "cut").run(resume=str(tmp_path / "cut"))
+    assert (tmp_path / "cut" / "metrics.csv").read_bytes() == (tmp_path / "full" / "metrics.csv").read_bytes()

@@ -1,0 +1,161 @@
+"""The training runtime: outputs, determinism, crash-safe resume, checkpoints, validation before work."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from _cli import BIN, run_cli
+
+from scarlib.runtime.checkpoint import CheckpointError, load_checkpoint
+from scarlib.runtime.config import compose_config
+from scarlib.runtime.trainer import Trainer
+
+
+def _train(tmp: Path, overrides: list[str]) -> dict:
+    cfg = compose_config(overrides)
+    return Trainer(cfg, tmp, command="test").run()
+
+
+def test_run_directory_contents(tmp_path, tiny_overrides):
+    summary = _train(tmp_path, tiny_overrides)
+    rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
+    assert int(rows[-1]["frames"]) == 3 * 20 and int(rows[-1]["agent_steps"]) == 3 * 20 * 8
+    # reward is the sum of its components, logged separately
+    for r in rows:
+        assert float(r["reward_mean"]) == pytest.approx(float(r["cohesion_mean"]) + float(r["collision_mean"]),
+                                                        abs=1e-5)
+    assert rows[-1]["eval_nn_dist_mean"] != ""  # the tiny preset still evaluates once
+    assert (tmp_path / "checkpoints" / "last.pt").is_file()
+    timings = list(csv.DictReader((tmp_path / "timings.csv").open()))
+    assert len(timings) == 3 and all(float(t["agent_steps_per_s"]) > 0 for t in timings)
+    data = json.loads((tmp_path / "summary.json").read_text())
+    assert data == json.loads(json.dumps(summary))
+    assert set(data["versions"]) == {"python", "torch", "torchrl", "tensordict", "hydra", "scarlib"}
+    assert data["frames"] == 60 and data["seed"] == 0 and data["command"] == "test"
+    assert list((tmp_path / "recordings").glob("*.mcap")), "evaluation episodes are recorded"
+
+
+def test_same_seed_same_metrics_different_seed_differs(tmp_path, tiny_overrides):
+    _train(tmp_path / "a", tiny_overrides)
+    _train(tmp_path / "b", tiny_overrides)
+    _train(tmp_path / "c", [*tiny_overrides, "seed=1"])
+    a = (tmp_path / "a" / "metrics.csv").read_bytes()
+    assert a == (tmp_path / "b" / "metrics.csv").read_bytes()
+    assert a != (tmp_path / "c" / "metrics.csv").read_bytes()
+
+
+def test_checkpoint_round_trip_restores_everything(tmp_path, tiny_overrides):
+    _train(tmp_path, tiny_overrides)
+    state = load_checkpoint(tmp_path)
+    assert state["iteration"] == 3 and state["frames"] == 60
+    assert {"algorithm", "env", "rng", "carrier", "config"} <= set(state)
+    assert state["config"]["trainer"]["iterations"] == 3
+
+
+def test_corrupt_or_missing_checkpoint_is_a_clear_error(tmp_path, tiny_overrides):
+    with pytest.raises(CheckpointError, match="no checkpoint found"):
+        load_checkpoint(tmp_path / "nothing")
+    _train(tmp_path, tiny_overrides)
+    last = tmp_path / "checkpoints" / "last.pt"
+    data = last.read_bytes()
+    last.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="corrupt or truncated"):
+        load_checkpoint(tmp_path)
+    result = run_cli("scarlib-train", f"resume={tmp_path}", cwd=tmp_path)
+    assert result.returncode != 0 and "corrupt or truncated" in result.stderr
+    assert last.read_bytes() == data[: len(data) // 2], "a corrupt checkpoint is never overwritten"
+
+
+def test_kill_and_resume_matches_uninterrupted_run(tmp_path):
+    args = ["experiment=tiny", "trainer.iterations=8", "trainer.checkpoint_every=2", "trainer.eval_every=3",
+            "logger=[csv]", "progress=false", "threads=1"]
+    ref = run_cli("scarlib-train", *args, f"hydra.run.dir={tmp_path / 'ref'}", cwd=tmp_path)
+    assert ref.returncode == 0, ref.stderr
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([str(BIN / "scarlib-train"), *args, f"hydra.run.dir={killed}"], cwd=tmp_path,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (killed / "checkpoints" / "iter_000004.pt").exists() and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "summary.json").exists(), "the run was killed before it finished"
+    resumed = run_cli("scarlib-train", f"resume={killed}", cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    assert (killed / "metrics.csv").read_bytes() == (tmp_path / "ref" / "metrics.csv").read_bytes()
+    final = json.loads((killed / "summary.json").read_text())["final"]
+    assert final == json.loads((tmp_path / "ref" / "summary.json").read_text())["final"]
+
+
+def test_cli_help_cfg_and_typo(tmp_path):
+    help_ = run_cli("scarlib-train", "--help", cwd=tmp_path)
+    groups = {line.split(":")[0]: line.split(":")[1] for line in help_.stdout.splitlines() if ": " in line}
+    assert help_.returncode == 0 and "leader" in groups["task"] and "ppo" in groups["algorithm"]
+    job = run_cli("scarlib-train", "--cfg", "job", cwd=tmp_path)
+    assert job.returncode == 0 and "n_agents: 50" in job.stdout
+    typo = run_cli("scarlib-train", "algorithm.lrr=1", cwd=tmp_path)
+    assert typo.returncode != 0 and "lrr" in typo.stderr
+    assert not (tmp_path / "outputs").exists() or not list((tmp_path / "outputs").rglob("metrics.csv"))
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("task.n_agents=5", "task.n_agents must be > k=5"),
+        ("task.n_agents=0", "task.n_agents must be > k=5"),
+        ("task.delta=0", "task.delta must be > 0"),
+        ("task.step_size=-0.1", "task.step_size must be > 0"),
+        ("task.episode_length=0", "task.episode_length must be > 0"),
+        ("mode=dtde algorithm=vdn", "does not support mode=dtde"),
+        ("model.input_size=7", "model.input_size=7 does not match the observation size 10"),
+        ("observation=leader", "needs sensor"),
+        ("algorithm.optimizer=adamw", "algorithm.optimizer='adamw' is not valid; allowed values"),
+        ("model.activation=foo", "model.activation='foo' is not valid; allowed values"),
+    ],
+)
+def test_validation_before_any_work(tmp_path, tiny_overrides, override, message):
+    cfg = compose_config([*tiny_overrides, *override.split()])
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace("[", r"\[")):
+        Trainer(cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists(), "nothing is written before validation passes"
+
+
+def test_cli_validation_error_leaves_no_run_directory(tmp_path):
+    result = run_cli("scarlib-train", "experiment=tiny", "task.delta=-1", cwd=tmp_path)
+    assert result.returncode == 2 and "task.delta must be > 0" in result.stderr
+    assert not list(tmp_path.rglob(".hydra")), "a run that fails validation leaves no directory"
+
+
+def test_numeric_guard_stops_with_message(tmp_path, tiny_overrides, monkeypatch):
+    from scarlib.algorithms.dqn import DQN
+    from scarlib.runtime.trainer import NumericError
+
+    calls = {"n": 0}
+    original = DQN.update
+
+    def poisoned(self):
+        calls["n"] += 1
+        out = original(self)
+        return {**out, "loss_qvalue": float("nan")} if calls["n"] == 2 else out
+
+    monkeypatch.setattr(DQN, "update", poisoned)
+    cfg = compose_config([*tiny_overrides, "trainer.checkpoint_every=1"])
+    with pytest.raises(NumericError, match="loss_qvalue=nan at iteration 2"):
+        Trainer(cfg, tmp_path).run()
+    state = torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=False)
+    assert state["iteration"] == 1, "the last good checkpoint is kept"
+
+
+def test_console_scripts_exist():
+    for name in ("scarlib-train", "scarlib-eval", "scarlib-report", "scarlib-bench"):
+        assert (BIN / name).exists(), name
+    assert sys.executable

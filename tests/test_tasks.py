@@ -1,0 +1,281 @@
+"""Task rules (spawn, moves, rewards) against hand-computed values on fixed layouts.
+
+Expected values are computed with plain ``math`` from the layouts, never with the code under test.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from scarlib.envs.task import WorldState
+from scarlib.tasks.flocking import Flocking
+from scarlib.tasks.leader import FollowTheLeader
+
+DELTA = 0.2
+K = 5
+
+
+def world(points: list[tuple[float, float]]) -> WorldState:
+    """One env holding the given device positions."""
+    return WorldState(torch.tensor([points], dtype=torch.float32), torch.zeros(1, dtype=torch.long))
+
+
+def knn_dists(points, i, k=K):
+    """Sorted distances from device ``i`` to its ``k`` nearest other devices (plain math)."""
+    return sorted(math.dist(points[i], p) for j, p in enumerate(points) if j != i)[:k]
+
+
+def ref_cohesion(d_max, delta=DELTA):
+    return -(d_max - delta) if d_max > delta else 0.0
+
+
+def ref_collision(d_min, delta=DELTA, floor=-10.0):
+    if d_min >= delta:
+        return 0.0
+    if d_min == 0.0:
+        return floor
+    return max(2 * math.log(d_min / delta), floor)
+
+
+def hexagon(radius):
+    return [(radius * math.cos(a * math.pi / 3), radius * math.sin(a * math.pi / 3)) for a in range(6)]
+
+
+def check_flocking(points, task=None):
+    task = task or Flocking(n_agents=len(points))
+    state = world(points)
+    r = task.rewards(state, task.topology(state))
+    assert set(r) == {"cohesion", "collision"}
+    for name in r:
+        assert r[name].shape == (1, len(points))
+        assert torch.isfinite(r[name]).all()
+    for i in range(len(points)):
+        d = knn_dists(points, i)
+        assert r["cohesion"][0, i].item() == pytest.approx(ref_cohesion(d[-1]), abs=1e-5)
+        assert r["collision"][0, i].item() == pytest.approx(ref_collision(d[0]), abs=1e-5)
+    return r
+
+
+# -- flocking rewards ---------------------------------------------------------------------------
+def test_cohesion_only_layout():
+    # six agents on a line 0.25 apart: every d_min >= δ, every d_max > δ
+    points = [(0.25 * i, 0.0) for i in range(6)]
+    r = check_flocking(points)
+    assert (r["collision"] == 0).all()
+    # hand values: ends see 1.25, the inner ones 1.0 or 0.75 as their farthest neighbour
+    expected = [-(1.25 - 0.2), -(1.0 - 0.2), -(0.75 - 0.2), -(0.75 - 0.2), -(1.0 - 0.2), -(1.25 - 0.2)]
+    assert r["cohesion"][0].tolist() == pytest.approx(expected, abs=1e-5)
+
+
+def test_cohesion_uses_only_the_k_nearest():
+    # eight agents on a line: agent 0's 5 nearest reach 1.25, not 1.75
+    points = [(0.25 * i, 0.0) for i in range(8)]
+    r = check_flocking(points)
+    assert r["cohesion"][0, 0].item() == pytest.approx(-(1.25 - 0.2), abs=1e-5)
+    assert r["cohesion"][0, 3].item() == pytest.approx(-(0.75 - 0.2), abs=1e-5)  # 0,1,2 / 4,5,6 -> max 0.75
+
+
+def test_collision_only_layout():
+    # a regular hexagon of radius 0.09: side (d_min) 0.09 < δ, diameter (d_max) 0.18 <= δ
+    r = check_flocking(hexagon(0.09))
+    assert (r["cohesion"] == 0).all()
+    assert r["collision"][0].tolist() == pytest.approx([2 * math.log(0.09 / 0.2)] * 6, abs=1e-5)
+
+
+def test_cohesion_and_collision_together():
+    points = [(0.1 * i, 0.0) for i in range(6)]
+    r = check_flocking(points)
+    assert r["cohesion"][0, 0].item() == pytest.approx(-(0.5 - 0.2), abs=1e-5)
+    assert r["collision"][0, 0].item() == pytest.approx(2 * math.log(0.5), abs=1e-5)
+    assert r["cohesion"][0, 2].item() == pytest.approx(-(0.3 - 0.2), abs=1e-5)
+
+
+def test_boundaries_exactly_at_delta_give_zero():
+    # d_max == δ (no cohesion penalty) and d_min == δ (no collision): use a layout with exact values
+    task = Flocking(n_agents=6, delta=0.5)
+    points = [(0.5 * i, 0.0) for i in range(6)]  # agent 0: d_min = 0.5 = δ
+    state = world(points)
+    r = task.rewards(state, task.topology(state))
+    assert (r["collision"] == 0).all()
+    assert (r["cohesion"] <= 0).all()
+
+
+def test_random_layout_matches_brute_force():
+    g = torch.Generator().manual_seed(3)
+    pts = (torch.rand(12, 2, generator=g) * 0.8).tolist()
+    check_flocking([tuple(p) for p in pts])
+
+
+def test_weights_scale_components():
+    points = [(0.1 * i, 0.0) for i in range(6)]
+    task = Flocking(n_agents=6, cohesion_weight=2.0, collision_weight=0.5)
+    state = world(points)
+    r = task.rewards(state, task.topology(state))
+    assert r["cohesion"][0, 0].item() == pytest.approx(2.0 * -(0.5 - 0.2), abs=1e-5)
+    assert r["collision"][0, 0].item() == pytest.approx(0.5 * 2 * math.log(0.5), abs=1e-5)
+
+
+@pytest.mark.parametrize("floor", [-10.0, -3.0])
+def test_collision_log_floor_same_spot(floor):
+    points = [(0.0, 0.0), (0.0, 0.0), (0.15, 0.0), (0.0, 0.15), (-0.15, 0.0), (0.0, -0.15)]
+    task = Flocking(n_agents=6, collision_floor=floor)
+    state = world(points)
+    r = task.rewards(state, task.topology(state))
+    col = r["collision"][0]
+    assert torch.isfinite(col).all() and not torch.isnan(col).any()
+    assert col[0].item() == floor and col[1].item() == floor
+    assert col[2].item() == pytest.approx(max(2 * math.log(0.15 / 0.2), floor), abs=1e-5)
+    # almost-coincident agents are floored too
+    near = world([(0.0, 0.0), (1e-30, 0.0), *points[2:]])
+    assert task.rewards(near, task.topology(near))["collision"][0, 0].item() == floor
+
+
+# -- leader rewards -----------------------------------------------------------------------------
+def test_leader_distance_and_collision():
+    followers = [(0.1 * i, 0.0) for i in range(6)]
+    leader = (3.0, 4.0)  # far from everyone: never among a follower's 5 nearest
+    points = [*followers, leader]
+    task = FollowTheLeader(n_agents=6)
+    state = world(points)
+    r = task.rewards(state, task.topology(state))
+    assert set(r) == {"collision", "distance_to_leader"}
+    assert r["distance_to_leader"].shape == (1, 6)
+    for i, p in enumerate(followers):
+        assert r["distance_to_leader"][0, i].item() == pytest.approx(-math.dist(p, leader), abs=1e-5)
+        assert r["collision"][0, i].item() == pytest.approx(ref_collision(knn_dists(points, i)[0]), abs=1e-5)
+    assert r["distance_to_leader"][0, 0].item() == pytest.approx(-5.0, abs=1e-5)  # 3-4-5 triangle
+    weighted = FollowTheLeader(n_agents=6, leader_distance_weight=0.5)
+    assert weighted.rewards(state, task.topology(state))["distance_to_leader"][0, 0].item() == pytest.approx(
+        -2.5
+    )
+
+
+def test_leader_sensor_marks_only_the_leader():
+    task = FollowTheLeader(n_agents=7)
+    state = task.spawn(2, torch.Generator().manual_seed(0))
+    assert state.positions.shape == (2, 8, 2)
+    s = task.sensors(state)["leader"]
+    assert s.shape == (2, 8) and s.dtype == torch.bool
+    assert s[:, 7].all() and not s[:, :7].any()
+
+
+# -- spawn ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "n, half", [(50, 5.0), (100, 5 * math.sqrt(2)), (200, 10.0), (8, 5 * math.sqrt(8 / 50))]
+)
+def test_spawn_square_grows_with_sqrt_n(n, half):
+    task = Flocking(n_agents=n)
+    assert task.spawn_extent == pytest.approx(half, rel=1e-6)
+    pos = task.spawn(20, torch.Generator().manual_seed(1)).positions
+    assert pos.shape == (20, n, 2)
+    assert pos.abs().max().item() <= half + 1e-6
+    # uniform in the square: the extremes come close to the border, the mean near the centre
+    assert pos.abs().amax(dim=(0, 1)).min().item() > 0.9 * half
+    assert pos.mean().abs().item() < 0.1 * half
+
+
+def test_spawn_seeded():
+    task = FollowTheLeader(n_agents=10)
+    a = task.spawn(3, torch.Generator().manual_seed(5)).positions
+    b = task.spawn(3, torch.Generator().manual_seed(5)).positions
+    c = task.spawn(3, torch.Generator().manual_seed(6)).positions
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    assert not torch.equal(a[0], a[1])  # each env gets its own layout
+
+
+# -- moves ----------------------------------------------------------------------------------------
+MOVE_NAMES = {  # thesis order: N, S, E, W, NE, NW, SE, SW
+    0: (0.0, 1.0),
+    1: (0.0, -1.0),
+    2: (1.0, 0.0),
+    3: (-1.0, 0.0),
+    4: (1.0, 1.0),
+    5: (-1.0, 1.0),
+    6: (1.0, -1.0),
+    7: (-1.0, -1.0),
+}
+
+
+@pytest.mark.parametrize("task_cls, n_actions", [(Flocking, 8), (FollowTheLeader, 9)])
+def test_each_move_displaces_by_step_per_axis(task_cls, n_actions):
+    task = task_cls(n_agents=n_actions)  # one agent per action
+    assert task.n_actions == n_actions
+    state = task.spawn(1, torch.Generator().manual_seed(0))
+    actions = torch.arange(n_actions).view(1, -1)
+    new = task.move(state, actions, torch.Generator().manual_seed(0))
+    disp = (new.positions - state.positions)[0]
+    for a in range(n_actions):
+        ex = MOVE_NAMES.get(a, (0.0, 0.0))
+        assert disp[a].tolist() == pytest.approx([0.05 * ex[0], 0.05 * ex[1]], abs=1e-6)
+        norm = disp[a].norm().item()
+        assert norm == pytest.approx(
+            {0: 0.05, 1: 0.05, 2: 0.05, 3: 0.05}.get(a, 0.0707 if a < 8 else 0.0), abs=1e-4
+        )
+    assert new.step.tolist() == [1]
+    assert not torch.equal(new.positions, state.positions) and state.step.tolist() == [0]  # input untouched
+
+
+def test_leader_still_while_training():
+    task = FollowTheLeader(n_agents=6)
+    g = torch.Generator().manual_seed(0)
+    state = task.spawn(2, g)
+    start = state.positions[:, 6].clone()
+    for _ in range(25):
+        state = task.move(state, torch.randint(0, 9, (2, 6), generator=g), g)
+    assert torch.equal(state.positions[:, 6], start)
+
+
+@pytest.mark.parametrize("h", [1, 3])
+def test_moving_leader_changes_direction_every_h_steps(h):
+    task = FollowTheLeader(n_agents=6, leader_moves=True, change_every=h)
+    g = torch.Generator().manual_seed(0)
+    state = task.spawn(4, g)
+    stay = torch.full((4, 6), 8)
+    steps = []
+    for _ in range(12 * h):
+        new = task.move(state, stay, g)
+        steps.append(new.positions[:, 6] - state.positions[:, 6])
+        assert torch.equal(new.positions[:, :6], state.positions[:, :6])  # followers stayed
+        state = new
+    disp = torch.stack(steps, 1)  # [B, T, 2]
+    unit = disp / 0.05
+    # every step is one of the 8 moves (never still)
+    assert torch.allclose(unit.abs().round(), unit.abs(), atol=1e-4)
+    assert (unit.abs().sum(-1) >= 1 - 1e-4).all()
+    blocks = unit.view(4, 12, h, 2)
+    assert torch.allclose(blocks, blocks[:, :, :1].expand_as(blocks), atol=1e-4)  # constant within a block
+    headings = {tuple(x) for x in blocks[:, :, 0].round().view(-1, 2).tolist()}
+    assert len(headings) >= 4  # the direction is redrawn
+
+
+def test_leader_step_size_override():
+    task = FollowTheLeader(n_agents=6, leader_moves=True, leader_step_size=0.2)
+    g = torch.Generator().manual_seed(0)
+    state = task.spawn(3, g)
+    new = task.move(state, torch.full((3, 6), 8), g)
+    per_axis = (new.positions[:, 6] - state.positions[:, 6]).abs()
+    assert ((per_axis - 0.2).abs() < 1e-5).any(-1).all()
+    assert (((per_axis - 0.2).abs() < 1e-5) | (per_axis < 1e-6)).all()
+
+
+# -- metrics --------------------------------------------------------------------------------------
+def test_metrics_on_fixed_layout():
+    points = [(0.1 * i, 0.0) for i in range(6)]
+    task = Flocking(n_agents=6)
+    state = world(points)
+    m = task.metrics(state, task.topology(state))
+    means = [sum(knn_dists(points, i)) / 5 for i in range(6)]
+    assert m["nn_dist_mean"].item() == pytest.approx(sum(means) / 6, abs=1e-5)
+    assert m["nn_dist_min"].item() == pytest.approx(min(means), abs=1e-5)
+    assert m["min_pair_distance"].item() == pytest.approx(0.1, abs=1e-5)
+    close = world([(0.12 * i, 0.0) for i in range(3)] + [(5.0 + 0.05 * i, 0.0) for i in range(3)])
+    # agents 3..5 are 0.05 < δ/2 from their nearest, agents 0..2 are 0.12 away
+    assert task.metrics(close, task.topology(close))["collision_fraction"].item() == pytest.approx(0.5)
+    lt = FollowTheLeader(n_agents=6)
+    ls = world([*points, (3.0, 4.0)])
+    assert lt.metrics(ls, lt.topology(ls))["leader_distance_mean"].item() == pytest.approx(
+        sum(math.dist(p, (3.0, 4.0)) for p in points) / 6, abs=1e-5
+    )
