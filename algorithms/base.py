@@ -98,7 +98,7 @@ class Algorithm(ABC):
     bench_keys: dict[str, str] = {}
 
     def __init__(self, *, env: EnvInfo, mode: Mapping[str, Any], model: Mapping[str, Any], name: str,
-                 device: str = "cpu") -> None:
+                 device: str = "cpu", max_updates_per_iteration: int | None = None) -> None:
         if mode["name"] not in self.supported_modes:
             raise ValueError(
                 f"algorithm={name} does not support mode={mode['name']}; allowed modes for {name}: "
@@ -109,6 +109,11 @@ class Algorithm(ABC):
         self.model = model
         self.name = name
         self.device = torch.device(device)
+        self.max_updates = max_updates_per_iteration
+
+    def capped(self, steps: int) -> int:
+        """Optimizer steps this iteration: ``steps``, capped by ``max_updates_per_iteration`` if set."""
+        return steps if self.max_updates is None else max(1, min(steps, self.max_updates))
 
     # -- acting ---------------------------------------------------------------------------------
     @property

@@ -128,7 +128,8 @@ class DQN(Algorithm):
 
     def update(self) -> dict[str, float]:
         total = torch.zeros((), device=self.device)
-        for _ in range(self.updates_per_iteration):
+        steps = self.capped(self.updates_per_iteration)
+        for _ in range(steps):
             sample = self.buffer.sample()
             loss = self.loss(sample)["loss"]
             self.optimizer.zero_grad(set_to_none=True)
@@ -137,7 +138,7 @@ class DQN(Algorithm):
             self.optimizer.step()
             self.target_updater.step()
             total += loss.detach()
-        return {"loss_qvalue": float(total / max(1, self.updates_per_iteration))}
+        return {"loss_qvalue": float(total / steps)}
 
     def end_iteration(self) -> None:
         self.exploration_module.step()

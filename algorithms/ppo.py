@@ -154,16 +154,16 @@ class PPO(Algorithm):
             raise RuntimeError("PPO.update() needs a new batch: call process(batch) first")
         minibatches = max(1, self._frames // min(self.minibatch_size, self._frames))
         totals = dict.fromkeys(self.loss_keys, torch.zeros((), device=self.device))
-        for _ in range(self.epochs):
-            for _ in range(minibatches):  # drop_last: each epoch is one fresh permutation of the frames
-                out = self.loss(self.buffer.sample())
-                loss = sum(out[k] for k in self.loss_keys)
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                clip_gradients(self.loss.parameters(), "norm", self.max_grad_norm)
-                self.optimizer.step()
-                totals = {k: totals[k] + out[k].detach() for k in self.loss_keys}
-        steps = self.epochs * minibatches
+        # epochs x minibatches steps; the sampler (drop_last) gives each epoch a fresh permutation of the frames
+        steps = self.capped(self.epochs * minibatches)
+        for _ in range(steps):
+            out = self.loss(self.buffer.sample())
+            loss = sum(out[k] for k in self.loss_keys)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            clip_gradients(self.loss.parameters(), "norm", self.max_grad_norm)
+            self.optimizer.step()
+            totals = {k: totals[k] + out[k].detach() for k in self.loss_keys}
         self._fresh = False
         return {k: float(v / steps) for k, v in totals.items()}
 

@@ -1,19 +1,21 @@
-# DQN with the original's hyper-parameters (gamma 0.9, RMSprop 5e-4, batch 32, hard target sync every 100).
+# DQN, double Q-learning with a hard-synced target network; one shared Q-net (ctde) or one per agent (dtde).
+# `algorithm=dqn_original` restores the original ScaRLib hyper-parameters.
 defaults:
   - base_dqn
   - _self_
 
-lr: 5.0e-4
+lr: 1.0e-3
 gamma: 0.9
-optimizer: rmsprop
-batch_size: 32
-buffer_size: 10000
-updates_per_iteration: 50
+optimizer: adam
+batch_size: 64             # frames (each holds all N agents' transitions)
+buffer_size: 20000         # frames
+updates_per_iteration: 100
 loss_function: smooth_l1
+double_dqn: true
 target_update: hard
 target_update_interval: 100
 eps_init: 0.9
-eps_end: 0.01
-eps_anneal_iterations: 50
+eps_end: 0.05
+eps_anneal_iterations: 40
 clip_mode: value
 max_grad_norm: 1.0

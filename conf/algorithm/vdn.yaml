@@ -1,20 +1,21 @@
-# Value decomposition: per-agent Q values summed by a VDN mixer, trained on the team reward (ctde only).
-# Exploration, buffer and target updates as DQN (the original's hyper-parameters).
+# Value decomposition (VDN): per-agent Q values summed by a VDN mixer, trained on the team reward (ctde only).
+# Exploration, buffer and target updates as DQN. QMixerLoss has no double-Q variant.
 defaults:
   - base_vdn
   - _self_
 
-lr: 5.0e-4
+lr: 1.0e-3
 gamma: 0.9
-optimizer: rmsprop
-batch_size: 32
-buffer_size: 10000
-updates_per_iteration: 50
+optimizer: adam
+batch_size: 64
+buffer_size: 20000
+updates_per_iteration: 100
 loss_function: smooth_l1
+double_dqn: false
 target_update: hard
 target_update_interval: 100
 eps_init: 0.9
-eps_end: 0.01
-eps_anneal_iterations: 50
+eps_end: 0.05
+eps_anneal_iterations: 40
 clip_mode: value
 max_grad_norm: 1.0

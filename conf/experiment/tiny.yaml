@@ -10,3 +10,5 @@ trainer:
   eval_every: 3
   eval_envs: 2
   checkpoint_every: 3
+algorithm:
+  max_updates_per_iteration: 4

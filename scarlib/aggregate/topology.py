@@ -1,10 +1,18 @@
 """Neighbourhood topologies: who each device can talk to, per environment in a batch.
 
 A :class:`Topology` holds, for every device of every environment, a fixed number ``K`` of neighbour slots
-sorted by distance ascending (ties broken by the lower device index), with a validity mask. The search is
-done row-chunked, so memory grows as ``B * chunk * N`` rather than ``B * N * N``; the chunk size is chosen
-automatically from the problem size, and a single chunk is the plain brute force. A grid/cell-list search can
-later replace :func:`_candidate_distances` behind the same public functions.
+sorted by distance ascending (ties broken by the lower device index), with a validity mask.
+
+:func:`knn` picks its search by size, with identical results either way:
+
+* ``N < GRID_MIN_N``: brute force, row-chunked (memory ``B * chunk * N``), a single ``topk`` per chunk; when
+  the ``k+1`` smallest distances of a row are not all distinct, the exact (distance, index) rule is applied.
+* ``N >= GRID_MIN_N``: a uniform grid (cell list). Devices are bucketed into square cells holding about
+  ``GRID_CELL_OCCUPANCY`` devices; each device's candidates are the devices of its 3x3 cells (three contiguous
+  runs of the cell-sorted order). A row is accepted only when it is provably exact: its ``k`` nearest
+  candidates have distinct distances, the next candidate is strictly farther, and the ``k``-th is closer than
+  any device outside the 3x3 block can be. Every other row is recomputed by the brute force. Memory and time
+  grow as ``N`` for spread-out layouts.
 """
 
 from __future__ import annotations
@@ -18,6 +26,12 @@ __all__ = ["Topology", "knn", "radius"]
 
 #: Upper bound on the number of pairwise distances held at once by the chunked search (elements).
 CHUNK_ELEMENTS = 1 << 22
+#: From this many devices per environment on, ``knn`` uses the grid search (``method="auto"``).
+GRID_MIN_N = 400
+#: Mean number of devices per grid cell the cell side is chosen for.
+GRID_CELL_OCCUPANCY = 4.0
+#: Upper bound on the number of candidate distances held at once by the grid search (elements).
+GRID_ELEMENTS = 1 << 23
 
 
 @dataclass
@@ -87,6 +101,16 @@ def _candidate_distances(positions: Tensor, start: int, stop: int) -> Tensor:
 
 def _exact_smallest(d2: Tensor, k: int) -> Tensor:
     """Indices ``[B, C, k]`` of the k smallest entries per row, sorted by (value, index) exactly."""
+    if k < d2.shape[-1]:
+        # fast path: when the k+1 smallest values of every row are distinct, topk's answer is the only one
+        vals, idx = torch.topk(d2, k + 1, dim=-1, largest=False, sorted=True)
+        if bool((vals[..., 1:] > vals[..., :-1]).all()):
+            return idx[..., :k]
+    return _exact_smallest_ties(d2, k)
+
+
+def _exact_smallest_ties(d2: Tensor, k: int) -> Tensor:
+    """:func:`_exact_smallest` for rows with ties: the lowest indices win among equal values."""
     vals, idx = torch.topk(d2, k, dim=-1, largest=False, sorted=True)
     kth = vals[..., -1:]
     eq_total = (d2 == kth).sum(-1)
@@ -102,6 +126,118 @@ def _exact_smallest(d2: Tensor, k: int) -> Tensor:
     # sort by value, ties by index: idx is index-sorted, so a stable sort by value does it
     order = d2.gather(-1, idx).sort(dim=-1, stable=True).indices
     return idx.gather(-1, order)
+
+
+def _brute_knn_idx(positions: Tensor, k: int, chunk_elements: int | None) -> Tensor:
+    """Exact ``[B, N, k]`` neighbour indices (``k <= N-1``) by the row-chunked brute force."""
+    b, n, _ = positions.shape
+    rows = _chunk_rows(b, n, chunk_elements)
+    parts = [
+        _exact_smallest(_candidate_distances(positions, start, min(n, start + rows)), k)
+        for start in range(0, n, rows)
+    ]
+    return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+
+
+def _brute_rows(positions: Tensor, rows: Tensor, k: int, chunk_elements: int | None) -> Tensor:
+    """Exact neighbour indices ``[R, k]`` of the flat devices ``rows`` (``env * N + i``), brute force."""
+    b, n, _ = positions.shape
+    x, y = positions[..., 0], positions[..., 1]
+    budget = CHUNK_ELEMENTS if chunk_elements is None else chunk_elements
+    step = max(1, budget // n)
+    out = []
+    for start in range(0, rows.numel(), step):
+        r = rows[start : start + step]
+        env, i = r // n, r % n
+        d2 = x[env] - x[env, i, None]  # same arithmetic as _candidate_distances, so the same bits
+        dy = y[env] - y[env, i, None]
+        d2.mul_(d2).add_(dy.mul_(dy))
+        d2[torch.arange(r.numel(), device=r.device), i] = float("inf")
+        out.append(_exact_smallest(d2[None], k)[0])
+    return torch.cat(out) if out else torch.zeros(0, k, dtype=torch.long, device=positions.device)
+
+
+def _grid_knn_idx(positions: Tensor, k: int, chunk_elements: int | None) -> Tensor | None:
+    """Exact ``[B, N, k]`` neighbour indices by a uniform grid, or ``None`` when the layout is too clustered
+    for the grid to pay (the caller then uses the brute force)."""
+    b, n, _ = positions.shape
+    dev, dt = positions.device, positions.dtype
+    p = b * n
+    flat = positions.reshape(p, 2)
+    lo, hi = positions.amin(1), positions.amax(1)  # [B, 2]
+    ext = hi - lo
+    area = ext[:, 0] * ext[:, 1]
+    side = torch.maximum((area * (GRID_CELL_OCCUPANCY / n)).sqrt(), ext.amax(1) * (GRID_CELL_OCCUPANCY / n))
+    tiny = torch.finfo(dt).tiny ** 0.5
+    side = side.clamp_min(tiny)
+    gx = (ext[:, 0] / side).floor().long().add_(1)
+    gy = (ext[:, 1] / side).floor().long().add_(1)
+    ncell = gx * gy
+    off = torch.cumsum(ncell, 0) - ncell
+    total = int(ncell.sum())
+    if total > 8 * p + 64:  # degenerate extents (huge coordinates, NaN): not worth it
+        return None
+    env = torch.arange(b, device=dev).repeat_interleave(n)
+    rel = (positions - lo[:, None, :]) / side[:, None, None]
+    c = rel.floor().long().reshape(p, 2)
+    cx = torch.minimum(c[:, 0].clamp_min(0), gx[env] - 1)
+    cy = torch.minimum(c[:, 1].clamp_min(0), gy[env] - 1)
+    gxe, gye, offe = gx[env], gy[env], off[env]
+    cell = offe + cy * gxe + cx
+    order = torch.argsort(cell)
+    counts = torch.bincount(cell, minlength=total)
+    starts = torch.cumsum(counts, 0) - counts
+    # three runs of cells per device: rows cy-1, cy, cy+1, columns cx-1..cx+1 (contiguous in cell order)
+    rows3 = cy[:, None] + torch.arange(-1, 2, device=dev)  # [P, 3]
+    row_ok = (rows3 >= 0) & (rows3 < gye[:, None])
+    base = offe[:, None] + rows3.clamp(min=0) * gxe[:, None]
+    c0 = (base + (cx - 1).clamp_min(0)[:, None]).clamp(max=total - 1)
+    c1 = (base + torch.minimum(cx + 1, gxe - 1)[:, None]).clamp(max=total - 1)
+    run_start = starts[c0]
+    run_len = torch.where(row_ok, starts[c1] + counts[c1] - run_start, 0)
+    width = int(run_len.max())
+    if width == 0 or 12 * width > n:  # clustered: the 3x3 blocks hold a good part of the env anyway
+        return None
+    x, y = flat[:, 0], flat[:, 1]
+    s = side[env]
+    # a device outside the 3x3 block is at least r_safe away (less a margin for rounding)
+    r_safe = torch.stack(
+        [x - (lo[env, 0] + (cx - 1) * s), (lo[env, 0] + (cx + 2) * s) - x,
+         y - (lo[env, 1] + (cy - 1) * s), (lo[env, 1] + (cy + 2) * s) - y],
+        -1,
+    ).amin(-1)
+    scale = torch.maximum(lo.abs().amax(1), hi.abs().amax(1))[env]
+    r_safe = r_safe - 1e-3 * s - 64 * torch.finfo(dt).eps * scale
+    r2 = torch.where(r_safe > 0, r_safe.clamp_min(0).square(), -1.0)
+    slot = torch.arange(width, device=dev)
+    kk = min(k + 1, 3 * width)
+    step = max(1, GRID_ELEMENTS // (3 * width))
+    idx_parts, ok_parts = [], []
+    for start in range(0, p, step):
+        stop = min(p, start + step)
+        rs, rl = run_start[start:stop], run_len[start:stop]
+        m = stop - start
+        cand = order[(rs[:, :, None] + slot).clamp_(max=p - 1)].reshape(m, 3 * width)
+        invalid = (slot >= rl[:, :, None]).reshape(m, 3 * width)
+        invalid |= cand == torch.arange(start, stop, device=dev)[:, None]
+        d2 = x[cand] - x[start:stop, None]  # same arithmetic as _candidate_distances, so the same bits
+        dy = y[cand] - y[start:stop, None]
+        d2.mul_(d2).add_(dy.mul_(dy))
+        d2.masked_fill_(invalid, float("inf"))
+        vals, sel = torch.topk(d2, kk, dim=-1, largest=False, sorted=True)
+        # provably exact: distinct k nearest, a strictly farther (k+1)-th, the k-th nearer than the block edge
+        if kk > k:
+            ok = (vals[:, 1:] > vals[:, :-1]).all(-1) & (vals[:, k - 1] < r2[start:stop])
+        else:
+            ok = torch.zeros(m, dtype=torch.bool, device=dev)
+        idx_parts.append(cand.gather(1, sel[:, :k]) % n)
+        ok_parts.append(ok)
+    idx = idx_parts[0] if len(idx_parts) == 1 else torch.cat(idx_parts)
+    ok = ok_parts[0] if len(ok_parts) == 1 else torch.cat(ok_parts)
+    bad = torch.nonzero(~ok).view(-1)
+    if bad.numel():
+        idx[bad] = _brute_rows(positions, bad, k, chunk_elements)
+    return idx.view(b, n, k)
 
 
 def _finish(positions: Tensor, idx: Tensor, mask: Tensor) -> Topology:
@@ -153,12 +289,18 @@ def _unique_first(key: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def knn(
-    positions: Tensor, k: int = 5, symmetric: bool = False, chunk_elements: int | None = None
+    positions: Tensor,
+    k: int = 5,
+    symmetric: bool = False,
+    chunk_elements: int | None = None,
+    method: str = "auto",
 ) -> Topology:
     """Each device's ``k`` nearest other devices (directed), per environment; masked padding when N-1 < k.
 
     With ``symmetric=True`` the edge set is closed under reversal (i hears j if either is among the other's k
-    nearest) and K grows to the maximum degree. ``chunk_elements`` bounds memory (default: automatic).
+    nearest) and K grows to the maximum degree. ``chunk_elements`` bounds the brute force's memory (default:
+    automatic). ``method``: ``"auto"`` (grid from ``GRID_MIN_N`` devices on), ``"brute"`` or ``"grid"``; all
+    give identical results.
 
     Example:
         >>> pos = torch.rand(4, 100, 2)
@@ -167,16 +309,19 @@ def knn(
     """
     if positions.dim() != 3 or positions.shape[-1] != 2:
         raise ValueError(f"positions must be [B, N, 2], got {tuple(positions.shape)}")
+    if method not in ("auto", "brute", "grid"):
+        raise ValueError(f"method must be 'auto', 'brute' or 'grid' (got {method!r})")
     b, n, _ = positions.shape
     ke = min(k, n - 1)
-    rows = _chunk_rows(b, n, chunk_elements)
-    parts = []
-    for start in range(0, n, rows):
-        stop = min(n, start + rows)
-        if ke > 0:
-            parts.append(_exact_smallest(_candidate_distances(positions, start, stop), ke))
     dev = positions.device
-    idx = torch.cat(parts, dim=1) if parts else torch.zeros(b, n, 0, dtype=torch.long, device=dev)
+    if ke <= 0:
+        idx = torch.zeros(b, n, 0, dtype=torch.long, device=dev)
+    else:
+        idx = None
+        if method == "grid" or (method == "auto" and n >= GRID_MIN_N):
+            idx = _grid_knn_idx(positions, ke, chunk_elements)
+        if idx is None:
+            idx = _brute_knn_idx(positions, ke, chunk_elements)
     mask = torch.ones(b, n, ke, dtype=torch.bool, device=dev)
     if ke < k:  # fewer devices than slots: pad with masked slots
         idx = torch.cat([idx, torch.zeros(b, n, k - ke, dtype=torch.long, device=dev)], dim=2)

@@ -18,6 +18,12 @@ from scarlib.envs.task import Task, WorldState
 
 AGENTS = "agents"
 
+# TensorDict's unchecked constructor (a private API of tensordict, used by TorchRL itself); the checked one
+# otherwise. The leaves passed are already of the right shape and device.
+_new_td = getattr(TensorDict, "_new_unsafe", None) or (
+    lambda source, batch_size, device: TensorDict(source, batch_size=batch_size, device=device)
+)
+
 
 class SwarmEnv(EnvBase):
     """Batched swarm environment; the observation is an aggregate program run every step.
@@ -146,8 +152,7 @@ class SwarmEnv(EnvBase):
         agents = {"observation": obs, "info": {c: zeros for c in self.task.reward_components}}
         flags = self._flags(torch.zeros(self.num_envs, dtype=torch.bool, device=self.device))
         agents.update(flags.pop("agents"))
-        return TensorDict({AGENTS: TensorDict(agents, batch_size=(self.num_envs, self.n_agents)), **flags},
-                          batch_size=self.batch_size, device=self.device)
+        return self._pack(agents, flags)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         actions = tensordict.get((AGENTS, "action"))
@@ -162,8 +167,15 @@ class SwarmEnv(EnvBase):
             "info": {c: v.unsqueeze(-1) for c, v in components.items()},
             **flags.pop("agents"),
         }
-        return TensorDict({AGENTS: TensorDict(agents, batch_size=(self.num_envs, self.n_agents)), **flags},
-                          batch_size=self.batch_size, device=self.device)
+        return self._pack(agents, flags)
+
+    def _pack(self, agents: dict, root: dict) -> TensorDict:
+        """The step/reset TensorDict from plain tensors (already on the env's device, of the specs' shapes),
+        built level by level without re-validating every leaf (the hot path of every env step)."""
+        agent_shape = torch.Size((self.num_envs, self.n_agents))
+        agents = dict(agents)
+        agents["info"] = _new_td(agents["info"], agent_shape, self.device)
+        return _new_td({AGENTS: _new_td(agents, agent_shape, self.device), **root}, self.batch_size, self.device)
 
     def _set_seed(self, seed: int | None) -> None:
         self.generator.manual_seed(int(seed) if seed is not None else 0)

@@ -79,23 +79,28 @@ class AlgorithmConfig:
     gamma: float = 0.9
     optimizer: str = "rmsprop"
     max_grad_norm: float = 1.0
+    max_updates_per_iteration: int | None = None  # caps optimizer steps per iteration (quick checks)
 
 
 @dataclass
 class DQNConfig(AlgorithmConfig):
+    """Modern defaults; ``algorithm=dqn_original`` restores the original's hyper-parameters."""
+
     _target_: str = "scarlib.algorithms.dqn.DQN"
     name: str = "dqn"
-    batch_size: int = 32  # frames per minibatch (each frame holds all N agents' transitions)
-    buffer_size: int = 10_000  # frames
-    updates_per_iteration: int = 50
+    lr: float = 1e-3
+    optimizer: str = "adam"
+    batch_size: int = 64  # frames per minibatch (each frame holds all N agents' transitions)
+    buffer_size: int = 20_000  # frames
+    updates_per_iteration: int = 100
     loss_function: str = "smooth_l1"
-    double_dqn: bool = False
+    double_dqn: bool = True
     target_update: str = "hard"  # hard | soft
     target_update_interval: int = 100  # optimizer steps between hard syncs
     tau: float = 0.005  # soft-update rate
     eps_init: float = 0.9
-    eps_end: float = 0.01
-    eps_anneal_iterations: int = 50
+    eps_end: float = 0.05
+    eps_anneal_iterations: int = 40  # linear decay from eps_init to eps_end over this many iterations
     clip_mode: str = "value"  # value | norm
 
 

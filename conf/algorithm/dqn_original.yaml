@@ -1,0 +1,22 @@
+# DQN with the original ScaRLib hyper-parameters (SEED-NOTES): gamma 0.9, RMSprop 5e-4, batch 32, replay 10,000,
+# hard target sync every 100 updates, Smooth-L1, gradient value clip 1.0, MLP 64-64. The original decayed
+# epsilon exponentially per episode (0.9 * 0.9^t, floor 0.01); TorchRL's EGreedyModule decays linearly.
+defaults:
+  - base_dqn
+  - _self_
+
+lr: 5.0e-4
+gamma: 0.9
+optimizer: rmsprop
+batch_size: 32
+buffer_size: 10000
+updates_per_iteration: 50
+loss_function: smooth_l1
+double_dqn: false
+target_update: hard
+target_update_interval: 100
+eps_init: 0.9
+eps_end: 0.01
+eps_anneal_iterations: 50
+clip_mode: value
+max_grad_norm: 1.0

@@ -1,0 +1,14 @@
+# @package _global_
+# Cohesion & collision (thesis 6.1): 50 agents, VDN: per-agent Q summed, trained on the team reward.
+# 100 iterations x 8 episodes of 100 steps = 800 episodes (the original trained 500); <= 10 min on 2 cores.
+defaults:
+  - override /task: flocking
+  - override /algorithm: vdn
+  - override /mode: ctde
+trainer:
+  iterations: 100
+  num_envs: 8
+  frames_per_batch: 800
+  eval_every: 10
+  eval_envs: 4
+  checkpoint_every: 20
