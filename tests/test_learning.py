@@ -10,8 +10,9 @@ from scarlib.runtime.evaluation import greedy_rollout
 from scarlib.runtime.trainer import Trainer
 
 SMALL = ["task.n_agents=10", "task.episode_length=30", "trainer.num_envs=4", "trainer.frames_per_batch=120",
-         "trainer.iterations=15", "trainer.eval_every=0", "trainer.checkpoint_every=0", "algorithm.updates_per_iteration=30",
-         "algorithm.eps_anneal_iterations=8", "logger=[csv]", "progress=false", "threads=1"]
+         "trainer.iterations=15", "trainer.eval_every=0", "trainer.checkpoint_every=0",
+         "algorithm.updates_per_iteration=30", "algorithm.eps_anneal_iterations=8",
+         "logger=[csv]", "progress=false", "threads=1"]
 
 
 def test_dqn_beats_random_policy_on_small_flocking(tmp_path):
