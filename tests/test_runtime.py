@@ -159,3 +159,19 @@ def test_console_scripts_exist():
     for name in ("scarlib-train", "scarlib-eval", "scarlib-report", "scarlib-bench"):
         assert (BIN / name).exists(), name
     assert sys.executable
+
+
+def test_recorded_command_regenerates_identical_metrics(tmp_path):
+    import shlex
+
+    first = run_cli("scarlib-train", "experiment=tiny", "logger=[csv]", "progress=false", "threads=1",
+                    f"hydra.run.dir={tmp_path / 'first'}", cwd=tmp_path)
+    assert first.returncode == 0, first.stderr
+    command = json.loads((tmp_path / "first" / "summary.json").read_text())["command"]
+    assert command.startswith("scarlib-train ") and "hydra.run.dir" not in command
+    script, *args = shlex.split(command)
+    again = run_cli(script, *args, cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    [metrics] = list((tmp_path / "outputs").rglob("metrics.csv"))
+    assert metrics.read_bytes() == (tmp_path / "first" / "metrics.csv").read_bytes()
+    assert (metrics.parent / ".hydra" / "config.yaml").is_file()

@@ -12,7 +12,7 @@ clip_epsilon: 0.2
 entropy_coef: 0.01
 critic_coef: 1.0
 epochs: 4
-minibatch_size: 400
+minibatch_size: 100
 critic: local
 normalize_advantage: true
 max_grad_norm: 1.0

@@ -175,7 +175,8 @@ class SwarmEnv(EnvBase):
         agent_shape = torch.Size((self.num_envs, self.n_agents))
         agents = dict(agents)
         agents["info"] = _new_td(agents["info"], agent_shape, self.device)
-        return _new_td({AGENTS: _new_td(agents, agent_shape, self.device), **root}, self.batch_size, self.device)
+        root = {AGENTS: _new_td(agents, agent_shape, self.device), **root}
+        return _new_td(root, self.batch_size, self.device)
 
     def _set_seed(self, seed: int | None) -> None:
         self.generator.manual_seed(int(seed) if seed is not None else 0)

@@ -122,7 +122,7 @@ class PPOConfig(AlgorithmConfig):
     entropy_coef: float = 0.01
     critic_coef: float = 1.0
     epochs: int = 4
-    minibatch_size: int = 400  # frames
+    minibatch_size: int = 100  # frames
     critic: str = "local"  # local (IPPO) | centralized (MAPPO)
     normalize_advantage: bool = True
     loss_critic_type: str = "smooth_l1"  # l1 | l2 | smooth_l1
