@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Run the same small sweep under each Hydra launcher and print one JSON object per line.
 
-    python scripts/sweep_launchers.py [--runs 4] [--iterations 6] [--launchers basic,joblib,ray,submitit_local]
+    python scripts/sweep_launchers.py [--runs 4] [--iterations 20] [--frames-per-batch 400]
+        [--launchers basic,joblib,ray,submitit_local] [--keep]
 
 Launchers: ``basic`` (Hydra's sequential default), ``joblib`` (``hydra/launcher=scarlib_joblib``, 2 processes),
 ``ray`` (``hydra/launcher=scarlib_ray_cluster`` against a Ray cluster that this script starts on 127.0.0.1 with
@@ -139,9 +140,11 @@ def metrics_by_seed(sweep_dir: Path) -> dict[int, bytes]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--runs", type=int, default=4, help="runs in the sweep (seeds 0..runs-1)")
-    p.add_argument("--iterations", type=int, default=6, help="trainer.iterations of each run (experiment=tiny)")
+    p.add_argument("--iterations", type=int, default=20,
+                   help="trainer.iterations of each run (experiment=tiny)")
     p.add_argument("--launchers", default="basic,joblib,ray,submitit_local",
                    help="comma-separated subset of: " + ",".join(LAUNCHERS))
+    p.add_argument("--frames-per-batch", type=int, default=400, help="trainer.frames_per_batch (tiny: 20)")
     p.add_argument("--workers", type=int, default=2, help="parallel jobs (joblib n_jobs, Ray CPUs)")
     p.add_argument("--timeout", type=float, default=900, help="seconds for each sweep")
     p.add_argument("--keep", action="store_true", help="keep the temporary directory (printed on stderr)")
@@ -153,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"unknown launcher(s): {sorted(unknown)}")
     seeds = ",".join(str(s) for s in range(args.runs))
     overrides = [f"seed={seeds}", "experiment=tiny", f"trainer.iterations={args.iterations}",
+                 f"trainer.frames_per_batch={args.frames_per_batch}", "trainer.num_envs=8",
                  f"trainer.eval_every={args.iterations}", f"trainer.checkpoint_every={args.iterations}",
                  "threads=1", "logger=[csv]", "progress=false"]
 
@@ -177,8 +181,9 @@ def main(argv: list[str] | None = None) -> int:
                 extra = [f"hydra.launcher.ray.init.address={ray_cluster.address}"]
             res = run_sweep(name, sweep_dir, overrides, extra, env, args.timeout)
             metrics = metrics_by_seed(sweep_dir)
-            row = {"launcher": name, "runs": args.runs, "iterations": args.iterations,
-                   "workers": 1 if name == "basic" else args.workers, "wall_s": res["wall_s"],
+            workers = {"basic": 1, "submitit_local": args.runs}.get(name, args.workers)
+            row = {"launcher": name, "runs": args.runs, "iterations": args.iterations, "workers": workers,
+                   "wall_s": res["wall_s"],
                    "ok": res["rc"] == 0 and len(metrics) == args.runs}
             if name == "ray":
                 row["ray_start_s"] = start_s

@@ -20,4 +20,3 @@ ray:
     object_store_memory: null
   remote:
     num_cpus: 1               # CPUs reserved per job; match threads=<num_cpus>
-    max_calls: 1              # a fresh worker process per job

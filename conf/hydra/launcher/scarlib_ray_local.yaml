@@ -15,4 +15,3 @@ ray:
     include_dashboard: false
   remote:
     num_cpus: 1               # CPUs reserved per job: at most num_cpus / remote.num_cpus jobs at once
-    max_calls: 1              # a fresh worker process per job (no torch state carried between runs)
