@@ -1,23 +1,31 @@
 # `make train` and `make test` set up what is missing (a virtual environment with scarlib installed), then run.
 PYTHON ?= python3
 VENV ?= .venv
-STAMP := $(VENV)/.scarlib-installed
+RUNTIME := $(VENV)/.scarlib-runtime
+DEV := $(VENV)/.scarlib-dev
 
 .PHONY: train test lint clean
 
-$(STAMP): pyproject.toml
-	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
-	$(VENV)/bin/pip install --quiet -e '.[dev]'
-	touch $(STAMP)
+$(VENV)/bin/python:
+	$(PYTHON) -m venv $(VENV)
 
-train: $(STAMP)
+# The runtime install (what `scarlib-train` needs); the dev install adds pytest, ruff and the launcher plugins.
+$(RUNTIME): pyproject.toml | $(VENV)/bin/python
+	$(VENV)/bin/pip install --quiet -e .
+	touch $@
+
+$(DEV): pyproject.toml | $(VENV)/bin/python
+	$(VENV)/bin/pip install --quiet -e '.[dev]'
+	touch $@ $(RUNTIME)
+
+train: $(RUNTIME)
 	$(VENV)/bin/scarlib-train $(ARGS)
 
-test: $(STAMP)
+test: $(DEV)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/python -m pytest -q
 
-lint: $(STAMP)
+lint: $(DEV)
 	$(VENV)/bin/ruff check .
 
 clean:
