@@ -175,3 +175,42 @@ def test_recorded_command_regenerates_identical_metrics(tmp_path):
     [metrics] = list((tmp_path / "outputs").rglob("metrics.csv"))
     assert metrics.read_bytes() == (tmp_path / "first" / "metrics.csv").read_bytes()
     assert (metrics.parent / ".hydra" / "config.yaml").is_file()
+
+
+def test_training_eval_recording_matches_the_env(tmp_path, tiny_overrides):
+    from mcap.reader import make_reader
+
+    from scarlib.logging import read_recording
+    from scarlib.runtime.config import build_env
+    from scarlib.runtime.evaluation import greedy_rollout
+
+    cfg = compose_config(tiny_overrides)
+    trainer = Trainer(cfg, tmp_path)
+    trainer.run()
+    [path] = list((tmp_path / "recordings").glob("eval_iter*.mcap"))
+    steps = cfg.task.episode_length
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        counts: dict[str, int] = {}
+        schemas = {}
+        for schema, channel, message in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            schemas[channel.topic] = schema.name
+            if channel.topic == "/swarm":
+                entities = json.loads(message.data)["entities"]
+                assert len(entities) == cfg.trainer.eval_envs  # one entity per env
+    assert counts == {"/swarm": steps + 1, "/metrics": steps + 1}  # one message per step (spawn included)
+    assert schemas["/swarm"] == "foxglove.SceneUpdate"
+    rec = read_recording(path)
+    # An independent replay: same eval layout, same trained policy, positions must match step by step.
+    env = build_env(cfg.task, cfg.observation, cfg.trainer.eval_envs, seed=cfg.trainer.eval_seed)
+    positions = []
+
+    class Collect:
+        def add_step(self, step, pos, leader_mask=None, metrics=None):
+            positions.append(pos.clone())
+
+    greedy_rollout(trainer.algorithm.policy_for(cfg.task.n_agents), env, steps, recorder=Collect())
+    assert rec.positions.shape == (steps + 1, cfg.trainer.eval_envs, cfg.task.n_agents, 2)
+    assert torch.allclose(torch.as_tensor(rec.positions), torch.stack(positions).float(), atol=1e-6)
+    assert rec.metadata["seed"] == "0" and "n_agents: 8" in rec.metadata["config"]
