@@ -104,14 +104,24 @@ class Group:
 
 
 def group_runs(runs: Sequence[Run]) -> list[Group]:
-    """Group by (task, algorithm, mode, observation) + any other varying config key (not the seed)."""
+    """Group by (task, algorithm, mode, observation) + any other config key that varies among runs of the same
+    (task, algorithm, mode, observation) — not the seed, and not keys that differ only because the algorithm does
+    (e.g. DQN's ``batch_size`` against PPO's ``minibatch_size``)."""
     varying, _ = config_table(runs)
+    by_identity: dict[tuple, list[int]] = {}
+    for i, run in enumerate(runs):
+        by_identity.setdefault(run.identity, []).append(i)
+
+    def varies_within_identity(k: str) -> bool:
+        return any(len({repr(_hashable(varying[k][i])) for i in idx}) > 1 for idx in by_identity.values())
+
     extra_keys = [
         k
         for k in varying
         if k.split(".")[0] not in NON_EXPERIMENT_KEYS
         and k not in ("task.name", "algorithm.name", "mode.name", "observation.name")
         and not k.endswith("_target_")
+        and varies_within_identity(k)
     ]
     groups: dict[tuple, Group] = {}
     for i, run in enumerate(runs):
