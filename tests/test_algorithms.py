@@ -157,7 +157,8 @@ def test_ppo_policy_runs_at_other_n_and_is_greedy_under_deterministic():
 
 
 def test_ppo_minibatches_are_clamped_and_count_optimizer_steps(monkeypatch):
-    _, env, algo = _built("algorithm=ppo", "algorithm.epochs=3", "algorithm.minibatch_size=7")
+    _, env, algo = _built("algorithm=ppo", "algorithm.epochs=3", "algorithm.minibatch_size=7",
+                          "algorithm.max_updates_per_iteration=null")
     batch = env.rollout(10, algo.collection_policy, break_when_any_done=False)  # [B=2, T=10] = 20 frames
     algo.process(batch)
     steps = []
@@ -183,3 +184,13 @@ def test_resume_from_a_checkpoint_matches_the_uninterrupted_run(tmp_path, algori
     Trainer(_cfg(*common, "trainer.iterations=2"), tmp_path / "cut").run()
     Trainer(full, tmp_path / "cut").run(resume=str(tmp_path / "cut"))
     assert (tmp_path / "cut" / "metrics.csv").read_bytes() == (tmp_path / "full" / "metrics.csv").read_bytes()
+
+
+def test_update_cap_limits_optimizer_steps(monkeypatch):
+    for algorithm, expected in (("ppo", 4), ("dqn", 4)):
+        _, env, algo = _built(f"algorithm={algorithm}", "algorithm.max_updates_per_iteration=4")
+        algo.process(env.rollout(10, algo.collection_policy, break_when_any_done=False))
+        steps: list[int] = []
+        monkeypatch.setattr(algo.optimizer, "step", lambda *a, _s=steps, **k: _s.append(1))
+        algo.update()
+        assert len(steps) == expected, algorithm
