@@ -163,6 +163,7 @@ def register_configs() -> None:
     """Register every schema; YAML files extend them via their defaults list."""
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
+    cs.store(group="task", name="base_task", node=TaskConfig)  # for users' own tasks
     cs.store(group="task", name="base_flocking", node=FlockingConfig)
     cs.store(group="task", name="base_leader", node=LeaderConfig)
     cs.store(group="observation", name="base_observation", node=ObservationConfig)
