@@ -58,6 +58,13 @@ def choose(key: str, value: str, allowed: Mapping[str, Any] | Sequence[str]) -> 
     return allowed[value] if isinstance(allowed, Mapping) else value
 
 
+def require_positive(**values: float) -> None:
+    """Fail naming the first ``algorithm.<key>`` whose value is not > 0."""
+    for key, value in values.items():
+        if value <= 0:
+            raise ValueError(f"algorithm.{key} must be > 0 (got {value})")
+
+
 def make_mlp(
     env: EnvInfo,
     n_outputs: int,

@@ -22,6 +22,7 @@ from scarlib.algorithms.base import (
     choose,
     clip_gradients,
     make_mlp,
+    require_positive,
 )
 
 ACTION_VALUE = (AGENTS, "action_value")
@@ -51,28 +52,26 @@ class DQN(Algorithm):
     def __init__(
         self,
         *,
-        lr: float = 5e-4,
+        lr: float = 1e-3,
         gamma: float = 0.9,
-        optimizer: str = "rmsprop",
+        optimizer: str = "adam",
         max_grad_norm: float = 1.0,
-        batch_size: int = 32,
-        buffer_size: int = 10_000,
-        updates_per_iteration: int = 50,
+        batch_size: int = 64,
+        buffer_size: int = 20_000,
+        updates_per_iteration: int = 100,
         loss_function: str = "smooth_l1",
-        double_dqn: bool = False,
+        double_dqn: bool = True,
         target_update: str = "hard",
         target_update_interval: int = 100,
         tau: float = 0.005,
         eps_init: float = 0.9,
-        eps_end: float = 0.01,
-        eps_anneal_iterations: int = 50,
+        eps_end: float = 0.05,
+        eps_anneal_iterations: int = 40,
         clip_mode: str = "value",
         **base: Any,
     ) -> None:
         super().__init__(**base)
-        for key, value in (("batch_size", batch_size), ("buffer_size", buffer_size), ("lr", lr)):
-            if value <= 0:
-                raise ValueError(f"algorithm.{key} must be > 0 (got {value})")
+        require_positive(batch_size=batch_size, buffer_size=buffer_size, lr=lr)
         choose("algorithm.loss_function", loss_function, ("l1", "l2", "smooth_l1"))
         self.gamma, self.max_grad_norm, self.clip_mode = gamma, max_grad_norm, clip_mode
         self.updates_per_iteration = updates_per_iteration

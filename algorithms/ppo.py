@@ -27,6 +27,7 @@ from scarlib.algorithms.base import (
     choose,
     clip_gradients,
     make_mlp,
+    require_positive,
 )
 
 LOGITS = (AGENTS, "logits")
@@ -70,17 +71,14 @@ class PPO(Algorithm):
         entropy_coef: float = 0.01,
         critic_coef: float = 1.0,
         epochs: int = 4,
-        minibatch_size: int = 400,
+        minibatch_size: int = 100,
         critic: str = "local",
         normalize_advantage: bool = True,
         loss_critic_type: str = "smooth_l1",
         **base: Any,
     ) -> None:
         super().__init__(**base)
-        for key, value in (("lr", lr), ("epochs", epochs), ("minibatch_size", minibatch_size),
-                           ("clip_epsilon", clip_epsilon)):
-            if value <= 0:
-                raise ValueError(f"algorithm.{key} must be > 0 (got {value})")
+        require_positive(lr=lr, epochs=epochs, minibatch_size=minibatch_size, clip_epsilon=clip_epsilon)
         if not 0.0 <= lmbda <= 1.0 or not 0.0 <= gamma <= 1.0:
             raise ValueError(f"algorithm.gamma and algorithm.lmbda must be in [0, 1] (got {gamma}, {lmbda})")
         self.critic_kind = choose("algorithm.critic", critic, CRITICS)

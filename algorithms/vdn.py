@@ -6,6 +6,8 @@ Everything but the loss and what a stored frame holds comes from :class:`~scarli
 
 from __future__ import annotations
 
+from typing import Any
+
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.modules import VDNMixer
@@ -36,6 +38,9 @@ class VDN(DQN):
     """
 
     supported_modes = ("ctde",)
+
+    def __init__(self, *, double_dqn: bool = False, **kwargs: Any) -> None:
+        super().__init__(double_dqn=double_dqn, **kwargs)
 
     def _make_loss(self, loss_function: str, double_dqn: bool) -> LossModule:
         if double_dqn:

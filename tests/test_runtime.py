@@ -158,7 +158,7 @@ def test_numeric_guard_stops_with_message(tmp_path, tiny_overrides, monkeypatch)
 def test_console_scripts_exist():
     for name in ("scarlib-train", "scarlib-eval", "scarlib-report", "scarlib-bench"):
         assert (BIN / name).exists(), name
-    assert sys.executable
+    assert run_cli("scarlib-eval", cwd=Path(sys.prefix)).returncode != 0  # no run_dir: an error, not a traceback
 
 
 def test_recorded_command_regenerates_identical_metrics(tmp_path):

@@ -22,6 +22,21 @@ def _band(ax, x, mean, std, label, **kw) -> None:
     ax.fill_between(x, mean - std, mean + std, alpha=0.2, color=line.get_color(), linewidth=0)
 
 
+def _finish(fig, ax, path: Path, xlabel: str, ylabel: str, title: str, legend: dict[str, Any]) -> Path:
+    """Label, legend, grid, save and close one figure."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(**legend)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def plot_eval(
     result: Mapping[str, Any], mean_series: Mapping[str, Mapping[str, Any]], out_dir: Path
 ) -> list[Path]:
@@ -56,16 +71,9 @@ def plot_eval(
                     )
         ax.axhline(delta, color="k", linestyle="-.", linewidth=1, label=f"δ = {delta:g}")
         ax.axhline(2 * delta, color="grey", linestyle="-.", linewidth=0.8, label="2δ")
-        ax.set_xlabel("step")
-        ax.set_ylabel("mean distance to the k nearest neighbours")
-        ax.set_title(f"{result['task']} — N = {n} (mean ± std over {result.get('seeds', '?')} seeds)")
-        ax.legend(fontsize=7, ncol=2)
-        ax.grid(alpha=0.3)
-        path = out_dir / f"nn_dist_n{n}.png"
-        fig.tight_layout()
-        fig.savefig(path)
-        plt.close(fig)
-        written.append(path)
+        title = f"{result['task']} — N = {n} (mean ± std over {result.get('seeds', '?')} seeds)"
+        written.append(_finish(fig, ax, out_dir / f"nn_dist_n{n}.png", "step",
+                               "mean distance to the k nearest neighbours", title, {"fontsize": 7, "ncol": 2}))
         if "leader_distance_mean" in pol:
             fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
             d = pol["leader_distance_mean"]
@@ -80,16 +88,8 @@ def plot_eval(
                         alpha=0.6,
                         label=who,
                     )
-            ax.set_xlabel("step")
-            ax.set_ylabel("mean distance to the leader")
-            ax.set_title(f"{result['task']} — N = {n}")
-            ax.legend(fontsize=8)
-            ax.grid(alpha=0.3)
-            path = out_dir / f"leader_distance_n{n}.png"
-            fig.tight_layout()
-            fig.savefig(path)
-            plt.close(fig)
-            written.append(path)
+            written.append(_finish(fig, ax, out_dir / f"leader_distance_n{n}.png", "step",
+                                   "mean distance to the leader", f"{result['task']} — N = {n}", {"fontsize": 8}))
     return written
 
 
@@ -100,14 +100,4 @@ def plot_learning_curve(
     fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
     for label, (x, mean, std) in curves.items():
         _band(ax, x, mean, std, label)
-    ax.set_xlabel("iteration")
-    ax.set_ylabel(column)
-    ax.set_title(f"{column} (mean ± std over seeds)")
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _finish(fig, ax, path, "iteration", column, f"{column} (mean ± std over seeds)", {"fontsize": 7})

@@ -108,6 +108,7 @@ class DQNConfig(AlgorithmConfig):
 class VDNConfig(DQNConfig):
     _target_: str = "scarlib.algorithms.vdn.VDN"
     name: str = "vdn"
+    double_dqn: bool = False  # QMixerLoss has no double-Q variant
 
 
 @dataclass
