@@ -23,6 +23,8 @@ from torch import nn
 from torchrl.data import TensorSpec
 from torchrl.modules import MultiAgentMLP
 
+from scarlib.algorithms.layers import Linear
+
 AGENTS = "agents"
 OBS = (AGENTS, "observation")
 ACTION = (AGENTS, "action")
@@ -82,6 +84,7 @@ def make_mlp(
         depth=len(model["hidden"]),
         num_cells=list(model["hidden"]),
         activation_class=choose("model.activation", model["activation"], ACTIVATIONS),
+        layer_class=Linear,  # nn.Linear with a faster weight gradient for the widening input layer
     )
 
 

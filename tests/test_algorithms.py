@@ -194,3 +194,51 @@ def test_update_cap_limits_optimizer_steps(monkeypatch):
         monkeypatch.setattr(algo.optimizer, "step", lambda *a, _s=steps, **k: _s.append(1))
         algo.update()
         assert len(steps) == expected, algorithm
+
+
+@pytest.mark.parametrize("in_features,out_features", [(10, 256), (256, 8)])
+@pytest.mark.parametrize("bias", [True, False])
+def test_linear_layer_matches_torch_linear_values_and_gradients(in_features, out_features, bias):
+    from scarlib.algorithms.layers import Linear
+
+    torch.manual_seed(0)
+    ours = Linear(in_features, out_features, bias=bias)
+    reference = torch.nn.Linear(in_features, out_features, bias=bias)
+    reference.load_state_dict(ours.state_dict())  # same parameters, same state-dict keys
+    x = torch.randn(7, 5, in_features, requires_grad=True)
+    x_ref = x.detach().clone().requires_grad_(True)
+    out, out_ref = ours(x), reference(x_ref)
+    torch.testing.assert_close(out, out_ref)
+    weights = torch.randn_like(out)
+    (out * weights).sum().backward()
+    (out_ref * weights).sum().backward()
+    torch.testing.assert_close(x.grad, x_ref.grad)
+    for (name, p), p_ref in zip(ours.named_parameters(), reference.parameters(), strict=True):
+        torch.testing.assert_close(p.grad, p_ref.grad, msg=name)
+        assert p.grad.is_contiguous()
+
+
+@pytest.mark.parametrize("share_params", [True, False])
+def test_mlp_gradients_match_a_plain_torch_mlp(share_params):
+    """make_mlp's nets (ctde: one net; dtde: vmapped per-agent nets) against nn.Sequential references."""
+    from torchrl.data import Categorical
+
+    from scarlib.algorithms.base import make_mlp
+
+    n_agents, obs = 3, 10
+    info = EnvInfo(n_agents, obs, 8, Categorical(8, shape=(n_agents,)))
+    torch.manual_seed(0)
+    mlp = make_mlp(info, 8, {"hidden": [32, 32], "activation": "relu"}, share_params=share_params)
+    x = torch.randn(6, n_agents, obs)
+    (mlp(x) ** 2).sum().backward()
+    flat = mlp.params.flatten_keys(".")  # ctde: one parameter set; dtde: stacked over agents
+    for agent in range(1 if share_params else n_agents):
+        def own(t: torch.Tensor, agent: int = agent) -> torch.Tensor:
+            return t if share_params else t[agent]
+
+        reference = torch.nn.Sequential(torch.nn.Linear(obs, 32), torch.nn.ReLU(), torch.nn.Linear(32, 32),
+                                        torch.nn.ReLU(), torch.nn.Linear(32, 8))
+        reference.load_state_dict({k: own(v.detach()) for k, v in flat.items()})
+        (reference(x if share_params else x[:, agent]) ** 2).sum().backward()
+        for key, ref_param in reference.named_parameters():
+            torch.testing.assert_close(own(flat[key].grad), ref_param.grad, msg=key)

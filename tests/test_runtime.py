@@ -242,3 +242,21 @@ def test_user_task_outside_the_package_via_search_path(tmp_path):
     rows = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
     assert len(rows) == 3 and "spacing_mean" in rows[0]
     assert float(rows[0]["reward_mean"]) == pytest.approx(float(rows[0]["spacing_mean"]))
+
+
+def test_matmul_flop_counter_counts_forward_and_backward_products():
+    """2·M·N·K per product: a linear layer's forward, then its input and weight gradients; vmap'd bmm too."""
+    from scarlib.runtime.bench import MatmulFlopCounter
+
+    m, k, n = 5, 3, 4
+    x = torch.randn(m, k, requires_grad=True)
+    layer = torch.nn.Linear(k, n)
+    with MatmulFlopCounter() as counter:
+        layer(x).sum().backward()
+    assert counter.flop == 3 * (2 * m * k * n)  # forward, dX, dW
+    with MatmulFlopCounter() as counter:
+        torch.vmap(lambda w, v: v @ w)(torch.randn(6, k, n), torch.randn(6, m, k))
+    assert counter.flop == 6 * 2 * m * k * n
+    with MatmulFlopCounter() as counter:
+        torch.randn(m, k) + 1.0  # not a matrix product
+    assert counter.flop == 0

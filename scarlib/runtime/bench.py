@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
 import tempfile
 import time
@@ -16,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 
 def peak_rss_mb() -> float:
@@ -74,6 +74,7 @@ def bench_train(algorithm: str = "dqn", mode: str = "ctde", task: str = "flockin
             cfg.algorithm[keys["optimizer_steps"]] = optimizer_steps
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(cfg, Path(tmp), command="scarlib-bench train")
+        update_flop = _count_first_update_flop(trainer.algorithm)
         trainer.run()
         rows = (Path(tmp) / "timings.csv").read_text().splitlines()[1:]
     # The first iteration pays one-off costs (lazy buffer allocation, warm caches): report the rest.
@@ -82,11 +83,75 @@ def bench_train(algorithm: str = "dqn", mode: str = "ctde", task: str = "flockin
     train_s = sum(r[3] for r in body)
     fpb = cfg.trainer.frames_per_batch
     agent_steps = len(body) * fpb * n_agents
+    peak = matmul_gflops()
+    # Roofline: even at the machine's peak matmul rate the updates take update_flop / peak seconds.
+    ceiling_s = len(body) * update_flop[0] / (peak * 1e9) + collect_s
     return {"bench": "train", "algorithm": algorithm, "mode": mode, "task": task, "n_agents": n_agents,
             "num_envs": num_envs, "frames_per_batch": fpb, "iterations": iterations,
             "hidden": list(cfg.model.hidden), "agent_steps_per_s": agent_steps / (collect_s + train_s),
             "collect_agent_steps_per_s": agent_steps / collect_s, "collect_s": collect_s, "train_s": train_s,
-            "peak_rss_mb": peak_rss_mb()}
+            "update_gflop_per_iteration": update_flop[0] / 1e9,
+            "update_gflops": len(body) * update_flop[0] / 1e9 / train_s, "peak_matmul_gflops": peak,
+            "ceiling_agent_steps_per_s": agent_steps / ceiling_s, "peak_rss_mb": peak_rss_mb()}
+
+
+def _count_first_update_flop(algorithm) -> list[float]:
+    """Count the matmul FLOPs of the algorithm's first ``update()`` (an iteration the timing leaves out).
+
+    Every iteration runs the same number of optimizer steps on equally sized minibatches, so this is the
+    per-iteration figure. Returns a one-element list filled in once that update has run.
+    """
+    box = [0.0]
+    update = algorithm.update
+
+    def counted() -> dict[str, float]:
+        algorithm.update = update  # only the first call is counted (the counter slows the ops it sees)
+        with MatmulFlopCounter() as counter:
+            out = update()
+        box[0] = counter.flop
+        return out
+
+    algorithm.update = counted
+    return box
+
+
+class MatmulFlopCounter(TorchDispatchMode):
+    """Counts the FLOPs (2·M·N·K) of every matrix product run inside it, forward and backward.
+
+    (torch's FlopCounterMode tracks modules by hashing them, which TensorDict modules refuse.)
+
+    Example::
+
+        with MatmulFlopCounter() as c:
+            torch.randn(4, 3) @ torch.randn(3, 2)
+        assert c.flop == 2 * 4 * 2 * 3
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.flop = 0.0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        packet = func.overloadpacket
+        if packet in _MATMULS:
+            left = args[1] if packet in _WITH_BIAS else args[0]
+            self.flop += 2.0 * left.shape[-1] * out.numel()  # out is [(B,) M, N], left is [(B,) M, K]
+        return out
+
+
+_MATMULS = (torch.ops.aten.mm, torch.ops.aten.addmm, torch.ops.aten.bmm, torch.ops.aten.baddbmm)
+_WITH_BIAS = (torch.ops.aten.addmm, torch.ops.aten.baddbmm)
+
+
+def matmul_gflops(size: int = 2048, repeats: int = 5) -> float:
+    """This machine's fp32 matmul rate (GFLOP/s) at the current thread count: the roofline for updates."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    a @ b  # warm-up (thread pool, caches)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
 def _print(result: dict[str, Any], as_json: bool) -> None:
@@ -125,7 +190,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.add_argument("--json", action="store_true")
         p.add_argument("--threads", type=int, default=0, help="torch threads (0: one per core)")
     args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads or os.cpu_count() or 1)
+    from scarlib.runtime.cpu import configure_cpu
+
+    configure_cpu(args.threads)
     if args.bench == "aggregate":
         from scarlib.aggregate.bench import bench_gradient
 

@@ -6,7 +6,6 @@ It knows the :class:`~scarlib.algorithms.Algorithm` interface only and never bra
 from __future__ import annotations
 
 import json
-import os
 import platform
 import random
 import shlex
@@ -25,6 +24,7 @@ from torchrl.envs import ExplorationType
 from scarlib.logging.sinks import CSVSink, make_sinks
 from scarlib.runtime.checkpoint import load_checkpoint, save_checkpoint
 from scarlib.runtime.config import build_algorithm, build_env, validate_config
+from scarlib.runtime.cpu import configure_cpu
 from scarlib.runtime.evaluation import final_metrics, greedy_rollout
 
 TIMING_COLUMNS = ["iteration", "wall_s", "collect_s", "train_s", "eval_s", "agent_steps_per_s"]
@@ -75,7 +75,7 @@ class Trainer:
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         self.command = command
-        torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
+        configure_cpu(cfg.threads)
         seed_everything(cfg.seed)
         t = cfg.trainer
         self.env = build_env(cfg.task, cfg.observation, t.num_envs, seed=cfg.seed, device=cfg.device)
