@@ -260,3 +260,18 @@ def test_matmul_flop_counter_counts_forward_and_backward_products():
     with MatmulFlopCounter() as counter:
         torch.randn(m, k) + 1.0  # not a matrix product
     assert counter.flop == 0
+
+
+def test_bench_train_counts_the_update_flops_of_an_iteration():
+    """Double DQN, MLP 10-64-64-8: per sample 3 forwards (online, online on next, target) and one backward."""
+    from scarlib.runtime.bench import bench_train
+
+    forward = 2 * (10 * 64 + 64 * 64 + 64 * 8)
+    backward = forward + 2 * (64 * 64 + 64 * 8)  # every weight gradient; input gradients past the first layer
+    steps, frames, n_agents = 3, 16, 10
+    result = bench_train("dqn", n_agents=n_agents, num_envs=4, iterations=2, hidden=[64, 64],
+                         extra=["experiment=tiny", "threads=1", "algorithm.batch_size=16",
+                                f"algorithm.updates_per_iteration={steps}", "algorithm.double_dqn=true"])
+    expected = steps * frames * n_agents * (3 * forward + backward)
+    assert result["update_gflop_per_iteration"] * 1e9 == pytest.approx(expected)
+    assert result["ceiling_agent_steps_per_s"] > result["agent_steps_per_s"] > 0

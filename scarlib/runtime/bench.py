@@ -74,7 +74,8 @@ def bench_train(algorithm: str = "dqn", mode: str = "ctde", task: str = "flockin
             cfg.algorithm[keys["optimizer_steps"]] = optimizer_steps
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(cfg, Path(tmp), command="scarlib-bench train")
-        update_flop = _count_first_update_flop(trainer.algorithm)
+        # Counting slows the counted update: only when that iteration is left out of the timing below.
+        update_flop = _count_first_update_flop(trainer.algorithm) if iterations > 1 else None
         trainer.run()
         rows = (Path(tmp) / "timings.csv").read_text().splitlines()[1:]
     # The first iteration pays one-off costs (lazy buffer allocation, warm caches): report the rest.
@@ -83,16 +84,19 @@ def bench_train(algorithm: str = "dqn", mode: str = "ctde", task: str = "flockin
     train_s = sum(r[3] for r in body)
     fpb = cfg.trainer.frames_per_batch
     agent_steps = len(body) * fpb * n_agents
-    peak = matmul_gflops()
-    # Roofline: even at the machine's peak matmul rate the updates take update_flop / peak seconds.
-    ceiling_s = len(body) * update_flop[0] / (peak * 1e9) + collect_s
-    return {"bench": "train", "algorithm": algorithm, "mode": mode, "task": task, "n_agents": n_agents,
+    result = {"bench": "train", "algorithm": algorithm, "mode": mode, "task": task, "n_agents": n_agents,
             "num_envs": num_envs, "frames_per_batch": fpb, "iterations": iterations,
             "hidden": list(cfg.model.hidden), "agent_steps_per_s": agent_steps / (collect_s + train_s),
-            "collect_agent_steps_per_s": agent_steps / collect_s, "collect_s": collect_s, "train_s": train_s,
-            "update_gflop_per_iteration": update_flop[0] / 1e9,
-            "update_gflops": len(body) * update_flop[0] / 1e9 / train_s, "peak_matmul_gflops": peak,
-            "ceiling_agent_steps_per_s": agent_steps / ceiling_s, "peak_rss_mb": peak_rss_mb()}
+            "collect_agent_steps_per_s": agent_steps / collect_s, "collect_s": collect_s, "train_s": train_s}
+    if update_flop is not None:
+        peak = matmul_gflops()
+        # Roofline: even at the machine's peak matmul rate the updates take update_flop / peak seconds.
+        ceiling_s = len(body) * update_flop[0] / (peak * 1e9) + collect_s
+        result.update(update_gflop_per_iteration=update_flop[0] / 1e9,
+                      update_gflops=len(body) * update_flop[0] / 1e9 / train_s, peak_matmul_gflops=peak,
+                      ceiling_agent_steps_per_s=agent_steps / ceiling_s)
+    result["peak_rss_mb"] = peak_rss_mb()
+    return result
 
 
 def _count_first_update_flop(algorithm) -> list[float]:
