@@ -53,7 +53,7 @@ class Linear(nn.Linear):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.in_features < self.out_features and torch.is_grad_enabled():
-            # Flattened outside the Function: its output must not be a view (activations work in place).
+            # The Function works on 2-D tensors; flattening outside it keeps its own output a non-view.
             out = _WideningAffine.apply(x.reshape(-1, self.in_features), self.weight, self.bias)
             return out.view(*x.shape[:-1], self.out_features)
         return F.linear(x, self.weight, self.bias)

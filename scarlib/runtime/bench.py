@@ -75,7 +75,7 @@ def bench_train(algorithm: str = "dqn", mode: str = "ctde", task: str = "flockin
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(cfg, Path(tmp), command="scarlib-bench train")
         # Counting slows the counted update: only when that iteration is left out of the timing below.
-        update_flop = _count_first_update_flop(trainer.algorithm) if iterations > 1 else None
+        flop_counter = _count_first_update_flop(trainer.algorithm) if iterations > 1 else None
         trainer.run()
         rows = (Path(tmp) / "timings.csv").read_text().splitlines()[1:]
     # The first iteration pays one-off costs (lazy buffer allocation, warm caches): report the rest.
@@ -88,35 +88,33 @@ def bench_train(algorithm: str = "dqn", mode: str = "ctde", task: str = "flockin
             "num_envs": num_envs, "frames_per_batch": fpb, "iterations": iterations,
             "hidden": list(cfg.model.hidden), "agent_steps_per_s": agent_steps / (collect_s + train_s),
             "collect_agent_steps_per_s": agent_steps / collect_s, "collect_s": collect_s, "train_s": train_s}
-    if update_flop is not None:
+    if flop_counter is not None:
         peak = matmul_gflops()
-        # Roofline: even at the machine's peak matmul rate the updates take update_flop / peak seconds.
-        ceiling_s = len(body) * update_flop[0] / (peak * 1e9) + collect_s
-        result.update(update_gflop_per_iteration=update_flop[0] / 1e9,
-                      update_gflops=len(body) * update_flop[0] / 1e9 / train_s, peak_matmul_gflops=peak,
+        # Roofline: even at the machine's peak matmul rate the updates take flop / peak seconds.
+        ceiling_s = len(body) * flop_counter.flop / (peak * 1e9) + collect_s
+        result.update(update_gflop_per_iteration=flop_counter.flop / 1e9,
+                      update_gflops=len(body) * flop_counter.flop / 1e9 / train_s, peak_matmul_gflops=peak,
                       ceiling_agent_steps_per_s=agent_steps / ceiling_s)
     result["peak_rss_mb"] = peak_rss_mb()
     return result
 
 
-def _count_first_update_flop(algorithm) -> list[float]:
+def _count_first_update_flop(algorithm) -> MatmulFlopCounter:
     """Count the matmul FLOPs of the algorithm's first ``update()`` (an iteration the timing leaves out).
 
-    Every iteration runs the same number of optimizer steps on equally sized minibatches, so this is the
-    per-iteration figure. Returns a one-element list filled in once that update has run.
+    Every iteration runs the same number of optimizer steps on equally sized minibatches, so the returned
+    counter's ``flop`` (filled in once that update has run) is the per-iteration figure.
     """
-    box = [0.0]
+    counter = MatmulFlopCounter()
     update = algorithm.update
 
     def counted() -> dict[str, float]:
         algorithm.update = update  # only the first call is counted (the counter slows the ops it sees)
-        with MatmulFlopCounter() as counter:
-            out = update()
-        box[0] = counter.flop
-        return out
+        with counter:
+            return update()
 
     algorithm.update = counted
-    return box
+    return counter
 
 
 class MatmulFlopCounter(TorchDispatchMode):

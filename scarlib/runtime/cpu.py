@@ -37,12 +37,11 @@ def configure_cpu(threads: int = 0) -> int:
 
 def _keep_freed_memory() -> None:
     path = ctypes.util.find_library("c")
-    try:
-        libc = ctypes.CDLL(path) if path else None
-        mallopt = libc.mallopt if libc is not None else None
-    except (OSError, AttributeError):  # not glibc (musl, macOS, Windows): nothing to tune
+    if path is None:
         return
-    if mallopt is None:
+    try:
+        mallopt = ctypes.CDLL(path).mallopt
+    except (OSError, AttributeError):  # not glibc (musl, macOS, Windows): nothing to tune
         return
     mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)
     mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD)
