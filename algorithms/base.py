@@ -169,12 +169,31 @@ class Algorithm(ABC):
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
 
-def clip_gradients(params, mode: str, max_value: float) -> None:
-    """Clip by value (the original) or by global norm."""
-    mode = choose("algorithm.clip_mode", mode, ("value", "norm"))
-    if max_value <= 0:
-        return
-    if mode == "value":
-        nn.utils.clip_grad_value_(params, max_value)
-    else:
-        nn.utils.clip_grad_norm_(params, max_value)
+CLIPPERS = {"value": nn.utils.clip_grad_value_, "norm": nn.utils.clip_grad_norm_}
+
+
+class GradientStep:
+    """One optimizer step on a loss: zero the gradients, backward, clip, step.
+
+    Built in the algorithm's ``__init__``, so a bad ``optimizer`` or ``clip_mode`` fails before any work starts.
+    ``clip_mode="value"`` (the original) clamps each gradient to ±``max_value``; ``"norm"`` rescales their global
+    norm; ``max_value <= 0`` turns clipping off.
+
+    Example::
+
+        step = GradientStep(loss_module.parameters(), optimizer="adam", lr=1e-3, clip_mode="norm", max_value=1.0)
+        step(loss_module(batch)["loss"])
+    """
+
+    def __init__(self, params, *, optimizer: str, lr: float, clip_mode: str, max_value: float) -> None:
+        self.params = list(params)
+        self.optimizer = choose("algorithm.optimizer", optimizer, OPTIMIZERS)(self.params, lr=lr)
+        self.clip = choose("algorithm.clip_mode", clip_mode, CLIPPERS)
+        self.max_value = max_value
+
+    def __call__(self, loss: torch.Tensor) -> None:
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.max_value > 0:
+            self.clip(self.params, self.max_value)
+        self.optimizer.step()

@@ -16,11 +16,10 @@ from scarlib.algorithms.base import (
     ACTION,
     AGENTS,
     OBS,
-    OPTIMIZERS,
     Algorithm,
     EnvInfo,
+    GradientStep,
     choose,
-    clip_gradients,
     make_mlp,
     require_positive,
 )
@@ -73,7 +72,7 @@ class DQN(Algorithm):
         super().__init__(**base)
         require_positive(batch_size=batch_size, buffer_size=buffer_size, lr=lr)
         choose("algorithm.loss_function", loss_function, ("l1", "l2", "smooth_l1"))
-        self.gamma, self.max_grad_norm, self.clip_mode = gamma, max_grad_norm, clip_mode
+        self.gamma = gamma
         self.updates_per_iteration = updates_per_iteration
         self.value_net = self._make_value_net(self.env)
         self.exploration_module = EGreedyModule(
@@ -88,7 +87,9 @@ class DQN(Algorithm):
             HardUpdate(self.loss, value_network_update_interval=target_update_interval)
             if target_update == "hard" else SoftUpdate(self.loss, tau=tau)
         )
-        self.optimizer = choose("algorithm.optimizer", optimizer, OPTIMIZERS)(self.loss.parameters(), lr=lr)
+        self.gradient_step = GradientStep(self.loss.parameters(), optimizer=optimizer, lr=lr, clip_mode=clip_mode,
+                                          max_value=max_grad_norm)
+        self.optimizer = self.gradient_step.optimizer
         self.buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(buffer_size, device=self.device),
             sampler=RandomSampler(),
@@ -131,10 +132,7 @@ class DQN(Algorithm):
         for _ in range(steps):
             sample = self.buffer.sample()
             loss = self.loss(sample)["loss"]
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            clip_gradients(self.loss.parameters(), self.clip_mode, self.max_grad_norm)
-            self.optimizer.step()
+            self.gradient_step(loss)
             self.target_updater.step()
             total += loss.detach()
         return {"loss_qvalue": float(total / steps)}

@@ -21,11 +21,10 @@ from scarlib.algorithms.base import (
     ACTION,
     AGENTS,
     OBS,
-    OPTIMIZERS,
     Algorithm,
     EnvInfo,
+    GradientStep,
     choose,
-    clip_gradients,
     make_mlp,
     require_positive,
 )
@@ -83,7 +82,7 @@ class PPO(Algorithm):
             raise ValueError(f"algorithm.gamma and algorithm.lmbda must be in [0, 1] (got {gamma}, {lmbda})")
         self.critic_kind = choose("algorithm.critic", critic, CRITICS)
         choose("algorithm.loss_critic_type", loss_critic_type, ("l1", "l2", "smooth_l1"))
-        self.epochs, self.minibatch_size, self.max_grad_norm = epochs, minibatch_size, max_grad_norm
+        self.epochs, self.minibatch_size = epochs, minibatch_size
         self.actor = self._make_actor(self.env)
         critic_net = make_mlp(self.env, 1, self.model, share_params=self.mode["share_params"],
                               centralized=self.critic_kind == "centralized").to(self.device)
@@ -102,7 +101,9 @@ class PPO(Algorithm):
             advantage=ADVANTAGE, value_target=VALUE_TARGET,
         )
         self.loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda)
-        self.optimizer = choose("algorithm.optimizer", optimizer, OPTIMIZERS)(self.loss.parameters(), lr=lr)
+        self.gradient_step = GradientStep(self.loss.parameters(), optimizer=optimizer, lr=lr, clip_mode="norm",
+                                          max_value=max_grad_norm)
+        self.optimizer = self.gradient_step.optimizer
         self.buffer: ReplayBuffer | None = None  # sized by the first batch
         self._frames = 0
         self._fresh = False
@@ -156,11 +157,7 @@ class PPO(Algorithm):
         steps = self.capped(self.epochs * minibatches)
         for _ in range(steps):
             out = self.loss(self.buffer.sample())
-            loss = sum(out[k] for k in self.loss_keys)
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            clip_gradients(self.loss.parameters(), "norm", self.max_grad_norm)
-            self.optimizer.step()
+            self.gradient_step(sum(out[k] for k in self.loss_keys))
             totals = {k: totals[k] + out[k].detach() for k in self.loss_keys}
         self._fresh = False
         return {k: float(v / steps) for k, v in totals.items()}

@@ -242,3 +242,17 @@ def test_mlp_gradients_match_a_plain_torch_mlp(share_params):
         (reference(x if share_params else x[:, agent]) ** 2).sum().backward()
         for key, ref_param in reference.named_parameters():
             torch.testing.assert_close(own(flat[key].grad), ref_param.grad, msg=key)
+
+
+@pytest.mark.parametrize("clip_mode, max_value, expected", [
+    ("value", 0.5, [-0.5, -0.5]),   # gradients (3, 4) clamped to 0.5 each
+    ("norm", 1.0, [-0.6, -0.8]),    # gradients (3, 4) have norm 5: rescaled to norm 1
+    ("norm", 0.0, [-3.0, -4.0]),    # clipping off
+])
+def test_gradient_step_clips_then_steps(clip_mode, max_value, expected):
+    from scarlib.algorithms.base import GradientStep
+
+    p = torch.nn.Parameter(torch.zeros(2))
+    step = GradientStep([p], optimizer="sgd", lr=1.0, clip_mode=clip_mode, max_value=max_value)
+    step((p * torch.tensor([3.0, 4.0])).sum())
+    torch.testing.assert_close(p.detach(), torch.tensor(expected))

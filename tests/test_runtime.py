@@ -120,6 +120,7 @@ def test_cli_help_cfg_and_typo(tmp_path):
         ("observation=leader", "needs sensor"),
         ("algorithm.optimizer=adamw", "algorithm.optimizer='adamw' is not valid; allowed values"),
         ("model.activation=foo", "model.activation='foo' is not valid; allowed values"),
+        ("algorithm.clip_mode=clamp", "algorithm.clip_mode='clamp' is not valid; allowed values: ['norm', 'value']"),
     ],
 )
 def test_validation_before_any_work(tmp_path, tiny_overrides, override, message):
