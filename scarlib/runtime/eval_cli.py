@@ -81,7 +81,10 @@ def main(argv: Sequence[str]) -> int:
 
     try:
         args = parse_args(argv)
+        from scarlib.runtime.cpu import configure_cpu
         from scarlib.runtime.eval_run import evaluate_run
+
+        configure_cpu()  # like training: one torch thread per core, freed activation memory reused
 
         out = evaluate_run(**args)
     except UsageError as err:
