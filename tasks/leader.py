@@ -87,6 +87,14 @@ class FollowTheLeader(Task):
             "distance_to_leader": -self.leader_distance_weight * self.leader_distance(state),
         }
 
+    def heuristic_actions(self, observation: torch.Tensor) -> torch.Tensor:
+        """Scripted follower: the move that best matches the observed direction to the leader (stay if none).
+
+        The direction is the last two numbers of the observation (the vector to the neighbour that is
+        closest to the leader along the aggregate gradient); collisions are ignored.
+        """
+        return self.move_toward(observation[..., -2:])
+
     def evaluation_overrides(self) -> dict[str, object]:
         return {"leader_moves": True}  # still while training, moving in evaluation (as the original)
 
@@ -97,5 +105,3 @@ class FollowTheLeader(Task):
         out = super().metrics(state, topo)
         out["leader_distance_mean"] = self.leader_distance(state).mean(-1)
         return out
-
-

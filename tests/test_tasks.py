@@ -148,9 +148,7 @@ def test_leader_distance_and_collision():
         assert r["collision"][0, i].item() == pytest.approx(ref_collision(knn_dists(points, i)[0]), abs=1e-5)
     assert r["distance_to_leader"][0, 0].item() == pytest.approx(-5.0, abs=1e-5)  # 3-4-5 triangle
     weighted = FollowTheLeader(n_agents=6, leader_distance_weight=0.5)
-    assert weighted.rewards(state, task.topology(state))["distance_to_leader"][0, 0].item() == pytest.approx(
-        -2.5
-    )
+    assert weighted.rewards(state, task.topology(state))["distance_to_leader"][0, 0].item() == pytest.approx(-2.5)
 
 
 def test_leader_sensor_marks_only_the_leader():
@@ -163,9 +161,7 @@ def test_leader_sensor_marks_only_the_leader():
 
 
 # -- spawn ----------------------------------------------------------------------------------------
-@pytest.mark.parametrize(
-    "n, half", [(50, 5.0), (100, 5 * math.sqrt(2)), (200, 10.0), (8, 5 * math.sqrt(8 / 50))]
-)
+@pytest.mark.parametrize("n, half", [(50, 5.0), (100, 5 * math.sqrt(2)), (200, 10.0), (8, 5 * math.sqrt(8 / 50))])
 def test_spawn_square_grows_with_sqrt_n(n, half):
     task = Flocking(n_agents=n)
     assert task.spawn_extent == pytest.approx(half, rel=1e-6)
@@ -211,9 +207,7 @@ def test_each_move_displaces_by_step_per_axis(task_cls, n_actions):
         ex = MOVE_NAMES.get(a, (0.0, 0.0))
         assert disp[a].tolist() == pytest.approx([0.05 * ex[0], 0.05 * ex[1]], abs=1e-6)
         norm = disp[a].norm().item()
-        assert norm == pytest.approx(
-            {0: 0.05, 1: 0.05, 2: 0.05, 3: 0.05}.get(a, 0.0707 if a < 8 else 0.0), abs=1e-4
-        )
+        assert norm == pytest.approx({0: 0.05, 1: 0.05, 2: 0.05, 3: 0.05}.get(a, 0.0707 if a < 8 else 0.0), abs=1e-4)
     assert new.step.tolist() == [1]
     assert not torch.equal(new.positions, state.positions) and state.step.tolist() == [0]  # input untouched
 
@@ -279,3 +273,85 @@ def test_metrics_on_fixed_layout():
     assert lt.metrics(ls, lt.topology(ls))["leader_distance_mean"].item() == pytest.approx(
         sum(math.dist(p, (3.0, 4.0)) for p in points) / 6, abs=1e-5
     )
+
+
+# -- scripted heuristics (the `heuristic` baseline of scarlib-eval) ------------------------------------
+def leader_obs(directions):
+    """A [1, n, 12] leader observation whose last two numbers are the given directions."""
+    obs = torch.zeros(1, len(directions), 2 * K + 2)
+    obs[0, :, -2:] = torch.tensor(directions)
+    return obs
+
+
+def test_base_task_has_no_heuristic():
+    from scarlib.envs.task import Task
+
+    assert Task(n_agents=10).heuristic_actions(torch.zeros(1, 10, 10)) is None
+    assert Flocking(n_agents=10).heuristic_actions(torch.zeros(1, 10, 10)) is not None
+
+
+def test_leader_heuristic_picks_the_best_matching_move():
+    # moves: 0 N, 1 S, 2 E, 3 W, 4 NE, 5 NW, 6 SE, 7 SW, 8 stay
+    # (1, .1): E (cos .995) beats NE (.774);  (-1, -1.2): SW (cos .996) beats S (.768), W (.640)
+    # (0, -3): S;  (.3, .29): NE (cos .99997) beats E (.72);  (0, 0): no direction -> stay
+    directions = [(1.0, 0.1), (-1.0, -1.2), (0.0, -3.0), (0.3, 0.29), (0.0, 0.0), (-0.05, 0.5)]
+    actions = FollowTheLeader(n_agents=10).heuristic_actions(leader_obs(directions))
+    assert actions.dtype == torch.long
+    assert actions.tolist() == [[2, 7, 1, 4, 8, 0]]
+
+
+def test_leader_heuristic_ignores_the_neighbour_vectors():
+    obs = leader_obs([(0.0, 1.0)])
+    obs[0, 0, :10] = torch.tensor([-0.1, 0.0] * 5)  # a neighbour far too close on the west: still N
+    assert FollowTheLeader(n_agents=10).heuristic_actions(obs).tolist() == [[0]]
+
+
+def flocking_obs(rows):
+    """A [1, n, 10] flocking observation from lists of up to 5 neighbour vectors (zero-padded)."""
+    obs = torch.zeros(1, len(rows), 2 * K)
+    for i, vecs in enumerate(rows):
+        flat = [x for v in vecs for x in v]
+        obs[0, i, : len(flat)] = torch.tensor(flat)
+    return obs
+
+
+def test_flocking_heuristic_hand_computed():
+    rows = [
+        # nearest at 0.1 < δ on the east: move away from it -> W, whatever the others
+        [(0.1, 0.0), (0.5, 0.5), (0.6, 0.0), (0.0, 0.7), (0.8, 0.1)],
+        # nearest 0.3 >= δ, farthest 0.707 > δ: toward the mean (0.28, 0.32) -> NE (cos .9975 vs N .752)
+        [(0.3, 0.0), (0.0, 0.4), (0.5, 0.5), (0.6, 0.0), (0.0, 0.7)],
+        # two neighbours only (zero padding is not a neighbour at distance 0): mean (0, -0.4) -> S
+        [(0.0, -0.3), (0.0, -0.5)],
+        # nearest at 0.15 on the south-west: away -> NE
+        [(-0.106, -0.106), (0.0, 0.9)],
+        # every neighbour exactly at δ: flocking has no stay move, so toward the mean (0.2, 0.05) -> E
+        [(0.2, 0.0), (0.0, 0.2), (0.2, 0.0), (0.2, 0.0), (0.2, -0.2 + 1e-9)],
+    ]
+    actions = Flocking(n_agents=10).heuristic_actions(flocking_obs(rows))
+    assert actions.dtype == torch.long
+    assert actions.tolist() == [[3, 4, 1, 4, 2]]
+
+
+def test_heuristics_are_batched_and_documented():
+    for task in (Flocking(n_agents=10), FollowTheLeader(n_agents=10)):
+        obs = torch.randn(3, 10, 2 * K + (2 if task.name == "leader" else 0))
+        actions = task.heuristic_actions(obs)
+        assert actions.shape == (3, 10) and actions.dtype == torch.long
+        assert ((actions >= 0) & (actions < task.n_actions)).all()
+        # per-agent calls give the same answer (no mixing across agents or envs)
+        assert actions[1, 4].item() == task.heuristic_actions(obs[1:2, 4:5]).item()
+        first_line = type(task).heuristic_actions.__doc__.strip().splitlines()[0]
+        assert first_line and len(first_line) < 120
+
+
+def test_leader_heuristic_approaches_the_still_leader():
+    import scarlib
+
+    env = scarlib.make_env(task="leader", num_envs=2, n_agents=20, seed=0)
+    td = env.reset()
+    start = env.task.leader_distance(env.state).mean()
+    for _ in range(30):
+        td.set(("agents", "action"), env.task.heuristic_actions(td.get(("agents", "observation"))))
+        td = env.step(td)["next"]
+    assert env.task.leader_distance(env.state).mean() < start - 0.5

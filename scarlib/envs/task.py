@@ -125,6 +125,33 @@ class Task:
         """Config changes that turn the training world into the evaluation world (none by default)."""
         return {}
 
+    # -- scripted baseline ----------------------------------------------------------------------
+    def heuristic_actions(self, observation: torch.Tensor) -> torch.Tensor | None:
+        """No scripted heuristic for this task.
+
+        Subclasses return long action indices ``[B, N]`` computed from the observation ``[B, N, obs_dim]``
+        the env gives the policy (the task's default observation layout), vectorized over agents and
+        envs; the first line of the override's docstring describes the heuristic (``scarlib-eval`` shows it).
+        """
+        return None
+
+    def move_toward(self, direction: torch.Tensor, stay_when_zero: bool = True) -> torch.Tensor:
+        """The action among this task's moves whose direction best matches ``direction`` ``[..., 2]``.
+
+        Best match = largest cosine; a zero ``direction`` gives the stay move when the task has one (and
+        ``stay_when_zero``), else the first move. Ties go to the lowest action index.
+        """
+        moves = MOVES[: self.n_actions].to(direction.device, direction.dtype)
+        norms = moves.norm(dim=-1)
+        unit = moves / norms.clamp_min(1e-12).unsqueeze(-1)
+        score = direction @ unit.T  # [..., A]; the stay move scores 0
+        best = score.argmax(-1)
+        stay = (norms == 0).nonzero().flatten()
+        if stay_when_zero and len(stay):
+            zero = (direction == 0).all(-1)
+            best = torch.where(zero, stay[0], best)
+        return best
+
     # -- rewards and metrics --------------------------------------------------------------------
     def collision(self, d_min: torch.Tensor) -> torch.Tensor:
         """2·ln(d_min/δ) when closer than δ, else 0; floored so it never reaches -inf."""
