@@ -172,12 +172,18 @@ class Algorithm(ABC):
 CLIPPERS = {"value": nn.utils.clip_grad_value_, "norm": nn.utils.clip_grad_norm_}
 
 
+class NumericError(RuntimeError):
+    """A NaN or inf reached a loss, a gradient, the parameters or a metric; nothing was updated with it."""
+
+
 class GradientStep:
     """One optimizer step on a loss: zero the gradients, backward, clip, step.
 
     Built in the algorithm's ``__init__``, so a bad ``optimizer`` or ``clip_mode`` fails before any work starts.
     ``clip_mode="value"`` (the original) clamps each gradient to ±``max_value``; ``"norm"`` rescales their global
-    norm; ``max_value <= 0`` turns clipping off.
+    norm; ``max_value <= 0`` turns clipping off. A non-finite loss or gradient raises :class:`NumericError`
+    before the optimizer steps (the parameters stay as they were); parameters that the step itself drives to
+    inf/NaN (a huge ``lr``) raise it too, so a broken model never reaches collection or a checkpoint.
 
     Example::
 
@@ -190,10 +196,27 @@ class GradientStep:
         self.optimizer = choose("algorithm.optimizer", optimizer, OPTIMIZERS)(self.params, lr=lr)
         self.clip = choose("algorithm.clip_mode", clip_mode, CLIPPERS)
         self.max_value = max_value
+        self.lr = lr
+        self.steps = 0
 
     def __call__(self, loss: torch.Tensor) -> None:
+        self.steps += 1
+        if not torch.isfinite(loss.detach()).all():
+            raise NumericError(f"the loss is {loss.item()} at optimizer step {self.steps}; no update was applied")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        grads = [p.grad for p in self.params if p.grad is not None]
+        norm = nn.utils.get_total_norm(grads)
+        if not torch.isfinite(norm):
+            raise NumericError(f"the gradient norm is {norm.item()} at optimizer step {self.steps}; "
+                               "no update was applied")
         if self.max_value > 0:
             self.clip(self.params, self.max_value)
-        self.optimizer.step()
+        try:
+            self.optimizer.step()
+        except RuntimeError as err:  # e.g. Adam's step size overflows float32 for a huge lr
+            raise NumericError(f"the optimizer step failed at optimizer step {self.steps} ({err}; "
+                               f"algorithm.lr={self.lr})") from None
+        if not torch.isfinite(nn.utils.get_total_norm(self.params)):
+            raise NumericError(f"the parameters became non-finite at optimizer step {self.steps} "
+                               f"(algorithm.lr={self.lr} is too large)")

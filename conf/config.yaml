@@ -13,6 +13,9 @@ seed: 0
 device: cpu
 
 hydra:
+  callbacks:
+    run_directory:  # validates, guards and (on failure) cleans the run directory before/after Hydra writes it
+      _target_: scarlib.cli.RunDirectoryGuard
   help:
     app_name: scarlib-train
   job:

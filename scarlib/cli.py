@@ -1,20 +1,33 @@
-"""Console entry points (thin): each parses its arguments and calls into ``scarlib.runtime``."""
+"""Console entry points (thin): each parses its arguments and calls into ``scarlib.runtime``.
+
+``scarlib-train`` guards run directories through a Hydra callback (:class:`RunDirectoryGuard`), which runs
+before Hydra writes anything: it validates the configuration, refuses a directory that already holds a run,
+sends a resume to the checkpoint's own directory, and records what existed so that a failed command removes
+only what it created itself.
+"""
 
 from __future__ import annotations
 
+import json
 import os
-import shutil
 import sys
+import time
 import traceback
 from pathlib import Path
+from typing import Any
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig
+from hydra.experimental.callback import Callback
+from hydra.types import RunMode
+from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
 from scarlib.runtime.schema import register_configs
 
 register_configs()
+
+#: What the run directory held before this invocation (set by the guard, single runs only).
+_OWNERSHIP: Any = None
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -24,47 +37,130 @@ def _fail(message: str, code: int = 2) -> None:
     sys.exit(code)
 
 
-def _remove_if_empty_run(run_dir: Path) -> None:
-    """A run that failed validation leaves no directory behind (only Hydra's own files were there)."""
-    if run_dir.is_dir() and not (run_dir / "metrics.csv").exists() and not (run_dir / "checkpoints").exists():
-        shutil.rmtree(run_dir, ignore_errors=True)
+def _task_config(config: DictConfig) -> DictConfig:
+    """The job's config without Hydra's own node (what the task function receives)."""
+    return OmegaConf.masked_copy(config, [str(k) for k in config if k != "hydra"])
+
+
+def _resume_overrides(overrides: list[str], config: DictConfig) -> dict[str, Any]:
+    """The keys a resume may change, from the command line; anything else is refused naming the allowed keys."""
+    from scarlib.runtime.trainer import RESUMABLE_KEYS
+
+    out: dict[str, Any] = {}
+    for override in overrides:
+        key = override.split("=", 1)[0].lstrip("+~")
+        if key == "resume" or key.startswith("hydra."):
+            continue
+        if key not in RESUMABLE_KEYS:
+            raise ValueError(f"{key} cannot change when resuming (the run's own config is used); "
+                             f"allowed with resume=: {list(RESUMABLE_KEYS)}")
+        out[key] = OmegaConf.select(config, key)
+    return out
+
+
+class RunDirectoryGuard(Callback):
+    """Hydra callback of ``scarlib-train``: checks before Hydra creates or writes the run directory."""
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        global _OWNERSHIP
+        from scarlib.runtime.checkpoint import CheckpointError, run_directory_of
+        from scarlib.runtime.config import validate_config
+        from scarlib.runtime.rundir import Ownership, existing_run_markers
+
+        try:
+            if config.resume:
+                run_dir = run_directory_of(config.resume)
+                _resume_overrides(list(config.hydra.overrides.task), config)
+                with read_write(config.hydra), open_dict(config.hydra):
+                    config.hydra.run.dir = str(run_dir)  # the run's own directory ...
+                    config.hydra.output_subdir = None  # ... whose .hydra/ keeps the original config
+                return
+            validate_config(_task_config(config))
+            run_dir = Path(str(config.hydra.run.dir))
+            markers = existing_run_markers(run_dir)
+            if markers:
+                raise ValueError(
+                    f"run directory {run_dir} already holds a run ({', '.join(markers)}); nothing was changed. "
+                    f"Continue it with resume={run_dir}, or choose another hydra.run.dir"
+                )
+            _OWNERSHIP = Ownership.before(run_dir)
+        except (ValueError, CheckpointError) as err:
+            _fail(str(err))
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        if config.resume:
+            _fail("resume= continues one run directory; run it without -m, once per run directory")
+        sweep_dir = Path(str(config.hydra.sweep.dir))
+        if (sweep_dir / "multirun.yaml").exists():
+            _fail(f"sweep directory {sweep_dir} already holds a sweep (multirun.yaml); nothing was changed. "
+                  "Choose another hydra.sweep.dir")
+        self._started = time.time()
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        sweep_dir = Path(str(config.hydra.sweep.dir))
+        started = getattr(self, "_started", 0.0)
+        failed = sorted(p.parent for p in sweep_dir.glob("*/failure.json") if p.stat().st_mtime >= started - 1)
+        if failed:
+            listing = "\n".join(f"  {p}: {json.loads((p / 'failure.json').read_text())['error']}" for p in failed)
+            print(f"error: {len(failed)} job(s) of the sweep failed (each has failure.json):\n{listing}",
+                  file=sys.stderr)
+            sys.exit(1)
+
+
+def _record_job_failure(run_dir: Path, error: BaseException, command: str) -> None:
+    from scarlib.runtime.checkpoint import write_atomically
+
+    record = {"status": "failed", "error": str(error), "type": type(error).__name__, "iteration": 0,
+              "command": command}
+    try:
+        write_atomically(run_dir / "failure.json", json.dumps(record, indent=2).encode())
+    except OSError:
+        pass
 
 
 @hydra.main(version_base=None, config_path="pkg://scarlib.conf", config_name="config")
 def _train(cfg: DictConfig) -> float | None:
-    from scarlib.runtime.checkpoint import CheckpointError
-    from scarlib.runtime.trainer import NumericError, Trainer, command_line
+    from scarlib.runtime.checkpoint import CheckpointError, StorageError
+    from scarlib.runtime.collector_state import CollectorStateError
+    from scarlib.runtime.rundir import LOCK_NAME, RunDirectoryError
+    from scarlib.runtime.trainer import NumericError, RunFinished, Trainer, command_line
 
     hc = HydraConfig.get()
     run_dir = Path(hc.runtime.output_dir)
+    sweep = hc.mode == RunMode.MULTIRUN
     command = command_line(list(hc.overrides.task))
+
+    def failed(err: BaseException, code: int, written_by_trainer: bool) -> None:
+        if sweep:  # recorded in the job's directory; the sweep goes on and exits non-zero at its end
+            if not written_by_trainer:
+                _record_job_failure(run_dir, err, command)
+            print(f"error: job {hc.job.num} ({' '.join(hc.overrides.task)}): {err}", file=sys.stderr)
+            return
+        if not written_by_trainer and _OWNERSHIP is not None:
+            _OWNERSHIP.remove_created([".hydra", f"{hc.job.name}.log", LOCK_NAME])
+        _fail(str(err), code)
+
     try:
-        if cfg.resume:  # continue the checkpoint's own run, in its own directory, with its config
-            from omegaconf import OmegaConf
-
-            from scarlib.runtime.checkpoint import load_checkpoint, resolve_checkpoint
-
-            state = load_checkpoint(cfg.resume)
-            _remove_if_empty_run(run_dir)
-            resume = str(resolve_checkpoint(cfg.resume))
-            run_dir = Path(resume).parent.parent
-            cfg = OmegaConf.create(state["config"])
-            command = state.get("command", command)
-            del state
-            cfg.resume = None
+        if cfg.resume:
+            trainer = Trainer.from_checkpoint(cfg.resume, _resume_overrides(list(hc.overrides.task), cfg))
         else:
-            resume = None
-        trainer = Trainer(cfg, run_dir, command=command)
+            trainer = Trainer(cfg, run_dir, command=command)
     except (ValueError, CheckpointError) as err:
-        _remove_if_empty_run(run_dir)
-        _fail(str(err))
+        failed(err, 2, written_by_trainer=False)
+        return None
     try:
-        summary = trainer.run(resume=resume)
-    except (CheckpointError, NumericError) as err:
-        _fail(str(err), code=3)
-    print(f"run directory: {run_dir}")
-    final = summary["final"]
-    return final.get("reward_mean")
+        summary = trainer.run()
+    except RunFinished as done:
+        print(str(done), file=sys.stderr)
+        return None
+    except RunDirectoryError as err:
+        failed(err, 2, written_by_trainer=True)
+        return None
+    except (CheckpointError, NumericError, StorageError, CollectorStateError) as err:
+        failed(err, 3, written_by_trainer=True)
+        return None
+    print(f"run directory: {trainer.run_dir}")
+    return summary["final"].get("reward_mean")
 
 
 def train() -> None:

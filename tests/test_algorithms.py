@@ -70,7 +70,7 @@ def test_vdn_refuses_dtde():
 
 def test_ppo_rejects_an_unknown_critic():
     cfg = _cfg("algorithm=ppo", "algorithm.critic=global")
-    with pytest.raises(ValueError, match=r"algorithm.critic='global'.*centralized.*local"):
+    with pytest.raises(ValueError, match=r"algorithm.critic='global' is not valid; allowed values: \['local', 'centralized'\]"):
         Trainer(cfg, Path("/nonexistent-never-written"))
 
 

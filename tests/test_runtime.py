@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -111,28 +112,41 @@ def test_cli_help_cfg_and_typo(tmp_path):
     "override, message",
     [
         ("task.n_agents=5", "task.n_agents must be > k=5"),
-        ("task.n_agents=0", "task.n_agents must be > k=5"),
-        ("task.delta=0", "task.delta must be > 0"),
-        ("task.step_size=-0.1", "task.step_size must be > 0"),
-        ("task.episode_length=0", "task.episode_length must be > 0"),
+        ("task.n_agents=0", "task.n_agents=0 is not valid; allowed range: [1, inf)"),
+        ("task.delta=0", "task.delta=0.0 is not valid; allowed range: (0, inf)"),
+        ("task.delta=inf", "task.delta=inf is not valid; allowed range: (0, inf)"),
+        ("task.step_size=-0.1", "task.step_size=-0.1 is not valid; allowed range: (0, inf)"),
+        ("task.episode_length=0", "task.episode_length=0 is not valid; allowed range: [1, inf)"),
+        ("algorithm.gamma=1.5", "algorithm.gamma=1.5 is not valid; allowed range: [0, 1]"),
+        ("algorithm.gamma=10", "algorithm.gamma=10.0 is not valid; allowed range: [0, 1]"),
+        ("algorithm=ppo algorithm.gamma=-0.1", "algorithm.gamma=-0.1 is not valid; allowed range: [0, 1]"),
+        ("algorithm.lr=nan", "algorithm.lr=nan is not valid; allowed range: (0, inf)"),
+        ("model.hidden=[0]", "model.hidden=[0] is not valid; allowed range: [1, inf)"),
+        ("model.hidden=[64,-1]", "model.hidden=[64, -1] is not valid; allowed range: [1, inf)"),
+        ("trainer.eval_steps=-1", "trainer.eval_steps=-1 is not valid; allowed range: [1, inf)"),
+        ("threads=-1", "threads=-1 is not valid; allowed range: [0, inf)"),
+        (f"seed={2**70}", f"seed={2**70} is not valid; allowed range: [0, {2**63 - 1}]"),
+        ("logger=[csv,foo]", "logger=['csv', 'foo'] is not valid; allowed values: ['csv', 'tensorboard']"),
+        ("algorithm=ppo algorithm.critic=global", "algorithm.critic='global' is not valid; allowed values"),
+        ("algorithm.eps_init=1.5", "algorithm.eps_init=1.5 is not valid; allowed range: [0, 1]"),
         ("mode=dtde algorithm=vdn", "does not support mode=dtde"),
         ("model.input_size=7", "model.input_size=7 does not match the observation size 10"),
         ("observation=leader", "needs sensor"),
         ("algorithm.optimizer=adamw", "algorithm.optimizer='adamw' is not valid; allowed values"),
         ("model.activation=foo", "model.activation='foo' is not valid; allowed values"),
-        ("algorithm.clip_mode=clamp", "algorithm.clip_mode='clamp' is not valid; allowed values: ['norm', 'value']"),
+        ("algorithm.clip_mode=clamp", "algorithm.clip_mode='clamp' is not valid; allowed values: ['value', 'norm']"),
     ],
 )
 def test_validation_before_any_work(tmp_path, tiny_overrides, override, message):
     cfg = compose_config([*tiny_overrides, *override.split()])
-    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace("[", r"\[")):
+    with pytest.raises(ValueError, match=re.escape(message)):
         Trainer(cfg, tmp_path / "run")
     assert not (tmp_path / "run").exists(), "nothing is written before validation passes"
 
 
 def test_cli_validation_error_leaves_no_run_directory(tmp_path):
     result = run_cli("scarlib-train", "experiment=tiny", "task.delta=-1", cwd=tmp_path)
-    assert result.returncode == 2 and "task.delta must be > 0" in result.stderr
+    assert result.returncode == 2 and "task.delta=-1.0 is not valid" in result.stderr
     assert not list(tmp_path.rglob(".hydra")), "a run that fails validation leaves no directory"
 
 

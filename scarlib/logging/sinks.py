@@ -8,8 +8,11 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+
+from scarlib.runtime.schema import LOGGER_NAMES
 
 
 class MetricSink:
@@ -37,30 +40,62 @@ def _fmt(value: float | int | None) -> str:
     return str(value)
 
 
+def _kept_rows(path: Path, columns: list[str], resume_after: int) -> list[str]:
+    """The complete rows of ``path`` up to iteration ``resume_after`` (a torn last line is dropped)."""
+    with path.open(newline="") as f:
+        lines = f.read().splitlines()
+    if not lines or next(csv.reader(lines[:1])) != columns:
+        raise ValueError(f"{path} does not have the columns this run writes; it was left unchanged")
+    idx = columns.index("iteration")
+    kept = []
+    for line in lines[1:]:
+        fields = line.split(",")
+        if len(fields) == len(columns) and fields[idx].isdigit() and int(fields[idx]) <= resume_after:
+            kept.append(line)
+    return kept
+
+
 class CSVSink(MetricSink):
-    """A CSV file with a fixed column set; ``resume_after`` keeps only rows up to that iteration."""
+    """A CSV file with a fixed column set; ``resume_after`` keeps only rows up to that iteration.
+
+    On resume the file is rewritten through a temporary file and a rename, so a failure (a full disk) leaves the
+    old file whole; a write error names the file.
+    """
 
     def __init__(self, path: str | Path, columns: Sequence[str], resume_after: int | None = None) -> None:
         self.path = Path(path)
         self.columns = list(columns)
-        kept: list[str] = []
-        if resume_after is not None and self.path.exists():
-            with self.path.open(newline="") as f:
-                lines = f.read().splitlines()
-            idx = next(csv.reader(lines[:1])).index("iteration")
-            kept = [r for r in lines[1:] if int(r.split(",")[idx]) <= resume_after]
-        self._file = self.path.open("w", newline="")
-        self._file.write(",".join(self.columns) + "\n")
-        for line in kept:
-            self._file.write(line + "\n")
-        self._file.flush()
+        header = ",".join(self.columns) + "\n"
+        try:
+            if resume_after is not None and self.path.exists():
+                kept = _kept_rows(self.path, self.columns, resume_after)
+                tmp = self.path.with_name(f".{self.path.name}.tmp")
+                try:
+                    with tmp.open("w", newline="") as f:
+                        f.write(header + "".join(line + "\n" for line in kept))
+                        f.flush()
+                        os.fsync(f.fileno())
+                    os.replace(tmp, self.path)
+                except OSError:
+                    tmp.unlink(missing_ok=True)
+                    raise
+                self._file = self.path.open("a", newline="")
+            else:
+                self._file = self.path.open("w", newline="")
+                self._file.write(header)
+                self._file.flush()
+        except OSError as err:
+            raise OSError(err.errno, err.strerror, str(self.path)) from err
 
     def log(self, row: Mapping[str, float | int], step: int) -> None:
         unknown = set(row) - set(self.columns)
         if unknown:
             raise KeyError(f"metrics {sorted(unknown)} are not columns of {self.path.name}")
-        self._file.write(",".join(_fmt(row.get(c)) for c in self.columns) + "\n")
-        self._file.flush()
+        try:
+            self._file.write(",".join(_fmt(row.get(c)) for c in self.columns) + "\n")
+            self._file.flush()
+        except OSError as err:
+            raise OSError(err.errno, err.strerror, str(self.path)) from err
 
     def close(self) -> None:
         self._file.close()
@@ -83,7 +118,7 @@ class TensorboardSink(MetricSink):
         self.logger.experiment.close()
 
 
-SINKS = ("csv", "tensorboard")
+SINKS = LOGGER_NAMES  # the schema owns the allowed names
 
 
 def make_sinks(names: Sequence[str], run_dir: Path, columns: Sequence[str],

@@ -9,7 +9,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from scarlib.runtime.schema import register_configs
+from scarlib.runtime.schema import check_domains, register_configs
 
 CONFIG_MODULE = "scarlib.conf"
 
@@ -80,19 +80,14 @@ def build_algorithm(cfg: DictConfig, env):
 
 
 def validate_config(cfg: DictConfig) -> None:
-    """Checks that span groups, before any work starts (each group validates its own numbers too)."""
+    """Every value against its schema's domain, then checks that span groups, before any work starts."""
+    check_domains(cfg)
     allowed_devices = ("cpu", "cuda")
     if str(cfg.device).split(":")[0] not in allowed_devices:
         raise ValueError(f"device={cfg.device!r} is not valid; allowed values: cpu, cuda, cuda:<index>")
     if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device={cfg.device} was asked for but CUDA is not available; use device=cpu")
     t = cfg.trainer
-    for key in ("iterations", "num_envs", "frames_per_batch", "eval_envs", "keep_checkpoints"):
-        if t[key] <= 0:
-            raise ValueError(f"trainer.{key} must be > 0 (got {t[key]})")
-    for key in ("eval_every", "checkpoint_every"):
-        if t[key] < 0:
-            raise ValueError(f"trainer.{key} must be >= 0 (got {t[key]})")
     if t.frames_per_batch % t.num_envs:
         raise ValueError(
             f"trainer.frames_per_batch={t.frames_per_batch} must be a multiple of trainer.num_envs={t.num_envs}"

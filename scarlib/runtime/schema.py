@@ -1,15 +1,121 @@
 """Structured-config schemas: every YAML group is backed by a dataclass in Hydra's ConfigStore.
 
-A typo (``algorithm.lrr=1``) or a wrong type fails at load with Hydra's own message naming the key.
+A typo (``algorithm.lrr=1``) or a wrong type fails at load with Hydra's own message naming the key. Each field's
+value domain (range or closed choice) is declared here with :func:`ranged` / :func:`one_of`, and
+:func:`check_domains` enforces them before any work starts, naming the key and what is allowed.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
+
+INF = math.inf
+#: torch, numpy and Python all accept seeds in this range.
+MAX_SEED = 2**63 - 1
+
+
+@dataclass(frozen=True)
+class Domain:
+    """The allowed values of one field: a closed choice, or a numeric range (``None`` passes where typed
+    optional; a list is checked element by element)."""
+
+    low: float = -INF
+    high: float = INF
+    low_open: bool = False
+    high_open: bool = False
+    choices: tuple[str, ...] | None = None
+
+    def describe(self) -> str:
+        if self.choices is not None:
+            return f"allowed values: {list(self.choices)}"
+        lo = "(" if self.low_open or math.isinf(self.low) else "["
+        hi = ")" if self.high_open or math.isinf(self.high) else "]"
+        return f"allowed range: {lo}{_num(self.low)}, {_num(self.high)}{hi}"
+
+    def admits(self, value: Any) -> bool:
+        if self.choices is not None:
+            return value in self.choices
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return False
+        if isinstance(value, float) and not math.isfinite(value):
+            return False
+        above = value > self.low if self.low_open else value >= self.low
+        below = value < self.high if self.high_open else value <= self.high
+        return above and below
+
+
+def _num(x: float) -> str:
+    if math.isinf(x):
+        return "-inf" if x < 0 else "inf"
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e15 else repr(x)
+
+
+def ranged(default: Any = MISSING, low: float = -INF, high: float = INF, *, low_open: bool = False,
+           high_open: bool = False, factory: Any = None) -> Any:
+    """A dataclass field with a numeric domain, e.g. ``gamma: float = ranged(0.9, 0, 1)``."""
+    meta = {"domain": Domain(low, high, low_open, high_open)}
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def positive(default: Any = MISSING) -> Any:
+    """A field that must be > 0 (and finite)."""
+    return ranged(default, 0, INF, low_open=True)
+
+
+def one_of(default: Any, *choices: str, factory: Any = None) -> Any:
+    """A dataclass field with a closed set of values, e.g. ``optimizer: str = one_of("adam", "adam", "sgd")``."""
+    meta = {"domain": Domain(choices=tuple(choices))}
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _violations(node: DictConfig, prefix: str) -> Iterator[str]:
+    schema = OmegaConf.get_type(node)
+    fields = {f.name: f for f in dataclasses.fields(schema)} if dataclasses.is_dataclass(schema) else {}
+    for key in node:
+        name = f"{prefix}{key}"
+        value = node._get_node(key)._value() if OmegaConf.is_missing(node, key) else node[key]
+        if isinstance(value, DictConfig):
+            yield from _violations(value, f"{name}.")
+            continue
+        spec = fields.get(str(key))
+        domain = spec.metadata.get("domain") if spec is not None else None
+        if domain is None or value is None or OmegaConf.is_missing(node, key):
+            continue
+        values = list(value) if isinstance(value, ListConfig) else [value]
+        for v in values:
+            if not domain.admits(v):
+                shown = list(value) if isinstance(value, ListConfig) else value
+                yield f"{name}={shown!r} is not valid; {domain.describe()}"
+                break
+
+
+def check_domains(cfg: DictConfig) -> None:
+    """Raise ``ValueError`` naming the first key whose value lies outside its schema's domain.
+
+    Example::
+
+        check_domains(compose_config(["algorithm.gamma=1.5"]))
+        # ValueError: algorithm.gamma=1.5 is not valid; allowed range: [0, 1]
+    """
+    for message in _violations(cfg, ""):
+        raise ValueError(message)
+
+
+#: Closed choices; the modules that map these names to classes test that they agree.
+OPTIMIZER_NAMES = ("adam", "rmsprop", "sgd")
+ACTIVATION_NAMES = ("relu", "tanh", "elu", "gelu", "silu", "leaky_relu")
+LOGGER_NAMES = ("csv", "tensorboard")
 
 
 # -- task ----------------------------------------------------------------------------------------
@@ -17,22 +123,22 @@ from omegaconf import MISSING
 class TaskConfig:
     _target_: str = MISSING
     name: str = MISSING
-    n_agents: int = 50
-    k: int = 5
-    delta: float = 0.2
-    step_size: float = 0.05
-    spawn_half_side: float = 5.0  # half side at spawn_reference_n agents; grows with sqrt(N)
-    spawn_reference_n: int = 50
-    episode_length: int = 100
-    collision_floor: float = -10.0  # lower bound of the 2·ln(d/δ) collision term
+    n_agents: int = ranged(50, 1)
+    k: int = ranged(5, 1)
+    delta: float = positive(0.2)
+    step_size: float = positive(0.05)
+    spawn_half_side: float = positive(5.0)  # half side at spawn_reference_n agents; grows with sqrt(N)
+    spawn_reference_n: int = ranged(50, 1)
+    episode_length: int = ranged(100, 1)
+    collision_floor: float = ranged(-10.0, -INF, 0, high_open=True)  # lower bound of the 2·ln(d/δ) collision term
 
 
 @dataclass
 class FlockingConfig(TaskConfig):
     _target_: str = "scarlib.tasks.flocking.Flocking"
     name: str = "flocking"
-    cohesion_weight: float = 1.0
-    collision_weight: float = 1.0
+    cohesion_weight: float = ranged(1.0, 0)
+    collision_weight: float = ranged(1.0, 0)
 
 
 @dataclass
@@ -40,10 +146,10 @@ class LeaderConfig(TaskConfig):
     _target_: str = "scarlib.tasks.leader.FollowTheLeader"
     name: str = "leader"
     leader_moves: bool = False
-    change_every: int = 10  # h: steps between the moving leader's direction changes
-    leader_step_size: float | None = None
-    collision_weight: float = 1.0
-    leader_distance_weight: float = 1.0
+    change_every: int = ranged(10, 1)  # h: steps between the moving leader's direction changes
+    leader_step_size: float | None = positive(None)
+    collision_weight: float = ranged(1.0, 0)
+    leader_distance_weight: float = ranged(1.0, 0)
 
 
 # -- observation ---------------------------------------------------------------------------------
@@ -52,16 +158,16 @@ class ObservationConfig:
     _target_: str = "scarlib.envs.observation.Observation"
     name: str = MISSING
     program: str = MISSING  # dotted path of the aggregate program
-    rounds_per_step: int = 1
+    rounds_per_step: int = ranged(1, 1)
     requires: list[str] = field(default_factory=list)  # sensors the program reads
 
 
 # -- model / mode --------------------------------------------------------------------------------
 @dataclass
 class ModelConfig:
-    hidden: list[int] = field(default_factory=lambda: [64, 64])
-    activation: str = "relu"
-    input_size: int | None = None  # None: taken from the observation spec
+    hidden: list[int] = ranged(low=1, factory=lambda: [64, 64])  # each layer's width
+    activation: str = one_of("relu", *ACTIVATION_NAMES)
+    input_size: int | None = ranged(None, 1)  # None: taken from the observation spec
 
 
 @dataclass
@@ -75,11 +181,11 @@ class ModeConfig:
 class AlgorithmConfig:
     _target_: str = MISSING
     name: str = MISSING
-    lr: float = 5e-4
-    gamma: float = 0.9
-    optimizer: str = "rmsprop"
-    max_grad_norm: float = 1.0
-    max_updates_per_iteration: int | None = None  # caps optimizer steps per iteration (quick checks)
+    lr: float = positive(5e-4)
+    gamma: float = ranged(0.9, 0, 1)
+    optimizer: str = one_of("rmsprop", *OPTIMIZER_NAMES)
+    max_grad_norm: float = ranged(1.0, 0)  # 0 turns clipping off
+    max_updates_per_iteration: int | None = ranged(None, 1)  # caps optimizer steps per iteration (quick checks)
 
 
 @dataclass
@@ -88,20 +194,20 @@ class DQNConfig(AlgorithmConfig):
 
     _target_: str = "scarlib.algorithms.dqn.DQN"
     name: str = "dqn"
-    lr: float = 1e-3
-    optimizer: str = "adam"
-    batch_size: int = 64  # frames per minibatch (each frame holds all N agents' transitions)
-    buffer_size: int = 20_000  # frames
-    updates_per_iteration: int = 100
-    loss_function: str = "smooth_l1"
+    lr: float = positive(1e-3)
+    optimizer: str = one_of("adam", *OPTIMIZER_NAMES)
+    batch_size: int = ranged(64, 1)  # frames per minibatch (each frame holds all N agents' transitions)
+    buffer_size: int = ranged(20_000, 1)  # frames
+    updates_per_iteration: int = ranged(100, 1)
+    loss_function: str = one_of("smooth_l1", "l1", "l2", "smooth_l1")
     double_dqn: bool = True
-    target_update: str = "hard"  # hard | soft
-    target_update_interval: int = 100  # optimizer steps between hard syncs
-    tau: float = 0.005  # soft-update rate
-    eps_init: float = 0.9
-    eps_end: float = 0.05
-    eps_anneal_iterations: int = 40  # linear decay from eps_init to eps_end over this many iterations
-    clip_mode: str = "value"  # value | norm
+    target_update: str = one_of("hard", "hard", "soft")
+    target_update_interval: int = ranged(100, 1)  # optimizer steps between hard syncs
+    tau: float = ranged(0.005, 0, 1, low_open=True)  # soft-update rate
+    eps_init: float = ranged(0.9, 0, 1)
+    eps_end: float = ranged(0.05, 0, 1)
+    eps_anneal_iterations: int = ranged(40, 0)  # linear decay from eps_init to eps_end over this many iterations
+    clip_mode: str = one_of("value", "value", "norm")
 
 
 @dataclass
@@ -115,32 +221,32 @@ class VDNConfig(DQNConfig):
 class PPOConfig(AlgorithmConfig):
     _target_: str = "scarlib.algorithms.ppo.PPO"
     name: str = "ppo"
-    lr: float = 3e-4
-    gamma: float = 0.99
-    optimizer: str = "adam"
-    lmbda: float = 0.95
-    clip_epsilon: float = 0.2
-    entropy_coef: float = 0.01
-    critic_coef: float = 1.0
-    epochs: int = 4
-    minibatch_size: int = 100  # frames
-    critic: str = "local"  # local (IPPO) | centralized (MAPPO)
+    lr: float = positive(3e-4)
+    gamma: float = ranged(0.99, 0, 1)
+    optimizer: str = one_of("adam", *OPTIMIZER_NAMES)
+    lmbda: float = ranged(0.95, 0, 1)
+    clip_epsilon: float = positive(0.2)
+    entropy_coef: float = ranged(0.01, 0)
+    critic_coef: float = ranged(1.0, 0)
+    epochs: int = ranged(4, 1)
+    minibatch_size: int = ranged(100, 1)  # frames
+    critic: str = one_of("local", "local", "centralized")  # local (IPPO) | centralized (MAPPO)
     normalize_advantage: bool = True
-    loss_critic_type: str = "smooth_l1"  # l1 | l2 | smooth_l1
+    loss_critic_type: str = one_of("smooth_l1", "l1", "l2", "smooth_l1")
 
 
 # -- trainer budget (set by experiment presets) --------------------------------------------------
 @dataclass
 class TrainerConfig:
-    iterations: int = 60
-    num_envs: int = 8
-    frames_per_batch: int = 800  # env frames per iteration (one frame = one step of one env, all agents)
-    eval_every: int = 20  # iterations; 0 disables periodic evaluation
-    eval_envs: int = 4
-    eval_seed: int = 12345
-    eval_steps: int | None = None  # None: the task's episode length
-    checkpoint_every: int = 20
-    keep_checkpoints: int = 3
+    iterations: int = ranged(60, 1)
+    num_envs: int = ranged(8, 1)
+    frames_per_batch: int = ranged(800, 1)  # env frames per iteration (one frame = one step of one env, all agents)
+    eval_every: int = ranged(20, 0)  # iterations; 0 disables periodic evaluation
+    eval_envs: int = ranged(4, 1)
+    eval_seed: int = ranged(12345, 0, MAX_SEED)
+    eval_steps: int | None = ranged(None, 1)  # None: the task's episode length
+    checkpoint_every: int = ranged(20, 0)  # iterations; 0: only at the end
+    keep_checkpoints: int = ranged(3, 1)
     record_eval: bool = True
 
 
@@ -152,11 +258,11 @@ class Config:
     mode: Any = MISSING
     model: Any = MISSING
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
-    seed: int = 0
+    seed: int = ranged(0, 0, MAX_SEED)
     device: str = "cpu"
-    threads: int = 0  # torch intra-op threads; 0 = one per core
+    threads: int = ranged(0, 0)  # torch intra-op threads; 0 = one per core
     progress: bool = True
-    logger: list[str] = field(default_factory=lambda: ["csv", "tensorboard"])
+    logger: list[str] = one_of(None, *LOGGER_NAMES, factory=lambda: ["csv", "tensorboard"])
     resume: str | None = None
 
 

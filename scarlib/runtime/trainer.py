@@ -5,10 +5,13 @@ It knows the :class:`~scarlib.algorithms.Algorithm` interface only and never bra
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import platform
 import random
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -21,18 +24,36 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.collectors import Collector
 from torchrl.envs import ExplorationType
 
+from scarlib.algorithms.base import NumericError
 from scarlib.logging.sinks import CSVSink, make_sinks
-from scarlib.runtime.checkpoint import load_checkpoint, save_checkpoint
+from scarlib.runtime.checkpoint import (
+    CheckpointError,
+    StorageError,
+    load_checkpoint,
+    resolve_checkpoint,
+    run_directory_of,
+    save_checkpoint,
+    storage_error,
+    write_atomically,
+)
+from scarlib.runtime.collector_state import pending_observation, restore_pending_observation
 from scarlib.runtime.config import build_algorithm, build_env, validate_config
 from scarlib.runtime.cpu import configure_cpu
 from scarlib.runtime.evaluation import final_metrics, greedy_rollout
+from scarlib.runtime.rundir import RunLock
 
 TIMING_COLUMNS = ["iteration", "wall_s", "collect_s", "train_s", "eval_s", "agent_steps_per_s"]
 EVAL_METRICS = ("nn_dist_mean", "nn_dist_min", "min_pair_distance", "collision_fraction", "reward_mean")
 
 
-class NumericError(RuntimeError):
-    """A NaN or inf reached a loss or a metric."""
+__all__ = ["Trainer", "NumericError", "RunFinished", "command_line"]
+
+#: Settings a resume may change (they do not change what the run computes up to its checkpoint).
+RESUMABLE_KEYS = ("trainer.iterations", "progress")
+
+
+class RunFinished(RuntimeError):
+    """Resuming a run that already reached ``trainer.iterations``: nothing to do (the message says how to extend)."""
 
 
 def seed_everything(seed: int) -> None:
@@ -95,6 +116,41 @@ class Trainer:
         self.wall_s = 0.0
         self.last_eval: dict[str, float] | None = None
         self.final: dict[str, Any] = {}
+        self.last_checkpoint: Path | None = None
+        self._resume_state: dict[str, Any] | None = None
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, overrides: dict[str, Any] | None = None,
+                        command: str | None = None) -> Trainer:
+        """The trainer of the run that ``path`` (a run directory or a checkpoint in it) belongs to, set to resume.
+
+        The checkpoint is loaded once. ``overrides`` may change only :data:`RESUMABLE_KEYS`, e.g.
+        ``{"trainer.iterations": 120}`` to extend a finished run.
+
+        Example::
+
+            summary = Trainer.from_checkpoint("outputs/runs/x", {"trainer.iterations": 120}).run()
+        """
+        run_dir = run_directory_of(path)
+        state = load_checkpoint(path)
+        cfg = OmegaConf.create(state["config"])
+        for key, value in (overrides or {}).items():
+            if key not in RESUMABLE_KEYS:
+                raise ValueError(f"{key} cannot change when resuming (the run's own config is used); "
+                                 f"allowed: {list(RESUMABLE_KEYS)}")
+            OmegaConf.update(cfg, key, value)
+        cfg.resume = None
+        done, wanted = int(state["iteration"]), int(cfg.trainer.iterations)
+        if wanted < done:
+            raise ValueError(f"trainer.iterations={wanted} is below the checkpoint's iteration {done}; "
+                             f"allowed: trainer.iterations >= {done}")
+        command = command or state.get("command", "scarlib-train")
+        if "trainer.iterations" in (overrides or {}) and wanted != done:  # the command now regenerates M iterations
+            command = f"{command} trainer.iterations={wanted}"
+        trainer = cls(cfg, run_dir, command=command)
+        trainer._resume_state = state
+        trainer.last_checkpoint = resolve_checkpoint(path)
+        return trainer
 
     # -- pieces ---------------------------------------------------------------------------------
     def _collector(self, remaining_iterations: int) -> Collector:
@@ -129,7 +185,7 @@ class Trainer:
             "config": OmegaConf.to_container(self.cfg, resolve=True),
             "algorithm": self.algorithm.state_dict(),
             "env": self.env.state_dict(),
-            "carrier": collector._carrier.clone() if getattr(collector, "_carrier", None) is not None else None,
+            "carrier": pending_observation(collector),
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
             "last_eval": self.last_eval, "command": self.command,
         }
@@ -138,30 +194,112 @@ class Trainer:
         self.iteration, self.frames, self.wall_s = state["iteration"], state["frames"], state["wall_s"]
         self.algorithm.load_state_dict(state["algorithm"])
         self.env.load_state_dict(state["env"])
-        if state.get("carrier") is not None:
-            collector._carrier.update(state["carrier"])
+        restore_pending_observation(collector, state["carrier"])
         torch.set_rng_state(state["rng"]["torch"])
         np.random.set_state(state["rng"]["numpy"])
         random.setstate(state["rng"]["python"])
         self.last_eval = state.get("last_eval")
 
-    @staticmethod
-    def _check_finite(row: dict[str, Any], iteration: int) -> None:
+    def _kept(self) -> str:
+        """What is left on disk to resume from, said truthfully."""
+        if self.last_checkpoint is None:
+            return "no checkpoint was written yet (nothing to resume from)"
+        return f"the last good checkpoint, {self.last_checkpoint.name}, is kept"
+
+    def _check_finite(self, row: dict[str, Any], iteration: int) -> None:
         for key, value in row.items():
             if isinstance(value, float) and not np.isfinite(value):
                 raise NumericError(
                     f"{key}={value} at iteration {iteration}: a non-finite value reached a loss or metric; "
-                    "the run stopped and its last good checkpoint is kept"
+                    f"the run stopped and {self._kept()}"
                 )
 
+    def _batches(self, collector: Collector):
+        """The collector's batches; a collection that fails because the policy's outputs went non-finite (a
+        huge ``lr`` gives finite but enormous weights) is reported as a :class:`NumericError`."""
+        batches = iter(collector)
+        while True:
+            try:
+                batch = next(batches)
+            except StopIteration:
+                return
+            except (RuntimeError, ValueError) as err:
+                if self.iteration > 0:
+                    self._raise_if_non_finite(collector, err, "collection")
+                raise
+            yield batch
+
+    def _raise_if_non_finite(self, collector: Collector, err: Exception, stage: str) -> None:
+        """Turn a failure inside torch into a :class:`NumericError` when the policy's outputs are non-finite."""
+        from torchrl.envs.utils import set_exploration_type
+
+        td = pending_observation(collector)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            out = self.algorithm.collection_policy(td)
+        leaves = out.values(include_nested=True, leaves_only=True)
+        if all(bool(torch.isfinite(v).all()) for v in leaves if v.is_floating_point()):
+            return
+        raise NumericError(
+            f"the policy's outputs are non-finite at iteration {self.iteration} ({stage} failed: "
+            f"{str(err).splitlines()[0]}); the run stopped and {self._kept()}"
+        ) from None
+
+    def _check_space(self) -> None:
+        """Before a resume rewrites anything: room for at least one more checkpoint of the same size."""
+        need = self.last_checkpoint.stat().st_size if self.last_checkpoint is not None else 0
+        free = shutil.disk_usage(self.run_dir).free
+        if free < need:
+            raise StorageError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)}: {free} bytes free, a checkpoint needs "
+                               f"{need}; nothing was changed", str(self.run_dir))
+
+    def _write_failure(self, error: BaseException) -> None:
+        """``failure.json``: why and where the run stopped (best effort: the disk may be full)."""
+        record = {"status": "failed", "error": str(error), "type": type(error).__name__,
+                  "iteration": self.iteration, "last_checkpoint": self._kept(), "command": self.command}
+        try:
+            write_atomically(self.run_dir / "failure.json", json.dumps(record, indent=2).encode())
+        except OSError:
+            pass
+
     # -- the loop -------------------------------------------------------------------------------
-    def run(self, resume: str | None = None) -> dict[str, Any]:
+    def run(self, resume: str | Path | None = None) -> dict[str, Any]:
+        """Train to ``trainer.iterations`` (continuing from a checkpoint when resuming); return the summary.
+
+        One writer per run directory: a second process is refused (:class:`~scarlib.runtime.rundir.
+        RunDirectoryError`) before anything is written. A resumed run that is already finished raises
+        :class:`RunFinished` and changes nothing. A failure writes ``failure.json`` and keeps earlier files.
+        """
         t = self.cfg.trainer
-        state = load_checkpoint(resume) if resume else None
+        if resume is not None and self._resume_state is None:
+            if run_directory_of(resume).resolve() != self.run_dir.resolve():
+                raise CheckpointError(f"checkpoint {resume} belongs to another run directory than {self.run_dir}")
+            self._resume_state = load_checkpoint(resume)
+            self.last_checkpoint = resolve_checkpoint(resume)
+        state, self._resume_state = self._resume_state, None
         start = state["iteration"] if state else 0
+        with RunLock(self.run_dir, command=self.command):
+            if state is not None and start >= t.iterations:
+                raise RunFinished(
+                    f"run {self.run_dir} is finished at iteration {start} (trainer.iterations={t.iterations}); "
+                    f"nothing was changed. To extend it: scarlib-train resume={self.run_dir} trainer.iterations=M "
+                    f"with M > {start}"
+                )
+            try:
+                return self._run(state, start)
+            except (NumericError, StorageError, CheckpointError) as err:
+                self._write_failure(err)
+                raise
+            except OSError as err:
+                failure = storage_error(err, self.run_dir)
+                self._write_failure(failure)
+                raise failure from err
+
+    def _run(self, state: dict[str, Any] | None, start: int) -> dict[str, Any]:
+        t = self.cfg.trainer
         collector = self._collector(t.iterations - start)
         if state:
             self.load_state_dict(state, collector)
+            self._check_space()
         self.run_dir.mkdir(parents=True, exist_ok=True)
         sinks = make_sinks(self.cfg.logger, self.run_dir, self.columns, resume_after=start if state else None)
         timings = CSVSink(self.run_dir / "timings.csv", TIMING_COLUMNS, resume_after=start if state else None)
@@ -172,13 +310,20 @@ class Trainer:
         agent_steps_per_frame = self.n_agents
         try:
             tick = time.perf_counter()
-            for batch in collector:
+            for batch in self._batches(collector):
                 collect_s = time.perf_counter() - tick
                 self.iteration += 1
                 self.frames += batch.numel()
                 t0 = time.perf_counter()
                 self.algorithm.process(batch)
-                losses = self.algorithm.update()
+                try:
+                    losses = self.algorithm.update()
+                except NumericError as err:
+                    raise NumericError(f"{err} (iteration {self.iteration}); the run stopped and {self._kept()}"
+                                       ) from None
+                except (RuntimeError, ValueError) as err:
+                    self._raise_if_non_finite(collector, err, "the update")
+                    raise
                 self.algorithm.end_iteration()
                 train_s = time.perf_counter() - t0
                 collector.update_policy_weights_()
@@ -211,8 +356,8 @@ class Trainer:
                 progress.update(1, reward=f"{row['reward_mean']:.3f}",
                                 fps=f"{batch.numel() * agent_steps_per_frame / max(1e-9, wall):.0f}")
                 if (t.checkpoint_every and self.iteration % t.checkpoint_every == 0) or self.iteration == t.iterations:
-                    save_checkpoint(self.state_dict(collector), self.run_dir / "checkpoints", self.iteration,
-                                    keep=t.keep_checkpoints)
+                    self.last_checkpoint = save_checkpoint(self.state_dict(collector), self.run_dir / "checkpoints",
+                                                           self.iteration, keep=t.keep_checkpoints)
                 tick = time.perf_counter()
         finally:
             progress.close()
@@ -220,11 +365,12 @@ class Trainer:
             for sink in [*sinks, timings]:
                 sink.close()
         summary = {
+            "status": "finished", "iteration": self.iteration,
             "seed": self.cfg.seed, "frames": self.frames, "agent_steps": self.frames * agent_steps_per_frame,
             "wall_s": self.wall_s, "final": self.final, "eval": self.last_eval, "versions": versions(),
             "git_commit": git_commit(), "command": self.command, "python_executable": sys.executable,
         }
-        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        write_atomically(self.run_dir / "summary.json", json.dumps(summary, indent=2).encode())
         return summary
 
 

@@ -1,0 +1,142 @@
+"""Run directories: one writer at a time, and removing only what this invocation created.
+
+- :class:`RunLock` is an advisory ``flock`` on ``<run>/.scarlib.lock``. The kernel drops it when its process dies
+  (even by SIGKILL), so a killed run never leaves the directory stuck; the file itself stays and names the last
+  holder.
+- :class:`Ownership` records, before anything is written, which directories and entries already existed, so a
+  failed command can remove exactly what it made — and only while that is still empty.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+LOCK_NAME = ".scarlib.lock"
+#: Entries that mean a directory already holds a run (a new run there would overwrite them).
+RUN_MARKERS = (".hydra", "metrics.csv", "timings.csv", "checkpoints", "summary.json", "tensorboard", "recordings",
+               "failure.json")
+
+
+class RunDirectoryError(RuntimeError):
+    """A run directory is in use by another process, or already holds someone's run."""
+
+
+def existing_run_markers(path: Path) -> list[str]:
+    """The entries of ``path`` that show it already holds a run (empty when it does not exist)."""
+    return [m for m in RUN_MARKERS if (path / m).exists()]
+
+
+class RunLock:
+    """Hold ``<run_dir>/.scarlib.lock`` exclusively, or fail naming the process that holds it.
+
+    Example::
+
+        with RunLock(Path("outputs/runs/x"), command="scarlib-train resume=outputs/runs/x"):
+            ...  # the only writer of that directory
+    """
+
+    def __init__(self, run_dir: Path, command: str = "") -> None:
+        self.path = Path(run_dir) / LOCK_NAME
+        self.command = command
+        self._fd: int | None = None
+
+    def acquire(self) -> RunLock:
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 4096).decode(errors="replace").strip()
+            os.close(fd)
+            try:
+                info = json.loads(holder)
+                who = f"pid {info['pid']} on {info['host']} since {info['since']} ({info['command']})"
+            except (ValueError, KeyError, TypeError):
+                who = "another process"
+            raise RunDirectoryError(
+                f"run directory {self.path.parent} is in use by {who}; wait for it to finish or stop it"
+            ) from None
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "command": self.command,
+                "since": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing drops the flock
+            self._fd = None
+
+    def __enter__(self) -> RunLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+@dataclass
+class Ownership:
+    """What existed at ``path`` before this invocation wrote anything, so it can undo only its own creations.
+
+    Example::
+
+        own = Ownership.before(Path("outputs/runs/x"))
+        ...                                   # Hydra and the trainer write there, then a config error
+        own.remove_created(["scarlib-train.log", ".hydra"])   # removes those only if this invocation made them
+    """
+
+    path: Path
+    #: Directories this invocation is about to create, outermost first.
+    missing: list[Path] = field(default_factory=list)
+    #: Entry names inside ``path`` that were there before.
+    entries: frozenset[str] = frozenset()
+
+    @classmethod
+    def before(cls, path: Path) -> Ownership:
+        path = Path(os.path.abspath(path))
+        missing: list[Path] = []
+        p = path
+        while not p.exists():
+            missing.insert(0, p)
+            if p.parent == p:
+                break
+            p = p.parent
+        entries = frozenset(os.listdir(path)) if path.is_dir() else frozenset()
+        return cls(path, missing, entries)
+
+    def created(self, name: str) -> bool:
+        return name not in self.entries
+
+    def remove_created(self, names: list[str]) -> list[Path]:
+        """Remove the named entries this invocation created (a directory only with its own known files, and
+        only once empty), then the directories it created, innermost first, while empty. Returns what went."""
+        removed: list[Path] = []
+        for name in names:
+            target = self.path / name
+            if not self.created(name) or not target.exists():
+                continue
+            if target.is_dir():
+                for child in ("config.yaml", "hydra.yaml", "overrides.yaml"):  # Hydra's own files
+                    (target / child).unlink(missing_ok=True)
+                try:
+                    target.rmdir()
+                except OSError:
+                    continue
+            else:
+                target.unlink()
+            removed.append(target)
+        for directory in reversed(self.missing):
+            try:
+                directory.rmdir()  # only while empty: whatever else appeared there is kept
+            except OSError:
+                break
+            removed.append(directory)
+        return removed
