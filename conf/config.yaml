@@ -16,6 +16,10 @@ hydra:
   callbacks:
     run_directory:  # validates, guards and (on failure) cleans the run directory before/after Hydra writes it
       _target_: scarlib.cli.RunDirectoryGuard
+  job_logging:
+    handlers:
+      file:
+        delay: true  # the log file appears with its first line, not before (a refused command writes nothing)
   help:
     app_name: scarlib-train
   job:

@@ -70,7 +70,8 @@ def test_vdn_refuses_dtde():
 
 def test_ppo_rejects_an_unknown_critic():
     cfg = _cfg("algorithm=ppo", "algorithm.critic=global")
-    with pytest.raises(ValueError, match=r"algorithm.critic='global' is not valid; allowed values: \['local', 'centralized'\]"):
+    with pytest.raises(ValueError, match=r"algorithm.critic='global' is not valid; allowed values: "
+                                         r"\['local', 'centralized'\]"):
         Trainer(cfg, Path("/nonexistent-never-written"))
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+import warnings
 
 import torch
 
@@ -29,7 +30,11 @@ def configure_cpu(threads: int = 0) -> int:
 
         configure_cpu(threads=1)   # one torch thread per process when several runs share the cores
     """
-    n = threads or os.cpu_count() or 1
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if threads > cores:
+        warnings.warn(f"threads={threads} is more than the {cores} cores available; torch will oversubscribe them",
+                      stacklevel=2)
+    n = threads or cores
     torch.set_num_threads(n)
     _keep_freed_memory()
     return n

@@ -277,13 +277,13 @@ class Trainer:
             self.last_checkpoint = resolve_checkpoint(resume)
         state, self._resume_state = self._resume_state, None
         start = state["iteration"] if state else 0
+        if state is not None and start >= t.iterations:
+            raise RunFinished(
+                f"run {self.run_dir} is finished at iteration {start} (trainer.iterations={t.iterations}); "
+                f"nothing was changed. To extend it: scarlib-train resume={self.run_dir} trainer.iterations=M "
+                f"with M > {start}"
+            )
         with RunLock(self.run_dir, command=self.command):
-            if state is not None and start >= t.iterations:
-                raise RunFinished(
-                    f"run {self.run_dir} is finished at iteration {start} (trainer.iterations={t.iterations}); "
-                    f"nothing was changed. To extend it: scarlib-train resume={self.run_dir} trainer.iterations=M "
-                    f"with M > {start}"
-                )
             try:
                 return self._run(state, start)
             except (NumericError, StorageError, CheckpointError) as err:
