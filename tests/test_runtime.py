@@ -76,25 +76,35 @@ def test_corrupt_or_missing_checkpoint_is_a_clear_error(tmp_path, tiny_overrides
     assert last.read_bytes() == data[: len(data) // 2], "a corrupt checkpoint is never overwritten"
 
 
-def test_kill_and_resume_matches_uninterrupted_run(tmp_path):
-    args = ["experiment=tiny", "trainer.iterations=8", "trainer.checkpoint_every=2", "trainer.eval_every=3",
-            "logger=[csv]", "progress=false", "threads=1"]
-    ref = run_cli("scarlib-train", *args, f"hydra.run.dir={tmp_path / 'ref'}", cwd=tmp_path)
-    assert ref.returncode == 0, ref.stderr
+KILL_ARGS = ["experiment=tiny", "trainer.iterations=8", "trainer.checkpoint_every=2", "trainer.eval_every=3",
+             "logger=[csv]", "progress=false", "threads=1"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> Path:
+    ref = tmp_path_factory.mktemp("uninterrupted") / "ref"
+    result = run_cli("scarlib-train", *KILL_ARGS, f"hydra.run.dir={ref}", cwd=ref.parent)
+    assert result.returncode == 0, result.stderr
+    return ref
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT], ids=lambda s: s.name)
+def test_kill_and_resume_matches_uninterrupted_run(tmp_path, uninterrupted, sig):
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([str(BIN / "scarlib-train"), *args, f"hydra.run.dir={killed}"], cwd=tmp_path,
+    proc = subprocess.Popen([str(BIN / "scarlib-train"), *KILL_ARGS, f"hydra.run.dir={killed}"], cwd=tmp_path,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while not (killed / "checkpoints" / "iter_000004.pt").exists() and time.time() < deadline:
         time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
+    proc.send_signal(sig)
     proc.wait()
-    assert not (killed / "summary.json").exists(), "the run was killed before it finished"
+    assert proc.returncode != 0 and not (killed / "summary.json").exists(), "the run was stopped before it finished"
     resumed = run_cli("scarlib-train", f"resume={killed}", cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
-    assert (killed / "metrics.csv").read_bytes() == (tmp_path / "ref" / "metrics.csv").read_bytes()
+    assert (killed / "metrics.csv").read_bytes() == (uninterrupted / "metrics.csv").read_bytes()
     final = json.loads((killed / "summary.json").read_text())["final"]
-    assert final == json.loads((tmp_path / "ref" / "summary.json").read_text())["final"]
+    assert final == json.loads((uninterrupted / "summary.json").read_text())["final"]
 
 
 def test_cli_help_cfg_and_typo(tmp_path):
