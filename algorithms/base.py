@@ -20,7 +20,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torchrl.data import TensorSpec
+from torchrl.data import ReplayBuffer, TensorSpec
 from torchrl.modules import MultiAgentMLP
 
 from scarlib.algorithms.layers import Linear
@@ -167,6 +167,30 @@ class Algorithm(ABC):
 
     @abstractmethod
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+def replay_buffer_state(buffer: ReplayBuffer) -> dict[str, Any]:
+    """A replay buffer's state holding only the filled part of its storage, so a checkpoint grows with what is
+    stored, not with the preallocated capacity (sampler, writer cursor and RNG as TorchRL saves them).
+
+    Example::
+
+        state = replay_buffer_state(buffer)        # 60 frames stored of 20,000: 60 frames saved
+        load_replay_buffer_state(other, state)     # other samples exactly as buffer would
+    """
+    state = buffer.state_dict()
+    storage = buffer.storage
+    n = len(storage)
+    state["_storage"] = {"filled": storage[:n].clone() if n else None, "_len": n}
+    return state
+
+
+def load_replay_buffer_state(buffer: ReplayBuffer, state: dict[str, Any]) -> None:
+    """Restore what :func:`replay_buffer_state` returned into a buffer of the same capacity."""
+    filled = state["_storage"]["filled"]
+    if filled is not None:
+        buffer.storage.set(torch.arange(len(filled)), filled)  # allocates the capacity on first write
+    buffer.load_state_dict({**state, "_storage": {**buffer.storage.state_dict(), "_len": state["_storage"]["_len"]}})
 
 
 CLIPPERS = {"value": nn.utils.clip_grad_value_, "norm": nn.utils.clip_grad_norm_}

@@ -20,7 +20,9 @@ from scarlib.algorithms.base import (
     EnvInfo,
     GradientStep,
     choose,
+    load_replay_buffer_state,
     make_mlp,
+    replay_buffer_state,
     require_positive,
 )
 
@@ -149,7 +151,7 @@ class DQN(Algorithm):
             "loss": self.loss.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "exploration": self.exploration_module.state_dict(),
-            "buffer": self.buffer.state_dict(),
+            "buffer": replay_buffer_state(self.buffer),
             "target_updater": self.target_updater.state_dict(),
         }
 
@@ -157,5 +159,5 @@ class DQN(Algorithm):
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.exploration_module.load_state_dict(state["exploration"])
-        self.buffer.load_state_dict(state["buffer"])
+        load_replay_buffer_state(self.buffer, state["buffer"])
         self.target_updater.load_state_dict(state["target_updater"])

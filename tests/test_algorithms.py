@@ -257,3 +257,30 @@ def test_gradient_step_clips_then_steps(clip_mode, max_value, expected):
     step = GradientStep([p], optimizer="sgd", lr=1.0, clip_mode=clip_mode, max_value=max_value)
     step((p * torch.tensor([3.0, 4.0])).sum())
     torch.testing.assert_close(p.detach(), torch.tensor(expected))
+
+
+def test_replay_buffer_state_holds_only_the_filled_frames_and_restores_sampling():
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.data.replay_buffers import RandomSampler
+
+    from scarlib.algorithms.base import load_replay_buffer_state, replay_buffer_state
+
+    def buffer():
+        return TensorDictReplayBuffer(storage=LazyTensorStorage(1000), sampler=RandomSampler(), batch_size=8)
+
+    full = buffer()
+    full.extend(TensorDict({"x": torch.arange(60.0).reshape(30, 2)}, [30]))
+    state = replay_buffer_state(full)
+    assert state["_storage"]["filled"].batch_size == torch.Size([30]), "30 of 1000 frames stored, 30 saved"
+    restored = buffer()
+    load_replay_buffer_state(restored, state)
+    assert len(restored) == 30
+    torch.manual_seed(5)
+    expected = [full.sample()["x"] for _ in range(3)]
+    torch.manual_seed(5)
+    assert all(torch.equal(a, restored.sample()["x"]) for a in expected)
+    batch = TensorDict({"x": torch.full((5, 2), -1.0)}, [5])
+    full.extend(batch)
+    restored.extend(batch)  # the writer's cursor continues where it was
+    assert torch.equal(full.storage[:35]["x"], restored.storage[:35]["x"])
