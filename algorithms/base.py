@@ -100,10 +100,12 @@ class Algorithm(ABC):
     """
 
     #: Modes the algorithm supports; the runtime refuses others before any work starts.
-    supported_modes: tuple[str, ...] = ("ctde", "dtde")
+    supported_modes: tuple[str, ...] = ("ctde", "dtde", "federated")
     #: Column names of :meth:`update`'s result (losses) and :meth:`exploration`'s result.
     loss_keys: tuple[str, ...] = ()
     exploration_keys: tuple[str, ...] = ()
+    #: The optimizer step over the learnable parameters (built by each subclass's ``__init__``).
+    gradient_step: GradientStep
     #: Which config keys mean "minibatch size" and "optimizer steps per iteration" (for scarlib-bench).
     bench_keys: dict[str, str] = {}
 
@@ -144,6 +146,18 @@ class Algorithm(ABC):
 
     def _policy_at(self, n_agents: int) -> TensorDictModuleBase:
         raise NotImplementedError
+
+    def agent_parameters(self) -> list[torch.Tensor]:
+        """The per-agent parameters (each with leading dim ``n_agents``) that a federated mode mixes; none
+        for a shared policy. By default: everything the algorithm's :class:`GradientStep` optimizes."""
+        if self.mode["share_params"]:
+            return []
+        params = list(self.gradient_step.params)
+        wrong = [tuple(p.shape) for p in params if p.dim() == 0 or p.shape[0] != self.env.n_agents]
+        if wrong:
+            raise ValueError(f"algorithm={self.name} optimizes parameters that are not per agent {wrong[:3]}; "
+                             "it cannot run in a federated mode")
+        return params
 
     # -- learning -------------------------------------------------------------------------------
     @abstractmethod

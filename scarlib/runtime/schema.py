@@ -174,6 +174,20 @@ class ModelConfig:
 class ModeConfig:
     name: str = MISSING
     share_params: bool = MISSING  # one homogeneous policy (ctde) or one parameter set per agent (dtde)
+    gossip: Any = None  # federated modes: the parameter-gossip callback (GossipConfig)
+
+
+@dataclass
+class GossipConfig:
+    _target_: str = "scarlib.runtime.federated.Gossip"
+    every: int = ranged(1, 0)  # training iterations between exchanges; 0 never gossips (= dtde)
+    mixing: float = ranged(0.5, 0, 1, low_open=True)  # step toward the neighbours' Metropolis average
+    k: int | None = ranged(None, 1)  # gossip graph's k (symmetrised k-NN of env 0); None: the task's k
+
+
+@dataclass
+class FederatedModeConfig(ModeConfig):
+    gossip: GossipConfig = field(default_factory=GossipConfig)
 
 
 # -- algorithms ----------------------------------------------------------------------------------
@@ -276,6 +290,21 @@ def register_configs() -> None:
     cs.store(group="observation", name="base_observation", node=ObservationConfig)
     cs.store(group="model", name="base_model", node=ModelConfig)
     cs.store(group="mode", name="base_mode", node=ModeConfig)
+    cs.store(group="mode", name="base_federated", node=FederatedModeConfig)
     cs.store(group="algorithm", name="base_dqn", node=DQNConfig)
     cs.store(group="algorithm", name="base_vdn", node=VDNConfig)
     cs.store(group="algorithm", name="base_ppo", node=PPOConfig)
+    cs.store(group="task", name="base_teams", node=TeamsConfig)
+
+
+@dataclass
+class TeamsConfig(TaskConfig):
+    """``task=teams``: leaders by S (grain), partitions by G, every step (scarlib.tasks.teams)."""
+
+    _target_: str = "scarlib.tasks.teams.Teams"
+    name: str = "teams"
+    grain: float = positive(2.0)  # g: shortest-path distance between leaders is >= g
+    structure_rounds: int = ranged(2, 1)  # structure-program rounds per env step
+    spawn_rounds: int = ranged(30, 1)  # structure-program rounds at spawn
+    collision_weight: float = ranged(1.0, 0)
+    leader_distance_weight: float = ranged(1.0, 0)

@@ -16,7 +16,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -46,10 +46,34 @@ TIMING_COLUMNS = ["iteration", "wall_s", "collect_s", "train_s", "eval_s", "agen
 EVAL_METRICS = ("nn_dist_mean", "nn_dist_min", "min_pair_distance", "collision_fraction", "reward_mean")
 
 
-__all__ = ["Trainer", "NumericError", "RunFinished", "command_line"]
+__all__ = ["Trainer", "TrainerCallback", "NumericError", "RunFinished", "command_line"]
 
 #: Settings a resume may change (they do not change what the run computes up to its checkpoint).
 RESUMABLE_KEYS = ("trainer.iterations", "progress")
+
+
+class TrainerCallback(Protocol):
+    """A hook into the training loop. ``columns`` are the metrics it adds to each iteration's row.
+
+    Example::
+
+        class PrintReward:
+            columns = ()
+            def on_iteration_end(self, trainer, row): print(trainer.iteration, row["reward_mean"])
+            def state_dict(self): return {}
+            def load_state_dict(self, state): pass
+
+        Trainer(cfg, run_dir, callbacks=[PrintReward()]).run()
+    """
+
+    columns: tuple[str, ...]
+
+    def on_iteration_end(self, trainer: Trainer, row: dict[str, Any]) -> None:
+        """After the update of an iteration, before its evaluation; may add its ``columns`` to ``row``."""
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
 
 class RunFinished(RuntimeError):
@@ -91,7 +115,8 @@ class Trainer:
         summary = Trainer(cfg, Path("outputs/demo"), command="scarlib-train experiment=tiny").run()
     """
 
-    def __init__(self, cfg: DictConfig, run_dir: Path, command: str = "scarlib-train") -> None:
+    def __init__(self, cfg: DictConfig, run_dir: Path, command: str = "scarlib-train",
+                 callbacks: list[TrainerCallback] | None = None) -> None:
         validate_config(cfg)
         self.cfg = cfg
         self.run_dir = Path(run_dir)
@@ -106,10 +131,16 @@ class Trainer:
         self.eval_steps = t.eval_steps or self.env.task.episode_length
         self.n_agents = self.env.n_agents
         self.components = list(self.env.task.reward_components)
+        self.callbacks: list[TrainerCallback] = list(callbacks or [])
+        if cfg.mode.get("gossip") is not None:  # a federated mode brings its parameter gossip
+            from hydra.utils import instantiate
+
+            self.callbacks.append(instantiate(cfg.mode.gossip))
         eval_keys = list(EVAL_METRICS) + [k for k in self.env.task.metric_names() if k not in EVAL_METRICS]
         self.columns = (["iteration", "frames", "agent_steps", "reward_mean"]
                         + [f"{c}_mean" for c in self.components]
                         + list(self.algorithm.loss_keys) + list(self.algorithm.exploration_keys)
+                        + [c for cb in self.callbacks for c in cb.columns]
                         + [f"eval_{k}" for k in eval_keys])
         self.iteration = 0
         self.frames = 0
@@ -188,6 +219,7 @@ class Trainer:
             "carrier": pending_observation(collector),
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
             "last_eval": self.last_eval, "command": self.command,
+            "callbacks": [cb.state_dict() for cb in self.callbacks],
         }
 
     def load_state_dict(self, state: dict[str, Any], collector: Collector) -> None:
@@ -199,6 +231,8 @@ class Trainer:
         np.random.set_state(state["rng"]["numpy"])
         random.setstate(state["rng"]["python"])
         self.last_eval = state.get("last_eval")
+        for cb, cb_state in zip(self.callbacks, state["callbacks"], strict=True):
+            cb.load_state_dict(cb_state)
 
     def _kept(self) -> str:
         """What is left on disk to resume from, said truthfully."""
@@ -337,6 +371,8 @@ class Trainer:
                     row[f"{c}_mean"] = float(nxt.get(("agents", "info", c)).mean())
                 row.update(losses)
                 row.update(self.algorithm.exploration())
+                for cb in self.callbacks:
+                    cb.on_iteration_end(self, row)
                 eval_s = 0.0
                 if t.eval_every and (self.iteration % t.eval_every == 0 or self.iteration == t.iterations):
                     t1 = time.perf_counter()

@@ -1,0 +1,13 @@
+# Federated (decentralised) training: one parameter set per agent trained on its own experience, as dtde, and
+# every `gossip.every` iterations each agent averages its parameters with its neighbours' (Metropolis weights,
+# symmetrised k-NN graph of environment 0) through an aggregate program; no central learner.
+defaults:
+  - base_federated
+  - _self_
+
+name: federated
+share_params: false
+gossip:
+  every: 1
+  mixing: 0.5
+  k: null
