@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import sys
 
 import networkx as nx
 import numpy as np
@@ -11,6 +13,7 @@ import torch
 
 from scarlib.aggregate import (
     AggregateEngine,
+    StateMismatchError,
     all_hood,
     any_hood,
     argmin_hood,
@@ -331,6 +334,144 @@ def test_state_dict_restores_bit_identically():
     for x, y in zip(a.step(topo, src, rounds=3), b.step(topo, src, rounds=3), strict=True):
         assert torch.equal(x, y)
     assert a.round_count == b.round_count == 8
+
+
+# ---- alignment keys and checkpoints across source edits ------------------------------------------------------
+
+PROGRAM_SOURCE = """
+import torch
+from scarlib.aggregate import branch, mid, rep, sense, share, sum_hood
+from scarlib.aggregate.lib import broadcast, distance_to
+{top}
+
+def counter(step):{counter_pad}
+    return {counter_body}
+
+
+def program():{pad}
+    src = sense("s")
+    d = distance_to(src){pad}
+    loop = [counter(i) for i in range(1, 4)]{extra}
+    total = 0
+    for i in range(2):{pad}
+        total = total + counter(10 * i + 1)
+    side = branch(mid() % 2 == 0, lambda: distance_to(src), lambda: counter(5) * 1.0)
+    heard = share(0.0, lambda nh: sum_hood(nh) * 0.5 + mid() * 1.0)
+    spread = broadcast(src, mid()){tail}
+    return d, spread, torch.stack(loop), total, side, heard
+"""
+COMMENTS = "\n    # a comment line\n\n    # and another, after a blank line\n"
+
+
+def program_module(tmp_path, top="", pad="", extra="", tail="", counter_pad="", counter_body=None):
+    """Write the program's source to a module file (always the same module name) and import it afresh."""
+    body = counter_body or "rep(0, lambda r: r + step)"
+    text = PROGRAM_SOURCE.format(
+        top=top, pad=pad, extra=extra, tail=tail, counter_pad=counter_pad, counter_body=body
+    )
+    path = tmp_path / "edited_program.py"
+    path.write_text(text)
+    spec = importlib.util.spec_from_file_location("edited_program", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.pop("edited_program", None)
+    spec.loader.exec_module(module)
+    return module
+
+
+def run_saved(tmp_path, rounds=6):
+    topo = knn(layouts(16, b=2, n=12), k=3, symmetric=True)
+    sensors = {"s": mid_field(2, 12) % 5 == 0}
+    original = program_module(tmp_path)
+    eng = AggregateEngine(original.program, 2, 12)
+    eng.step(topo, sensors, rounds=rounds)
+    return eng, eng.state_dict(), topo, sensors, original
+
+
+def test_checkpoint_survives_comment_and_blank_line_edits_above_call_sites(tmp_path):
+    eng, sd, topo, sensors, original = run_saved(tmp_path)
+    line = original.program.__code__.co_firstlineno
+    edited = program_module(
+        tmp_path,
+        top="# a header comment\n\n\n# grows the file by many lines\n" * 5,
+        pad=COMMENTS,
+        counter_pad=COMMENTS,
+    )
+    assert edited.program.__code__.co_firstlineno > line + 10  # every call site moved (and its bytecode)
+    resumed = AggregateEngine(edited.program, 2, 12)
+    resumed.load_state_dict(sd)
+    for _ in range(3):  # identical to the uninterrupted engine, round after round
+        for a, b in zip(eng.step(topo, sensors), resumed.step(topo, sensors), strict=True):
+            assert torch.equal(a, b)
+    assert set(resumed.state_dict()["state"]) == set(sd["state"])
+
+
+def test_checkpoint_of_a_structurally_changed_program_fails_loudly(tmp_path):
+    eng, sd, topo, sensors, _ = run_saved(tmp_path)
+    changed = program_module(tmp_path, extra="\n    first = counter(7)")  # a new call before the loop's
+    resumed = AggregateEngine(changed.program, 2, 12)
+    resumed.load_state_dict(sd)
+    with pytest.raises(StateMismatchError, match=r"lacks: '.*counter.*'.*go unused: '.*'") as err:
+        resumed.step(topo, sensors)
+    assert isinstance(err.value, ValueError)
+    assert resumed.round_count == sd["round_count"]  # nothing was updated ...
+    with pytest.raises(StateMismatchError):
+        resumed.step(topo, sensors)  # ... and it keeps refusing
+    resumed.reset()  # a deliberate fresh start is allowed
+    resumed.step(topo, sensors)
+
+    # a value of another arity at the same key (the counter now keeps a pair)
+    paired = program_module(tmp_path, counter_body="rep((0, 0), lambda r: (r[0] + step, r[1]))[0]")
+    resumed = AggregateEngine(paired.program, 2, 12)
+    resumed.load_state_dict(sd)
+    with pytest.raises(StateMismatchError, match="do not fit"):
+        resumed.step(topo, sensors)
+
+    # only calls added after all the old ones: every loaded key is used, the new ones start afresh
+    grown = program_module(tmp_path, tail="\n    extra = counter(7)")
+    resumed = AggregateEngine(grown.program, 2, 12)
+    resumed.load_state_dict(sd)
+    for a, b in zip(eng.step(topo, sensors), resumed.step(topo, sensors), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_old_and_unknown_state_formats_are_refused(tmp_path):
+    _, sd, _, _, original = run_saved(tmp_path)
+    old = {k: v for k, v in sd.items() if k not in ("format", "key_scheme")}
+    old["state"] = {"rep|edited_program.py:counter:9@12#0": {"values": [torch.zeros(24)]}}  # how keys used to be
+    eng = AggregateEngine(original.program, 2, 12)
+    with pytest.raises(ValueError, match=r"format 1 .*reads only format 2"):
+        eng.load_state_dict(old)
+    with pytest.raises(ValueError, match=r"format 3 .*reads only format 2"):
+        eng.load_state_dict({**sd, "format": 3})
+    with pytest.raises(ValueError, match="key scheme 'other'"):
+        eng.load_state_dict({**sd, "key_scheme": "other"})
+    assert eng.round_count == 0 and not eng.state_dict()["state"]
+
+
+def test_keys_are_call_paths():
+    def helper():
+        return rep(0, lambda r: r + 1)
+
+    def with_loop():
+        d = distance_to(mid() == 0)
+        out = []
+        for _ in range(3):
+            out.append(helper())
+        return d, out
+
+    def with_comprehension():  # Python 3.12 inlines comprehensions: their frame must not matter
+        return distance_to(mid() == 0), [helper() for _ in range(3)]
+
+    topo = knn(torch.rand(1, 6, 2), k=2)
+    keys = []
+    for program in (with_loop, with_comprehension):
+        eng = AggregateEngine(program, 1, 6)
+        eng.step(topo, rounds=2)
+        keys.append(sorted(k.split("/", 1)[1] for k in eng.state_dict()["state"]))
+    assert keys[0] == keys[1]
+    helpers = [k.rsplit(".", 1)[-1] for k in keys[0] if "helper" in k]
+    assert helpers == ["helper:1/rep:0", "helper:2/rep:0", "helper:3/rep:0"]  # distance_to is call 0
+    assert all(":" in step and "@" not in step for key in keys[0] for step in key.split("/"))
 
 
 # ---- folds and observations --------------------------------------------------------------------------------

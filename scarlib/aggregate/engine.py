@@ -1,16 +1,23 @@
 """The aggregate engine: runs a field-calculus program for all devices of all environments, round by round.
 
-State lives in two dictionaries keyed by *call site* (a stable string built from the Python call stack between
-the engine's round and the primitive, plus an occurrence counter): ``_prev`` holds what every device exported
-/ remembered in its latest completed round, and the round being evaluated writes into a fresh ``_cur``. A
-value is stored flat, ``[B*N, ...]``, with a ``present`` mask ``[B*N]`` (``None`` = every device) telling
-which devices exported at that site: a neighbour that did not is masked out of ``nbr``, and ``rep`` restarts
-from ``init`` there.
+State lives in two dictionaries keyed by *alignment key*: ``_prev`` holds what every device exported /
+remembered in its latest completed round, and the round being evaluated writes into a fresh ``_cur``. A value
+is stored flat, ``[B*N, ...]``, with a ``present`` mask ``[B*N]`` (``None`` = every device) telling which
+devices exported at that site: a neighbour that did not is masked out of ``nbr``, and ``rep`` restarts from
+``init`` there.
+
+Alignment keys are call paths in the style of ScaFi's slot/index paths: from the program down to the
+primitive, one ``name:ordinal`` step per Python call, where ``name`` is the called function's qualified name
+and ``ordinal`` counts, within the calling frame and the current round, the calls that reached a primitive
+before this one (e.g. ``prog:0/distance_to:1/rep:0``). Keys depend only on the order of the aggregate calls,
+not on line numbers, bytecode offsets or file names: comments, blank lines and edits elsewhere leave them
+alone, reordering calls changes them. Comprehension and generator-expression frames count as part of the
+function they appear in (Python 3.12 inlines comprehensions). Every call is a new step, so the same code
+reached twice (a loop, a helper called twice) gets distinct keys, and the two sides of a ``branch`` differ.
 """
 
 from __future__ import annotations
 
-import os
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -20,12 +27,24 @@ from torch import Tensor
 
 from .topology import Topology
 
-__all__ = ["AggregateEngine", "current", "Entry"]
+__all__ = ["AggregateEngine", "StateMismatchError", "current", "Entry", "STATE_FORMAT", "KEY_SCHEME"]
 
 #: one stored call site: (leaf values, each [B*N, ...]; present mask [B*N] or None for all)
 Entry = tuple[tuple[Tensor, ...], Tensor | None]
 
+#: version of the layout :meth:`AggregateEngine.state_dict` writes (1: unversioned, keys from line numbers)
+STATE_FORMAT = 2
+#: how alignment keys are built (see the module docstring)
+KEY_SCHEME = "call-path/1"
+
+#: frames that count as part of the function they appear in
+_INLINED = frozenset({"<listcomp>", "<dictcomp>", "<setcomp>", "<genexpr>"})
+
 _ACTIVE: list[_Round] = []
+
+
+class StateMismatchError(ValueError):
+    """A loaded state does not fit the program: its structure (the aggregate calls) changed."""
 
 
 def current() -> _Round:
@@ -42,12 +61,13 @@ class _Round:
         "engine",
         "topology",
         "sensors",
-        "root",
         "domain",
         "domain_flat",
-        "counts",
+        "nodes",
+        "frames",
         "prev",
         "cur",
+        "rejected",
         "b",
         "n",
     )
@@ -57,27 +77,47 @@ class _Round:
         self.b, self.n = engine.num_envs, engine.n
         self.topology: Topology | None = None
         self.sensors: dict[str, Tensor] = {}
-        self.root: Any = None
         self.domain: Tensor | None = None  # bool [B, N] devices in the current branch, None = all
         self.domain_flat: Tensor | None = None
-        self.counts: dict[tuple, int] = {}
+        # id(frame) -> [key of that call, number of its child calls so far]; ``frames`` keeps those frames
+        # alive for the round, so no id is reused by another frame
+        self.nodes: dict[int, list] = {}
+        self.frames: list[Any] = []
         self.prev: dict[str, Entry] = {}
         self.cur: dict[str, Entry] = {}
+        self.rejected: list[str] = []  # keys whose stored value did not fit the program (shape, arity)
 
     def site(self, tag: str) -> str:
-        """The alignment key of the primitive that called this (two frames up), unique within the round."""
-        f = sys._getframe(2)
-        root = self.root
-        path: list[tuple[Any, int]] = []
-        while f is not root:
+        """The alignment key of the primitive ``tag`` that called this, unique within the round."""
+        prim = sys._getframe(1)
+        caller = prim.f_back
+        node = self.nodes.get(id(caller))
+        if node is None:
+            node = self._enter(caller)
+        key = self.engine._child_key(node, tag)
+        self.nodes[id(prim)] = [key, 0]
+        self.frames.append(prim)
+        return key
+
+    def _enter(self, f: Any) -> list:
+        """Register ``f`` and its not yet registered callers (up to the round's root); ``f``'s node."""
+        nodes = self.nodes
+        chain = []
+        node = None
+        while node is None:
             if f is None:
                 raise RuntimeError("aggregate primitive called outside the engine's round")
-            path.append((f.f_code, f.f_lasti))
+            chain.append(f)
             f = f.f_back
-        p = (tag, tuple(path))
-        count = self.counts.get(p, 0)
-        self.counts[p] = count + 1
-        return self.engine._key(p, count)
+            node = nodes.get(id(f))
+        child_key = self.engine._child_key
+        for g in reversed(chain):
+            code = g.f_code
+            if code.co_name not in _INLINED:
+                node = [child_key(node, getattr(code, "co_qualname", code.co_name)), 0]
+            nodes[id(g)] = node
+            self.frames.append(g)
+        return node
 
     def field(self, x: Any) -> Tensor:
         """``x`` as a field ``[B, N, ...]``: shaped tensors pass, others broadcast."""
@@ -102,9 +142,15 @@ class AggregateEngine:
     devices.
 
     Example:
+        >>> import torch
+        >>> from scarlib.aggregate import AggregateEngine, knn, sense
+        >>> from scarlib.aggregate.lib import distance_to
         >>> eng = AggregateEngine(lambda: distance_to(sense("source")), num_envs=4, n=100)
-        >>> topo = knn(torch.rand(4, 100, 2))
-        >>> d = eng.step(topo, {"source": torch.arange(100).expand(4, 100) == 0}, rounds=20)  # [4, 100]
+        >>> topo = knn(torch.rand(4, 100, 2), k=5, symmetric=True)
+        >>> sensors = {"source": torch.arange(100).expand(4, 100) == 0}
+        >>> d = eng.step(topo, sensors, rounds=20)
+        >>> d.shape, bool((d[:, 0] == 0).all())
+        (torch.Size([4, 100]), True)
     """
 
     def __init__(self, program: Callable[[], Any], num_envs: int, n: int, device: str | torch.device = "cpu"):
@@ -114,28 +160,21 @@ class AggregateEngine:
         self.device = torch.device(device)
         self.round_count = 0
         self._ctx = _Round(self)
-        self._keys: dict[tuple, str] = {}
-        self._key_owner: dict[str, tuple] = {}
+        self._names: dict[tuple[str, str, int], str] = {}  # (parent key, name, ordinal) -> key, reused
+        self._expect: frozenset[str] | None = None  # keys of a loaded state, checked in the next round
         self._mid = torch.arange(self.n, device=self.device).expand(self.num_envs, self.n)
 
     # ---- alignment keys ------------------------------------------------------------------------------------
 
-    def _key(self, path: tuple, count: int) -> str:
-        key = self._keys.get((path, count))
+    def _child_key(self, node: list, name: str) -> str:
+        """The key of the next call (of ``name``) made by the call ``node``; advances its counter."""
+        parent, ordinal = node[0], node[1]
+        node[1] = ordinal + 1
+        cache = (parent, name, ordinal)
+        key = self._names.get(cache)
         if key is None:
-            tag, frames = path
-            text = "/".join(
-                f"{os.path.basename(c.co_filename)}:{c.co_qualname}:{c.co_firstlineno}@{lasti}"
-                for c, lasti in reversed(frames)
-            )
-            key = f"{tag}|{text}#{count}"
-            while key in self._key_owner and self._key_owner[key] != (
-                path,
-                count,
-            ):  # distinct sites, same text
-                key += "'"
-            self._key_owner[key] = (path, count)
-            self._keys[(path, count)] = key
+            step = f"{name}:{ordinal}"
+            key = self._names[cache] = f"{parent}/{step}" if parent else step
         return key
 
     # ---- running -------------------------------------------------------------------------------------------
@@ -156,18 +195,43 @@ class AggregateEngine:
 
     def _round(self, ctx: _Round) -> Any:
         ctx.domain = ctx.domain_flat = None
-        ctx.counts.clear()
         ctx.cur = {}
-        ctx.root = sys._getframe()
+        ctx.rejected = []
+        ctx.nodes = {id(sys._getframe()): ["", 0]}
         _ACTIVE.append(ctx)
         try:
             out = self.program()
         finally:
             _ACTIVE.pop()
-            ctx.root = None
+            ctx.nodes = {}
+            ctx.frames.clear()
+        if self._expect is not None:
+            self._check_loaded(ctx)
         ctx.prev = ctx.cur
         self.round_count += 1
         return out
+
+    def _check_loaded(self, ctx: _Round) -> None:
+        """First round after :meth:`load_state_dict`: fail if the program no longer fits the loaded state."""
+        loaded, rejected = self._expect, list(dict.fromkeys(ctx.rejected))
+        assert loaded is not None
+        missing = [k for k in ctx.cur if k not in loaded]
+        unused = sorted(loaded.difference(ctx.cur))
+        if rejected or (missing and unused):
+            parts = []
+            if rejected:
+                parts.append(f"{len(rejected)} stored value(s) do not fit (arity, shape or dtype): {_few(rejected)}")
+            if missing and unused:
+                parts.append(
+                    f"the program uses {len(missing)} key(s) the state lacks: {_few(missing)}; "
+                    f"{len(unused)} loaded key(s) go unused: {_few(unused)}"
+                )
+            raise StateMismatchError(
+                "the loaded aggregate state does not match this program (its aggregate calls changed since the "
+                f"state was saved): {'; '.join(parts)}. Nothing was updated; call reset() to discard the loaded "
+                "state deliberately."
+            )
+        self._expect = None
 
     # ---- state ---------------------------------------------------------------------------------------------
 
@@ -175,12 +239,25 @@ class AggregateEngine:
         """Forget all ``rep``/``nbr`` state of the devices of the selected environments (``None`` = all).
 
         Example:
-            >>> eng.reset()                                    # every env starts afresh
-            >>> eng.reset(torch.tensor([True, False, False, False]))  # only env 0
-            >>> eng.step(topo, sensors)                        # env 0 behaves as in its first round
+            >>> import torch
+            >>> from scarlib.aggregate import AggregateEngine, knn, rep
+            >>> eng = AggregateEngine(lambda: rep(0, lambda r: r + 1), num_envs=2, n=3)
+            >>> topo = knn(torch.rand(2, 3, 2), k=2)
+            >>> eng.step(topo, rounds=3)
+            tensor([[3, 3, 3],
+                    [3, 3, 3]])
+            >>> eng.reset(torch.tensor([True, False]))     # only env 0 starts afresh
+            >>> eng.step(topo)
+            tensor([[1, 1, 1],
+                    [4, 4, 4]])
+            >>> eng.reset()                                # every env
+            >>> eng.step(topo)
+            tensor([[1, 1, 1],
+                    [1, 1, 1]])
         """
         if env_mask is None:
             self._ctx.prev = {}
+            self._expect = None
             return
         keep = (~env_mask.to(self.device).bool()).repeat_interleave(self.n)
         self._ctx.prev = {k: (v, keep if p is None else p & keep) for k, (v, p) in self._ctx.prev.items()}
@@ -188,10 +265,23 @@ class AggregateEngine:
     def state_dict(self) -> dict[str, Any]:
         """All state as plain tensors (and ints/strings), for checkpoints; restores bit-identically.
 
+        The layout is versioned (``format``, ``key_scheme``): :meth:`load_state_dict` refuses any other.
+
         Example:
+            >>> import torch
+            >>> from scarlib.aggregate import AggregateEngine, knn, sense
+            >>> from scarlib.aggregate.lib import distance_to
+            >>> program = lambda: distance_to(sense("s"))
+            >>> topo, s = knn(torch.rand(4, 100, 2)), {"s": torch.arange(100).expand(4, 100) < 3}
+            >>> eng = AggregateEngine(program, 4, 100)
+            >>> _ = eng.step(topo, s, rounds=5)
             >>> sd = eng.state_dict()
-            >>> eng2 = AggregateEngine(program, 4, 100); eng2.load_state_dict(sd)
+            >>> sd["format"], sd["key_scheme"]
+            (2, 'call-path/1')
+            >>> eng2 = AggregateEngine(program, 4, 100)
+            >>> eng2.load_state_dict(sd)
             >>> torch.equal(eng.step(topo, s), eng2.step(topo, s))
+            True
         """
         state = {}
         for key, (values, present) in self._ctx.prev.items():
@@ -199,13 +289,40 @@ class AggregateEngine:
             if present is not None:
                 entry["present"] = present.clone()
             state[key] = entry
-        return {"round_count": self.round_count, "num_envs": self.num_envs, "n": self.n, "state": state}
+        return {
+            "format": STATE_FORMAT,
+            "key_scheme": KEY_SCHEME,
+            "round_count": self.round_count,
+            "num_envs": self.num_envs,
+            "n": self.n,
+            "state": state,
+        }
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
-        """Restore what :meth:`state_dict` returned."""
+        """Restore what :meth:`state_dict` returned.
+
+        Raises ``ValueError`` for a state of another format or key scheme (e.g. one saved before keys were call
+        paths) or size; and, in the first round after loading a non-empty state, :class:`StateMismatchError`
+        when the program's aggregate calls no longer match the state's keys (instead of silently restarting
+        them from their initial values).
+        """
+        fmt, scheme = d.get("format", 1), d.get("key_scheme")
+        if fmt != STATE_FORMAT or scheme != KEY_SCHEME:
+            raise ValueError(
+                f"aggregate engine state has format {fmt!r} with key scheme {scheme!r}; this version reads only "
+                f"format {STATE_FORMAT} with key scheme {KEY_SCHEME!r}"
+                + (
+                    " (format 1 keyed state by source line numbers and bytecode offsets, which cannot be mapped "
+                    "to call paths: start from a fresh state)"
+                    if fmt == 1
+                    else ""
+                )
+            )
         if (d["num_envs"], d["n"]) != (self.num_envs, self.n):
-            raise ValueError("state_dict is for a different number of environments or devices")
-        self.round_count = int(d["round_count"])
+            raise ValueError(
+                f"state_dict is for {d['num_envs']} environments x {d['n']} devices, "
+                f"the engine has {self.num_envs} x {self.n}"
+            )
         prev: dict[str, Entry] = {}
         for key, entry in d["state"].items():
             present = entry.get("present")
@@ -213,4 +330,12 @@ class AggregateEngine:
                 tuple(v.to(self.device).clone() for v in entry["values"]),
                 None if present is None else present.to(self.device).clone(),
             )
+        self.round_count = int(d["round_count"])
         self._ctx.prev = prev
+        self._ctx.rejected = []
+        self._expect = frozenset(prev) if prev else None
+
+
+def _few(keys: list[str], limit: int = 3) -> str:
+    shown = ", ".join(repr(k) for k in keys[:limit])
+    return shown + (f" and {len(keys) - limit} more" if len(keys) > limit else "")

@@ -9,7 +9,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .engine import current
+from .engine import _ACTIVE, StateMismatchError, current
 from .field import NbrField, NbrIndex, expand_mask
 
 __all__ = [
@@ -31,6 +31,7 @@ __all__ = [
     "all_hood",
     "argmin_hood",
     "reify_hood",
+    "StateMismatchError",  # re-exported (so ``from scarlib.aggregate import StateMismatchError`` works)
 ]
 
 INF = math.inf
@@ -157,7 +158,10 @@ def rep(init: Any, f: Callable[[Any], Any]) -> Any:
     leaves, spec = _flatten(init)
     prev = ctx.prev.get(key)
     b, n = ctx.b, ctx.n
-    if prev is None or len(prev[0]) != len(leaves):
+    if prev is not None and len(prev[0]) != len(leaves):
+        ctx.rejected.append(key)
+        prev = None
+    if prev is None:
         state = [ctx.field(x) for x in leaves]
     else:
         values, present = prev
@@ -182,7 +186,10 @@ def _gather(ctx: Any, key: str, e: Tensor) -> tuple[Tensor, Tensor]:
     b, n, k = ctx.b, ctx.n, topo.k
     prev = ctx.prev.get(key)
     rest = e.shape[2:]
-    if prev is None or prev[0][0].shape[1:] != rest or prev[0][0].dtype != e.dtype:
+    if prev is not None and (prev[0][0].shape[1:] != rest or prev[0][0].dtype != e.dtype):
+        ctx.rejected.append(key)
+        prev = None
+    if prev is None:
         cache = topo._cache
         mask = cache.get("none")
         if mask is None:
@@ -225,7 +232,10 @@ def share(init: Any, f: Callable[[NbrField], Any]) -> Any:
     b, n = ctx.b, ctx.n
     prev = ctx.prev.get(key)
     own = ctx.field(init)
-    if prev is not None and prev[0][0].shape[1:] == own.shape[2:]:
+    if prev is not None and prev[0][0].shape[1:] != own.shape[2:]:
+        ctx.rejected.append(key)
+        prev = None
+    if prev is not None:
         (flat,), present = prev
         last = flat.view(b, n, *own.shape[2:])
         own = (
@@ -312,7 +322,23 @@ def _zeros(topo: Any, shape: tuple, dtype: torch.dtype) -> Tensor:
 
 def _masked(nf: NbrField, fill: Any) -> Tensor:
     v = nf.values
+    if _all_valid(nf.mask):
+        return v
     return torch.where(expand_mask(nf.mask, v), v, fill)
+
+
+def _all_valid(mask: Tensor) -> bool:
+    """Whether ``mask`` is the current topology's mask and that has no invalid slot (checked once per topology,
+    e.g. always true for ``knn`` with ``k < N``): folds then skip masking."""
+    if not _ACTIVE:
+        return False
+    topo = _ACTIVE[-1].topology
+    if mask is not topo.mask:
+        return False
+    full = topo._cache.get("all_valid")
+    if full is None:
+        full = topo._cache["all_valid"] = bool(topo.mask.all())
+    return full
 
 
 def _extreme(dtype: torch.dtype, largest: bool) -> Any:
