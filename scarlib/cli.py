@@ -140,6 +140,8 @@ def _train(cfg: DictConfig) -> float | None:
             _OWNERSHIP.remove_created([".hydra", f"{hc.job.name}.log", LOCK_NAME])
         _fail(str(err), code)
 
+    from scarlib.runtime.cpu import configure_cpu
+
     try:
         if cfg.resume:
             trainer = Trainer.from_checkpoint(cfg.resume, _resume_overrides(list(hc.overrides.task), cfg))
@@ -148,6 +150,7 @@ def _train(cfg: DictConfig) -> float | None:
     except (ValueError, CheckpointError) as err:
         failed(err, 2, written_by_trainer=False)
         return None
+    configure_cpu(trainer.cfg.threads)  # process-wide, so set here (a resume: the run's own setting)
     try:
         summary = trainer.run()
     except RunFinished as done:

@@ -125,3 +125,17 @@ def test_typo_or_wrong_type_fails_at_compose(override, key):
 def test_make_env_typo_fails():
     with pytest.raises(Exception, match="deltaa"):
         scarlib.make_env("flocking", deltaa=1)
+
+
+def test_make_env_composes_scarlibs_config_inside_a_users_hydra_app(tmp_path):
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    import scarlib
+
+    (tmp_path / "config.yaml").write_text("task:\n  name: not_scarlib\n")
+    with initialize_config_dir(config_dir=str(tmp_path), version_base=None):
+        outer = GlobalHydra.instance().hydra
+        env = scarlib.make_env("leader", n_agents=12)
+        assert env.task.name == "leader" and env.n_agents == 12
+        assert GlobalHydra.instance().hydra is outer, "the user's Hydra state is restored"

@@ -15,7 +15,8 @@ CONFIG_MODULE = "scarlib.conf"
 
 
 def compose_config(overrides: Sequence[str] = (), config_name: str = "config") -> DictConfig:
-    """Compose the packaged configuration with Hydra's compose API (outside ``scarlib-train``).
+    """Compose scarlib's packaged configuration with Hydra's compose API, whatever Hydra state is global (inside a
+    user's own ``@hydra.main`` app too: that app's config is set aside for the call and restored after).
 
     Example::
 
@@ -26,10 +27,13 @@ def compose_config(overrides: Sequence[str] = (), config_name: str = "config") -
     from hydra.core.global_hydra import GlobalHydra
 
     register_configs()
-    if GlobalHydra.instance().is_initialized():
-        return compose(config_name=config_name, overrides=list(overrides))
-    with initialize_config_module(config_module=CONFIG_MODULE, version_base=None):
-        return compose(config_name=config_name, overrides=list(overrides))
+    outer = GlobalHydra.instance().hydra  # a user's own @hydra.main app, say: set aside, never composed from
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(config_module=CONFIG_MODULE, version_base=None):
+            return compose(config_name=config_name, overrides=list(overrides))
+    finally:
+        GlobalHydra.instance().hydra = outer  # initialize_* may have swapped the singleton: look it up again
 
 
 def to_container(node: Any) -> Any:

@@ -38,7 +38,6 @@ from scarlib.runtime.checkpoint import (
 )
 from scarlib.runtime.collector_state import pending_observation, restore_pending_observation
 from scarlib.runtime.config import build_algorithm, build_env, validate_config
-from scarlib.runtime.cpu import configure_cpu
 from scarlib.runtime.evaluation import final_metrics, greedy_rollout
 from scarlib.runtime.rundir import RunLock
 
@@ -121,7 +120,6 @@ class Trainer:
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         self.command = command
-        configure_cpu(cfg.threads)
         seed_everything(cfg.seed)
         t = cfg.trainer
         self.env = build_env(cfg.task, cfg.observation, t.num_envs, seed=cfg.seed, device=cfg.device)
