@@ -166,8 +166,22 @@ def _train(cfg: DictConfig) -> float | None:
     return summary["final"].get("reward_mean")
 
 
+def _plain_logging() -> None:
+    """TorchRL's logger prints coloured lines to stdout on its own; route it through the app's plain handlers
+    (console and the run's log file) instead, warnings and above."""
+    import logging
+
+    torchrl_log = logging.getLogger("torchrl")
+    import torchrl  # noqa: F401 - configures its logger on import; reconfigure after
+
+    torchrl_log.handlers.clear()
+    torchrl_log.propagate = True
+    torchrl_log.setLevel(logging.WARNING)
+
+
 def train() -> None:
     """``scarlib-train [overrides]``: train one experiment (or a sweep with ``-m``)."""
+    _plain_logging()
     _train()
 
 

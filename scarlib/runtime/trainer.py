@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import errno
 import json
+import logging
 import os
 import platform
 import random
@@ -44,6 +45,8 @@ from scarlib.runtime.rundir import RunLock
 TIMING_COLUMNS = ["iteration", "wall_s", "collect_s", "train_s", "eval_s", "agent_steps_per_s"]
 EVAL_METRICS = ("nn_dist_mean", "nn_dist_min", "min_pair_distance", "collision_fraction", "reward_mean")
 
+
+log = logging.getLogger("scarlib.train")
 
 __all__ = ["Trainer", "TrainerCallback", "NumericError", "RunFinished", "command_line"]
 
@@ -186,7 +189,8 @@ class Trainer:
         fpb = self.cfg.trainer.frames_per_batch
         return Collector(self.env, self.algorithm.collection_policy, frames_per_batch=fpb,
                          total_frames=fpb * remaining_iterations, device=self.cfg.device,
-                         exploration_type=ExplorationType.RANDOM, trust_policy=True)
+                         exploration_type=ExplorationType.RANDOM, trust_policy=True,
+                         auto_register_policy_transforms=False)  # feed-forward policies need no InitTracker
 
     def evaluate(self) -> dict[str, float]:
         """Greedy policy on the fixed evaluation layouts (the eval env is re-seeded every time)."""
@@ -328,6 +332,9 @@ class Trainer:
 
     def _run(self, state: dict[str, Any] | None, start: int) -> dict[str, Any]:
         t = self.cfg.trainer
+        c = self.cfg
+        log.info("%s %s/%s/%s, %d agents, iterations %d..%d, in %s", "resuming" if state else "training",
+                 c.task.name, c.algorithm.name, c.mode.name, self.n_agents, start + 1, t.iterations, self.run_dir)
         collector = self._collector(t.iterations - start)
         if state:
             self.load_state_dict(state, collector)
@@ -376,6 +383,8 @@ class Trainer:
                     t1 = time.perf_counter()
                     self.last_eval = self.evaluate()
                     row.update(self.last_eval)
+                    log.info("iteration %d: %s", self.iteration,
+                             " ".join(f"{k}={v:.4g}" for k, v in self.last_eval.items()))
                     eval_s = time.perf_counter() - t1
                 self._check_finite(row, self.iteration)
                 wall = collect_s + train_s + eval_s
@@ -405,6 +414,7 @@ class Trainer:
             "git_commit": git_commit(), "command": self.command, "python_executable": sys.executable,
         }
         write_atomically(self.run_dir / "summary.json", json.dumps(summary, indent=2).encode())
+        log.info("finished at iteration %d (%.1f s of training); summary.json written", self.iteration, self.wall_s)
         return summary
 
 
