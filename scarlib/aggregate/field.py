@@ -26,9 +26,12 @@ class NbrIndex:
     """The choice of one neighbour slot per device, as returned by :func:`argmin_hood`.
 
     Example:
-        >>> ix = argmin_hood(nbr(g))           # per device, the neighbour with the smallest g
-        >>> nbr_vector()[ix]                    # [B, N, 2]: vector towards it (zeros without neighbours)
-        >>> ix.valid                            # [B, N] whether a neighbour (or self) was chosen
+        >>> import torch
+        >>> from scarlib.aggregate import argmin_hood, mid, nbr, radius, run_program
+        >>> pos = torch.tensor([[[0.0, 0], [1, 0], [3, 0], [9, 0]]])   # 0 - 1 - 2   3
+        >>> ix = run_program(lambda: argmin_hood(nbr(mid())), pos, 2, neighbourhood=lambda p: radius(p, 2.5))
+        >>> ix.slot.tolist(), ix.valid.tolist()   # per device, the slot of the neighbour with the smallest id
+        ([[0, 0, 0, 0]], [[True, True, True, False]])
     """
 
     __slots__ = ("slot", "valid", "is_self")
@@ -47,9 +50,14 @@ class NbrField:
     scalars.
 
     Example:
-        >>> nf = nbr(d) + nbr_range()           # NbrField: values [B,N,K], mask [B,N,K]
-        >>> nf.values.shape, nf.mask.shape, nf.self_value.shape
-        >>> min_hood(nf)                        # fold to a field [B, N]
+        >>> import torch
+        >>> from scarlib.aggregate import mid, min_hood, nbr, nbr_range, radius, run_program
+        >>> pos = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]])              # 0 - 1 - 2
+        >>> nf = run_program(lambda: nbr(mid() * 1.0) + nbr_range(), pos, 2, neighbourhood=lambda p: radius(p, 2.5))
+        >>> nf.values.shape, nf.mask.tolist(), nf.self_value.tolist()       # values [B, N, K], mask [B, N, K]
+        (torch.Size([1, 3, 2]), [[[True, False], [True, True], [True, False]]], [[0.0, 1.0, 2.0]])
+        >>> nf.values[nf.mask].tolist()                                     # neighbour id + range
+        [2.0, 1.0, 4.0, 3.0]
     """
 
     __slots__ = ("values", "mask", "_self")

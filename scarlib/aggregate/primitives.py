@@ -76,9 +76,10 @@ def mid() -> Tensor:
     """Each device's index in its environment, long ``[B, N]``.
 
     Example:
-        >>> i = mid()                      # [[0, 1, ..., N-1], ...]
-        >>> is_first = mid() == 0
-        >>> distance_to(mid() == 0)
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> run_program(lambda: mid() * 10, pos, 1, neighbourhood=line)
+        tensor([[ 0, 10, 20]])
     """
     return current().engine._mid
 
@@ -87,9 +88,10 @@ def sense(name: str) -> Tensor:
     """The sensor field ``name`` given to :meth:`AggregateEngine.step` (``[B, N, ...]``).
 
     Example:
-        >>> src = sense("source")          # bool [B, N]
-        >>> distance_to(src)
-        >>> step(topo, sensors={"source": src_tensor})
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> run_program(lambda: sense("x") + 1, pos, 1, {"x": torch.tensor([[1.0, 2, 3]])}, line)
+        tensor([[2., 3., 4.]])
     """
     ctx = current()
     try:
@@ -102,9 +104,12 @@ def mux(c: Any, a: Any, b: Any) -> Any:
     """Pointwise choice ``a`` where ``c`` else ``b`` (both sides evaluated); trees and NbrFields supported.
 
     Example:
-        >>> mux(sense("source"), 0.0, d)
-        >>> mux(c, (x, y), (x2, y2))       # tuples choose leaf by leaf
-        >>> mux(nbr(p) == mid(), nbr(v), 0.0)  # NbrField result
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> run_program(lambda: mux(mid() > 0, 1.0, -1.0), pos, 1, neighbourhood=line)
+        tensor([[-1.,  1.,  1.]])
+        >>> run_program(lambda: mux(mid() > 0, (mid(), 1.0), (-mid(), -1.0)), pos, 1, neighbourhood=line)  # leaves
+        (tensor([[0, 1, 2]]), tensor([[-1.,  1.,  1.]]))
     """
     if isinstance(a, (tuple, list, dict)) or isinstance(b, (tuple, list, dict)):
         la, spec = _flatten(a)
@@ -149,9 +154,12 @@ def rep(init: Any, f: Callable[[Any], Any]) -> Any:
     ``init`` / the result may be a field, a scalar (broadcast) or a tuple/list/dict of them.
 
     Example:
-        >>> rounds = rep(0, lambda r: r + 1)
-        >>> d = rep(math.inf, lambda d: mux(src, 0.0, min_hood(nbr(d) + nbr_range())))
-        >>> x, v = rep((x0, v0), lambda s: (s[0] + s[1], s[1]))
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> run_program(lambda: rep(0, lambda r: r + 1), pos, 3, neighbourhood=line)  # rounds so far
+        tensor([[3, 3, 3]])
+        >>> run_program(lambda: rep((0.0, 1.0), lambda s: (s[0] + s[1], s[1] * 2)), pos, 3, neighbourhood=line)[0]
+        tensor([[7., 7., 7.]])
     """
     ctx = current()
     key = ctx.site("rep")
@@ -206,9 +214,12 @@ def nbr(e: Any) -> NbrField:
     """Neighbours' values of ``e`` from their latest completed round (masked where they did not export here).
 
     Example:
-        >>> nf = nbr(d)                    # NbrField: values [B,N,K], self_value = d
-        >>> min_hood(nbr(d) + nbr_range())
-        >>> any_hood(nbr(alarm))
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> run_program(lambda: sum_hood(nbr(mid() * 1.0)), pos, 1, neighbourhood=line)  # round 1: nobody exported
+        tensor([[0., 0., 0.]])
+        >>> run_program(lambda: sum_hood(nbr(mid() * 1.0)), pos, 2, neighbourhood=line)  # sum of the neighbours' ids
+        tensor([[1., 2., 1.]])
     """
     ctx = current()
     key = ctx.site("nbr")
@@ -223,9 +234,11 @@ def share(init: Any, f: Callable[[NbrField], Any]) -> Any:
     """``share``: ``f`` receives the neighbours' (and own) previous results here; the result is exported.
 
     Example:
-        >>> d = share(math.inf, lambda nd: mux(src, 0.0, min_hood(nd + nbr_range())))  # one-call gradient
-        >>> count = share(0, lambda nc: 1 + sum_hood(nc))
-        >>> heard = share(False, lambda nh: src | any_hood(nh))
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> gradient = lambda: share(math.inf, lambda nd: mux(mid() == 0, 0.0, min_hood(nd + nbr_range())))
+        >>> run_program(gradient, pos, 3, neighbourhood=line)  # one round per hop
+        tensor([[0., 1., 3.]])
     """
     ctx = current()
     key = ctx.site("share")
@@ -255,9 +268,11 @@ def branch(c: Any, then_fn: Callable[[], Any], else_fn: Callable[[], Any]) -> An
     the devices of its domain, so a device only sees neighbours that took the same side.
 
     Example:
-        >>> branch(sense("obstacle"), lambda: math.inf, lambda: distance_to(sense("source")))
-        >>> branch(mid() < 10, lambda: mid() * 1.0, lambda: -1.0)
-        >>> branch(c, lambda: (a, b), lambda: (b, a))
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> count = lambda: branch(mid() < 2, lambda: sum_hood(nbr(1.0)), lambda: -1.0)
+        >>> run_program(count, pos, 2, neighbourhood=line)  # device 1 does not hear device 2 (other side)
+        tensor([[ 1.,  1., -1.]])
     """
     ctx = current()
     c = ctx.field(c).bool()
@@ -289,9 +304,10 @@ def nbr_range() -> NbrField:
     """Distance to each neighbour, ``[B, N, K]`` (self value 0).
 
     Example:
-        >>> min_hood(nbr_range())          # distance to the nearest neighbour
-        >>> nbr(d) + nbr_range()
-        >>> sum_hood(nbr_range() < 0.1)
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> run_program(lambda: min_hood(nbr_range()), pos, 1, neighbourhood=line)  # to the nearest neighbour
+        tensor([[1., 1., 2.]])
     """
     topo = current().topology
     return NbrField(topo.dist, topo.mask, lambda: _zeros(topo, topo.dist.shape[:2], topo.dist.dtype))
@@ -301,9 +317,12 @@ def nbr_vector() -> NbrField:
     """Vector to each neighbour (its position minus own), ``[B, N, K, 2]`` (self value 0).
 
     Example:
-        >>> nbr_vector()[argmin_hood(nbr(g))]   # towards the neighbour closest to the source
-        >>> mean_hood(nbr_vector())             # towards the neighbours' centroid
-        >>> reify_hood(nbr_vector())            # [B, N, K, 2]
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> run_program(lambda: sum_hood(nbr_vector()), pos, 1, neighbourhood=line)
+        tensor([[[ 1.,  0.],
+                 [ 1.,  0.],
+                 [-2.,  0.]]])
     """
     topo = current().topology
     return NbrField(topo.vec, topo.mask, lambda: _zeros(topo, (*topo.vec.shape[:2], 2), topo.vec.dtype))
@@ -356,9 +375,11 @@ def foldhood(
     """Fold ``op`` over the valid neighbours' values starting from ``init`` (a loop over the K slots).
 
     Example:
-        >>> foldhood(0.0, torch.add, nbr(x))              # like sum_hood
-        >>> foldhood(math.inf, torch.minimum, nbr(d) + nbr_range())
-        >>> foldhood(0, lambda a, v: a | v, nbr(bits), include_self=True)
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> total = lambda: foldhood(0.0, torch.add, nbr(mid() * 1.0), include_self=True)  # own id + neighbours'
+        >>> run_program(total, pos, 2, neighbourhood=line)
+        tensor([[1., 3., 3.]])
     """
     v = nf.values
     acc = torch.as_tensor(init, dtype=v.dtype, device=v.device).expand(*v.shape[:2], *v.shape[3:])
@@ -374,9 +395,12 @@ def min_hood(nf: NbrField, include_self: bool = False) -> Tensor:
     """Minimum over valid neighbours (+inf / dtype max if none).
 
     Example:
-        >>> min_hood(nbr(d) + nbr_range())
-        >>> min_hood(nbr_range())
-        >>> min_hood(nbr(x), include_self=True)
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> run_program(lambda: min_hood(nbr(mid() * 1.0) + nbr_range()), pos, 2, neighbourhood=line)
+        tensor([[2., 1., 3.]])
+        >>> run_program(lambda: min_hood(nbr(mid() * 1.0)), pos, 1, neighbourhood=line)  # nobody exported yet
+        tensor([[inf, inf, inf]])
     """
     r = _masked(nf, _extreme(nf.values.dtype, True)).amin(2)
     return torch.minimum(r, nf.self_value) if include_self else r
@@ -386,9 +410,12 @@ def max_hood(nf: NbrField, include_self: bool = False) -> Tensor:
     """Maximum over valid neighbours (-inf / dtype min if none).
 
     Example:
-        >>> max_hood(nbr(x))
-        >>> max_hood(nbr(priority), include_self=True)
-        >>> max_hood(nbr_range())
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> run_program(lambda: max_hood(nbr(mid() * 1.0)), pos, 2, neighbourhood=line)
+        tensor([[1., 2., 1.]])
+        >>> run_program(lambda: max_hood(nbr(mid() * 1.0), include_self=True), pos, 1, neighbourhood=line)
+        tensor([[0., 1., 2.]])
     """
     r = _masked(nf, _extreme(nf.values.dtype, False)).amax(2)
     return torch.maximum(r, nf.self_value) if include_self else r
@@ -398,9 +425,10 @@ def sum_hood(nf: NbrField, include_self: bool = False) -> Tensor:
     """Sum over valid neighbours (0 if none).
 
     Example:
-        >>> sum_hood(nbr(1.0))             # number of (exporting) neighbours
-        >>> sum_hood(nbr(x), include_self=True)
-        >>> sum_hood(nbr_vector())         # [B, N, 2]
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> run_program(lambda: sum_hood(nbr(1.0)), pos, 2, neighbourhood=line)  # number of neighbours
+        tensor([[1., 2., 1.]])
     """
     r = _masked(nf, 0).sum(2)
     return r + nf.self_value if include_self else r
@@ -410,9 +438,10 @@ def mean_hood(nf: NbrField, include_self: bool = False) -> Tensor:
     """Mean over valid neighbours (0 if none).
 
     Example:
-        >>> mean_hood(nbr(x))
-        >>> mean_hood(nbr_vector())        # towards the centroid of the neighbours
-        >>> mean_hood(nbr(x), include_self=True)
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> run_program(lambda: mean_hood(nbr(mid() * 1.0)), pos, 2, neighbourhood=line)
+        tensor([[1., 1., 1.]])
     """
     s = _masked(nf, 0).sum(2)
     count = nf.mask.sum(2)
@@ -426,9 +455,10 @@ def any_hood(nf: NbrField, include_self: bool = False) -> Tensor:
     """Whether any valid neighbour's value is true (False if none).
 
     Example:
-        >>> any_hood(nbr(alarm))
-        >>> any_hood(nbr_range() < 0.05)
-        >>> any_hood(nbr(x), include_self=True)
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> run_program(lambda: any_hood(nbr(mid() == 2)), pos, 2, neighbourhood=line)
+        tensor([[False,  True, False]])
     """
     r = (nf.values.bool() & expand_mask(nf.mask, nf.values)).any(2)
     return r | nf.self_value.bool() if include_self else r
@@ -438,9 +468,10 @@ def all_hood(nf: NbrField, include_self: bool = False) -> Tensor:
     """Whether all valid neighbours' values are true (True if none).
 
     Example:
-        >>> all_hood(nbr(ready))
-        >>> all_hood(nbr_range() > 0.1)
-        >>> all_hood(nbr(x), include_self=True)
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> run_program(lambda: all_hood(nbr(mid() > 0)), pos, 2, neighbourhood=line)
+        tensor([[ True, False,  True]])
     """
     r = (nf.values.bool() | ~expand_mask(nf.mask, nf.values)).all(2)
     return r & nf.self_value.bool() if include_self else r
@@ -452,9 +483,14 @@ def argmin_hood(nf: NbrField, include_self: bool = False) -> NbrIndex:
     With ``include_self`` the device itself is chosen when its value is <= every neighbour's.
 
     Example:
-        >>> ix = argmin_hood(nbr(g))
-        >>> nbr_vector()[ix]               # [B, N, 2]; zeros where there is no valid neighbour
-        >>> nbr(value)[ix]
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> run_program(lambda: nbr_vector()[argmin_hood(nbr(mid() * 1.0))], pos, 2, neighbourhood=line)
+        tensor([[[ 1.,  0.],
+                 [-1.,  0.],
+                 [-2.,  0.]]])
+        >>> run_program(lambda: nbr(mid())[argmin_hood(nbr(mid()), include_self=True)], pos, 2, neighbourhood=line)
+        tensor([[0, 0, 1]])
     """
     vals, slot = _masked(nf, _extreme(nf.values.dtype, True)).min(2)
     valid = nf.mask.any(2)
@@ -468,8 +504,11 @@ def reify_hood(nf: NbrField, fill: Any = 0.0) -> Tensor:
     """The neighbours' values ``[B, N, K, ...]`` in topology order (nearest first), ``fill`` where invalid.
 
     Example:
-        >>> reify_hood(nbr_vector())       # [B, N, K, 2]
-        >>> reify_hood(nbr(x), fill=math.nan)
-        >>> reify_hood(nbr_range()).flatten(2)
+        >>> from scarlib.aggregate import radius, run_program
+        >>> pos, line = torch.tensor([[[0.0, 0], [1, 0], [3, 0]]]), lambda p: radius(p, 2.5)  # 0 - 1 - 2
+        >>> run_program(lambda: reify_hood(nbr(mid() * 1.0), fill=-1.0), pos, 2, neighbourhood=line)
+        tensor([[[ 1., -1.],
+                 [ 0.,  2.],
+                 [ 1., -1.]]])
     """
     return _masked(nf, fill)
