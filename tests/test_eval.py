@@ -72,8 +72,10 @@ def test_schema(evaluated):
             assert s[m]["mean"] == pytest.approx(vals.mean())
             assert s[m]["std"] == pytest.approx(vals.std(ddof=1))
     assert ev["command"].startswith("scarlib-eval run_dir=")
-    assert {"random", "stand_still"} == set(ev["baselines"])
+    # the heuristic is there when the task offers one (Task.heuristic_actions); see test_heuristic_baseline
+    assert {"random", "stand_still"} <= set(ev["baselines"]) <= {"random", "stand_still", "heuristic"}
     assert "note" in ev["baselines"]["stand_still"]  # flocking has no stay action: emulated
+    assert ev["recordings"] == {"8": "recordings/eval_n8.mcap", "12": "recordings/eval_n12.mcap"}
 
 
 def test_values_match_recorded_positions(ctde_run, evaluated):
@@ -119,7 +121,9 @@ def test_dtde_other_n_fails(dtde_run, capsys):
     with pytest.raises(EvalError, match="runs only at its own n_agents=8"):
         evaluate_run(dtde_run, n_agents=[12], seeds=2, steps=2, write=False)
     assert main([f"run_dir={dtde_run}", "n_agents=[8,12]", "seeds=2", "steps=2"]) == 2
-    assert "cannot evaluate at n_agents=12" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "cannot evaluate at n_agents=12" in err and "allowed values: [8]" in err
+    assert not (dtde_run / "eval").exists() and not list(dtde_run.glob("recordings/eval_n*"))  # N=8 not run
     ev = evaluate_run(dtde_run, seeds=2, steps=2, baselines=False, write=False)  # default N: its own
     assert {r["n_agents"] for r in ev["results"]} == {8}
 

@@ -214,8 +214,124 @@ def test_signal_closes_file(tmp_path: Path, sig: int) -> None:
         summary = make_reader(f).get_summary()  # seeking reader: needs the footer and summary section
     assert summary is not None and summary.statistics.message_count == 2 * 10
     rec = read_recording(path)
-    assert rec.complete
+    # a valid file with every step written so far, but the episode was cut short: never "complete"
+    assert not rec.complete and rec.status == f"incomplete: interrupted by {signal.Signals(sig).name}"
+    assert not recording_summary(path)["complete"] and recording_summary(path)["footer"]
     np.testing.assert_array_equal(rec.positions, _child_positions(10))
+
+
+IGNORING_CHILD = textwrap.dedent(
+    """
+    import signal, sys
+    import numpy as np
+    from scarlib.logging.mcap_recorder import McapRecorder
+
+    path, steps = sys.argv[1], int(sys.argv[2])
+    rng = np.random.default_rng(0)
+    rec = McapRecorder(path, {"seed": "0"})
+    print(signal.getsignal(signal.SIGINT) == signal.SIG_IGN, flush=True)
+    for t in range(steps):
+        rec.add_step(t, rng.uniform(-5, 5, size=(2, 7, 2)).astype(np.float32), metrics={"t": t})
+        if t == 3:
+            print("ready", flush=True)
+            sys.stdin.readline()  # the parent sends SIGINT, then a line
+    rec.close()
+    print("done", flush=True)
+    """
+)
+
+
+def test_ignored_sigint_stays_ignored(tmp_path: Path) -> None:
+    """A background job (SIGINT ignored, as a shell's ``cmd &`` sets it) goes on recording through a SIGINT."""
+    script = tmp_path / "child.py"
+    script.write_text(IGNORING_CHILD)
+    path, steps = tmp_path / "bg.mcap", 12
+    env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(path), str(steps)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )
+    assert proc.stdout is not None and proc.stdin is not None
+    assert proc.stdout.readline().strip() == "True"  # still ignored with a recorder open
+    assert proc.stdout.readline().strip() == "ready"
+    proc.send_signal(signal.SIGINT)
+    proc.stdin.write("go\n")
+    proc.stdin.flush()
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and out.strip() == "done"
+    rec = read_recording(path)
+    assert rec.complete and rec.status == "complete"
+    np.testing.assert_array_equal(rec.steps, np.arange(steps))  # nothing lost after the SIGINT
+    np.testing.assert_array_equal(rec.positions, _child_positions(steps))
+
+
+def test_import_installs_nothing_and_close_restores_handlers(tmp_path: Path) -> None:
+    code = textwrap.dedent(
+        """
+        import atexit, signal
+        hooks = []  # atexit hooks of the recorder's module that are registered now
+        register, unregister = atexit.register, atexit.unregister
+        def spy_register(f, *a, **k):
+            if f.__module__ == "scarlib.logging.mcap_recorder":
+                hooks.append(f)
+            return register(f, *a, **k)
+        def spy_unregister(f):
+            while f in hooks:
+                hooks.remove(f)
+            return unregister(f)
+        atexit.register, atexit.unregister = spy_register, spy_unregister
+        before = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
+        import scarlib.logging.mcap_recorder as m
+        after = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
+        assert after == before and hooks == [], (before, after, hooks)
+        mine = lambda s, f: None
+        signal.signal(signal.SIGTERM, mine)
+        a, b = m.McapRecorder(r"{0}/a.mcap"), m.McapRecorder(r"{0}/b.mcap")
+        assert signal.getsignal(signal.SIGTERM) is m._on_signal and len(hooks) == 1
+        a.close()
+        assert signal.getsignal(signal.SIGTERM) is m._on_signal and len(hooks) == 1  # b is still open
+        b.close()
+        assert signal.getsignal(signal.SIGTERM) is mine and signal.getsignal(signal.SIGINT) is before[0]
+        assert hooks == []
+        print("ok")
+        """
+    ).replace("{0}", str(tmp_path))
+    env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr
+
+
+def test_incomplete_episodes_never_read_complete(tmp_path: Path) -> None:
+    frame = np.zeros((1, 6, 2))
+    short = McapRecorder(tmp_path / "short.mcap", expected_steps=3)
+    short.add_step(0, frame)
+    short.close()
+    assert read_recording(tmp_path / "short.mcap").status == "incomplete: 1 of 3 steps written"
+    with pytest.raises(ZeroDivisionError):
+        with McapRecorder(tmp_path / "raised.mcap") as rec:
+            rec.add_step(0, frame)
+            raise ZeroDivisionError
+    assert read_recording(tmp_path / "raised.mcap").status == "incomplete: the with block raised ZeroDivisionError"
+    rec = McapRecorder(tmp_path / "finally.mcap")
+    try:
+        try:
+            rec.add_step(0, frame)
+            raise KeyError("x")
+        finally:
+            rec.close()  # as a rollout's finally block does
+    except KeyError:
+        pass
+    assert not read_recording(tmp_path / "finally.mcap").complete
+    whole = McapRecorder(tmp_path / "whole.mcap", expected_steps=2)
+    whole.add_step(0, frame)
+    whole.add_step(1, frame)
+    whole.close()
+    assert read_recording(tmp_path / "whole.mcap").complete
+    assert recording_summary(tmp_path / "whole.mcap")["complete"]
 
 
 def test_in_process_signal_chains_to_previous_handler(tmp_path: Path) -> None:
@@ -229,7 +345,9 @@ def test_in_process_signal_chains_to_previous_handler(tmp_path: Path) -> None:
         assert calls == [signal.SIGTERM]
         assert rec.closed
         rec.add_step(1, np.zeros((1, 3, 2)))  # closed by the signal: ignored, not an error
-        assert read_recording(tmp_path / "a.mcap").complete
+        got = read_recording(tmp_path / "a.mcap")
+        assert not got.complete and got.status == "incomplete: interrupted by SIGTERM"
+        assert len(got.steps) == 1  # the step after the signal was not written
     finally:
         signal.signal(signal.SIGTERM, original)
     rec2 = McapRecorder(tmp_path / "b.mcap")

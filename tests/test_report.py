@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -127,7 +128,76 @@ def test_marl_eval_structure(multirun):
 def test_single_run_and_errors(multirun, tmp_path, capsys):
     run = multirun / "2_flocking_dqn_ctde_seed0"
     assert main([f"path={run}", f"out={tmp_path / 'single'}"]) == 0
-    assert "1 run(s) in 1 group(s)" in (tmp_path / "single" / "report.md").read_text()
+    assert "1 finished run(s) in 1 group(s)" in (tmp_path / "single" / "report.md").read_text()
     assert main([f"path={tmp_path / 'nothing'}"]) == 2
     assert main(["pth=x"]) == 2
     assert "allowed keys: path, out" in capsys.readouterr().err
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("report*", "marl_eval.json"))
+    return dst
+
+
+@pytest.fixture(scope="module")
+def damaged(multirun, tmp_path_factory) -> tuple[Path, int, str, float]:
+    """Finished runs beside failed, unfinished and unreadable ones, and one with a corrupt metrics.csv."""
+    root = tmp_path_factory.mktemp("damaged")
+    good = [_copy(multirun / "0_flocking_dqn_ctde_seed0", root / "a_ok"),
+            _copy(multirun / "1_flocking_dqn_ctde_seed1", root / "b_ok")]
+    nosummary = _copy(multirun / "0_flocking_dqn_ctde_seed0", root / "c_killed")
+    (nosummary / "summary.json").unlink()
+    short = _copy(multirun / "1_flocking_dqn_ctde_seed1", root / "d_short")
+    cfg = OmegaConf.load(short / ".hydra" / "config.yaml")
+    cfg.trainer.iterations = 5  # the checkpoint is at 3
+    OmegaConf.save(cfg, short / ".hydra" / "config.yaml")
+    failed = _copy(multirun / "1_flocking_dqn_ctde_seed1", root / "e_failed")
+    (failed / "summary.json").unlink()
+    (failed / "failure.json").write_text(json.dumps({"status": "failed", "error": "loss_qvalue=nan at iteration 2"}))
+    broken = _copy(multirun / "0_flocking_dqn_ctde_seed0", root / "f_badyaml")
+    (broken / ".hydra" / "config.yaml").write_text("task: [flocking\n")
+    badcsv = _copy(multirun / "0_flocking_dqn_ctde_seed0", root / "g_badcsv")
+    text = (badcsv / "metrics.csv").read_text().splitlines()
+    header = text[0].split(",")
+    row = text[1].split(",")
+    row[header.index("frames")] = "x"
+    (badcsv / "metrics.csv").write_text("\n".join([text[0], ",".join(row), *text[2:]]) + "\n")
+    import io
+    from contextlib import redirect_stderr
+
+    err = io.StringIO()
+    with redirect_stderr(err):
+        rc = main([f"path={root}"])
+    expected = np.mean([_last_row(r)["reward_mean"] for r in good])
+    return root, rc, err.getvalue(), expected
+
+
+def test_damaged_runs_are_reported_not_fatal(damaged):
+    root, rc, err, expected = damaged
+    assert rc == 0
+    md = (root / "report.md").read_text()
+    left = _section(md, "## Runs left out")
+    rows = {line.split("|")[1].strip(): line for line in left.splitlines() if line.startswith("| ")}
+    assert set(rows) == {"run", "c_killed", "d_short", "e_failed", "f_badyaml"}
+    assert "| unfinished | no summary.json; newest checkpoint at iteration 3 of 3 |" in rows["c_killed"]
+    assert "| unfinished | newest checkpoint at iteration 3, trainer.iterations=5 |" in rows["d_short"]
+    assert "| failed | loss_qvalue=nan at iteration 2 |" in rows["e_failed"]
+    assert "| unreadable |" in rows["f_badyaml"]
+    skipped = _section(md, "## Files skipped")
+    assert "| f_badyaml/.hydra/config.yaml | cannot parse:" in skipped and "(line 2, column 1)" in skipped
+    assert "| g_badcsv/metrics.csv | row 2, column 'frames': 'x' is not a number |" in skipped
+    for name in ("c_killed", "d_short", "e_failed", "f_badyaml/.hydra/config.yaml", "g_badcsv/metrics.csv"):
+        assert name in err, (name, err)
+    assert "g_badcsv/metrics.csv: row 2, column 'frames': 'x' is not a number" in err
+    # only finished runs are in the groups; the curves use the readable metrics.csv files only
+    groups = _section(md, "## Groups")
+    assert "| 0, 0, 1 | a_ok<br>g_badcsv<br>b_ok |" in groups and "c_killed" not in groups and "e_failed" not in groups
+    curve = _section(md, "Final `reward_mean`")
+    row = next(line for line in curve.splitlines() if line.startswith("| flocking/dqn/ctde/flocking |"))
+    assert float(row.split("|")[2]) == pytest.approx(expected, rel=1e-5)
+    data = json.loads((root / "report.json").read_text())
+    assert {e["run"]: e["status"] for e in data["left_out"]} == {
+        "c_killed": "unfinished", "d_short": "unfinished", "e_failed": "failed", "f_badyaml": "unreadable"}
+    assert [e["file"] for e in data["skipped_files"]] == ["f_badyaml/.hydra/config.yaml", "g_badcsv/metrics.csv"]
+    marl = json.loads((root / "marl_eval.json").read_text())
+    assert set(marl["scarlib"]["flocking/flocking"]["dqn_ctde"]) == {"run_0", "run_1", "run_0_1"}

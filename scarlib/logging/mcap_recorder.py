@@ -8,13 +8,17 @@ Each file holds two channels:
 - ``/metrics``: ``scarlib.Metrics`` (JSON schema, JSON messages), one message per step:
   ``{"step": int, ...}``.
 
-plus a metadata record ``"scarlib"`` (the run's config, seed, ...) and ``"scarlib.recording"`` (delta, dt).
+plus a metadata record ``"scarlib"`` (the run's config, seed, ...), ``"scarlib.recording"`` (delta, dt,
+expected steps) and, written by ``close()``, the end record ``"scarlib.end"`` (complete or not, and why).
 
 Times are simulation time: ``log_time = publish_time = entity timestamp = step * dt`` seconds, in nanoseconds.
 
 Files survive crashes: data is written in small chunks, each flushed to the OS as soon as it is complete (only
-at step boundaries, so a chunk never holds half a step), the recorder is closed on normal exit, SIGINT and
-SIGTERM, and :func:`read_recording` reads a truncated file (e.g. after SIGKILL) up to its last complete chunk.
+at step boundaries, so a chunk never holds half a step), an open recorder is closed at exit and on SIGINT and
+SIGTERM (unless the signal is ignored: then it stays ignored), and :func:`read_recording` reads a truncated
+file (e.g. after SIGKILL) up to its last complete chunk. A file that does not hold the whole episode never
+reads back as complete (:attr:`Recording.complete`, :attr:`Recording.status`). Importing this module installs
+no handler: the first open recorder does, and the last one to close puts the previous ones back.
 
 Example::
 
@@ -33,6 +37,7 @@ import math
 import os
 import re
 import signal
+import sys
 import threading
 import weakref
 from collections.abc import Mapping
@@ -61,6 +66,10 @@ SWARM_TOPIC = "/swarm"
 METRICS_TOPIC = "/metrics"
 METADATA_NAME = "scarlib"
 RECORDING_INFO_NAME = "scarlib.recording"
+#: Metadata record written by ``close()``: ``{"complete": "true"|"false", "steps": ..., "reason": ...}``.
+END_RECORD_NAME = "scarlib.end"
+#: ``"scarlib.recording"`` key saying that the file ends with an end record (files made before it do not).
+END_RECORD_KEY = "end_record"
 FRAME_ID = "world"
 
 # ----------------------------------------------------------------------------------------------------
@@ -281,6 +290,13 @@ _ORIGIN_POSE = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": _IDEN
 
 # ----------------------------------------------------------------------------------------------------
 # Crash safety: close open recorders at exit and on SIGINT / SIGTERM
+#
+# Nothing is installed at import. The first open recorder registers an atexit hook and, from the main
+# thread, a handler for SIGINT / SIGTERM -- except for a signal whose disposition is SIG_IGN (e.g. SIGINT in a
+# background job: the process must go on ignoring it) or was set outside Python. When the last open recorder
+# closes, the previous handlers are put back (if ours is still the one installed) and the atexit hook is
+# removed. A recorder closed by a signal or at exit writes a valid file (footer, summary) that reads back as
+# *incomplete* (its end record says why).
 # ----------------------------------------------------------------------------------------------------
 
 _OPEN: weakref.WeakSet[McapRecorder] = weakref.WeakSet()
@@ -288,22 +304,30 @@ _PREVIOUS_HANDLERS: dict[int, Any] = {}
 _PENDING_SIGNALS: list[int] = []
 _LOCK = threading.RLock()
 _HANDLED_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+_ATEXIT_REGISTERED = False
 
 
-def _close_all() -> None:
+def _signal_name(signum: int) -> str:
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return str(signum)
+
+
+def _close_all(reason: str = "the process exited before close()") -> None:
     for rec in list(_OPEN):
-        rec._close(interrupted=True)
+        rec._close(interrupted=True, reason=reason)
 
 
 def _chain(signum: int, frame: Any) -> None:
     """Close every open recorder, then behave as the handler that was installed before ours."""
-    _close_all()
     previous = _PREVIOUS_HANDLERS.get(signum, signal.SIG_DFL)
+    _close_all(f"interrupted by {_signal_name(signum)}")  # the last close puts the previous handlers back
     if callable(previous):
         previous(signum, frame)
-    elif previous == signal.SIG_IGN:
+    elif previous == signal.SIG_IGN:  # pragma: no cover - never installed over SIG_IGN
         return
-    else:  # SIG_DFL (or None: installed outside Python): die of the same signal, as without us
+    else:  # SIG_DFL: die of the same signal, as without us
         signal.signal(signum, signal.SIG_DFL)
         os.kill(os.getpid(), signum)
 
@@ -322,12 +346,17 @@ def _run_pending_signals() -> None:
 
 
 def _install_handlers() -> None:
+    """Called when a recorder opens: the atexit hook, and our handler where that is allowed (see above)."""
+    global _ATEXIT_REGISTERED
+    if not _ATEXIT_REGISTERED:
+        atexit.register(_close_all)
+        _ATEXIT_REGISTERED = True
     if threading.current_thread() is not threading.main_thread():
         return  # signal handlers can only be installed from the main thread; atexit still applies
     for signum in _HANDLED_SIGNALS:
         current = signal.getsignal(signum)
-        if current is _on_signal:
-            continue
+        if current is _on_signal or current == signal.SIG_IGN or current is None:
+            continue  # ours already; ignored on purpose; or set outside Python (we could not restore it)
         try:
             signal.signal(signum, _on_signal)
         except (ValueError, OSError):  # pragma: no cover - exotic embedders
@@ -335,7 +364,22 @@ def _install_handlers() -> None:
         _PREVIOUS_HANDLERS[signum] = current
 
 
-atexit.register(_close_all)
+def _restore_handlers() -> None:
+    """Called when no recorder is open any more: put back what was installed before ours."""
+    global _ATEXIT_REGISTERED
+    if _ATEXIT_REGISTERED:
+        atexit.unregister(_close_all)
+        _ATEXIT_REGISTERED = False
+    if threading.current_thread() is not threading.main_thread():
+        return  # ours stays; with no recorder open it only passes signals on to the previous handler
+    for signum, previous in list(_PREVIOUS_HANDLERS.items()):
+        if signal.getsignal(signum) is _on_signal:
+            try:
+                signal.signal(signum, previous)
+            except (ValueError, OSError):  # pragma: no cover
+                continue
+        del _PREVIOUS_HANDLERS[signum]
+
 
 # ----------------------------------------------------------------------------------------------------
 # Writer
@@ -391,6 +435,13 @@ class McapRecorder:
             are only closed at step boundaries.
         dt: simulation seconds per step, for timestamps.
         compression: ``"zstd"``, ``"lz4"`` or ``"none"``.
+        expected_steps: how many ``add_step`` calls make the whole episode (e.g. ``steps + 1`` with the spawn
+            layout); a file closed with fewer (or more) is marked incomplete. None: any number.
+
+    A file reads back as complete (:attr:`Recording.complete`) only when it has its footer *and* an end
+    record saying so, which ``close()`` writes only when it is called normally: not from a signal or exit
+    handler, not while an exception propagates (``close()`` in a ``finally`` block, or the ``with`` block
+    raised), and with ``expected_steps`` reached. ``close(complete=False)`` marks it incomplete on purpose.
 
     Example::
 
@@ -408,8 +459,10 @@ class McapRecorder:
         chunk_size: int = 64 * 1024,
         dt: float = 1.0,
         compression: str = "zstd",
+        expected_steps: int | None = None,
     ) -> None:
         self.path = Path(path)
+        self.expected_steps = None if expected_steps is None else int(expected_steps)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.delta = None if delta is None else float(delta)
         self.links = links
@@ -435,7 +488,13 @@ class McapRecorder:
         )
         self._writer.start(profile="", library="scarlib")
         self._writer.add_metadata(METADATA_NAME, {str(k): str(v) for k, v in (metadata or {}).items()})
-        info = {"delta": "" if delta is None else repr(self.delta), "dt": repr(self.dt), "links": str(links)}
+        info = {
+            "delta": "" if delta is None else repr(self.delta),
+            "dt": repr(self.dt),
+            "links": str(links),
+            END_RECORD_KEY: "true",
+            "expected_steps": "" if expected_steps is None else str(self.expected_steps),
+        }
         self._writer.add_metadata(RECORDING_INFO_NAME, info)
         scene_schema = self._writer.register_schema(
             "foxglove.SceneUpdate", "jsonschema", json.dumps(SCENE_UPDATE_SCHEMA).encode()
@@ -454,8 +513,11 @@ class McapRecorder:
     def __enter__(self) -> McapRecorder:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
+        if exc_type is not None:
+            self.close(complete=False, reason=f"the with block raised {exc_type.__name__}")
+        else:
+            self.close()
 
     @property
     def closed(self) -> bool:
@@ -530,8 +592,14 @@ class McapRecorder:
         """Close the current chunk (if it holds messages) and push everything to the OS."""
         if self._closed:
             return
-        self._writer.flush()  # finalizes the chunk, writes it and its message indexes, flushes the stream
-        self._pending_bytes = 0
+        busy, self._busy = self._busy, True
+        try:
+            self._writer.flush()  # finalizes the chunk, writes it and its message indexes, flushes the stream
+            self._pending_bytes = 0
+        finally:
+            self._busy = busy
+        if not busy:
+            _run_pending_signals()
 
     def _scene(
         self, ns: int, pos: np.ndarray, leader: np.ndarray | None, nbrs: tuple[np.ndarray, np.ndarray] | None
@@ -607,28 +675,52 @@ class McapRecorder:
         }
 
     # -- closing
-    def close(self) -> None:
-        """Write the summary and footer and close the file. Idempotent."""
-        self._close(interrupted=False)
+    def close(self, complete: bool | None = None, reason: str = "") -> None:
+        """Write the end record, the summary and the footer, and close the file. Idempotent.
 
-    def _close(self, interrupted: bool) -> None:
+        ``complete=None``: the episode is complete unless an exception is propagating (``close()`` called
+        from a ``finally`` block of a failed rollout) or ``expected_steps`` was not reached. ``reason``: why
+        it is incomplete, kept in the end record.
+        """
+        if complete is None:
+            if sys.exc_info()[0] is not None:
+                complete, reason = False, f"closed while {sys.exc_info()[0].__name__} was raised"
+            else:
+                complete = True
+        elif not complete:
+            reason = reason or "closed as incomplete by the writer"
+        if complete and self.expected_steps is not None and self.steps_written != self.expected_steps:
+            complete = False
+            reason = f"{self.steps_written} of {self.expected_steps} steps written"
+        self._close(interrupted=False, complete=complete, reason=reason)
+
+    def _close(self, interrupted: bool, complete: bool = False, reason: str = "") -> None:
         with _LOCK:
             if self._closed:
                 return
             self._closed = True
             self._interrupted = interrupted
             _OPEN.discard(self)
+            last = not _OPEN
         try:
+            if not self._busy:  # never from inside add_step (the writer is not re-entrant)
+                self._writer.flush()  # the pending chunk goes before the end record
+                end = {"complete": str(bool(complete)).lower(), "steps": str(self.steps_written)}
+                if not complete:
+                    end["reason"] = reason or "interrupted"
+                self._writer.add_metadata(END_RECORD_NAME, end)
             self._writer.finish()
             self._file.flush()
             os.fsync(self._file.fileno())
         finally:
             self._file.close()
+            if last:
+                _restore_handlers()
 
     def __del__(self) -> None:  # best effort if the user forgot close()
         try:
             if not self._closed:
-                self.close()
+                self._close(interrupted=True, reason="never closed (garbage-collected)")
         except Exception:  # never raise from a finalizer
             pass
 
@@ -648,7 +740,10 @@ class Recording:
         metrics: one dict per step (``{"step": int, ...}``), in step order.
         metadata: the ``"scarlib"`` metadata record (run config, seed, ...).
         steps: ``[T]`` int64 step indices.
-        complete: False for a truncated file (process killed before ``close()``).
+        complete: True only for a whole episode: the file has its footer (it was closed) and its end record
+            says the episode is complete. False for a file cut short (process killed before ``close()``), closed
+            by a signal or exit handler, closed while an exception was raised, or short of its expected steps.
+        status: why, in words (``"complete"``, ``"truncated: ..."``, ``"incomplete: interrupted by SIGINT"``).
         info: the ``"scarlib.recording"`` record (``delta``, ``dt``, ``links``) as strings.
     """
 
@@ -659,6 +754,7 @@ class Recording:
     steps: np.ndarray
     complete: bool = True
     info: dict[str, str] = field(default_factory=dict)
+    status: str = "complete"
 
     @property
     def delta(self) -> float | None:
@@ -695,6 +791,22 @@ def _iter_records(path: str | Path):
         except EndOfFile:
             pass
         yield None, complete
+
+
+def _completeness(footer: bool, info: dict[str, str], end: dict[str, str] | None, steps: int) -> tuple[bool, str]:
+    """``(complete, status)`` of a recording from what was read (see :attr:`Recording.complete`)."""
+    if not footer:
+        return False, f"truncated: no footer (the writer did not close it), {steps} complete step(s) read"
+    if info.get(END_RECORD_KEY) != "true":  # written before end records existed: the footer is all we have
+        return True, "complete (footer present; older recording without an end record)"
+    if end is None:
+        return False, "incomplete: no end record"
+    if end.get("complete") != "true":
+        return False, f"incomplete: {end.get('reason', 'marked incomplete')}"
+    expected = info.get("expected_steps", "")
+    if expected and int(expected) != steps:
+        return False, f"incomplete: {steps} of {expected} steps read"
+    return True, "complete"
 
 
 def _positions_of(entity: dict[str, Any]) -> list[tuple[float, float]]:
@@ -764,10 +876,11 @@ def read_recording(path: str | Path) -> Recording:
     frames: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
     metrics: dict[int, dict[str, Any]] = {}
     any_leader = False
-    complete = False
+    footer = False
+    end: dict[str, str] | None = None
     for record, done in _iter_records(path):
         if record is None:
-            complete = bool(done)
+            footer = bool(done)
         elif isinstance(record, Channel):
             channels[record.id] = record.topic
         elif isinstance(record, Metadata):
@@ -775,6 +888,8 @@ def read_recording(path: str | Path) -> Recording:
                 metadata = dict(record.metadata)
             elif record.name == RECORDING_INFO_NAME:
                 info = dict(record.metadata)
+            elif record.name == END_RECORD_NAME:
+                end = dict(record.metadata)
         elif isinstance(record, Message):
             topic = channels.get(record.channel_id)
             if topic == METRICS_TOPIC:
@@ -792,6 +907,7 @@ def read_recording(path: str | Path) -> Recording:
     else:
         positions = np.zeros((0, 0, 0, 2), dtype=np.float32)
         leader = None
+    complete, status = _completeness(footer, info, end, len(steps))
     return Recording(
         positions=positions,
         leader=leader,
@@ -800,6 +916,7 @@ def read_recording(path: str | Path) -> Recording:
         steps=steps,
         complete=complete,
         info=info,
+        status=status,
     )
 
 
@@ -815,11 +932,14 @@ def recording_summary(path: str | Path) -> dict[str, Any]:
     by_channel: dict[int, dict[str, Any]] = {}
     metadata_names: list[str] = []
     chunks_messages = 0
-    complete = False
+    footer = False
+    info: dict[str, str] = {}
+    end_record: dict[str, str] | None = None
+    swarm_steps: set[int] = set()
     start = end = None
     for record, done in _iter_records(path):
         if record is None:
-            complete = bool(done)
+            footer = bool(done)
         elif isinstance(record, Schema):
             schemas[record.id] = record
         elif isinstance(record, Channel):
@@ -837,16 +957,25 @@ def recording_summary(path: str | Path) -> dict[str, Any]:
         elif isinstance(record, Metadata):
             if record.name not in metadata_names:
                 metadata_names.append(record.name)
+            if record.name == RECORDING_INFO_NAME:
+                info = dict(record.metadata)
+            elif record.name == END_RECORD_NAME:
+                end_record = dict(record.metadata)
         elif isinstance(record, Message):
             by_channel[record.channel_id]["messages"] += 1
+            if by_channel[record.channel_id] is topics.get(SWARM_TOPIC):
+                swarm_steps.add(record.sequence)
             chunks_messages += 1
             start = record.log_time if start is None else min(start, record.log_time)
             end = record.log_time if end is None else max(end, record.log_time)
+    complete, status = _completeness(footer, info, end_record, len(swarm_steps))
     return {
         "topics": topics,
         "message_count": chunks_messages,
         "metadata": metadata_names,
         "start_time_ns": start,
         "end_time_ns": end,
+        "footer": footer,
         "complete": complete,
+        "status": status,
     }

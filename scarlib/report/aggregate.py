@@ -158,7 +158,8 @@ def learning_curve(group: Group, column: str) -> tuple[np.ndarray, np.ndarray, n
         return None
     length = min(len(s) for s in series)
     stack = np.stack([s[:length] for s in series])
-    iters = np.array([row["iteration"] for row in group.runs[0].metrics[:length]], dtype=float)
+    first = next(r for r in group.runs if r.metrics and column in r.metric_columns)
+    iters = np.array([row["iteration"] for row in first.metrics[:length]], dtype=float)
     std = np.nanstd(stack, axis=0, ddof=1) if len(series) > 1 else np.zeros(length)
     return iters, np.nanmean(stack, axis=0), std
 
@@ -169,7 +170,9 @@ def run_eval_values(run: Run) -> tuple[str, dict[str, dict[str, float]]]:
     if run.eval and run.eval.get("summary"):
         out = {}
         for n, s in run.eval["summary"].items():
-            out[str(n)] = {k: v["mean"] for k, v in s.items() if isinstance(v, dict) and "mean" in v}
+            out[str(n)] = {
+                k: v["mean"] for k, v in s.items() if isinstance(v, dict) and _number(v.get("mean"))
+            }
         return "eval/eval.json", out
     last = run.metrics[-1] if run.metrics else {}
     n = run.flat.get("task.n_agents", "?")
@@ -195,6 +198,10 @@ def eval_table(group: Group) -> tuple[dict[str, dict[str, dict[str, float]]], li
     return dict(sorted(table.items(), key=lambda kv: _n_key(kv[0]))), sources
 
 
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def _n_key(n: str) -> tuple[int, str]:
     return (int(n), "") if n.isdigit() else (10**9, n)
 
@@ -212,8 +219,7 @@ def timing_stats(group: Group) -> dict[str, dict[str, float]]:
             per.setdefault(col, []).append(float(np.nansum(vals)))
         sps = [t.get("agent_steps_per_s", math.nan) for t in r.timings]
         per.setdefault("agent_steps_per_s", []).append(float(np.nanmean(sps)))
-        if "agent_steps" in r.summary and r.summary.get("wall_s"):
-            per.setdefault("agent_steps_per_wall_s", []).append(
-                r.summary["agent_steps"] / r.summary["wall_s"]
-            )
+        steps, wall = r.summary.get("agent_steps"), r.summary.get("wall_s")
+        if _number(steps) and _number(wall) and wall:
+            per.setdefault("agent_steps_per_wall_s", []).append(steps / wall)
     return {k: stats(v) for k, v in per.items()}

@@ -38,12 +38,16 @@ def main(argv: Sequence[str]) -> int:
     from scarlib.report.write import build_report
 
     try:
-        build_report(str(args["path"]), args.get("out"))
+        data = build_report(str(args["path"]), args.get("out"))
     except (FileNotFoundError, ValueError) as err:
         if os.environ.get("SCARLIB_TRACEBACK"):
             traceback.print_exc()
         print(f"error: {err}", file=sys.stderr)
         return 2
+    for run in data["left_out"]:
+        print(f"warning: left out {run['run']} ({run['status']}: {run['reason']})", file=sys.stderr)
+    for skipped in data["skipped_files"]:
+        print(f"warning: skipped {skipped['file']}: {skipped['reason']}", file=sys.stderr)
     out = args.get("out") or args["path"]
     print(f"wrote {out}/report.md, {out}/report.json, {out}/marl_eval.json")
     return 0

@@ -35,7 +35,8 @@ def run_entry(run) -> dict[str, Any]:
     entry: dict[str, Any] = {}
     skip = {"iteration", "frames", "agent_steps"}
     for i, row in enumerate(run.metrics):
-        step: dict[str, Any] = {"step_count": int(row.get("frames", 0))}
+        frames = row.get("frames", 0)  # an integer in every row: collect.read_csv checks it
+        step: dict[str, Any] = {"step_count": int(frames) if _finite(frames) else None}
         for col in run.metric_columns:
             if col in skip:
                 continue
@@ -53,7 +54,7 @@ def run_entry(run) -> dict[str, Any]:
         rows = sorted((r for r in ev["results"] if r["n_agents"] == n), key=lambda r: r["seed"])
         keys = [k for k in rows[0] if k not in ("n_agents", "seed", "series")]
         for k in keys:
-            absolute[k] = [float(r[k]) if _finite(r[k]) else None for r in rows]
+            absolute[k] = [float(r[k]) if _finite(r.get(k)) else None for r in rows]
     elif run.metrics:
         last = run.metrics[-1]
         for col in run.metric_columns:

@@ -12,6 +12,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+#: Line style of each baseline in the evaluation plots (the policy is the solid line with its ± std band).
+BASELINE_STYLES = (("random", ":"), ("stand_still", "--"), ("heuristic", (0, (5, 1, 1, 1, 1, 1))))
+
 
 def _arr(values: Any) -> np.ndarray:
     return np.array([np.nan if v is None else v for v in values], dtype=float)
@@ -43,7 +46,7 @@ def plot_eval(
     """Per N: min and mean ``d_i`` over time (mean ± std over seeds, δ marked); leader distance if present.
 
     ``mean_series[N][who][metric] = {"mean": [...], "std": [...]}``
-    with ``who`` in policy / random / stand_still.
+    with ``who`` in policy / random / stand_still / heuristic (the baselines that are there are drawn).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -58,12 +61,12 @@ def plot_eval(
             ("nn_dist_min", "min $d_i$", "tab:orange"),
         ):
             _band(ax, steps, _arr(pol[key]["mean"]), _arr(pol[key]["std"]), f"policy: {label}", color=color)
-            for who, style in (("random", ":"), ("stand_still", "--")):
+            for who, style in BASELINE_STYLES:
                 if who in by_who:
                     ax.plot(
                         steps,
                         _arr(by_who[who][key]["mean"]),
-                        style,
+                        linestyle=style,
                         color=color,
                         alpha=0.6,
                         linewidth=1,
@@ -78,12 +81,12 @@ def plot_eval(
             fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
             d = pol["leader_distance_mean"]
             _band(ax, steps, _arr(d["mean"]), _arr(d["std"]), "policy", color="tab:green")
-            for who, style in (("random", ":"), ("stand_still", "--")):
-                if who in by_who:
+            for who, style in BASELINE_STYLES:
+                if who in by_who and "leader_distance_mean" in by_who[who]:
                     ax.plot(
                         steps,
                         _arr(by_who[who]["leader_distance_mean"]["mean"]),
-                        style,
+                        linestyle=style,
                         color="tab:green",
                         alpha=0.6,
                         label=who,

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from scarlib.report import aggregate as agg
-from scarlib.report.collect import Run, find_runs
+from scarlib.report.collect import Collection, Run, collect
 from scarlib.report.marl_eval import to_marl_eval
 from scarlib.report.plots import plot_learning_curve
 
@@ -51,23 +51,72 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
     return lines + [""]
 
 
+def left_out(found: Collection) -> list[dict[str, str]]:
+    """The runs not aggregated (failed, unfinished, unreadable): ``[{"run", "status", "reason"}]``."""
+    out = [
+        {"run": _rel(r.path, found.root), "status": r.status, "reason": r.status_reason}
+        for r in found.not_finished
+    ]
+    out += [
+        {"run": _rel(p, found.root), "status": "unreadable", "reason": f"{reason} (its configuration is unknown)"}
+        for p, reason in found.unreadable
+    ]
+    return sorted(out, key=lambda e: e["run"])
+
+
+def skipped_files(found: Collection) -> list[dict[str, str]]:
+    """The files that could not be used: ``[{"file", "reason"}]``."""
+    return [{"file": _rel(s.path, found.root), "reason": s.reason} for s in found.skipped]
+
+
 def build_report(path: str | Path, out_dir: str | Path | None = None) -> dict[str, Any]:
-    """Collect the runs under ``path``, write the report files into ``out_dir`` (default ``path``)."""
+    """Collect the runs under ``path``, write the report files into ``out_dir`` (default ``path``).
+
+    Only finished runs are aggregated. Failed and unfinished runs are listed (``left_out``) with their status,
+    and every file that could not be read is named with the reason (``skipped_files``), in report.md and in
+    the returned (and written) report.json."""
     root = Path(path)
-    runs = find_runs(root)
+    found = collect(root)
+    runs = found.finished
     out = Path(out_dir) if out_dir is not None else root
     out.mkdir(parents=True, exist_ok=True)
     fig_dir = out / "report_figures"
     groups = agg.group_runs(runs)
     varying, fixed = agg.config_table(runs)
-    data: dict[str, Any] = {"path": str(root), "groups": []}
+    data: dict[str, Any] = {
+        "path": str(root),
+        "groups": [],
+        "left_out": left_out(found),
+        "skipped_files": skipped_files(found),
+    }
     md: list[str] = [f"# scarlib report — {root.resolve().name}", ""]
     md += [
-        f"{len(runs)} run(s) in {len(groups)} group(s), grouped by (task, algorithm, mode, observation) "
-        "and any other setting that varies, across seeds. Statistics over seeds: mean ± sample std (ddof=1); "
-        "95% CI = mean ± t(0.975, n−1)·std/√n.",
+        f"{len(runs)} finished run(s) in {len(groups)} group(s), grouped by (task, algorithm, mode, "
+        "observation) and any other setting that varies, across seeds. Statistics over seeds: mean ± sample "
+        "std (ddof=1); 95% CI = mean ± t(0.975, n−1)·std/√n.",
         "",
     ]
+    if data["left_out"] or data["skipped_files"]:
+        md += [
+            f"**{len(data['left_out'])} run(s) left out** (failed, unfinished or unreadable) and "
+            f"**{len(data['skipped_files'])} file(s) skipped**: see below.",
+            "",
+        ]
+    md += ["## Runs left out (failed, unfinished or unreadable)", ""]
+    if data["left_out"]:
+        md += [
+            "A run is finished when summary.json is there and its newest checkpoint is at "
+            "trainer.iterations; only finished runs are in the groups and statistics below.",
+            "",
+        ]
+        md += _table(["run", "status", "reason"], [[e["run"], e["status"], e["reason"]] for e in data["left_out"]])
+    else:
+        md += ["None: every run found finished.", ""]
+    md += ["## Files skipped", ""]
+    if data["skipped_files"]:
+        md += _table(["file", "why"], [[e["file"], e["reason"]] for e in data["skipped_files"]])
+    else:
+        md += ["None: every file was read.", ""]
 
     md += ["## Groups", ""]
     md += _table(
@@ -146,8 +195,10 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> dict[st
             md += ["Baselines (eval/eval.json, mean over runs of each run's mean over eval seeds):", ""]
             md += _table(["baseline", "N", "nn_dist_mean", "nn_dist_min", "collision_fraction"], base_rows)
         first = next((r for r in g.runs if r.eval), None)
-        for p in first.eval.get("plots", []) if first else []:
-            md += [f"![{p} (seed {first.seed})]({os.path.relpath(first.path / p, out)})", ""]
+        plots = first.eval.get("plots", []) if first else []
+        for p in plots if isinstance(plots, list) else []:
+            if isinstance(p, str) and (first.path / p).is_file():
+                md += [f"![{p} (seed {first.seed})]({os.path.relpath(first.path / p, out)})", ""]
 
     md += [
         "## Wall time and throughput",
@@ -171,7 +222,7 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> dict[st
 
     md += ["## Environment", ""]
     env_rows = []
-    versions = [r.summary.get("versions", {}) for r in runs]
+    versions = [v if isinstance(v := r.summary.get("versions"), dict) else {} for r in runs]
     for key in ("python", "torch", "torchrl", "tensordict", "hydra", "scarlib"):
         vals = sorted({str(v.get(key, "?")) for v in versions})
         env_rows.append([key, ", ".join(vals)])
@@ -204,8 +255,9 @@ def _baseline_rows(runs: Sequence[Run]) -> list[list[Any]]:
         for name, b in ((r.eval or {}).get("baselines") or {}).items():
             for n, s in b.get("summary", {}).items():
                 for k in ("nn_dist_mean", "nn_dist_min", "collision_fraction"):
-                    if k in s:
-                        acc.setdefault((name, n), {}).setdefault(k, []).append(s[k]["mean"])
+                    v = s.get(k) if isinstance(s, dict) else None
+                    if isinstance(v, dict) and agg._number(v.get("mean")):
+                        acc.setdefault((name, n), {}).setdefault(k, []).append(v["mean"])
     rows = []
     for (name, n), m in sorted(acc.items(), key=lambda kv: (kv[0][0], agg._n_key(kv[0][1]))):
         rows.append(

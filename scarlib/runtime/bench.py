@@ -23,6 +23,34 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+class BenchArgumentError(ValueError):
+    """A benchmark setting that cannot run (the message names the option and what is allowed)."""
+
+
+#: Config keys the options set, to name the option in an error about the key.
+_OPTION_OF_KEY = {
+    "task.n_agents": "--n-agents",
+    "trainer.num_envs": "--num-envs",
+    "num_envs": "--num-envs",
+    "trainer.frames_per_batch": "--frames-per-batch",
+    "trainer.iterations": "--iterations",
+    "model.hidden": "--hidden",
+    "'algorithm": "--algorithm",
+    "algorithm=": "--algorithm",
+    "'mode": "--mode",
+    "mode=": "--mode",
+    "'task": "--task",
+    "task=": "--task",
+}
+
+
+def _config_error(err: BaseException) -> str:
+    """One line: the option(s) the error is about, then the error (Hydra's search-path listing left out)."""
+    text = " ".join(str(err).split("Config search path")[0].split())
+    options = sorted({opt for key, opt in _OPTION_OF_KEY.items() if key in text})
+    return f"{', '.join(options)}: {text}" if options else text
+
+
 def bench_env(task: str = "flocking", n_agents: int = 50, num_envs: int = 64, steps: int = 200,
               warmup: int = 10, seed: int = 0) -> dict[str, Any]:
     """Random-action agent-steps/s of ``SwarmEnv.step`` (world + knn + observation program + reward)."""
@@ -30,7 +58,10 @@ def bench_env(task: str = "flocking", n_agents: int = 50, num_envs: int = 64, st
 
     from scarlib import make_env
 
-    env = make_env(task, num_envs=num_envs, n_agents=n_agents, seed=seed)
+    try:
+        env = make_env(task, num_envs=num_envs, n_agents=n_agents, seed=seed)
+    except Exception as err:  # noqa: BLE001 - an unknown task (Hydra) or a value the task refuses
+        raise BenchArgumentError(_config_error(err)) from err
     gen = torch.Generator().manual_seed(seed)
     actions = torch.randint(0, env.task.n_actions, (steps + warmup, num_envs, n_agents), generator=gen)
     td = env.reset()
@@ -62,18 +93,24 @@ def bench_train(algorithm: str = "dqn", mode: str = "ctde", task: str = "flockin
         overrides.append(f"trainer.frames_per_batch={frames_per_batch}")
     if hidden:
         overrides.append(f"model.hidden=[{','.join(str(h) for h in hidden)}]")
-    cfg = compose_config([*overrides, *extra])
-    if minibatch_size or optimizer_steps:
-        # The algorithm declares which of its keys mean "minibatch size" and "optimizer steps".
-        from hydra.utils import get_class
+    try:
+        cfg = compose_config([*overrides, *extra])
+        if minibatch_size or optimizer_steps:
+            # The algorithm declares which of its keys mean "minibatch size" and "optimizer steps".
+            from hydra.utils import get_class
 
-        keys = get_class(cfg.algorithm._target_).bench_keys
-        if minibatch_size:
-            cfg.algorithm[keys["minibatch_size"]] = minibatch_size
-        if optimizer_steps:
-            cfg.algorithm[keys["optimizer_steps"]] = optimizer_steps
+            keys = get_class(cfg.algorithm._target_).bench_keys
+            if minibatch_size:
+                cfg.algorithm[keys["minibatch_size"]] = minibatch_size
+            if optimizer_steps:
+                cfg.algorithm[keys["optimizer_steps"]] = optimizer_steps
+    except Exception as err:  # noqa: BLE001 - Hydra/OmegaConf composition errors have many types
+        raise BenchArgumentError(_config_error(err)) from err
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(cfg, Path(tmp), command="scarlib-bench train")
+        try:
+            trainer = Trainer(cfg, Path(tmp), command="scarlib-bench train")
+        except ValueError as err:  # a setting the trainer refuses, before any work
+            raise BenchArgumentError(_config_error(err)) from err
         # Counting slows the counted update: only when that iteration is left out of the timing below.
         flop_counter = _count_first_update_flop(trainer.algorithm) if iterations > 1 else None
         trainer.run()
@@ -163,49 +200,106 @@ def _print(result: dict[str, Any], as_json: bool) -> None:
         print("  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in result.items()), flush=True)
 
 
+def int_at_least(low: int):
+    """An argparse type: an integer >= ``low`` (the error names the allowed range)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer; allowed range: integers >= {low}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"{value} is out of range; allowed range: integers >= {low}")
+        return value
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
+def int_list(low: int = 1):
+    """An argparse type: comma-separated integers, each >= ``low`` (e.g. ``256,256``)."""
+    one = int_at_least(low)
+
+    def parse(text: str) -> list[int]:
+        parts = [p.strip() for p in text.split(",")]
+        if not text.strip() or any(not p for p in parts):
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not a comma-separated list; allowed: integers >= {low}, e.g. 50,100"
+            )
+        try:
+            return [one(p) for p in parts]
+        except argparse.ArgumentTypeError as err:
+            raise argparse.ArgumentTypeError(f"{text!r}: {err}") from None
+
+    parse.__name__ = f"list of integers >= {low}"
+    return parse
+
+
+POSITIVE = int_at_least(1)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Parse and check every option (exit code 2 and a message naming the option on a bad one), then run."""
     parser = argparse.ArgumentParser(prog="scarlib-bench", description=__doc__)
     sub = parser.add_subparsers(dest="bench", required=True)
     agg = sub.add_parser("aggregate", help="gradient device-rounds/s")
-    agg.add_argument("--n", type=int, default=1000)
-    agg.add_argument("--num-envs", type=int, default=64)
-    agg.add_argument("--rounds", type=int, default=100)
+    agg.add_argument("--n", type=POSITIVE, default=1000, help="devices per environment (>= 1)")
+    agg.add_argument("--num-envs", type=POSITIVE, default=64, help=">= 1")
+    agg.add_argument("--rounds", type=POSITIVE, default=100, help=">= 1")
     env = sub.add_parser("env", help="random-action agent-steps/s, observation program included")
     env.add_argument("--task", default="flocking")
-    env.add_argument("--n-agents", type=int, default=50)
-    env.add_argument("--num-envs", type=int, default=64)
-    env.add_argument("--steps", type=int, default=200)
-    env.add_argument("--sweep-n", default=None, help="comma-separated N values, one line each")
+    env.add_argument("--n-agents", type=POSITIVE, default=50, help="> the task's k")
+    env.add_argument("--num-envs", type=POSITIVE, default=64, help=">= 1")
+    env.add_argument("--steps", type=POSITIVE, default=200, help=">= 1")
+    env.add_argument("--sweep-n", type=int_list(1), default=None, help="comma-separated N values, one line each")
     tr = sub.add_parser("train", help="end-to-end training agent-steps/s")
     tr.add_argument("--algorithm", default="dqn")
     tr.add_argument("--mode", default="ctde")
     tr.add_argument("--task", default="flocking")
-    tr.add_argument("--n-agents", type=int, default=50)
-    tr.add_argument("--num-envs", type=int, default=8)
-    tr.add_argument("--frames-per-batch", type=int, default=None)
-    tr.add_argument("--minibatch-size", type=int, default=None)
-    tr.add_argument("--optimizer-steps", type=int, default=None)
-    tr.add_argument("--hidden", default=None, help="e.g. 256,256")
-    tr.add_argument("--iterations", type=int, default=5)
+    tr.add_argument("--n-agents", type=POSITIVE, default=50, help="> the task's k")
+    tr.add_argument("--num-envs", type=POSITIVE, default=8, help=">= 1")
+    tr.add_argument("--frames-per-batch", type=POSITIVE, default=None, help=">= 1")
+    tr.add_argument("--minibatch-size", type=POSITIVE, default=None, help=">= 1")
+    tr.add_argument("--optimizer-steps", type=POSITIVE, default=None, help=">= 1")
+    tr.add_argument("--hidden", type=int_list(1), default=None, help="e.g. 256,256 (each >= 1)")
+    tr.add_argument("--iterations", type=POSITIVE, default=5, help=">= 1")
     tr.add_argument("overrides", nargs="*", help="extra Hydra overrides")
     for p in (agg, env, tr):
         p.add_argument("--json", action="store_true")
-        p.add_argument("--threads", type=int, default=0, help="torch threads (0: one per core)")
+        p.add_argument("--threads", type=int_at_least(0), default=0, help="torch threads (0: one per core)")
     args = parser.parse_args(argv)
+    sub_parser = {"aggregate": agg, "env": env, "train": tr}[args.bench]
     from scarlib.runtime.cpu import configure_cpu
 
     configure_cpu(args.threads)
-    if args.bench == "aggregate":
-        from scarlib.aggregate.bench import bench_gradient
+    try:
+        if args.bench == "aggregate":
+            from scarlib.aggregate.bench import bench_gradient
 
-        _print(bench_gradient(n=args.n, num_envs=args.num_envs, rounds=args.rounds), args.json)
-    elif args.bench == "env":
-        ns = [int(x) for x in args.sweep_n.split(",")] if args.sweep_n else [args.n_agents]
-        for n in ns:
-            _print(bench_env(args.task, n, args.num_envs, args.steps), args.json)
-    else:
-        hidden = [int(h) for h in args.hidden.split(",")] if args.hidden else None
-        _print(bench_train(args.algorithm, args.mode, args.task, args.n_agents, args.num_envs,
-                           args.frames_per_batch, args.minibatch_size, args.optimizer_steps, hidden,
-                           args.iterations, args.overrides), args.json)
+            _print(bench_gradient(n=args.n, num_envs=args.num_envs, rounds=args.rounds), args.json)
+        elif args.bench == "env":
+            ns = args.sweep_n or [args.n_agents]
+            for n in ns:  # every N is checked before the first one is timed
+                _check_env(args.task, n, "--sweep-n" if args.sweep_n else "--n-agents")
+            for n in ns:
+                _print(bench_env(args.task, n, args.num_envs, args.steps), args.json)
+        else:
+            _print(bench_train(args.algorithm, args.mode, args.task, args.n_agents, args.num_envs,
+                               args.frames_per_batch, args.minibatch_size, args.optimizer_steps, args.hidden,
+                               args.iterations, args.overrides), args.json)
+    except BenchArgumentError as err:
+        sub_parser.error(str(err))  # usage + "error: ...", exit code 2
     return 0
+
+
+def _check_env(task: str, n_agents: int, option: str) -> None:
+    """Build the task's env once at ``n_agents`` (one env): a bad task or N fails before any timing."""
+    from scarlib import make_env
+
+    try:
+        make_env(task, num_envs=1, n_agents=n_agents)
+    except Exception as err:  # noqa: BLE001 - an unknown task (Hydra) or a value the task refuses
+        text = _config_error(err)
+        if "--n-agents" in text and option != "--n-agents":
+            text = text.replace("--n-agents", option, 1)
+        raise BenchArgumentError(text) from err

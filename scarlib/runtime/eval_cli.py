@@ -8,11 +8,12 @@ import os
 import sys
 import traceback
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from omegaconf import OmegaConf
 
-from scarlib.runtime.eval_run import DEFAULTS
+from scarlib.runtime.eval_run import DEFAULTS, validate_args
 
 USAGE = (
     "usage: scarlib-eval run_dir=PATH [n_agents=[50,100,200]] [seeds=16] [steps=100] [render=false] "
@@ -24,22 +25,23 @@ class UsageError(ValueError):
     pass
 
 
-def _bool(key: str, value: Any) -> bool:
-    if isinstance(value, bool):
-        return value
-    if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
-        return value.lower() in ("true", "1", "yes")
-    raise UsageError(f"{key}={value!r} is not valid; allowed values: true, false")
+_TRUE, _FALSE = ("true", "1", "yes"), ("false", "0", "no")
 
 
-def _int(key: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise UsageError(f"{key}={value!r} must be an integer")
+def _bool(value: Any) -> Any:
+    """``"yes"``/``"no"``/... → bool; anything else is left for :func:`validate_args` to refuse."""
+    if isinstance(value, str) and value.lower() in (*_TRUE, *_FALSE):
+        return value.lower() in _TRUE
     return value
 
 
 def parse_args(argv: Sequence[str]) -> dict[str, Any]:
-    """Hydra-style ``key=value`` arguments (OmegaConf dotlist) → keyword arguments of ``evaluate_run``."""
+    """Hydra-style ``key=value`` arguments (OmegaConf dotlist) → keyword arguments of ``evaluate_run``.
+
+    Raises :class:`UsageError` for malformed or unknown arguments, and
+    :class:`~scarlib.runtime.eval_run.EvalError` (one line naming the key and the allowed values) for a bad
+    value; both before anything is loaded or written.
+    """
     bad = [a for a in argv if "=" not in a or a.startswith("-")]
     if bad:
         raise UsageError(
@@ -57,20 +59,20 @@ def parse_args(argv: Sequence[str]) -> dict[str, Any]:
         raise UsageError("run_dir=PATH is required (a run directory holding checkpoints/last.pt)")
     args["run_dir"] = str(args["run_dir"])
     n = args["n_agents"]
-    if n is not None:
-        n = [n] if isinstance(n, int) and not isinstance(n, bool) else n
-        if not isinstance(n, list) or not n or not all(isinstance(x, int) and x > 0 for x in n):
-            raise UsageError(
-                f"n_agents={args['n_agents']!r} must be a positive integer or a list of them, "
-                "e.g. n_agents=[50,100,200]"
-            )
-        args["n_agents"] = n
-    for key in ("seeds", "steps", "env_seed"):
-        args[key] = _int(key, args[key])
+    if isinstance(n, int) and not isinstance(n, bool):
+        args["n_agents"] = [n]
     for key in ("render", "record", "baselines"):
-        args[key] = _bool(key, args[key])
-    args["device"] = str(args["device"])
+        args[key] = _bool(args[key])
+    validate_args(**{k: v for k, v in args.items() if k != "run_dir"})
     return args
+
+
+def stale_stages(run_dir: str) -> list[str]:
+    """Temporary directories of other (running, or killed) evaluations in ``run_dir``: left alone."""
+    try:
+        return sorted(p.name for p in Path(run_dir).glob(".eval-tmp-*") if p.is_dir())
+    except OSError:
+        return []
 
 
 def main(argv: Sequence[str]) -> int:
@@ -80,15 +82,32 @@ def main(argv: Sequence[str]) -> int:
     from scarlib.runtime.checkpoint import CheckpointError
 
     try:
+        from scarlib.runtime.rundir import RunDirectoryError
+    except ImportError:  # pragma: no cover - a runtime without run-directory locks
+        RunDirectoryError = CheckpointError  # noqa: N806 - caught below already
+
+    try:
         args = parse_args(argv)
         from scarlib.runtime.cpu import configure_cpu
         from scarlib.runtime.eval_run import evaluate_run
 
         configure_cpu()  # like training: one torch thread per core, freed activation memory reused
 
+        for name in stale_stages(args["run_dir"]):
+            print(
+                f"note: {args['run_dir']}/{name} is another scarlib-eval's temporary directory (running, or "
+                "killed before it finished); it is left alone: remove it if no evaluation is running",
+                file=sys.stderr,
+            )
         out = evaluate_run(**args)
     except UsageError as err:
         print(f"error: {err}\n{USAGE}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: nothing was changed (the previous evaluation, if any, is as it was)", file=sys.stderr)
+        return 130
+    except RunDirectoryError as err:  # another process writes this run directory
+        print(f"error: {err}", file=sys.stderr)
         return 2
     except (ValueError, CheckpointError) as err:
         if os.environ.get("SCARLIB_TRACEBACK"):
