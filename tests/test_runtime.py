@@ -300,3 +300,47 @@ def test_bench_train_counts_the_update_flops_of_an_iteration():
     expected = steps * frames * n_agents * (3 * forward + backward)
     assert result["update_gflop_per_iteration"] * 1e9 == pytest.approx(expected)
     assert result["ceiling_agent_steps_per_s"] > result["agent_steps_per_s"] > 0
+
+
+def test_trainer_callbacks_run_in_order_and_keep_their_state(tmp_path, tiny_overrides):
+    from scarlib.runtime.trainer import TrainerCallback
+
+    class Recorder(TrainerCallback):
+        columns = ("seen",)
+
+        def __init__(self):
+            self.calls: list[str] = []
+            self.count = 0
+
+        def on_update_start(self, trainer):
+            self.calls.append("update_start")
+
+        def on_update_end(self, trainer):
+            self.calls.append("update_end")
+
+        def on_iteration_end(self, trainer, row):
+            self.count += 1
+            row["seen"] = self.count
+            self.calls.append("iteration_end")
+
+        def on_evaluation(self, trainer, metrics):
+            self.calls.append("evaluation")
+
+        def on_iteration_logged(self, trainer, row, timing):
+            assert set(timing) == {"iteration", "wall_s", "collect_s", "train_s", "eval_s", "agent_steps_per_s"}
+            self.calls.append("logged")
+
+        def state_dict(self):
+            return {"count": self.count}
+
+        def load_state_dict(self, state):
+            self.count = state["count"]
+
+    cb = Recorder()
+    Trainer(compose_config(tiny_overrides), tmp_path, callbacks=[cb]).run()
+    per_iteration = ["update_start", "update_end", "iteration_end"]
+    assert cb.calls == [*per_iteration, "logged"] * 2 + [*per_iteration, "evaluation", "logged"]
+    assert [r["seen"] for r in csv.DictReader((tmp_path / "metrics.csv").open())] == ["1", "2", "3"]
+    assert load_checkpoint(tmp_path)["callbacks"] == {"Recorder": {"count": 3}}
+    with pytest.raises(CheckpointError, match=r"holds state of callbacks \['Recorder'\] that this run lacks"):
+        Trainer.from_checkpoint(tmp_path, {"trainer.iterations": 4}).run()

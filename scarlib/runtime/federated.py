@@ -27,6 +27,7 @@ from torch import Tensor
 
 from scarlib.aggregate import AggregateEngine, Topology, knn
 from scarlib.aggregate.primitives import nbr, sense, sum_hood
+from scarlib.runtime.trainer import TrainerCallback
 
 __all__ = ["Gossip", "gossip_program", "gossip_once", "consensus_distance"]
 
@@ -69,7 +70,7 @@ def consensus_distance(params: list[Tensor]) -> float:
     return float(((flat - flat.mean(0, keepdim=True)) ** 2).sum(1).mean())
 
 
-class Gossip:
+class Gossip(TrainerCallback):
     """Trainer callback of ``mode=federated``: mixes the algorithm's per-agent parameters every ``every`` iterations.
 
     Reports per iteration ``consensus_distance`` (after mixing) and ``gossip_bytes_per_agent_step``: the bytes

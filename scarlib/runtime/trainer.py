@@ -17,7 +17,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch
@@ -54,28 +54,45 @@ __all__ = ["Trainer", "TrainerCallback", "NumericError", "RunFinished", "command
 RESUMABLE_KEYS = ("trainer.iterations", "progress")
 
 
-class TrainerCallback(Protocol):
-    """A hook into the training loop. ``columns`` are the metrics it adds to each iteration's row.
+class TrainerCallback:
+    """A hook into the training loop; override what you need. ``columns`` are the metrics it adds to each row.
+
+    Order within an iteration: ``on_update_start`` → the algorithm's update → ``on_update_end`` →
+    ``on_iteration_end`` (may add ``columns`` to the row) → evaluation, ``on_evaluation`` → sinks and
+    ``timings.csv`` written → ``on_iteration_logged``. A callback with state returns it from ``state_dict`` (saved
+    in checkpoints under its class name, restored on resume).
 
     Example::
 
-        class PrintReward:
-            columns = ()
-            def on_iteration_end(self, trainer, row): print(trainer.iteration, row["reward_mean"])
-            def state_dict(self): return {}
-            def load_state_dict(self, state): pass
+        class PrintReward(TrainerCallback):
+            def on_iteration_logged(self, trainer, row, timing):
+                print(trainer.iteration, row["reward_mean"], timing["train_s"])
 
         Trainer(cfg, run_dir, callbacks=[PrintReward()]).run()
     """
 
-    columns: tuple[str, ...]
+    columns: tuple[str, ...] = ()
+
+    def on_update_start(self, trainer: Trainer) -> None:
+        """Before the algorithm's optimizer steps of an iteration."""
+
+    def on_update_end(self, trainer: Trainer) -> None:
+        """After the algorithm's optimizer steps of an iteration."""
 
     def on_iteration_end(self, trainer: Trainer, row: dict[str, Any]) -> None:
-        """After the update of an iteration, before its evaluation; may add its ``columns`` to ``row``."""
+        """After the update, before the iteration's evaluation; may add its ``columns`` to ``row``."""
 
-    def state_dict(self) -> dict[str, Any]: ...
+    def on_evaluation(self, trainer: Trainer, metrics: dict[str, float]) -> None:
+        """After a periodic evaluation, with its metrics."""
 
-    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+    def on_iteration_logged(self, trainer: Trainer, row: dict[str, Any], timing: dict[str, float]) -> None:
+        """After the iteration's row and timings were written."""
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
 
 
 class RunFinished(RuntimeError):
@@ -221,7 +238,7 @@ class Trainer:
             "carrier": pending_observation(collector),
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
             "last_eval": self.last_eval, "command": self.command,
-            "callbacks": [cb.state_dict() for cb in self.callbacks],
+            "callbacks": {type(cb).__name__: st for cb in self.callbacks if (st := cb.state_dict())},
         }
 
     def load_state_dict(self, state: dict[str, Any], collector: Collector) -> None:
@@ -233,8 +250,12 @@ class Trainer:
         np.random.set_state(state["rng"]["numpy"])
         random.setstate(state["rng"]["python"])
         self.last_eval = state.get("last_eval")
-        for cb, cb_state in zip(self.callbacks, state["callbacks"], strict=True):
-            cb.load_state_dict(cb_state)
+        saved = dict(state["callbacks"])
+        for cb in self.callbacks:
+            if type(cb).__name__ in saved:
+                cb.load_state_dict(saved.pop(type(cb).__name__))
+        if saved:
+            raise CheckpointError(f"the checkpoint holds state of callbacks {sorted(saved)} that this run lacks")
 
     def _kept(self) -> str:
         """What is left on disk to resume from, said truthfully."""
@@ -355,6 +376,8 @@ class Trainer:
                 self.frames += batch.numel()
                 t0 = time.perf_counter()
                 self.algorithm.process(batch)
+                for cb in self.callbacks:
+                    cb.on_update_start(self)
                 try:
                     losses = self.algorithm.update()
                 except NumericError as err:
@@ -363,6 +386,8 @@ class Trainer:
                 except (RuntimeError, ValueError) as err:
                     self._raise_if_non_finite(collector, err, "the update")
                     raise
+                for cb in self.callbacks:
+                    cb.on_update_end(self)
                 self.algorithm.end_iteration()
                 train_s = time.perf_counter() - t0
                 collector.update_policy_weights_()
@@ -383,6 +408,8 @@ class Trainer:
                     t1 = time.perf_counter()
                     self.last_eval = self.evaluate()
                     row.update(self.last_eval)
+                    for cb in self.callbacks:
+                        cb.on_evaluation(self, self.last_eval)
                     log.info("iteration %d: %s", self.iteration,
                              " ".join(f"{k}={v:.4g}" for k, v in self.last_eval.items()))
                     eval_s = time.perf_counter() - t1
@@ -392,9 +419,11 @@ class Trainer:
                 for sink in sinks:
                     sink.log(row, step=self.iteration)
                 agent_steps = batch.numel() * agent_steps_per_frame
-                timings.log({"iteration": self.iteration, "wall_s": wall, "collect_s": collect_s, "train_s": train_s,
-                             "eval_s": eval_s, "agent_steps_per_s": agent_steps / max(1e-9, collect_s + train_s)},
-                            step=self.iteration)
+                timing = {"iteration": self.iteration, "wall_s": wall, "collect_s": collect_s, "train_s": train_s,
+                          "eval_s": eval_s, "agent_steps_per_s": agent_steps / max(1e-9, collect_s + train_s)}
+                timings.log(timing, step=self.iteration)
+                for cb in self.callbacks:
+                    cb.on_iteration_logged(self, row, timing)
                 self.final = row
                 progress.update(1, reward=f"{row['reward_mean']:.3f}",
                                 fps=f"{batch.numel() * agent_steps_per_frame / max(1e-9, wall):.0f}")
