@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 #: Version of the checkpoint layout; bumped whenever a stored key changes meaning.
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3  # 3: the replay buffer keeps only its filled frames
 CHECKPOINTS = "checkpoints"
 LAST = "last.pt"
 
