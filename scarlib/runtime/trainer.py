@@ -221,7 +221,8 @@ class Trainer:
             path.parent.mkdir(parents=True, exist_ok=True)
             meta = {"config": OmegaConf.to_yaml(self.cfg), "seed": str(self.cfg.seed),
                     "eval_seed": str(self.cfg.trainer.eval_seed), "iteration": str(self.iteration)}
-            recorder = McapRecorder(path, metadata=meta, delta=float(self.env.task.delta))
+            recorder = McapRecorder(path, metadata=meta, delta=float(self.env.task.delta),
+                                    expected_steps=self.eval_steps + 1)
         try:
             series = greedy_rollout(policy, self.eval_env, self.eval_steps, recorder=recorder)
         finally:
