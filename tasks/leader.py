@@ -24,7 +24,12 @@ class FollowTheLeader(Task):
     name = "leader"
     n_actions = 9
     reward_components = ("collision", "distance_to_leader")
-    sensors_provided = ("leader",)
+    sensors_provided = ("leader", "k_nearest", "delta")
+    #: The gradient toward the leader runs over symmetric k-nearest links: on the directed graph a clump of
+    #: more than k followers holds only links to itself, loses every route to the leader and (with the
+    #: original's observation) then points at its nearest neighbour. Observation, reward and metrics still use
+    #: the k nearest (the first k slots).
+    symmetric_links = True
 
     def __init__(
         self,
@@ -73,7 +78,10 @@ class FollowTheLeader(Task):
         b, d = state.positions.shape[:2]
         leader = torch.zeros(b, d, dtype=torch.bool, device=state.positions.device)
         leader[:, self.n_agents] = True
-        return {"leader": leader}
+        # how many of each device's (distance-sorted) neighbour slots are its k nearest
+        k_nearest = torch.full((b, d), self.k, dtype=torch.long, device=state.positions.device)
+        delta = torch.full((b, d), self.delta, device=state.positions.device)
+        return {"leader": leader, "k_nearest": k_nearest, "delta": delta}
 
     def leader_distance(self, state: WorldState) -> torch.Tensor:
         """Euclidean distance of each follower to the leader ``[B, N]``."""

@@ -10,6 +10,8 @@ import math
 import pytest
 import torch
 
+from scarlib.aggregate import knn
+from scarlib.aggregate.lib import distance_to
 from scarlib.envs.task import WorldState
 from scarlib.tasks.flocking import Flocking
 from scarlib.tasks.leader import FollowTheLeader
@@ -355,3 +357,54 @@ def test_leader_heuristic_approaches_the_still_leader():
         td.set(("agents", "action"), env.task.heuristic_actions(td.get(("agents", "observation"))))
         td = env.step(td)["next"]
     assert env.task.leader_distance(env.state).mean() < start - 0.5
+
+
+# -- the leader's graph: symmetric k-nearest links ----------------------------------------------------
+def clump_layout():
+    """Followers on a line from the leader (x = 0.5 .. 4.5, step 0.5), a clump of 6 at x ≈ 4.8, leader at 0.
+
+    Follower 4.5's 5 nearest are the clump (≈ 0.3 away), the clump's are each other (< 0.05 away), so on
+    the directed 5-NN graph no clump member has a route to the leader; the reverse link 4.5 -> clump gives one.
+    """
+    line = [(0.5 * i, 0.0) for i in range(1, 10)]
+    clump = [(4.8 + 0.02 * math.cos(a * math.pi / 3), 0.02 * math.sin(a * math.pi / 3)) for a in range(6)]
+    return line + clump + [(0.0, 0.0)]  # leader last (device N)
+
+
+def test_leader_graph_keeps_the_k_nearest_first():
+    task = FollowTheLeader(n_agents=15)
+    state = world(clump_layout())
+    sym, directed = task.topology(state), knn(state.positions, k=K)
+    assert sym.idx.shape[-1] > K
+    assert torch.equal(sym.idx[..., :K], directed.idx) and torch.allclose(sym.dist[..., :K], directed.dist)
+    want = task.metrics(state, directed)
+    for name, value in task.metrics(state, sym).items():  # metrics and reward read only the k nearest
+        assert value.item() == pytest.approx(want[name].item())
+    assert torch.equal(task.rewards(state, sym)["collision"], task.rewards(state, directed)["collision"])
+
+
+def test_symmetric_links_give_a_clump_its_route_to_the_leader():
+    from scarlib.aggregate import run_program, sense
+    from scarlib.envs.observation import neighbour_vectors_and_leader
+
+    task = FollowTheLeader(n_agents=15)
+    state = world(clump_layout())
+    sensors = task.sensors(state)
+    program = lambda: distance_to(sense("leader"))  # noqa: E731
+    directed = run_program(program, state.positions, 60, sensors)
+    linked = run_program(
+        program, state.positions, 60, sensors, neighbourhood=lambda p: task.topology(world(p[0].tolist()))
+    )
+    assert torch.isinf(directed[0, 9:15]).all()
+    # clump member: 4.5 on the line (4.5 hops of 0.5), then ≈ 0.3 to the clump
+    assert torch.isfinite(linked[0, 9:15]).all() and (linked[0, 9:15] > 4.7).all() and (linked[0, 9:15] < 4.9).all()
+    obs = run_program(
+        neighbour_vectors_and_leader,
+        state.positions,
+        60,
+        sensors,
+        neighbourhood=lambda p: task.topology(world(p[0].tolist())),
+    )
+    assert obs.shape == (1, 16, 2 * K + 2)
+    assert (obs[0, 9:15, -2] < 0).all()  # every clump member now points toward the leader side (via 4.5)
+    assert torch.allclose(obs[0, :15, : 2 * K], knn(state.positions, k=K).vec[0, :15].flatten(1))

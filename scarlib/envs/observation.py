@@ -6,8 +6,9 @@ from collections.abc import Callable, Sequence
 
 import torch
 
-from scarlib.aggregate import sense
-from scarlib.aggregate.lib import direction_to, sorted_neighbour_vectors
+from scarlib.aggregate import argmin_hood, nbr, nbr_vector, sense
+from scarlib.aggregate.engine import current
+from scarlib.aggregate.lib import direction_to, distance_to, sorted_neighbour_vectors
 
 
 def neighbour_vectors() -> torch.Tensor:
@@ -15,9 +16,58 @@ def neighbour_vectors() -> torch.Tensor:
     return sorted_neighbour_vectors()
 
 
+def k_nearest_vectors() -> torch.Tensor:
+    """Vectors to the k nearest neighbours, nearest first, zero-padded: ``[B, D, 2k]``.
+
+    All neighbour slots, unless the task offers the ``k_nearest`` sensor (a graph with extra links, e.g.
+    symmetric k-nearest): then its first ``k`` slots, which hold the k nearest (slots are sorted by distance).
+    """
+    vec = sorted_neighbour_vectors()
+    sensors = current().sensors
+    if "k_nearest" not in sensors:
+        return vec
+    k = int(sensors["k_nearest"].flatten()[0]) if sensors["k_nearest"].numel() else 0
+    vec = vec[..., : 2 * k]
+    return torch.nn.functional.pad(vec, (0, 2 * k - vec.shape[-1]))
+
+
 def neighbour_vectors_and_leader() -> torch.Tensor:
     """The k neighbour vectors plus the direction toward the leader along the aggregate gradient."""
-    return torch.cat([sorted_neighbour_vectors(), direction_to(sense("leader"))], dim=-1)
+    return torch.cat([k_nearest_vectors(), direction_to(sense("leader"))], dim=-1)
+
+
+def neighbour_vectors_and_leader_at_distance() -> torch.Tensor:
+    """The k neighbour vectors plus a vector toward the leader whose length is the gradient's distance to it.
+
+    Same direction as :func:`neighbour_vectors_and_leader` (toward the neighbour with the smallest gradient
+    value), rescaled from that neighbour's distance to the device's own gradient value (the estimated
+    path length to the leader), so the vector says how far the leader is; zeros where no route to the
+    leader is known yet (gradient still +inf) or no neighbour exists. 2k + 2 numbers.
+    """
+    g = distance_to(sense("leader"))
+    hop = nbr_vector()[argmin_hood(nbr(g))]
+    length = hop.norm(dim=-1, keepdim=True)
+    known = torch.isfinite(g).unsqueeze(-1) & (length > 0)
+    scale = torch.where(known, g.unsqueeze(-1) / length.clamp_min(1e-12), torch.zeros_like(length))
+    return torch.cat([k_nearest_vectors(), hop * scale], dim=-1)
+
+
+def scaled_neighbour_vectors_and_leader() -> torch.Tensor:
+    """:func:`neighbour_vectors_and_leader_at_distance` in units of the task's δ, the distance compressed.
+
+    Neighbour vectors divided by δ (a collision is a length below 0.5, the target spacing 1); the leader
+    vector is the unit gradient direction times ``ln(1 + g/δ)`` (``g``: the gradient's distance to the
+    leader), so near the leader a step changes it visibly and far away it stays O(1) at any N. Needs the
+    task's ``delta`` sensor. 2k + 2 numbers.
+    """
+    delta = sense("delta").unsqueeze(-1)
+    g = distance_to(sense("leader"))
+    hop = nbr_vector()[argmin_hood(nbr(g))]
+    length = hop.norm(dim=-1, keepdim=True)
+    known = torch.isfinite(g).unsqueeze(-1) & (length > 0)
+    size = torch.log1p(g.unsqueeze(-1).clamp_max(1e6) / delta)
+    leader = torch.where(known, hop / length.clamp_min(1e-12) * size, torch.zeros_like(hop))
+    return torch.cat([k_nearest_vectors() / delta, leader], dim=-1)
 
 
 class Observation:

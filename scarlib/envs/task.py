@@ -48,6 +48,8 @@ class Task:
     reward_components: tuple[str, ...] = ()
     #: Sensors the task offers to observation programs (besides positions).
     sensors_provided: tuple[str, ...] = ()
+    #: Link i and j when either is among the other's k nearest (the k nearest stay the first k slots).
+    symmetric_links: bool = False
 
     def __init__(
         self,
@@ -114,8 +116,12 @@ class Task:
         return WorldState(pos, state.step + 1, dict(state.extras))
 
     def topology(self, state: WorldState) -> Topology:
-        """The neighbour graph the observation program and the reward see."""
-        return knn(state.positions, k=self.k)
+        """The neighbour graph the observation program and the reward see.
+
+        Directed k-nearest by default; with ``symmetric_links`` its closure under reversal (more slots, but
+        the first ``k`` slots of every device are still its ``k`` nearest: neighbours are sorted by distance).
+        """
+        return knn(state.positions, k=self.k, symmetric=self.symmetric_links)
 
     def sensors(self, state: WorldState) -> dict[str, torch.Tensor]:
         """Sensor fields ``[B, D, ...]`` for the observation program."""
@@ -171,8 +177,8 @@ class Task:
 
     def metrics(self, state: WorldState, topo: Topology) -> dict[str, torch.Tensor]:
         """Per-env distance metrics ``[B]`` as the original's exporter defines them."""
-        dist = topo.dist[:, : self.n_agents]
-        mask = topo.mask[:, : self.n_agents]
+        dist = topo.dist[:, : self.n_agents, : self.k]  # the k nearest, whatever extra links the graph has
+        mask = topo.mask[:, : self.n_agents, : self.k]
         d_i = (dist * mask).sum(-1) / mask.sum(-1).clamp_min(1)
         nearest = dist[..., 0]
         return {
