@@ -16,6 +16,8 @@ import pytest
 
 from tests._cli import run_cli
 
+pytestmark = pytest.mark.slow  # subprocess sweeps under every launcher
+
 SEEDS = (0, 1)
 COMMON = ["experiment=tiny", "logger=[csv]", "progress=false", "threads=1"]
 
