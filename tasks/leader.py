@@ -25,11 +25,6 @@ class FollowTheLeader(Task):
     n_actions = 9
     reward_components = ("collision", "distance_to_leader")
     sensors_provided = ("leader", "k_nearest", "delta")
-    #: The gradient toward the leader runs over symmetric k-nearest links: on the directed graph a clump of
-    #: more than k followers holds only links to itself, loses every route to the leader and (with the
-    #: original's observation) then points at its nearest neighbour. Observation, reward and metrics still use
-    #: the k nearest (the first k slots).
-    symmetric_links = True
 
     def __init__(
         self,
@@ -113,3 +108,15 @@ class FollowTheLeader(Task):
         out = super().metrics(state, topo)
         out["leader_distance_mean"] = self.leader_distance(state).mean(-1)
         return out
+
+
+class LinkedFollowTheLeader(FollowTheLeader):
+    """Follow the leader over symmetric k-nearest links (``task=leader_linked``); otherwise the same task.
+
+    On the original's directed k-nearest graph a clump of more than k followers holds only links to itself,
+    loses every route to the leader and (with the original's observation) then points at its nearest
+    neighbour. Here i and j are linked when either is among the other's k nearest; observation, reward and
+    metrics still read the k nearest (the first k slots).
+    """
+
+    symmetric_links = True

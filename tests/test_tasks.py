@@ -14,7 +14,7 @@ from scarlib.aggregate import knn
 from scarlib.aggregate.lib import distance_to
 from scarlib.envs.task import WorldState
 from scarlib.tasks.flocking import Flocking
-from scarlib.tasks.leader import FollowTheLeader
+from scarlib.tasks.leader import FollowTheLeader, LinkedFollowTheLeader
 
 DELTA = 0.2
 K = 5
@@ -372,7 +372,7 @@ def clump_layout():
 
 
 def test_leader_graph_keeps_the_k_nearest_first():
-    task = FollowTheLeader(n_agents=15)
+    task = LinkedFollowTheLeader(n_agents=15)
     state = world(clump_layout())
     sym, directed = task.topology(state), knn(state.positions, k=K)
     assert sym.idx.shape[-1] > K
@@ -387,7 +387,7 @@ def test_symmetric_links_give_a_clump_its_route_to_the_leader():
     from scarlib.aggregate import run_program, sense
     from scarlib.envs.observation import neighbour_vectors_and_leader
 
-    task = FollowTheLeader(n_agents=15)
+    task = LinkedFollowTheLeader(n_agents=15)
     state = world(clump_layout())
     sensors = task.sensors(state)
     program = lambda: distance_to(sense("leader"))  # noqa: E731
