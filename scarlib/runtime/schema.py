@@ -295,6 +295,7 @@ def register_configs() -> None:
     cs.store(group="algorithm", name="base_vdn", node=VDNConfig)
     cs.store(group="algorithm", name="base_ppo", node=PPOConfig)
     cs.store(group="task", name="base_teams", node=TeamsConfig)
+    cs.store(group="task", name="base_coverage", node=CoverageConfig)
 
 
 @dataclass
@@ -308,3 +309,18 @@ class TeamsConfig(TaskConfig):
     spawn_rounds: int = ranged(30, 1)  # structure-program rounds at spawn
     collision_weight: float = ranged(1.0, 0)
     leader_distance_weight: float = ranged(1.0, 0)
+
+
+@dataclass
+class CoverageConfig(TaskConfig):
+    """``task=coverage``: spread around a base, stay linked to it; the linked count by G, C (scarlib.tasks.coverage)."""
+
+    _target_: str = "scarlib.tasks.coverage.Coverage"
+    name: str = "coverage"
+    spawn_half_side: float = positive(1.0)
+    comm_range: float = positive(0.6)  # r: devices within r are linked
+    max_hops: int = ranged(64, 1)  # routes to the base longer than this count as cut off
+    structure_rounds: int = ranged(4, 1)  # structure-program rounds per env step
+    spawn_rounds: int = ranged(60, 1)  # structure-program rounds at spawn
+    spread_weight: float = ranged(1.0, 0)
+    connectivity_weight: float = ranged(1.0, 0)
