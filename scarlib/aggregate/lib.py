@@ -71,13 +71,13 @@ def hop_metric() -> NbrField:
 
 def _relax(
     source: Tensor, metric: Metric, d: Tensor, h: Tensor, choose: bool
-) -> tuple[Tensor, Tensor, Tensor, NbrIndex | None]:
+) -> tuple[Tensor, Tensor, NbrIndex | None]:
     """One relaxation of the shortest routes to ``source``, on ``(distance, hops)`` pairs ordered
     lexicographically (an edge adds ``(length, 1)``).
 
-    Returns the new distance and hop count (``0`` at sources, ``inf`` where no route is known), whether a route
-    through a neighbour is known, and (with ``choose``) that neighbour: the one with the fewest hops among the
-    nearest, then the first in topology order.
+    Returns the new distance and hop count (``0`` at sources, ``inf`` where no route is known) and, with
+    ``choose``, the neighbour the route goes through (the one with the fewest hops among the nearest, then the
+    first in topology order; invalid at sources and where no route is known).
 
     A route of ``N`` hops or more repeats a device, so it is never a shortest one: it is dropped. Values no
     source supports any more (a source went away, the state was corrupted) gain a hop every two rounds (``nbr``
@@ -88,17 +88,13 @@ def _relax(
     nd = nbr(d) + metric()
     best = min_hood(nd)
     hops_on_best = mux(nd <= best, nbr(h), INF)  # the neighbours a shortest route can go through
-    if choose:
-        ix = argmin_hood(hops_on_best)
-        hops = hops_on_best[ix] + 1.0
-    else:
-        ix = None
-        hops = min_hood(hops_on_best) + 1.0
+    ix = argmin_hood(hops_on_best) if choose else None
+    hops = (min_hood(hops_on_best) if ix is None else hops_on_best[ix]) + 1.0
     hops = mux(hops < 1.0, 1.0, hops)  # a corrupted negative count must not buy a stale value time
     ok = (best < INF) & (hops < mid().shape[1])
     if ix is not None:
-        ok = ok & ix.valid
-    return mux(source, 0.0, mux(ok, best, INF)), mux(source, 0.0, mux(ok, hops, INF)), ok & ~source, ix
+        ix = NbrIndex(ix.slot, ix.valid & ok & ~source)
+    return mux(source, 0.0, mux(ok, best, INF)), mux(source, 0.0, mux(ok, hops, INF)), ix
 
 
 def distance_to(source: Tensor, metric: Metric = nbr_range) -> Tensor:
@@ -119,7 +115,7 @@ def distance_to(source: Tensor, metric: Metric = nbr_range) -> Tensor:
     """
 
     def step(s: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
-        d, h, _, _ = _relax(source, metric, s[0], s[1], choose=False)
+        d, h, _ = _relax(source, metric, s[0], s[1], choose=False)
         return d, h
 
     return rep((INF, INF), step)[0]
@@ -148,9 +144,9 @@ def broadcast(source: Tensor, value: Any, metric: Metric = nbr_range) -> Tensor:
     """
 
     def step(s: tuple[Tensor, Tensor, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
-        d, h, ok, ix = _relax(source, metric, s[0], s[1], choose=True)
-        assert ix is not None
-        return d, h, mux(source, value, nbr(s[2])[NbrIndex(ix.slot, ok)])  # NbrIndex: zeros where not ok
+        d, h, parent = _relax(source, metric, s[0], s[1], choose=True)
+        assert parent is not None
+        return d, h, mux(source, value, nbr(s[2])[parent])  # zeros where there is no parent
 
     return rep((INF, INF, value), step)[2]
 
