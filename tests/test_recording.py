@@ -1,4 +1,5 @@
-"""MCAP recorder: round trip through the mcap library's own reader, truncation, SIGKILL / SIGTERM / SIGINT."""
+"""MCAP recorder: official schemas (decoded with the schema each file carries), round trip, large swarms,
+truncation, SIGKILL / SIGTERM / SIGINT, older JSON files."""
 
 from __future__ import annotations
 
@@ -12,12 +13,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from foxglove.messages import PointCloud, SceneUpdate
 from mcap.reader import make_reader
 
-from scarlib.logging.mcap_recorder import McapRecorder, read_recording, recording_summary
+from scarlib.logging.mcap_reader import message_class
+
+try:
+    import jsonschema  # with the dev install
+except ImportError:  # pragma: no cover
+    jsonschema = None
+from scarlib.logging.mcap_recorder import METRICS_SCHEMA, McapRecorder, read_recording, recording_summary
 
 REPO = Path(__file__).resolve().parents[1]
 B, N, T, DT = 2, 7, 12, 0.1
+OFFICIAL = {"foxglove.PointCloud": PointCloud.get_schema().data, "foxglove.SceneUpdate": SceneUpdate.get_schema().data}
 
 
 def _episode(seed: int = 0) -> tuple[np.ndarray, np.ndarray, list[dict[str, float]]]:
@@ -40,52 +49,72 @@ def _write(path: Path, chunk_size: int = 64 * 1024) -> tuple[np.ndarray, np.ndar
     return positions, leader, metrics
 
 
-def test_roundtrip_with_mcap_reader(tmp_path: Path) -> None:
+def _messages(path: Path) -> dict[str, list]:
+    """``{topic: [(decoded, mcap message)]}``: each message decoded with the schema shipped in the file and
+    checked against it (the schema is the SDK's maintained one; every byte belongs to a known field)."""
+    out: dict[str, list] = {}
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if schema.encoding == "protobuf":
+                assert schema.data == OFFICIAL[schema.name] and channel.message_encoding == "protobuf"
+                decoded = message_class(schema.name, schema.data).FromString(message.data)
+                known = type(decoded)()
+                known.CopyFrom(decoded)
+                known.DiscardUnknownFields()
+                assert known.SerializeToString() == message.data  # nothing outside the official schema
+            else:
+                assert (schema.encoding, channel.message_encoding) == ("jsonschema", "json")
+                decoded = json.loads(message.data)
+                if jsonschema is not None:
+                    jsonschema.validate(decoded, json.loads(schema.data))
+                assert isinstance(decoded["step"], int)
+            out.setdefault(channel.topic, []).append((decoded, message))
+    return out
+
+
+def _ns(stamp) -> int:
+    return stamp.seconds * 10**9 + stamp.nanos  # google.protobuf.Timestamp
+
+
+def test_every_message_validates_against_the_official_schema(tmp_path: Path) -> None:
     path = tmp_path / "ep.mcap"
     positions, leader, metrics = _write(path)
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        assert summary is not None and summary.statistics is not None
-        topics = {ch.topic: ch for ch in summary.channels.values()}
-        assert set(topics) == {"/swarm", "/metrics"}
-        for topic, schema_name in [("/swarm", "foxglove.SceneUpdate"), ("/metrics", "scarlib.Metrics")]:
-            ch = topics[topic]
-            schema = summary.schemas[ch.schema_id]
-            assert (schema.name, schema.encoding, ch.message_encoding) == (schema_name, "jsonschema", "json")
-            json.loads(schema.data)  # a JSON schema document
-            assert summary.statistics.channel_message_counts[ch.id] == T
-        scene_schema = json.loads(summary.schemas[topics["/swarm"].schema_id].data)
-        entity = scene_schema["properties"]["entities"]["items"]
-        assert entity["title"] == "foxglove.SceneEntity"
-        sphere = entity["properties"]["spheres"]["items"]["properties"]
-        assert set(sphere) >= {"pose", "size", "color"}
-
-        seen = {"/swarm": [], "/metrics": []}
-        for _, channel, message in reader.iter_messages():
-            seen[channel.topic].append(message)
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
-
-    assert [m.log_time for m in seen["/swarm"]] == [round(t * DT * 1e9) for t in range(T)]
-    for t, message in enumerate(seen["/swarm"]):
-        scene = json.loads(message.data)
-        assert [e["id"] for e in scene["entities"]] == [f"env/{b}" for b in range(B)]
-        for b, e in enumerate(scene["entities"]):
-            ts = e["timestamp"]
-            assert ts["sec"] * 10**9 + ts["nsec"] == message.log_time
-            assert len(e["spheres"]) == N
-            xy = np.array([[s["pose"]["position"]["x"], s["pose"]["position"]["y"]] for s in e["spheres"]])
+    assert summary is not None and summary.statistics is not None
+    topics = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values()}
+    assert topics == {"/swarm/points": "foxglove.PointCloud", "/swarm": "foxglove.SceneUpdate",
+                      "/metrics": "scarlib.Metrics"}
+    assert set(summary.statistics.channel_message_counts.values()) == {T}
+    seen = _messages(path)
+    assert [m.log_time for _, m in seen["/swarm/points"]] == [round(t * DT * 1e9) for t in range(T)]
+    for t, (cloud, message) in enumerate(seen["/swarm/points"]):
+        assert _ns(cloud.timestamp) == message.log_time == message.publish_time and cloud.frame_id == "world"
+        assert [(f.name, f.offset) for f in cloud.fields] == [("x", 0), ("y", 4), ("z", 8), ("leader", 12), ("env", 14)]
+        assert cloud.point_stride == 16 and len(cloud.data) == 16 * B * N and cloud.pose.orientation.w == 1
+        pts = np.frombuffer(cloud.data, np.dtype({"names": ["x", "y", "z", "leader", "env"],
+                                                  "formats": ["<f4", "<f4", "<f4", "u1", "<u2"],
+                                                  "offsets": [0, 4, 8, 12, 14], "itemsize": 16}))
+        np.testing.assert_array_equal(np.stack([pts["x"], pts["y"]], -1), positions[t].reshape(-1, 2))
+        assert (pts["z"] == 0).all() and pts["env"].tolist() == np.repeat(np.arange(B), N).tolist()
+        np.testing.assert_array_equal(pts["leader"].astype(bool), leader[t].ravel())
+    for t, (scene, message) in enumerate(seen["/swarm"]):
+        assert [e.id for e in scene.entities] == [f"env/{b}" for b in range(B)]
+        for b, e in enumerate(scene.entities):
+            assert _ns(e.timestamp) == message.log_time and e.frame_id == "world" and e.HasField("lifetime")
+            assert len(e.spheres) == N and all(s.pose.orientation.w == 1 for s in e.spheres)
+            xy = np.array([[s.pose.position.x, s.pose.position.y] for s in e.spheres])
             np.testing.assert_array_equal(xy.astype(np.float32), positions[t, b])
-            sizes = np.array([s["size"]["x"] for s in e["spheres"]])
-            colors = [tuple(s["color"].values()) for s in e["spheres"]]
+            sizes = np.array([s.size.x for s in e.spheres])
             (lead,) = np.flatnonzero(leader[t, b])
-            assert sizes[lead] > sizes.max(initial=0, where=~leader[t, b])
-            assert sizes[~leader[t, b]].tolist() == [0.4] * (N - 1)  # diameter δ: the collision disc δ/2
-            assert all(colors[i] != colors[lead] for i in range(N) if i != lead)
-    got_metrics = [json.loads(m.data) for m in seen["/metrics"]]
-    assert got_metrics == [{"step": t, **metrics[t]} for t in range(T)]
-    assert metadata["scarlib"]["seed"] == "3"
-    assert json.loads(metadata["scarlib"]["config"])["task"] == "flocking"
+            assert sizes[lead] == pytest.approx(0.8) and sizes[~leader[t, b]].tolist() == [0.4] * (N - 1)
+            assert all(e.spheres[i].color != e.spheres[lead].color for i in range(N) if i != lead)
+            assert {kv.key: kv.value for kv in e.metadata} == {"n_agents": str(N), "leaders": f"[{lead}]"}
+    assert [m for m, _ in seen["/metrics"]] == [{"step": t, **metrics[t]} for t in range(T)]
+    assert metadata["scarlib"]["seed"] == "3" and json.loads(metadata["scarlib"]["config"])["task"] == "flocking"
+    assert METRICS_SCHEMA["required"] == ["step"]
 
 
 def test_read_recording_roundtrip(tmp_path: Path) -> None:
@@ -99,8 +128,26 @@ def test_read_recording_roundtrip(tmp_path: Path) -> None:
     assert rec.metrics == [{"step": t, **metrics[t]} for t in range(T)]
     assert rec.metadata["seed"] == "3" and rec.complete and rec.delta == pytest.approx(0.4)
     s = recording_summary(path)
-    assert s["complete"] and s["topics"]["/swarm"]["schema"] == "foxglove.SceneUpdate"
-    assert {k: v["messages"] for k, v in s["topics"].items()} == {"/swarm": T, "/metrics": T}
+    assert s["complete"] and s["topics"]["/swarm/points"]["schema"] == "foxglove.PointCloud"
+    assert {k: v["messages"] for k, v in s["topics"].items()} == {"/swarm/points": T, "/swarm": T, "/metrics": T}
+
+
+def test_large_swarm_points_only(tmp_path: Path) -> None:
+    """Past ``scene_max_agents`` agents an env only goes in the compact cloud; steps need not start at 0."""
+    pos = np.random.default_rng(2).normal(size=(3, 2, 5000, 2)).astype(np.float32)
+    with McapRecorder(tmp_path / "big.mcap", dt=0.5, expected_steps=3) as rec:
+        for t in range(3):
+            rec.add_step(10 + t, pos[t], metrics={"x": t})
+    got = read_recording(tmp_path / "big.mcap")
+    assert got.complete and got.leader is None and got.steps.tolist() == [10, 11, 12]
+    np.testing.assert_array_equal(got.positions, pos)
+    assert set(_messages(tmp_path / "big.mcap")) == {"/swarm/points", "/metrics"}
+    assert (tmp_path / "big.mcap").stat().st_size < 3 * 2 * 5000 * 16  # 16 bytes a point at most, compressed
+    with McapRecorder(tmp_path / "many.mcap") as rec:  # 6 envs of 50: the scene holds the first 200 // 50
+        rec.add_step(0, np.zeros((6, 50, 2)))
+    [(scene, _)] = _messages(tmp_path / "many.mcap")["/swarm"]
+    assert [e.id for e in scene.entities] == [f"env/{b}" for b in range(4)]
+    assert read_recording(tmp_path / "many.mcap").positions.shape == (1, 6, 50, 2)
 
 
 def test_torch_input_links_and_nonfinite(tmp_path: Path) -> None:
@@ -114,11 +161,33 @@ def test_torch_input_links_and_nonfinite(tmp_path: Path) -> None:
     got = read_recording(tmp_path / "t.mcap")
     np.testing.assert_array_equal(got.positions[0], pos.numpy())  # NaN == NaN for assert_array_equal
     assert got.leader is None and got.metrics == [{"step": 0, "x": None}]
-    with open(tmp_path / "t.mcap", "rb") as f:
-        (_, _, msg), *_ = make_reader(f).iter_messages(topics=["/swarm"])
-    lines = [e["lines"] for e in json.loads(msg.data)["entities"]]
-    assert lines[0][0]["type"] == 2 and len(lines[0][0]["points"]) == 2 * N
-    assert len(lines[1][0]["points"]) == 2 * (N - 2)  # links touching the NaN agent are dropped
+    [(scene, _)] = _messages(tmp_path / "t.mcap")["/swarm"]
+    lines = [e.lines for e in scene.entities]
+    assert lines[0][0].type == 2 and len(lines[0][0].points) == 2 * N  # LINE_LIST
+    assert len(lines[1][0].points) == 2 * (N - 2)  # links touching the NaN agent are dropped
+    assert len(scene.entities[1].spheres) == N - 1  # and so is its sphere (it stays in the cloud)
+
+
+def test_older_json_recordings_still_read(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+
+    path = tmp_path / "old.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_metadata("scarlib.recording", {"delta": "0.5", "dt": "1.0"})
+        swarm = w.register_channel("/swarm", "json", w.register_schema("foxglove.SceneUpdate", "jsonschema", b"{}"))
+        for t in range(2):
+            spheres = [{"pose": {"position": {"x": float(i + t), "y": None if i == 1 else -1.0, "z": 0.0}}}
+                       for i in range(3)]
+            entity = {"id": "env/0", "spheres": spheres, "metadata": [{"key": "leaders", "value": "[2]"}]}
+            data = json.dumps({"entities": [entity]}).encode()
+            w.add_message(swarm, log_time=t, publish_time=t, sequence=t, data=data)
+        w.finish()
+    rec = read_recording(path)
+    assert rec.complete and rec.steps.tolist() == [0, 1] and rec.delta == 0.5
+    np.testing.assert_array_equal(rec.positions[1, 0], [[1, -1], [2, np.nan], [3, -1]])
+    assert rec.leader[:, 0].tolist() == [[False, False, True]] * 2
 
 
 def test_truncated_file_reads_complete_prefix(tmp_path: Path) -> None:
@@ -212,7 +281,7 @@ def test_signal_closes_file(tmp_path: Path, sig: int) -> None:
         assert rc == -signal.SIGTERM
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()  # seeking reader: needs the footer and summary section
-    assert summary is not None and summary.statistics.message_count == 2 * 10
+    assert summary is not None and summary.statistics.message_count == 3 * 10  # points, scene, metrics
     rec = read_recording(path)
     # a valid file with every step written so far, but the episode was cut short: never "complete"
     assert not rec.complete and rec.status == f"incomplete: interrupted by {signal.Signals(sig).name}"

@@ -179,7 +179,7 @@ def render_recording(
 
         render_recording("outputs/run/recordings/eval_0.mcap", "outputs/run/renders")
     """
-    from .mcap_recorder import read_recording
+    from .mcap_reader import read_recording
 
     rec = read_recording(mcap_path)
     if len(rec.steps) == 0:

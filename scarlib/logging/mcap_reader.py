@@ -1,0 +1,229 @@
+"""Read back the MCAP recordings of :mod:`scarlib.logging.mcap_recorder`, complete or truncated.
+
+Sequential (non-seeking) reading in file order, so a file cut short (a killed writer) reads up to its last
+complete chunk. Messages are decoded with the schema each file carries: ``foxglove.PointCloud`` through
+protobuf (the FileDescriptorSet in the file), ``/metrics`` as JSON; no regular expressions. Files of the
+recorder before foxglove-sdk (JSON ``foxglove.SceneUpdate`` on ``/swarm``) still read back.
+
+Example::
+
+    rec = read_recording("outputs/run/recordings/eval_0.mcap")
+    rec.positions.shape, rec.complete, rec.status   # (T, B, N, 2), True, "complete"
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+
+__all__ = ["Recording", "read_recording", "recording_summary", "message_class"]
+
+SWARM_TOPIC, POINTS_TOPIC, METRICS_TOPIC = "/swarm", "/swarm/points", "/metrics"
+METADATA_NAME, RECORDING_INFO_NAME = "scarlib", "scarlib.recording"
+END_RECORD_NAME = "scarlib.end"  #: written by close(): {"complete": "true"|"false", "steps": ..., "reason": ...}
+END_RECORD_KEY = "end_record"  #: "scarlib.recording" key saying that the file ends with an end record
+
+
+
+
+@dataclass
+class Recording:
+    """An episode read back from an MCAP recording.
+
+    Attributes:
+        positions: ``[T, B, N, 2]`` float32.
+        leader: ``[T, B, N]`` bool, or None when no leader was recorded.
+        metrics: one dict per step (``{"step": int, ...}``), in step order.
+        metadata: the ``"scarlib"`` metadata record (run config, seed, ...).
+        steps: ``[T]`` int64 step indices.
+        complete: True only for a whole episode: footer present and an end record saying it is complete.
+        status: why, in words (``"complete"``, ``"truncated: ..."``, ``"incomplete: interrupted by SIGINT"``).
+        info: the ``"scarlib.recording"`` record (``delta``, ``dt``, ``links``) as strings.
+    """
+
+    positions: np.ndarray
+    leader: np.ndarray | None
+    metrics: list[dict[str, Any]]
+    metadata: dict[str, str]
+    steps: np.ndarray
+    complete: bool = True
+    info: dict[str, str] = field(default_factory=dict)
+    status: str = "complete"
+
+    @property
+    def delta(self) -> float | None:
+        """The collision distance the recording was made with, if it was given."""
+        value = self.info.get("delta", "")
+        return float(value) if value else None
+
+
+class _StrictStream:
+    """File wrapper that turns a short read (truncated file) into ``EndOfFile``; not seekable on purpose."""
+
+    def __init__(self, f: IO[bytes]) -> None:
+        self._f = f
+
+    def read(self, n: int = -1) -> bytes:
+        data = self._f.read(n)
+        if n is not None and n > 0 and len(data) < n:
+            raise EndOfFile()
+        return data
+
+    def seekable(self) -> bool:
+        return False
+
+
+def _iter_records(path: str | Path):
+    """Yield ``(record, None)`` for every complete record (a truncated chunk yields nothing), then
+    ``(None, footer_read)``."""
+    with open(path, "rb") as f:
+        footer = False
+        try:
+            for record in StreamReader(_StrictStream(f)).records:  # type: ignore[arg-type]
+                yield record, None
+            footer = True
+        except (EndOfFile, RecordLengthLimitExceeded):  # cut short, or a chunk whose length was never written
+            pass
+        yield None, footer
+
+
+def _completeness(footer: bool, info: dict[str, str], end: dict[str, str] | None, steps: int) -> tuple[bool, str]:
+    if not footer:
+        return False, f"truncated: no footer (the writer did not close it), {steps} complete step(s) read"
+    if info.get(END_RECORD_KEY) != "true":  # written before end records existed: the footer is all we have
+        return True, "complete (footer present; older recording without an end record)"
+    if end is None:
+        return False, "incomplete: no end record"
+    if end.get("complete") != "true":
+        return False, f"incomplete: {end.get('reason', 'marked incomplete')}"
+    if info.get("expected_steps") and int(info["expected_steps"]) != steps:
+        return False, f"incomplete: {steps} of {info['expected_steps']} steps read"
+    return True, "complete"
+
+
+@functools.lru_cache(maxsize=8)
+def message_class(name: str, data: bytes) -> Any:
+    """The protobuf message class of a ``protobuf`` schema record (a FileDescriptorSet) found in a file."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    pool = descriptor_pool.DescriptorPool()
+    for proto in descriptor_pb2.FileDescriptorSet.FromString(data).file:
+        pool.Add(proto)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+
+
+_NUMPY_TYPES = {1: "u1", 2: "i1", 3: "<u2", 4: "<i2", 5: "<u4", 6: "<i4", 7: "<f4", 8: "<f8"}
+
+
+def _decode_points(cloud: Any) -> tuple[np.ndarray, np.ndarray | None]:
+    """A ``foxglove.PointCloud`` -> (positions [B, N, 2] float32, leader [B, N] or None), from its fields."""
+    fields = {f.name: f for f in cloud.fields}
+    dtype = np.dtype({"names": list(fields), "formats": [_NUMPY_TYPES[f.type] for f in fields.values()],
+                      "offsets": [f.offset for f in fields.values()], "itemsize": cloud.point_stride})
+    points = np.frombuffer(cloud.data, dtype)
+    env = points["env"].astype(np.int64) if "env" in fields else np.zeros(len(points), np.int64)
+    points = points[np.argsort(env, kind="stable")]
+    b = int(env.max()) + 1 if len(env) else 1
+    pos = np.stack([points["x"], points["y"]], -1).astype(np.float32).reshape(b, -1, 2)
+    return pos, points["leader"].astype(bool).reshape(b, -1) if "leader" in fields else None
+
+
+def _decode_legacy_scene(data: bytes) -> tuple[np.ndarray, np.ndarray | None]:
+    """A JSON ``/swarm`` SceneUpdate of the recorder before foxglove-sdk (one sphere per agent)."""
+    entities = sorted(json.loads(data)["entities"], key=lambda e: int(e["id"].split("/")[1]))
+    pos = np.array([[(s["pose"]["position"]["x"], s["pose"]["position"]["y"]) for s in e["spheres"]]
+                    for e in entities], dtype=np.float64).reshape(len(entities), -1, 2)  # null -> NaN
+    lead, any_leader = np.zeros(pos.shape[:2], bool), False
+    for b, e in enumerate(entities):
+        for kv in e.get("metadata", []):
+            if kv["key"] == "leaders":
+                lead[b, json.loads(kv["value"])], any_leader = True, True
+    return pos.astype(np.float32), lead if any_leader else None
+
+
+def _scan(path: str | Path, decode: bool) -> dict[str, Any]:
+    """Everything :func:`read_recording` and :func:`recording_summary` need, in one sequential pass."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, tuple[str, Schema | None]] = {}
+    out: dict[str, Any] = {"topics": {}, "metadata": {}, "frames": {}, "metrics": {}, "legacy": False,
+                           "footer": False, "message_count": 0, "start": None, "end": None}
+    for record, footer in _iter_records(path):
+        if record is None:
+            out["footer"] = bool(footer)
+        elif isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            schema = schemas.get(record.schema_id)
+            channels[record.id] = (record.topic, schema)
+            out["topics"].setdefault(record.topic, {
+                "schema": schema.name if schema else "", "schema_encoding": schema.encoding if schema else "",
+                "message_encoding": record.message_encoding, "messages": 0})
+        elif isinstance(record, Metadata):
+            out["metadata"][record.name] = dict(record.metadata)
+        elif isinstance(record, Message):
+            topic, schema = channels[record.channel_id]
+            out["topics"][topic]["messages"] += 1
+            out["message_count"] += 1
+            out["start"] = min(record.log_time, out["start"] if out["start"] is not None else record.log_time)
+            out["end"] = max(record.log_time, out["end"] or 0)
+            if topic == POINTS_TOPIC and schema is not None:
+                out["frames"][record.log_time] = (
+                    _decode_points(message_class(schema.name, schema.data).FromString(record.data)) if decode else None)
+            elif topic == SWARM_TOPIC and schema is not None and schema.encoding == "jsonschema":
+                out["legacy"] = True  # older files: JSON scene, step in the sequence number
+                out["frames"][record.sequence] = _decode_legacy_scene(record.data) if decode else None
+            elif topic == METRICS_TOPIC and decode:
+                out["metrics"][record.log_time] = json.loads(record.data)
+    info = out["metadata"].get(RECORDING_INFO_NAME, {})
+    out["complete"], out["status"] = _completeness(out["footer"], info, out["metadata"].get(END_RECORD_NAME),
+                                                   len(out["frames"]))
+    return out
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Read a recording written by :class:`McapRecorder`, complete or truncated (non-seeking, in file order).
+
+    Example::
+
+        rec = read_recording("outputs/run/recordings/eval_0.mcap")
+        rec.positions.shape   # (T, B, N, 2)
+    """
+    scan = _scan(path, decode=True)
+    info = scan["metadata"].get(RECORDING_INFO_NAME, {})
+    dt_ns = float(info.get("dt") or 1.0) * 1e9
+    if scan["legacy"]:
+        frames = scan["frames"]
+        metrics = {int(m["step"]): m for m in scan["metrics"].values()}
+    else:  # a frame's step is that of the /metrics message of the same time (both are in the same chunk)
+        step_of = {t: int(m["step"]) for t, m in scan["metrics"].items()}
+        frames = {step_of.get(t, round(t / dt_ns)): f for t, f in scan["frames"].items()}
+        metrics = {step_of[t]: m for t, m in scan["metrics"].items() if t in scan["frames"]}
+    steps = np.asarray(sorted(frames), dtype=np.int64)
+    positions = np.stack([frames[s][0] for s in steps]) if len(steps) else np.zeros((0, 0, 0, 2), np.float32)
+    has_leader = len(steps) and any(frames[s][1] is not None for s in steps)
+    leader = np.stack([frames[s][1] if frames[s][1] is not None else np.zeros(frames[s][0].shape[:2], bool)
+                       for s in steps]) if has_leader else None
+    return Recording(positions=positions, leader=leader, metrics=[metrics[s] for s in sorted(metrics)],
+                     metadata=scan["metadata"].get(METADATA_NAME, {}), steps=steps, complete=scan["complete"],
+                     info=info, status=scan["status"])
+
+
+def recording_summary(path: str | Path) -> dict[str, Any]:
+    """Topics (schema name and encodings, message counts), metadata names, times and completeness of a file.
+
+    Example::
+
+        recording_summary("eval_0.mcap")["topics"]["/swarm/points"]["messages"]   # -> T
+    """
+    scan = _scan(path, decode=False)
+    return {"topics": scan["topics"], "message_count": scan["message_count"], "metadata": list(scan["metadata"]),
+            "start_time_ns": scan["start"], "end_time_ns": scan["end"], "footer": scan["footer"],
+            "complete": scan["complete"], "status": scan["status"]}
