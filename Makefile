@@ -1,21 +1,25 @@
 # `make train` and `make test` set up what is missing (a virtual environment with scarlib installed), then run.
+# Installs are constrained by the lock (constraints.txt: the exact tested version of every package), so a new
+# environment gets what CI tested; pyproject.toml only declares ranges.
 PYTHON ?= python3
 VENV ?= .venv
+LOCK ?= constraints.txt
 RUNTIME := $(VENV)/.scarlib-runtime
 DEV := $(VENV)/.scarlib-dev
 
-.PHONY: train test lint clean
+.PHONY: train test test-fast lint docs lock clean
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
 
-# The runtime install (what `scarlib-train` needs); the dev install adds pytest, ruff and the launcher plugins.
-$(RUNTIME): pyproject.toml | $(VENV)/bin/python
-	$(VENV)/bin/pip install --quiet -e .
+# The runtime install (what `scarlib-train` needs); the dev install adds pytest, ruff, the launcher plugins, the
+# wandb and mlflow loggers and pdoc.
+$(RUNTIME): pyproject.toml $(LOCK) | $(VENV)/bin/python
+	$(VENV)/bin/pip install --quiet -c $(LOCK) -e .
 	touch $@
 
-$(DEV): pyproject.toml | $(VENV)/bin/python
-	$(VENV)/bin/pip install --quiet -e '.[dev]'
+$(DEV): pyproject.toml $(LOCK) | $(VENV)/bin/python
+	$(VENV)/bin/pip install --quiet -c $(LOCK) -e '.[dev]'
 	touch $@ $(RUNTIME)
 
 train: $(RUNTIME)
@@ -25,8 +29,23 @@ test: $(DEV)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/python -m pytest -q
 
+test-fast: $(DEV)
+	$(VENV)/bin/python -m pytest -q -m "not slow"
+
 lint: $(DEV)
 	$(VENV)/bin/ruff check .
 
+# The API reference from the docstrings: docs/api/index.html (pdoc; no network needed). docs/pdoc_modules.py
+# names the modules (a package's __all__ would hide its submodules from pdoc).
+docs: $(DEV)
+	rm -rf docs/api
+	$(VENV)/bin/pdoc --docformat restructuredtext --footer-text "scarlib API reference" -o docs/api \
+		$$($(VENV)/bin/python docs/pdoc_modules.py)
+
+# Rewrite the lock from the current environment: after changing pyproject.toml, install it (pip install -e
+# '.[dev]', unconstrained where the old pins conflict), run the tests, then `make lock`.
+lock: | $(VENV)/bin/python
+	$(VENV)/bin/python tests/test_install.py $(LOCK)
+
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build *.egg-info docs/api

@@ -1,18 +1,103 @@
 """Metric sinks behind one interface: each receives every iteration's scalars.
 
 ``metrics.csv`` holds deterministic values only (same config + seed ⇒ byte-identical file); wall-clock
-figures go to ``timings.csv``. TensorBoard events are written through TorchRL's ``TensorboardLogger``.
+figures go to ``timings.csv``. The other backends go through TorchRL's own loggers
+(``torchrl.record.loggers``): TensorBoard events in ``tensorboard/``, a Weights & Biases run in ``wandb/``
+(offline unless ``WANDB_MODE=online``) and an MLflow run in the local store ``mlruns/`` (or the server that
+``MLFLOW_TRACKING_URI`` names). Any subset: ``logger=[csv,tensorboard,wandb,mlflow]``.
+
+Besides scalars, a sink may take the resolved configuration (:meth:`MetricSink.log_hparams`) and evaluation
+media (:meth:`MetricSink.log_image`, :meth:`MetricSink.log_video`; :func:`log_recording` renders an MCAP
+evaluation episode for the sinks that take media). wandb and mlflow are optional extras
+(``pip install 'scarlib[wandb]'``, ``'scarlib[mlflow]'``); :func:`check_loggers` says which is missing before
+any work starts.
 """
 
 from __future__ import annotations
 
 import csv
+import importlib.util
+import json
 import math
 import os
+import secrets
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from scarlib.runtime.schema import LOGGER_NAMES
+
+#: logger name → (the module it needs, the scarlib extra that installs it; None: a core dependency).
+BACKENDS: dict[str, tuple[str | None, str | None]] = {
+    "csv": (None, None),
+    "tensorboard": ("tensorboard", None),
+    "wandb": ("wandb", "wandb"),
+    "mlflow": ("mlflow", "mlflow"),
+}
+#: Where a run directory keeps the ids of its wandb / mlflow runs, so that a resumed run continues them.
+LOGGER_IDS_FILE = "loggers.json"
+
+
+class LoggerUnavailable(ValueError):
+    """A configured logger's package is not installed (the message names the extra to install)."""
+
+
+def check_loggers(names: Sequence[str]) -> None:
+    """Fail with one line if a name in ``logger`` is unknown or its backend package is not installed.
+
+    Cheap (no backend is imported): call it while validating the configuration, before any work starts.
+
+    Example::
+
+        check_loggers(["csv", "wandb"])
+        # LoggerUnavailable: logger=wandb needs the wandb package, which is not installed: pip install 'scarlib[wandb]'
+    """
+    for name in names:
+        if name not in BACKENDS:
+            raise ValueError(f"logger={name!r} is not valid; allowed values: {list(BACKENDS)}")
+        module, extra = BACKENDS[name]
+        if module is not None and importlib.util.find_spec(module) is None:
+            how = f"pip install 'scarlib[{extra}]'" if extra else f"pip install {module}"
+            raise LoggerUnavailable(f"logger={name} needs the {module} package, which is not installed: {how}")
+
+
+def flatten_config(config: Mapping[str, Any], prefix: str = "") -> dict[str, str | int | float | bool]:
+    """``{"task": {"n_agents": 8}}`` → ``{"task.n_agents": 8}``; lists and None become JSON text."""
+    out: dict[str, str | int | float | bool] = {}
+    for key, value in config.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(flatten_config(value, f"{name}."))
+        elif isinstance(value, (bool, int, float, str)):
+            out[name] = value
+        else:
+            out[name] = json.dumps(value, default=str)
+    return out
+
+
+def _scalars(row: Mapping[str, float | int | None]) -> dict[str, float]:
+    """The row's numbers as floats, without ``iteration`` (the step) and without missing values."""
+    return {k: float(v) for k, v in row.items()
+            if k != "iteration" and v is not None and not (isinstance(v, float) and math.isnan(v))}
+
+
+def _logger_ids(run_dir: Path) -> dict[str, str]:
+    path = run_dir / LOGGER_IDS_FILE
+    try:
+        return dict(json.loads(path.read_text()))
+    except (OSError, ValueError):
+        return {}
+
+
+def _save_logger_id(run_dir: Path, name: str, run_id: str) -> None:
+    ids = _logger_ids(run_dir)
+    if ids.get(name) == run_id:
+        return
+    ids[name] = run_id
+    path = run_dir / LOGGER_IDS_FILE
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(ids, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
 
 
 class MetricSink:
@@ -25,8 +110,21 @@ class MetricSink:
         sink.close()
     """
 
+    #: Whether :meth:`log_image` / :meth:`log_video` store anything (media are rendered only if some sink wants them).
+    wants_media = False
+    wants_video = False
+
     def log(self, row: Mapping[str, float | int], step: int) -> None:
         raise NotImplementedError
+
+    def log_hparams(self, config: Mapping[str, Any]) -> None:  # noqa: B027 - optional, a no-op by default
+        """The run's resolved configuration (a nested dict), once at the start of a run."""
+
+    def log_image(self, name: str, png_path: str | Path, step: int) -> None:  # noqa: B027
+        """An image file (PNG) at ``step``, where the backend takes images."""
+
+    def log_video(self, name: str, gif_path: str | Path, step: int) -> None:  # noqa: B027
+        """An animation file (GIF) at ``step``, where the backend takes videos."""
 
     def close(self) -> None:
         pass
@@ -102,34 +200,236 @@ class CSVSink(MetricSink):
 
 
 class TensorboardSink(MetricSink):
-    """The same scalars as TensorBoard events (``tensorboard/``), through TorchRL's logger."""
+    """The same scalars as TensorBoard events (``tensorboard/``), through TorchRL's logger; images too."""
 
-    def __init__(self, log_dir: str | Path) -> None:
+    wants_media = True
+
+    def __init__(self, log_dir: str | Path, resume_after: int | None = None) -> None:
         from torchrl.record.loggers import TensorboardLogger
 
         self.logger = TensorboardLogger(exp_name="tensorboard", log_dir=str(log_dir))
+        self.resumed = resume_after is not None
 
     def log(self, row: Mapping[str, float | int], step: int) -> None:
         for name, value in row.items():
             if value is not None and name != "iteration":
                 self.logger.log_scalar(name, float(value), step=step)
 
+    def log_hparams(self, config: Mapping[str, Any]) -> None:
+        if not self.resumed:  # logged once, by the run that started
+            self.logger.log_hparams(flatten_config(config))
+
+    def log_image(self, name: str, png_path: str | Path, step: int) -> None:
+        import imageio.v3 as iio
+
+        image = iio.imread(png_path)
+        self.logger.experiment.add_image(name, image[..., :3] if image.ndim == 3 else image, global_step=step,
+                                         dataformats="HWC" if image.ndim == 3 else "HW")
+
     def close(self) -> None:
         self.logger.experiment.close()
 
 
-SINKS = LOGGER_NAMES  # the schema owns the allowed names
+class WandbSink(MetricSink):
+    """A Weights & Biases run in ``<run_dir>/wandb/`` through TorchRL's ``WandbLogger``.
+
+    Offline by default (nothing leaves the machine; ``wandb sync <run_dir>/wandb/offline-run-*`` uploads it
+    later); ``WANDB_MODE=online`` logs live. The project is ``WANDB_PROJECT`` (default ``scarlib``), the run name
+    the run directory's name. A resumed run continues the same W&B run (its id is kept in ``loggers.json``).
+    """
+
+    wants_media = wants_video = True
+
+    def __init__(self, run_dir: str | Path, resume_after: int | None = None) -> None:
+        import wandb
+        from torchrl.record.loggers import WandbLogger
+
+        run_dir = Path(run_dir)
+        run_id = _logger_ids(run_dir).get("wandb") if resume_after is not None else None
+        run_id = run_id or secrets.token_hex(4)  # 8 lowercase hex digits, a valid W&B run id
+        offline = os.environ.get("WANDB_MODE", "offline") not in ("online", "run")
+        self.logger = WandbLogger(
+            exp_name=run_dir.name, offline=offline, save_dir=str(run_dir), id=run_id,
+            project=os.environ.get("WANDB_PROJECT", "scarlib"),
+            settings=wandb.Settings(console="off", silent=True),
+        )
+        self.run_id = run_id
+        self.run_dir = Path(self.logger.experiment.dir).parent  # .../wandb/offline-run-<time>-<id>
+        _save_logger_id(run_dir, "wandb", run_id)
+
+    def log(self, row: Mapping[str, float | int], step: int) -> None:
+        self.logger.log_metrics(_scalars(row), step=step)
+
+    def log_hparams(self, config: Mapping[str, Any]) -> None:
+        self.logger.log_hparams(dict(config))
+
+    def log_image(self, name: str, png_path: str | Path, step: int) -> None:
+        import wandb
+
+        self.logger.log_metrics({name: wandb.Image(str(png_path))}, step=step)
+
+    def log_video(self, name: str, gif_path: str | Path, step: int) -> None:
+        import wandb
+
+        self.logger.log_metrics({name: wandb.Video(str(gif_path), format="gif")}, step=step)
+
+    def close(self) -> None:
+        import wandb
+
+        self.logger.close()
+        if wandb.run is None:  # no other run of this process: stop W&B's service, so its files are complete
+            wandb.teardown()
+
+
+def _mlflow_logger_class():
+    """TorchRL's ``MLFlowLogger`` that names its run and can continue an existing one (a resumed run)."""
+    from torchrl.record.loggers import MLFlowLogger
+
+    class ScarlibMLFlowLogger(MLFlowLogger):
+        def __init__(self, exp_name: str, tracking_uri: str, *, run_name: str, run_id: str | None = None,
+                     **kwargs: Any) -> None:
+            self._run_name, self._run_id = run_name, run_id
+            super().__init__(exp_name=exp_name, tracking_uri=tracking_uri, **kwargs)
+
+        def _create_experiment(self):
+            import mlflow
+
+            nested = mlflow.active_run() is not None  # inside a user's own run (a notebook)
+            if self._run_id is not None:
+                self.id = mlflow.get_run(self._run_id).info.experiment_id
+                return mlflow.start_run(run_id=self._run_id, nested=nested)
+            name = self._mlflow_kwargs["name"]
+            experiment = mlflow.get_experiment_by_name(name)
+            # MLflow's default artifact location (inside the experiment), not TorchRL's store root
+            self.id = experiment.experiment_id if experiment else mlflow.create_experiment(name)
+            return mlflow.start_run(experiment_id=self.id, run_name=self._run_name, nested=nested)
+
+    return ScarlibMLFlowLogger
+
+
+class MLflowSink(MetricSink):
+    """An MLflow run through TorchRL's ``MLFlowLogger``: by default a local file store ``<run_dir>/mlruns``.
+
+    ``MLFLOW_TRACKING_URI`` (a server or a database) replaces the local store; the experiment is
+    ``MLFLOW_EXPERIMENT_NAME`` (default ``scarlib``), the run name the run directory's name. MLflow ≥ 3.10 keeps
+    its file store in maintenance mode behind ``MLFLOW_ALLOW_FILE_STORE=true``, which this sink sets for a
+    ``file:`` store. Parameters are the flattened resolved configuration (``task.n_agents``, ...), logged once;
+    a resumed run continues the same MLflow run.
+    """
+
+    wants_media = wants_video = True
+    MAX_PARAM_LENGTH = 6000  # MLflow's limit on a parameter value
+
+    def __init__(self, run_dir: str | Path, resume_after: int | None = None) -> None:
+        run_dir = Path(run_dir)
+        self.tracking_uri = os.environ.get("MLFLOW_TRACKING_URI") or (run_dir / "mlruns").resolve().as_uri()
+        if self.tracking_uri.startswith("file:"):
+            os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
+        self.resumed = resume_after is not None
+        run_id = _logger_ids(run_dir).get("mlflow") if self.resumed else None
+        self.logger = _mlflow_logger_class()(
+            exp_name=os.environ.get("MLFLOW_EXPERIMENT_NAME", "scarlib"), tracking_uri=self.tracking_uri,
+            run_name=run_dir.name, run_id=run_id,
+        )
+        self.run_id = self.logger.experiment.info.run_id
+        _save_logger_id(run_dir, "mlflow", self.run_id)
+
+    def log(self, row: Mapping[str, float | int], step: int) -> None:
+        self.logger.log_metrics(_scalars(row), step=step)
+
+    def log_hparams(self, config: Mapping[str, Any]) -> None:
+        if self.resumed:  # MLflow refuses to change a logged parameter (trainer.iterations may have changed)
+            return
+        params = {k: str(v)[: self.MAX_PARAM_LENGTH] for k, v in flatten_config(config).items()}
+        self.logger.log_hparams(params)
+
+    def _artifact(self, path: str | Path, folder: str) -> None:
+        import mlflow
+
+        mlflow.log_artifact(str(path), artifact_path=folder, run_id=self.run_id)
+
+    def log_image(self, name: str, png_path: str | Path, step: int) -> None:
+        self._artifact(png_path, f"images/{name}")
+
+    def log_video(self, name: str, gif_path: str | Path, step: int) -> None:
+        self._artifact(gif_path, f"videos/{name}")
+
+    def close(self) -> None:
+        import mlflow
+
+        active = mlflow.active_run()
+        if active is not None and active.info.run_id == self.run_id:
+            mlflow.end_run()
+
+
+SINKS = LOGGER_NAMES  # the schema owns the allowed names; BACKENDS says what each needs
 
 
 def make_sinks(names: Sequence[str], run_dir: Path, columns: Sequence[str],
-               resume_after: int | None = None) -> list[MetricSink]:
-    """Build the sinks named in ``logger`` (allowed: csv, tensorboard)."""
+               resume_after: int | None = None, config: Mapping[str, Any] | None = None) -> list[MetricSink]:
+    """Build the sinks named in ``logger`` (csv, tensorboard, wandb, mlflow; any subset).
+
+    ``resume_after``: the iteration a resumed run continues from (the CSV keeps its rows up to it; wandb and
+    mlflow continue their runs). ``config``: the resolved configuration, logged as hyper-parameters. If one
+    sink fails to start, the ones already started are closed.
+    """
+    check_loggers(names)
+    run_dir = Path(run_dir)
+    builders = {
+        "csv": lambda: CSVSink(run_dir / "metrics.csv", columns, resume_after),
+        "tensorboard": lambda: TensorboardSink(run_dir, resume_after),
+        "wandb": lambda: WandbSink(run_dir, resume_after),
+        "mlflow": lambda: MLflowSink(run_dir, resume_after),
+    }
     sinks: list[MetricSink] = []
-    for name in names:
-        if name == "csv":
-            sinks.append(CSVSink(run_dir / "metrics.csv", columns, resume_after))
-        elif name == "tensorboard":
-            sinks.append(TensorboardSink(run_dir))
-        else:
-            raise ValueError(f"logger={name!r} is not valid; allowed values: {list(SINKS)}")
+    try:
+        for name in names:
+            sinks.append(builders[name]())
+            if config is not None:
+                sinks[-1].log_hparams(config)
+    except BaseException:
+        for sink in sinks:
+            sink.close()
+        raise
     return sinks
+
+
+def log_recording(sinks: Sequence[MetricSink], recording: str | Path, step: int,
+                  out_dir: str | Path | None = None) -> list[Path]:
+    """Render an evaluation recording (its first environment) and hand it to the sinks that take media.
+
+    Writes ``<stem>.png`` (the last frame; for sinks that take images: tensorboard, wandb, mlflow) and
+    ``<stem>.gif`` (the episode; for sinks that take videos: wandb, mlflow) into ``out_dir`` (default
+    ``<run_dir>/media``, beside ``recordings/``), logged as ``eval/last_frame`` and ``eval/episode``. Renders
+    nothing when no sink takes media (``logger=[csv]``). Returns the files written.
+
+    Example::
+
+        log_recording(sinks, run_dir / "recordings" / "eval_iter000040.mcap", step=40)
+    """
+    images = [s for s in sinks if s.wants_media]
+    videos = [s for s in sinks if s.wants_video]
+    if not images and not videos:
+        return []
+    from scarlib.logging.mcap_recorder import read_recording
+    from scarlib.logging.render import render_gif, render_png
+
+    recording = Path(recording)
+    rec = read_recording(recording)
+    delta = float(rec.info["delta"]) if rec.info.get("delta") else None
+    positions = rec.positions[:, 0]
+    leader = rec.leader[:, 0] if rec.leader is not None else None
+    out = Path(out_dir) if out_dir is not None else recording.parent.parent / "media"
+    written = []
+    if images:
+        png = render_png(positions[-1], out / f"{recording.stem}.png", delta=delta,
+                         leader=None if leader is None else leader[-1], title=f"iteration {step}")
+        written.append(png)
+        for sink in images:
+            sink.log_image("eval/last_frame", png, step)
+    if videos:
+        gif = render_gif(positions, out / f"{recording.stem}.gif", delta=delta, leader=leader)
+        written.append(gif)
+        for sink in videos:
+            sink.log_video("eval/episode", gif, step)
+    return written

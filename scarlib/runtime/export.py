@@ -1,0 +1,255 @@
+"""The greedy policy of a trained run as files that need only torch: ``policy.pt2`` and ``policy_weights.pt``.
+
+TorchRL's ``MultiAgentMLP`` keeps its weights in a separate parameter container and runs a module that lives on
+the meta device, so ``torch.export``, ``torch.jit.trace`` and ONNX cannot trace it directly. This module reads the
+weights out of the algorithm's greedy policy and rebuilds the same computation as a plain ``nn.Module``
+(:class:`GreedyPolicy`): the same ``F.linear`` and activation calls on the same shapes (for per-agent parameters,
+the batched products that ``torch.vmap`` runs for TorchRL, written out, since vmap does not export), then the
+same greedy choice (``argmax`` of Q-values; the mode of the categorical distribution for a stochastic actor).
+That module is exported.
+
+Files written next to each other (the run directory, at the end of a run):
+
+``policy.pt2``
+    a ``torch.export`` program: observation ``[B, N, obs_size]`` float32 → action indices ``[B, N]`` int64, with
+    a dynamic batch dimension ``B`` and, for a shared (CTDE) policy, a dynamic ``N``; per-agent (DTDE) parameters
+    fix ``N``. Its example inputs and ``policy.json`` travel inside the archive.
+``policy_weights.pt``
+    the weights as a plain state dict of tensors (``layers.<i>.weight`` ``[out, in]``, or ``[N, out, in]`` per
+    agent), loadable with ``torch.load(..., weights_only=True)``.
+``policy.json``
+    what is needed to rebuild the network with plain torch at any ``N`` (CTDE): ``obs_size``, ``n_actions``,
+    ``hidden``, ``activation``, ``mode``, ``share_params``, ``n_agents``, ``greedy``.
+
+Example::
+
+    from scarlib.runtime.export import export_policy
+    path = export_policy(trainer.algorithm, trainer.n_agents, trainer.run_dir)   # run_dir/policy.pt2
+
+    import torch                                  # elsewhere: torch only
+    program = torch.export.load("policy.pt2")
+    actions = program.module()(torch.randn(4, 50, 10))   # [4, 50] int64
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["GreedyPolicy", "export_policy", "policy_network", "POLICY_FILE", "WEIGHTS_FILE", "METADATA_FILE"]
+
+POLICY_FILE = "policy.pt2"
+WEIGHTS_FILE = "policy_weights.pt"
+METADATA_FILE = "policy.json"
+FORMAT_VERSION = 1
+
+#: Activation names of ``model.activation`` and the plain-torch function each stands for.
+ACTIVATION_FUNCTIONS = {name: getattr(F, name) for name in ("relu", "tanh", "elu", "gelu", "silu", "leaky_relu")}
+#: How the greedy action is read from the network's output.
+GREEDY_HEADS = ("argmax", "categorical_mode")
+
+
+def _greedy(out: torch.Tensor, head: str) -> torch.Tensor:
+    if head == "categorical_mode":  # torch.distributions.Categorical(logits=out).mode, op for op
+        logits = out - out.logsumexp(dim=-1, keepdim=True)
+        return F.softmax(logits, dim=-1).argmax(dim=-1)
+    return torch.argmax(out, dim=-1)  # torchrl QValueModule, categorical action space
+
+
+class GreedyPolicy(nn.Module):
+    """A plain-torch greedy policy: observation ``[B, N, obs_size]`` → action indices ``[B, N]`` (int64).
+
+    ``weights`` / ``biases``: one tensor per linear layer, ``[out, in]`` / ``[out]`` for one shared network
+    (runs at any ``N``) or ``[N, out, in]`` / ``[N, out]`` for one network per agent (runs at that ``N`` only).
+    Between layers the named activation (``model.activation``); after the last one the greedy head.
+
+    Example::
+
+        policy = GreedyPolicy([torch.randn(64, 10), torch.randn(8, 64)], [torch.zeros(64), torch.zeros(8)])
+        policy(torch.randn(2, 50, 10)).shape        # torch.Size([2, 50])
+    """
+
+    def __init__(self, weights: Sequence[torch.Tensor], biases: Sequence[torch.Tensor], activation: str = "relu",
+                 greedy: str = "argmax") -> None:
+        super().__init__()
+        if activation not in ACTIVATION_FUNCTIONS:
+            raise ValueError(f"activation={activation!r} is not valid; allowed values: {sorted(ACTIVATION_FUNCTIONS)}")
+        if greedy not in GREEDY_HEADS:
+            raise ValueError(f"greedy={greedy!r} is not valid; allowed values: {list(GREEDY_HEADS)}")
+        if len(weights) != len(biases) or not weights:
+            raise ValueError("one bias per weight, at least one layer")
+        self.activation = activation
+        self.greedy = greedy
+        self.shared = weights[0].dim() == 2
+        self.layers = nn.ModuleList()
+        for w, b in zip(weights, biases, strict=True):
+            layer = nn.Module()
+            layer.weight = nn.Parameter(w.detach().clone(), requires_grad=False)
+            layer.bias = nn.Parameter(b.detach().clone(), requires_grad=False)
+            self.layers.append(layer)
+
+    @property
+    def n_agents(self) -> int | None:
+        """The fixed number of agents of per-agent parameters (``None``: shared, any ``N``)."""
+        return None if self.shared else int(self.layers[0].weight.shape[0])
+
+    def q_values(self, observation: torch.Tensor) -> torch.Tensor:
+        """The network's output ``[B, N, n_actions]`` (Q-values or logits)."""
+        act = ACTIVATION_FUNCTIONS[self.activation]
+        x = observation
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            if self.shared:
+                x = F.linear(x, layer.weight, layer.bias)
+            else:
+                # One network per agent, with the ops (and layouts) that torch.vmap runs for TorchRL's
+                # MultiAgentMLP: a batched product over agents, then the bias (vmap itself does not export).
+                n, out = layer.bias.shape
+                h = torch.bmm(x.permute(1, 0, 2), layer.weight.transpose(1, 2))
+                x = (layer.bias.view(n, 1, out) + h).permute(1, 0, 2)
+            if i < last:
+                x = act(x)
+        return x
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return _greedy(self.q_values(observation), self.greedy)
+
+
+def _multi_agent_mlp(policy: nn.Module):
+    from torchrl.modules import MultiAgentMLP
+
+    nets = [m for m in policy.modules() if isinstance(m, MultiAgentMLP)]
+    if len(nets) != 1:
+        raise TypeError(f"expected exactly one MultiAgentMLP in the policy, found {len(nets)}")
+    net = nets[0]
+    if net.centralized:
+        raise TypeError("a centralized MultiAgentMLP (each agent sees all observations) is not a greedy policy")
+    return net
+
+
+def _greedy_head(policy: nn.Module) -> str:
+    from tensordict.nn import ProbabilisticTensorDictModule
+
+    stochastic = [m for m in policy.modules() if isinstance(m, ProbabilisticTensorDictModule)]
+    if not stochastic:
+        return "argmax"
+    dist = stochastic[0].distribution_class
+    if dist is not torch.distributions.Categorical:
+        raise TypeError(f"cannot export the greedy action of a {dist.__name__} actor (only Categorical)")
+    return "categorical_mode"
+
+
+def policy_network(algorithm: Any, n_agents: int) -> tuple[GreedyPolicy, dict[str, Any]]:
+    """The plain-torch :class:`GreedyPolicy` equal to ``algorithm.policy_for(n_agents)`` and its metadata.
+
+    The weights are copied to the CPU.
+    """
+    policy = algorithm.policy_for(n_agents)
+    net = _multi_agent_mlp(policy)
+    params = net.params
+    layers = [params.get(k) for k in sorted(params.keys(), key=int)]  # "0", "2", ...: the Linear layers
+    weights = [layer.get("weight").detach().cpu() for layer in layers]
+    biases = [layer.get("bias").detach().cpu() for layer in layers]
+    model = dict(getattr(algorithm, "model", {}) or {})
+    mode = dict(getattr(algorithm, "mode", {}) or {})
+    head = _greedy_head(policy)
+    module = GreedyPolicy(weights, biases, activation=str(model.get("activation", "relu")), greedy=head).eval()
+    meta = {
+        "format": FORMAT_VERSION,
+        "obs_size": int(weights[0].shape[-1]),
+        "n_actions": int(weights[-1].shape[-2]),
+        "hidden": [int(w.shape[-2]) for w in weights[:-1]],
+        "activation": module.activation,
+        "greedy": head,
+        "mode": str(mode.get("name", "ctde" if module.shared else "dtde")),
+        "share_params": module.shared,
+        "n_agents": int(n_agents),
+        "input": "observation [B, N, obs_size] float32",
+        "output": "action indices [B, N] int64",
+        "weights": "layers.<i>.weight [out, in] ([N, out, in] per agent), layers.<i>.bias [out] ([N, out])",
+    }
+    return module, meta
+
+
+def _policy_device(policy: nn.Module) -> torch.device:
+    return next((p.device for p in policy.parameters()), torch.device("cpu"))
+
+
+def _reference_actions(algorithm: Any, n_agents: int, obs: torch.Tensor) -> torch.Tensor:
+    """``algorithm.policy_for(n_agents)``'s greedy actions on ``obs``, on the policy's device (returned on the CPU)."""
+    from tensordict import TensorDict
+    from torchrl.envs import ExplorationType, set_exploration_type
+
+    policy = algorithm.policy_for(n_agents)
+    b, n, _ = obs.shape
+    td = TensorDict({"agents": TensorDict({"observation": obs.to(_policy_device(policy))}, batch_size=[b, n])},
+                    batch_size=[b])
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        return policy(td).get(("agents", "action")).cpu()
+
+
+def _export(module: GreedyPolicy, example: torch.Tensor) -> torch.export.ExportedProgram:
+    batch = torch.export.Dim("batch", min=1)
+    dims: dict[int, Any] = {0: batch}
+    if module.shared:
+        dims[1] = torch.export.Dim("n_agents", min=1)
+    with torch.no_grad():
+        return torch.export.export(module, (example,), dynamic_shapes={"observation": dims}, strict=False)
+
+
+def _replace(tmp: Path, dst: Path) -> None:
+    with tmp.open("rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, dst)
+
+
+def export_policy(algorithm: Any, n_agents: int, path: str | Path) -> Path:
+    """Write ``policy.pt2``, ``policy_weights.pt`` and ``policy.json``; return the path of ``policy.pt2``.
+
+    ``path`` is a directory (the run directory) or the ``.pt2`` file to write (the other two go beside it).
+    The program and the weights are on the CPU. Before anything is written, the plain module is checked to choose
+    exactly the actions of ``algorithm.policy_for(n_agents)`` on random observations (on the policy's device), and
+    the program exactly the plain module's (on the CPU); a mismatch raises ``RuntimeError``.
+    Each file is written to a temporary name and renamed, so a failure leaves no half-written file.
+    """
+    path = Path(path)
+    target = path if path.suffix == ".pt2" else path / POLICY_FILE
+    directory = target.parent
+    module, meta = policy_network(algorithm, n_agents)
+    gen = torch.Generator().manual_seed(0)
+    example = torch.randn(2, n_agents, meta["obs_size"], generator=gen)
+    program = _export(module, example)
+    probe = torch.randn(3, n_agents, meta["obs_size"], generator=gen) * 3.0
+    device = _policy_device(algorithm.policy_for(n_agents))
+    expected = _reference_actions(algorithm, n_agents, probe)
+    with torch.no_grad():  # the plain module on the policy's own device, the program (CPU) against it on the CPU
+        same_device = copy.deepcopy(module).to(device)(probe.to(device)).cpu()
+        got_module, got_program = module(probe), program.module()(probe)
+    if not (torch.equal(same_device, expected) and torch.equal(got_program, got_module)):
+        raise RuntimeError("the exported policy does not reproduce the algorithm's greedy actions; nothing written")
+
+    directory.mkdir(parents=True, exist_ok=True)
+    meta_text = json.dumps(meta, indent=2) + "\n"
+    weights = {k: v.detach().clone() for k, v in module.state_dict().items()}
+    outputs = [
+        (directory / WEIGHTS_FILE, lambda p: torch.save(weights, p)),
+        (directory / METADATA_FILE, lambda p: p.write_text(meta_text)),
+        (target, lambda p: torch.export.save(program, p, extra_files={METADATA_FILE: meta_text})),
+    ]
+    for dst, write in outputs:
+        tmp = dst.with_name(f".{dst.stem}.tmp{dst.suffix}")
+        try:
+            write(tmp)
+            _replace(tmp, dst)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+    return target

@@ -1,0 +1,137 @@
+"""Policy export: ``policy.pt2`` (a torch.export program) and ``policy_weights.pt`` + ``policy.json`` reproduce the
+greedy actions of ``algorithm.policy_for(N)`` exactly, in a fresh interpreter that imports only torch."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from scarlib.runtime.config import build_algorithm, build_env, compose_config
+from scarlib.runtime.export import (
+    ACTIVATION_FUNCTIONS,
+    METADATA_FILE,
+    POLICY_FILE,
+    WEIGHTS_FILE,
+    GreedyPolicy,
+    _reference_actions,
+    export_policy,
+)
+from scarlib.runtime.schema import ACTIVATION_NAMES
+
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "python-api.md"
+
+
+def _plain_rebuild_snippet() -> str:
+    """The documented plain-torch rebuild (docs/python-api.md), so the page shows code that is tested."""
+    text = DOCS.read_text()
+    match = re.search(r"<!-- tested: plain-torch rebuild -->\s*```python\n(.*?)```", text, re.S)
+    assert match, "docs/python-api.md lost its plain-torch rebuild example"
+    return match.group(1)
+
+
+def _observations(n_agents: int, obs_size: int, seed: int) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    return torch.randn(5, n_agents, obs_size, generator=gen) * 2.0
+
+
+# -- fast: the module itself ----------------------------------------------------------------------------------
+def test_activation_names_match_the_schema():
+    assert set(ACTIVATION_FUNCTIONS) == set(ACTIVATION_NAMES)
+
+
+def test_greedy_policy_checks_its_arguments():
+    w, b = [torch.zeros(8, 10)], [torch.zeros(8)]
+    with pytest.raises(ValueError, match="activation='swish' is not valid"):
+        GreedyPolicy(w, b, activation="swish")
+    with pytest.raises(ValueError, match="greedy='sample' is not valid"):
+        GreedyPolicy(w, b, greedy="sample")
+    assert GreedyPolicy(w, b).n_agents is None
+    assert GreedyPolicy([torch.zeros(3, 8, 10)], [torch.zeros(3, 8)]).n_agents == 3
+
+
+@pytest.mark.parametrize(("algorithm", "mode"), [("ppo", "ctde"), ("dqn", "dtde")])
+def test_export_reproduces_the_policy_in_process(tmp_path, algorithm, mode):
+    cfg = compose_config(["experiment=tiny", f"algorithm={algorithm}", f"mode={mode}"])
+    env = build_env(cfg.task, cfg.observation, 1, seed=0)
+    algo = build_algorithm(cfg, env)
+    path = export_policy(algo, env.n_agents, tmp_path)
+    assert path == tmp_path / POLICY_FILE and {p.name for p in tmp_path.iterdir()} == {
+        POLICY_FILE, WEIGHTS_FILE, METADATA_FILE}
+    meta = json.loads((tmp_path / METADATA_FILE).read_text())
+    assert meta["mode"] == mode and meta["share_params"] == (mode == "ctde") and meta["hidden"] == [64, 64]
+    assert meta["greedy"] == ("categorical_mode" if algorithm == "ppo" else "argmax")
+    program = torch.export.load(path)
+    obs = _observations(env.n_agents, meta["obs_size"], seed=1)
+    assert torch.equal(program.module()(obs), _reference_actions(algo, env.n_agents, obs))
+    (example,), _ = program.example_inputs
+    assert example.shape == (2, env.n_agents, meta["obs_size"])
+    assert torch.equal(program.module()(obs[:1]), _reference_actions(algo, env.n_agents, obs[:1]))  # B = 1
+
+
+def test_a_dtde_program_refuses_another_n(tmp_path):
+    cfg = compose_config(["experiment=tiny", "mode=dtde"])
+    env = build_env(cfg.task, cfg.observation, 1, seed=0)
+    path = export_policy(build_algorithm(cfg, env), env.n_agents, tmp_path / "p.pt2")
+    assert path == tmp_path / "p.pt2" and (tmp_path / WEIGHTS_FILE).is_file()
+    with pytest.raises(Exception, match="size"):
+        torch.export.load(path).module()(torch.zeros(1, env.n_agents + 1, env.obs_size))
+
+
+# -- slow: a trained run, checked in a fresh interpreter with torch only ---------------------------------------
+CHECK = r"""
+import json, sys
+from pathlib import Path
+import torch
+import torch.nn.functional as F
+
+torch.set_num_threads(1)
+run_dir, cases = Path(sys.argv[1]), torch.load(sys.argv[2], weights_only=True)
+program = torch.export.load(run_dir / "policy.pt2")
+policy = program.module()
+for n, (obs, expected) in cases.items():
+    got = policy(obs)
+    assert got.dtype == torch.int64 and got.shape == expected.shape, (got.dtype, got.shape)
+    assert torch.equal(got, expected), f"policy.pt2 differs at N={n}"
+meta = json.loads((run_dir / "policy.json").read_text())
+REBUILD
+for n, (obs, expected) in cases.items():
+    assert torch.equal(greedy_actions(obs), expected), f"the plain-torch rebuild differs at N={n}"
+loaded = [m for m in sys.modules if m.split(".")[0] in ("scarlib", "torchrl", "tensordict", "hydra")]
+assert not loaded, loaded
+print("ok", sorted(cases))
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("algorithm", "mode"), [("dqn", "ctde"), ("dqn", "dtde"), ("ppo", "ctde")])
+def test_trained_policy_reproduced_with_torch_only(tmp_path, algorithm, mode):
+    from scarlib.runtime.trainer import Trainer
+
+    run_dir = tmp_path / "run"
+    cfg = compose_config(["experiment=tiny", "logger=[csv]", "progress=false", "threads=1",
+                          f"algorithm={algorithm}", f"mode={mode}"])
+    trainer = Trainer(cfg, run_dir)
+    summary = trainer.run()
+    assert summary["status"] == "finished"
+    export_policy(trainer.algorithm, trainer.n_agents, run_dir)  # (the trainer writes it too, once hooked in)
+
+    own = trainer.n_agents
+    sizes = [own, 13, 1] if mode == "ctde" else [own]  # a shared policy runs at any N
+    cases = {}
+    for seed, n in enumerate(sizes):
+        obs = _observations(n, trainer.env.obs_size, seed)
+        cases[n] = (obs, _reference_actions(trainer.algorithm, n, obs))
+    assert len(torch.unique(cases[own][1])) > 1  # a policy that does not answer everything the same
+    torch.save(cases, tmp_path / "cases.pt")
+
+    script = CHECK.replace("REBUILD", _plain_rebuild_snippet())
+    out = subprocess.run([sys.executable, "-c", script, str(run_dir), str(tmp_path / "cases.pt")],
+                         capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip() == f"ok {sorted(cases)}"
