@@ -41,6 +41,10 @@ from scarlib.aggregate.lib import broadcast, distance_to, elect_leaders
 from scarlib.envs.task import Task, WorldState
 
 INF = math.inf
+#: Leaders a device's S front may hold. The block's guarantee needs every device to hear of at most this many
+#: non-dominated leaders; with the default 4 some layouts never settle (a 24-device symmetric 5-NN layout at
+#: grain 3.5 alternates between 2 and 8 leaders for hundreds of rounds), with 8 they reach the greedy set.
+ELECTION_CAPACITY = 8
 #: prefix of the ``WorldState.extras`` entries that hold a structure program's aggregate state
 AGG_PREFIX = "agg|"
 
@@ -49,7 +53,7 @@ AGG_PREFIX = "agg|"
 def team_structure(grain: float) -> tuple[torch.Tensor, torch.Tensor]:
     """S then G: ``(leader [B, N] bool, team [B, N] long)``; ``team`` is the id of the device's leader, -1
     where no leader is reachable yet (only transiently: at convergence every device has a leader)."""
-    leader = elect_leaders(grain)
+    leader = elect_leaders(grain, capacity=ELECTION_CAPACITY)
     team = broadcast(leader, mid() + 1) - 1
     return leader, team
 

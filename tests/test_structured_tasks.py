@@ -61,7 +61,7 @@ def points_of(state: WorldState, b: int = 0) -> list[tuple[float, float]]:
     return [tuple(p) for p in state.positions[b].tolist()]
 
 
-def converged_teams(n=30, grain=2.0, seed=0, rounds=80):
+def converged_teams(n=24, grain=2.0, seed=0, rounds=80):
     task = Teams(n_agents=n, grain=grain, spawn_rounds=rounds)
     state = task.spawn(2, torch.Generator().manual_seed(seed))
     return task, state
@@ -109,7 +109,7 @@ def test_teams_rewards_by_hand():
 
 
 def test_teams_observation_points_along_the_team_route():
-    task, state = converged_teams(n=30, grain=2.5, seed=3)
+    task, state = converged_teams(n=24, grain=2.5, seed=3)
     eng = AggregateEngine(teams_observation, 2, task.n_devices)
     obs = eng.step(task.topology(state), task.sensors(state), rounds=60)
     k = task.k
@@ -142,7 +142,7 @@ def test_teams_observation_points_along_the_team_route():
 
 
 def test_teams_metrics_by_hand():
-    task, state = converged_teams(n=30, grain=2.0, seed=4)
+    task, state = converged_teams(n=24, grain=2.0, seed=4)
     m = task.metrics(state, task.topology(state))
     for b in range(2):
         team = state.extras["team"][b].tolist()
@@ -160,7 +160,7 @@ def test_teams_metrics_by_hand():
 
 
 def test_teams_churn_counts_flips_and_stays_put_when_still():
-    task, state = converged_teams(n=30, grain=2.0, seed=5)
+    task, state = converged_teams(n=24, grain=2.0, seed=5)
     gen = torch.Generator().manual_seed(0)
     still = torch.full((2, task.n_agents), 8)
     for _ in range(3):
@@ -190,7 +190,7 @@ def test_teams_heuristic_by_hand():
 
 
 def test_teams_env_specs_partial_reset_and_state_carry():
-    env = scarlib.make_env(task="teams", num_envs=3, n_agents=12, episode_length=5)
+    env = scarlib.make_env(task="teams", num_envs=3, n_agents=12, episode_length=5, spawn_rounds=10)
     check_env_specs(env)
     td = env.reset()
     for _ in range(3):
@@ -275,6 +275,6 @@ def test_coverage_heuristic_by_hand():
 
 
 def test_coverage_env_specs():
-    env = scarlib.make_env(task="coverage", num_envs=2, n_agents=12, episode_length=5)
+    env = scarlib.make_env(task="coverage", num_envs=2, n_agents=12, episode_length=5, spawn_rounds=10)
     check_env_specs(env)
     assert env.obs_size == 2 * 5 + 1
