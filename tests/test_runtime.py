@@ -211,6 +211,7 @@ def test_training_eval_recording_matches_the_env(tmp_path, tiny_overrides):
     from mcap.reader import make_reader
 
     from scarlib.logging import read_recording
+    from scarlib.logging.mcap_reader import message_class
     from scarlib.runtime.config import build_env
     from scarlib.runtime.evaluation import greedy_rollout
 
@@ -227,10 +228,11 @@ def test_training_eval_recording_matches_the_env(tmp_path, tiny_overrides):
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             schemas[channel.topic] = schema.name
             if channel.topic == "/swarm":
-                entities = json.loads(message.data)["entities"]
-                assert len(entities) == cfg.trainer.eval_envs  # one entity per env
-    assert counts == {"/swarm": steps + 1, "/metrics": steps + 1}  # one message per step (spawn included)
-    assert schemas["/swarm"] == "foxglove.SceneUpdate"
+                scene = message_class(schema.name, schema.data).FromString(message.data)
+                assert len(scene.entities) == cfg.trainer.eval_envs  # one entity per env
+    assert counts == {"/swarm/points": steps + 1, "/swarm": steps + 1, "/metrics": steps + 1}  # one per step
+    assert schemas == {"/swarm/points": "foxglove.PointCloud", "/swarm": "foxglove.SceneUpdate",
+                       "/metrics": "scarlib.Metrics"}
     rec = read_recording(path)
     # An independent replay: same eval layout, same trained policy, positions must match step by step.
     env = build_env(cfg.task, cfg.observation, cfg.trainer.eval_envs, seed=cfg.trainer.eval_seed)

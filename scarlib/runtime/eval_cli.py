@@ -61,7 +61,7 @@ def parse_args(argv: Sequence[str]) -> dict[str, Any]:
     n = args["n_agents"]
     if isinstance(n, int) and not isinstance(n, bool):
         args["n_agents"] = [n]
-    for key in ("render", "record", "baselines"):
+    for key in ("render", "record", "baselines", "live"):
         args[key] = _bool(args[key])
     validate_args(**{k: v for k, v in args.items() if k != "run_dir"})
     return args

@@ -35,6 +35,7 @@ import math
 import os
 import shlex
 import shutil
+import sys
 import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -60,6 +61,8 @@ DEFAULTS: dict[str, Any] = {
     "baselines": True,
     "env_seed": 0,
     "device": "cpu",
+    "live": False,  # serve the recordings' channels to the Foxglove app while evaluating
+    "live_port": 8765,  # 0: any free port
 }
 DEFAULT_N = (50, 100, 200)
 
@@ -254,6 +257,8 @@ def validate_args(
     baselines: Any = True,
     env_seed: Any = 0,
     device: Any = "cpu",
+    live: Any = False,
+    live_port: Any = 8765,
 ) -> None:
     """Raise :class:`EvalError` (one line: the key, what it got, the allowed values) for the first bad argument.
 
@@ -265,7 +270,9 @@ def validate_args(
             raise EvalError(f"{key}={value!r} is not valid; allowed values: an integer >= 1")
     if not _is_int(env_seed) or env_seed < 0:
         raise EvalError(f"env_seed={env_seed!r} is not valid; allowed values: an integer >= 0")
-    for key, value in (("render", render), ("record", record), ("baselines", baselines)):
+    if not _is_int(live_port) or not 0 <= live_port <= 65535:
+        raise EvalError(f"live_port={live_port!r} is not valid; allowed values: an integer in [0, 65535]")
+    for key, value in (("render", render), ("record", record), ("baselines", baselines), ("live", live)):
         if not isinstance(value, bool):
             raise EvalError(f"{key}={value!r} is not valid; allowed values: true, false")
     if n_agents is not None:
@@ -349,6 +356,8 @@ def evaluate_run(
     env_seed: int = 0,
     device: str = "cpu",
     write: bool = True,
+    live: bool = False,
+    live_port: int = 8765,
 ) -> dict[str, Any]:
     """Evaluate the run's greedy policy; write ``eval/eval.json`` + plots (and recordings) when ``write``.
 
@@ -357,7 +366,7 @@ def evaluate_run(
     """
     if isinstance(n_agents, int) and not isinstance(n_agents, bool):
         n_agents = [n_agents]
-    validate_args(n_agents, seeds, steps, render, record, baselines, env_seed, device)
+    validate_args(n_agents, seeds, steps, render, record, baselines, env_seed, device, live, live_port)
     run_dir = Path(run_dir).resolve()
     cfg, algorithm, state = load_run(run_dir, device)
     own_n = int(cfg.task.n_agents)
@@ -383,10 +392,27 @@ def evaluate_run(
         else:
             heuristic_description = why
     command = eval_command(run_dir, n_agents, seeds, steps, render, record, baselines, env_seed)
+    from contextlib import ExitStack
+
+    with ExitStack() as stack:
+        view = None
+        if live:
+            from scarlib.logging.live import LiveView
+
+            view = stack.enter_context(LiveView(live_port, delta=float(cfg.task.delta)))
+            print(f"live view: in the Foxglove app, Open connection -> {view.url}", file=sys.stderr)
+        return _evaluate_and_write(run_dir, cfg, state, policies, n_agents, seeds, steps, render, record,
+                                   baselines, env_seed, device, overrides, stay, heuristic_description, notes,
+                                   command, probe, write, view)
+
+
+def _evaluate_and_write(run_dir, cfg, state, policies, n_agents, seeds, steps, render, record, baselines, env_seed,
+                        device, overrides, stay, heuristic_description, notes, command, probe, write, view):
+    """Evaluate into a staging directory and swap it in only when the whole evaluation succeeded."""
     if not write:
         return _evaluate(
             run_dir, None, cfg, state, policies, n_agents, seeds, steps, render, record, baselines, env_seed,
-            device, overrides, stay, heuristic_description, notes, command, probe,
+            device, overrides, stay, heuristic_description, notes, command, probe, live=view,
         )
     with _run_lock(run_dir, command):
         stage = Path(tempfile.mkdtemp(prefix=f".eval-tmp-{os.getpid()}-", dir=run_dir))
@@ -394,7 +420,7 @@ def evaluate_run(
         try:
             out = _evaluate(
                 run_dir, stage, cfg, state, policies, n_agents, seeds, steps, render, record, baselines,
-                env_seed, device, overrides, stay, heuristic_description, notes, command, probe,
+                env_seed, device, overrides, stay, heuristic_description, notes, command, probe, live=view,
             )
             try:
                 _commit(stage, run_dir, [Path(p).name for p in out["recordings"].values()])
@@ -427,6 +453,7 @@ def _evaluate(
     notes: list[str],
     command: str,
     probe,
+    live=None,
 ) -> dict[str, Any]:
     """The evaluation itself; files go under ``stage`` (laid out as the run directory), none if it is None."""
     task_name, delta = str(cfg.task.name), float(cfg.task.delta)
@@ -461,10 +488,11 @@ def _evaluate(
                 "kind": "scarlib-eval",
                 "command": command,
             }
-            recorder = McapRecorder(stage / rel, meta, delta=delta, expected_steps=steps + 1)
+            recorder = McapRecorder(stage / rel, meta, delta=delta, expected_steps=steps + 1, live=live)
             recordings[str(n)] = str(rel)
         try:
-            series = _series_to_numpy(greedy_rollout(policies[n], env, steps, recorder))
+            series = _series_to_numpy(greedy_rollout(policies[n], env, steps,
+                                                     recorder if recorder is not None else live))
         finally:
             if recorder is not None:
                 recorder.close()  # marked incomplete when the rollout raised

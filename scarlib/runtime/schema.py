@@ -277,6 +277,8 @@ class Config:
     threads: int = ranged(0, 0)  # torch intra-op threads; 0 = one per core
     progress: bool = True
     logger: list[str] = one_of(None, *LOGGER_NAMES, factory=lambda: ["csv", "tensorboard"])
+    live: bool = False  # serve the recording channels to the Foxglove app while the run goes on
+    live_port: int = ranged(8765, 0, 65535)  # 0: any free port (logged)
     resume: str | None = None
 
 

@@ -167,6 +167,7 @@ class Trainer:
         self.final: dict[str, Any] = {}
         self.last_checkpoint: Path | None = None
         self._resume_state: dict[str, Any] | None = None
+        self.live = None  # a LiveView while run() serves evaluations to the Foxglove app (live=true)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, overrides: dict[str, Any] | None = None,
@@ -222,9 +223,10 @@ class Trainer:
             meta = {"config": OmegaConf.to_yaml(self.cfg), "seed": str(self.cfg.seed),
                     "eval_seed": str(self.cfg.trainer.eval_seed), "iteration": str(self.iteration)}
             recorder = McapRecorder(path, metadata=meta, delta=float(self.env.task.delta),
-                                    expected_steps=self.eval_steps + 1)
+                                    expected_steps=self.eval_steps + 1, live=self.live)
         try:
-            series = greedy_rollout(policy, self.eval_env, self.eval_steps, recorder=recorder)
+            series = greedy_rollout(policy, self.eval_env, self.eval_steps,
+                                    recorder=recorder if recorder is not None else self.live)
         finally:
             if recorder is not None:
                 recorder.close()
@@ -368,6 +370,11 @@ class Trainer:
 
         progress = Progress(t.iterations, desc="train", enabled=self.cfg.progress)
         progress.update(start)
+        if self.cfg.get("live"):
+            from scarlib.logging.live import LiveView
+
+            self.live = LiveView(self.cfg.live_port, delta=float(self.env.task.delta))
+            log.info("live view: in the Foxglove app, Open connection -> %s", self.live.url)
         agent_steps_per_frame = self.n_agents
         try:
             tick = time.perf_counter()
@@ -435,6 +442,9 @@ class Trainer:
         finally:
             progress.close()
             collector.shutdown()
+            if self.live is not None:
+                self.live.close()
+                self.live = None
             for sink in [*sinks, timings]:
                 sink.close()
         summary = {
