@@ -86,6 +86,9 @@ def build_algorithm(cfg: DictConfig, env):
 def validate_config(cfg: DictConfig) -> None:
     """Every value against its schema's domain, then checks that span groups, before any work starts."""
     check_domains(cfg)
+    from scarlib.logging.sinks import check_loggers
+
+    check_loggers(cfg.logger)  # a missing backend package: one line naming the extra, before any work
     allowed_devices = ("cpu", "cuda")
     if str(cfg.device).split(":")[0] not in allowed_devices:
         raise ValueError(f"device={cfg.device!r} is not valid; allowed values: cpu, cuda, cuda:<index>")

@@ -19,7 +19,7 @@ from pathlib import Path
 LOCK_NAME = ".scarlib.lock"
 #: Entries that mean a directory already holds a run (a new run there would overwrite them).
 RUN_MARKERS = (".hydra", "metrics.csv", "timings.csv", "checkpoints", "summary.json", "tensorboard", "recordings",
-               "failure.json")
+               "failure.json", "policy.pt2", "loggers.json", "mlruns", "wandb", "media")
 
 
 class RunDirectoryError(RuntimeError):

@@ -26,7 +26,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import ExplorationType
 
 from scarlib.algorithms.base import NumericError
-from scarlib.logging.sinks import CSVSink, make_sinks
+from scarlib.logging.sinks import CSVSink, log_recording, make_sinks
 from scarlib.runtime.checkpoint import (
     CheckpointError,
     StorageError,
@@ -40,6 +40,7 @@ from scarlib.runtime.checkpoint import (
 from scarlib.runtime.collector_state import pending_observation, restore_pending_observation
 from scarlib.runtime.config import build_algorithm, build_env, validate_config
 from scarlib.runtime.evaluation import final_metrics, greedy_rollout
+from scarlib.runtime.export import export_policy
 from scarlib.runtime.rundir import RunLock
 
 TIMING_COLUMNS = ["iteration", "wall_s", "collect_s", "train_s", "eval_s", "agent_steps_per_s"]
@@ -364,7 +365,8 @@ class Trainer:
             self.load_state_dict(state, collector)
             self._check_space()
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        sinks = make_sinks(self.cfg.logger, self.run_dir, self.columns, resume_after=start if state else None)
+        sinks = make_sinks(self.cfg.logger, self.run_dir, self.columns, resume_after=start if state else None,
+                           config=OmegaConf.to_container(self.cfg, resolve=True))
         timings = CSVSink(self.run_dir / "timings.csv", TIMING_COLUMNS, resume_after=start if state else None)
         from scarlib.logging.progress import Progress
 
@@ -415,6 +417,9 @@ class Trainer:
                 if t.eval_every and (self.iteration % t.eval_every == 0 or self.iteration == t.iterations):
                     t1 = time.perf_counter()
                     self.last_eval = self.evaluate()
+                    if t.record_eval:
+                        log_recording(sinks, self.run_dir / "recordings" / f"eval_iter{self.iteration:06d}.mcap",
+                                      self.iteration)
                     row.update(self.last_eval)
                     for cb in self.callbacks:
                         cb.on_evaluation(self, self.last_eval)
@@ -447,6 +452,7 @@ class Trainer:
                 self.live = None
             for sink in [*sinks, timings]:
                 sink.close()
+        export_policy(self.algorithm, self.n_agents, self.run_dir)  # policy.pt2: usable without scarlib
         summary = {
             "status": "finished", "iteration": self.iteration,
             "seed": self.cfg.seed, "frames": self.frames, "agent_steps": self.frames * agent_steps_per_frame,
