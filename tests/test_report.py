@@ -1,4 +1,4 @@
-"""scarlib-report on a small multirun: groups, means over seeds, marl_eval.json structure."""
+"""scarlib-report on a small multirun: groups, means over seeds, marl_eval.json layout (marl-eval's checks)."""
 
 from __future__ import annotations
 
@@ -104,31 +104,50 @@ def test_groups_and_means(multirun):
 
 
 def test_marl_eval_structure(multirun):
+    """marl_eval.json in marl-eval's layout (as BenchMARL writes it): evaluation steps only, the same metric
+    names in every step and in absolute_metrics; checked as marl-eval's DiagnoseData/create_matrices_for_rliable
+    do (see test_report_stats.marl_eval_layout_problems), and by marl-eval itself where it imports."""
+    from test_report_stats import marl_eval_layout_problems, run_marl_eval
+
     data = json.loads((multirun / "marl_eval.json").read_text())
+    assert marl_eval_layout_problems(data) == []
     assert list(data) == ["scarlib"]
     tasks = data["scarlib"]
-    assert list(tasks) == ["flocking/flocking"]
-    algos = tasks["flocking/flocking"]
+    assert list(tasks) == ["flocking"]
+    algos = tasks["flocking"]
     assert set(algos) == {f"dqn_ctde_algorithm.lr={lr}" for lr in LRS}
-    for runs in algos.values():
-        assert set(runs) == {"run_0", "run_1"}
-        for run in runs.values():
-            steps = [k for k in run if k.startswith("step_")]
-            assert steps == [f"step_{i}" for i in range(3)]
-            counts = [run[s]["step_count"] for s in steps]
-            assert counts == sorted(counts) and all(isinstance(c, int) for c in counts)
-            assert all(isinstance(run[s]["reward_mean"], list) for s in steps)
-            absolute = run["absolute_metrics"]
-            assert absolute and all(isinstance(v, list) and v for v in absolute.values())
-            assert "nn_dist_mean" in absolute
-    with_eval = algos["dqn_ctde_algorithm.lr=0.001"]["run_0"]["absolute_metrics"]
-    assert len(with_eval["nn_dist_mean"]) == 2  # one value per evaluation seed (episode)
+    metrics = {"nn_dist_mean", "nn_dist_min", "min_pair_distance", "collision_fraction", "reward_mean"}
+    for lr, runs in zip(LRS, (algos[f"dqn_ctde_algorithm.lr={lr}"] for lr in LRS), strict=True):
+        assert set(runs) == {"seed_0", "seed_1"}
+        for seed, run in runs.items():
+            # experiment=tiny evaluates once, at iteration 3: one step, the frames of that row
+            assert list(run) == ["step_0", "absolute_metrics"]
+            path = next(r for r in _runs(multirun, lr) if f"seed{seed[-1]}" in r.name)
+            last = _last_row(path)
+            assert run["step_0"]["step_count"] == int(last["frames"])
+            assert set(run["step_0"]) - {"step_count"} == metrics == set(run["absolute_metrics"])
+            assert run["step_0"]["nn_dist_mean"] == [pytest.approx(last["eval_nn_dist_mean"])]
+    # the runs with eval/eval.json: one value per evaluation seed (episode) at the training N; eval.json's
+    # `return` is left out (the periodic evaluations do not log it), and the report says so
+    with_eval = algos["dqn_ctde_algorithm.lr=0.001"]["seed_0"]["absolute_metrics"]
+    ev = json.loads((multirun / "0_flocking_dqn_ctde_seed0" / "eval" / "eval.json").read_text())
+    assert with_eval["nn_dist_mean"] == pytest.approx([r["nn_dist_mean"] for r in ev["results"]])
+    assert len(with_eval["nn_dist_mean"]) == 2
+    assert "return" not in with_eval
+    assert "left out: return" in (multirun / "report.md").read_text()
+    out = run_marl_eval(data, ["reward_mean"])
+    assert all(out["checks"]["scarlib"].values()), out["checks"]
 
 
 def test_single_run_and_errors(multirun, tmp_path, capsys):
     run = multirun / "2_flocking_dqn_ctde_seed0"
     assert main([f"path={run}", f"out={tmp_path / 'single'}"]) == 0
     assert "1 finished run(s) in 1 group(s)" in (tmp_path / "single" / "report.md").read_text()
+    from test_report_stats import marl_eval_layout_problems
+
+    single = json.loads((tmp_path / "single" / "marl_eval.json").read_text())  # a run's own marl_eval.json
+    assert list(single["scarlib"]["flocking"]["dqn_ctde"]) == ["seed_0"]
+    assert marl_eval_layout_problems(single) == []
     assert main([f"path={tmp_path / 'nothing'}"]) == 2
     assert main(["pth=x"]) == 2
     assert "allowed keys: path, out" in capsys.readouterr().err
@@ -200,4 +219,6 @@ def test_damaged_runs_are_reported_not_fatal(damaged):
         "c_killed": "unfinished", "d_short": "unfinished", "e_failed": "failed", "f_badyaml": "unreadable"}
     assert [e["file"] for e in data["skipped_files"]] == ["f_badyaml/.hydra/config.yaml", "g_badcsv/metrics.csv"]
     marl = json.loads((root / "marl_eval.json").read_text())
-    assert set(marl["scarlib"]["flocking/flocking"]["dqn_ctde"]) == {"run_0", "run_1", "run_0_1"}
+    # g_badcsv (seed 0 again) has no readable metrics.csv, so no evaluation step: left out, and said
+    assert set(marl["scarlib"]["flocking"]["dqn_ctde"]) == {"seed_0", "seed_1"}
+    assert "runs without any periodic evaluation in metrics.csv, left out: g_badcsv" in data["marl_eval_notes"]

@@ -1,4 +1,5 @@
-"""Group runs across seeds and aggregate: mean, std (sample, ddof=1) and a 95% t-interval over seeds."""
+"""Group runs across seeds and aggregate: mean, std (sample, ddof=1) and a 95% t-interval over seeds (the
+interquartile mean and its bootstrap CIs: :mod:`scarlib.report.stats`)."""
 
 from __future__ import annotations
 
@@ -184,8 +185,9 @@ def run_eval_values(run: Run) -> tuple[str, dict[str, dict[str, float]]]:
     return "metrics.csv (last row, eval_*)", ({str(n): values} if values else {})
 
 
-def eval_table(group: Group) -> tuple[dict[str, dict[str, dict[str, float]]], list[str]]:
-    """``({N: {metric: stats over seeds}}, sources)``."""
+def eval_values(group: Group) -> tuple[dict[str, dict[str, list[float]]], list[str]]:
+    """``({N: {metric: [one value per run, in the group's run order]}}, sources)``: each run's final
+    evaluation (:func:`run_eval_values`), the scores that every statistic over seeds is computed from."""
     per_n: dict[str, dict[str, list[float]]] = {}
     sources = []
     for run in group.runs:
@@ -194,8 +196,13 @@ def eval_table(group: Group) -> tuple[dict[str, dict[str, dict[str, float]]], li
         for n, metrics in values.items():
             for k, v in metrics.items():
                 per_n.setdefault(n, {}).setdefault(k, []).append(v)
-    table = {n: {k: stats(v) for k, v in m.items()} for n, m in per_n.items()}
-    return dict(sorted(table.items(), key=lambda kv: _n_key(kv[0]))), sources
+    return dict(sorted(per_n.items(), key=lambda kv: _n_key(kv[0]))), sources
+
+
+def eval_table(group: Group) -> tuple[dict[str, dict[str, dict[str, float]]], list[str]]:
+    """``({N: {metric: stats over seeds}}, sources)``."""
+    per_n, sources = eval_values(group)
+    return {n: {k: stats(v) for k, v in m.items()} for n, m in per_n.items()}, sources
 
 
 def _number(v: Any) -> bool:

@@ -48,6 +48,11 @@ def main(argv: Sequence[str]) -> int:
         print(f"warning: left out {run['run']} ({run['status']}: {run['reason']})", file=sys.stderr)
     for skipped in data["skipped_files"]:
         print(f"warning: skipped {skipped['file']}: {skipped['reason']}", file=sys.stderr)
+    for note in data.get("marl_eval_notes", []):
+        print(f"note: marl_eval.json: {note}", file=sys.stderr)
+    if not data.get("rliable", {}).get("available", True):
+        print(f"warning: no IQM/bootstrap statistics: rliable does not import ({data['rliable']['reason']})",
+              file=sys.stderr)
     out = args.get("out") or args["path"]
     print(f"wrote {out}/report.md, {out}/report.json, {out}/marl_eval.json")
     return 0

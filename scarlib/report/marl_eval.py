@@ -1,17 +1,35 @@
-"""Export in marl-eval's raw-data format (InstaDeep's marl-eval, as BenchMARL writes it)::
+"""``marl_eval.json``: the raw-data layout that InstaDeep's marl-eval reads, as BenchMARL's ``JsonWriter``
+writes it (``benchmarl/experiment/logger.py``)::
 
-    {env_name: {task_name: {algorithm_name: {"run_<seed>": {
-        "step_<i>": {"step_count": <int>, "<metric>": [<one value per evaluation episode>], ...},
-        ...,
+    {"scarlib": {"<task>": {"<algorithm>": {"seed_<seed>": {
+        "step_0": {"step_count": <frames>, "<metric>": [<value>], ...},
+        ...
+        "step_<k-1>": {...},
         "absolute_metrics": {"<metric>": [<one value per evaluation episode>], ...}}}}}}
 
-Here ``env_name`` is ``"scarlib"``, ``task_name`` the task (with ``/<observation>`` appended),
-``algorithm_name`` ``<algorithm>_<mode>`` (plus any other varying setting), ``step_<i>`` the i-th training
-iteration (``step_count`` = environment frames so far; metrics: the training's ``reward_mean`` and reward
-components, and the periodic evaluation's ``eval_*`` means when that iteration evaluated; one value each, as
-the CSV keeps means only), and ``absolute_metrics`` the final evaluation: per evaluation seed (episode) from
-``eval/eval.json`` at the training N (metric ``return`` = the episode's summed mean reward), else the last
-``eval_*`` means of metrics.csv."""
+- ``<task>`` is the task's name; ``<algorithm>`` is ``<algorithm>_<mode>``, then ``_<observation>`` when the
+  observation is not the task's default, then ``_<key>=<value>`` for any other setting that varies between
+  groups (no commas: marl-eval refuses them; every key lower-case, as marl-eval lower-cases them itself);
+  one ``seed_<seed>`` per run (BenchMARL's run key).
+- ``step_<i>`` is the run's i-th **evaluation** (a metrics.csv row whose ``eval_*`` columns are filled):
+  ``step_count`` = environment frames so far, and each evaluation metric under its own name (``eval_``
+  dropped) as a one-value list: the mean over that evaluation's ``trainer.eval_envs`` episodes (metrics.csv
+  keeps means only; marl-eval's README allows "1 element for a metric ... computed over multiple
+  episodes"). Training-only columns (losses, the training reward) are not evaluation metrics and stay in
+  report.json.
+- ``absolute_metrics`` is the final policy's evaluation under the **same metric names**: one value per
+  evaluation episode from ``eval/eval.json`` at the training N when the run has one (``scarlib-eval``),
+  else the last periodic evaluation's values.
+
+marl-eval needs, within one environment, the same metrics in every step and in ``absolute_metrics``
+(``DiagnoseData.check_metric``; ``create_matrices_for_rliable`` looks every absolute metric up in every step:
+the ``KeyError 'mean_<metric>'`` otherwise), the same number of steps in every run (``check_steps``), the
+same runs under every algorithm (``check_runs``; the runs are looked up by the first algorithm's run names)
+and the same algorithms in every task (``check_algo``). :func:`to_marl_eval` keeps the metrics that every
+step and every run has, and the evaluations that every run has (the first ``k``), and leaves out a run with
+no periodic evaluation (an unreadable metrics.csv) when others have some; what it left out, and any
+mismatch of runs or algorithms that it cannot fix without dropping runs, is in its ``notes``.
+"""
 
 from __future__ import annotations
 
@@ -20,61 +38,151 @@ from collections.abc import Sequence
 from typing import Any
 
 from scarlib.report.aggregate import Group
+from scarlib.report.collect import Run
+
+ENV_NAME = "scarlib"
+EVAL_PREFIX = "eval_"
+ABSOLUTE = "absolute_metrics"
+#: eval.json result keys that are not metrics
+_NOT_METRICS = ("n_agents", "seed", "series")
 
 
 def _finite(v: Any) -> bool:
-    return isinstance(v, (int, float)) and math.isfinite(v)
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _name_part(v: Any) -> str:
+    if isinstance(v, (list, tuple)):
+        return "[" + ";".join(_name_part(x) for x in v) + "]"
+    return str(v).replace(",", ";")
 
 
 def algorithm_name(group: Group) -> str:
-    _, algo, mode, _ = group.identity
-    return f"{algo}_{mode}" + "".join(f"_{k}={v}" for k, v in group.extra.items())
+    task, algo, mode, obs = group.identity
+    name = f"{algo}_{mode}" + (f"_{obs}" if obs != task else "")
+    name += "".join(f"_{k}={_name_part(v)}" for k, v in group.extra.items())
+    return name.replace(",", ";").lower()
 
 
-def run_entry(run) -> dict[str, Any]:
-    entry: dict[str, Any] = {}
-    skip = {"iteration", "frames", "agent_steps"}
-    for i, row in enumerate(run.metrics):
-        frames = row.get("frames", 0)  # an integer in every row: collect.read_csv checks it
-        step: dict[str, Any] = {"step_count": int(frames) if _finite(frames) else None}
-        for col in run.metric_columns:
-            if col in skip:
-                continue
-            if (col == "reward_mean" or col.endswith("_mean") or col.startswith("eval_")) and _finite(
-                row.get(col)
-            ):
-                step[col] = [float(row[col])]
-        entry[f"step_{i}"] = step
-    absolute: dict[str, list[float]] = {}
+def evaluation_steps(run: Run) -> list[dict[str, Any]]:
+    """The run's periodic evaluations: ``[{"step_count": frames, metric: [value], ...}]`` in order."""
+    steps = []
+    for row in run.metrics:
+        values = {
+            col[len(EVAL_PREFIX) :].lower(): [float(row[col])]
+            for col in run.metric_columns
+            if col.startswith(EVAL_PREFIX) and _finite(row.get(col))
+        }
+        if values:
+            frames = row.get("frames")  # an integer in every row: collect.read_csv checks it
+            steps.append({"step_count": int(frames) if _finite(frames) else 0, **values})
+    return steps
+
+
+def absolute_metrics(run: Run, steps: Sequence[dict[str, Any]] | None = None) -> tuple[dict[str, list[float]], str]:
+    """``(metrics, source)``: per evaluation episode from eval/eval.json at the training N, else the last
+    periodic evaluation (``steps``, default :func:`evaluation_steps`)."""
     ev = run.eval
     if ev and ev.get("results"):
         n_train = ev.get("train_n_agents", run.flat.get("task.n_agents"))
         ns = sorted({r["n_agents"] for r in ev["results"]})
         n = n_train if n_train in ns else ns[0]
         rows = sorted((r for r in ev["results"] if r["n_agents"] == n), key=lambda r: r["seed"])
-        keys = [k for k in rows[0] if k not in ("n_agents", "seed", "series")]
+        keys = [k for k in rows[0] if k not in _NOT_METRICS]
+        out = {}
         for k in keys:
-            absolute[k] = [float(r[k]) if _finite(r.get(k)) else None for r in rows]
-    elif run.metrics:
-        last = run.metrics[-1]
-        for col in run.metric_columns:
-            if col.startswith("eval_") and _finite(last.get(col)):
-                absolute[col[len("eval_") :]] = [float(last[col])]
-    entry["absolute_metrics"] = absolute
+            values = [float(r[k]) for r in rows if _finite(r.get(k))]
+            if values:
+                out[k.lower()] = values
+        return out, f"eval/eval.json (N={n}, {len(rows)} episodes)"
+    steps = evaluation_steps(run) if steps is None else steps
+    if steps:
+        return {k: list(v) for k, v in steps[-1].items() if k != "step_count"}, "last periodic evaluation"
+    return {}, "none"
+
+
+def run_entry(run: Run) -> dict[str, Any]:
+    """One run's ``{"step_<i>": ..., "absolute_metrics": ...}`` (before :func:`to_marl_eval` makes the
+    metrics and steps of all runs agree)."""
+    steps = evaluation_steps(run)
+    entry: dict[str, Any] = {f"step_{i}": s for i, s in enumerate(steps)}
+    entry[ABSOLUTE] = absolute_metrics(run, steps)[0]
     return entry
 
 
-def to_marl_eval(groups: Sequence[Group], env_name: str = "scarlib") -> dict[str, Any]:
-    out: dict[str, Any] = {env_name: {}}
-    for g in groups:
-        task, _, _, obs = g.identity
-        algos = out[env_name].setdefault(f"{task}/{obs}", {})
-        runs = algos.setdefault(algorithm_name(g), {})
-        for run in g.runs:
-            key = f"run_{run.seed}"
-            suffix = 1
-            while key in runs:  # two runs with the same seed: keep both
-                key = f"run_{run.seed}_{suffix}"
-                suffix += 1
-            runs[key] = run_entry(run)
-    return out
+def _run_key(run: Run, taken: dict[str, Any]) -> str:
+    key = f"seed_{run.seed}"
+    suffix = 1
+    while key in taken:  # two runs with the same seed: keep both
+        key = f"seed_{run.seed}_{suffix}"
+        suffix += 1
+    return key
+
+
+def to_marl_eval(groups: Sequence[Group], env_name: str = ENV_NAME) -> tuple[dict[str, Any], list[str]]:
+    """``(data, notes)``: the marl-eval raw data of ``groups`` and what was left out to make it consistent."""
+    built = [(g, run, run_entry(run)) for g in groups for run in g.runs]
+    notes: list[str] = []
+    if any(len(e) > 1 for _, _, e in built):  # some run has periodic evaluations: runs without are left out
+        empty = [run for _, run, e in built if len(e) == 1]
+        if empty:
+            notes.append(
+                "runs without any periodic evaluation in metrics.csv, left out: "
+                + ", ".join(run.path.name for run in empty)
+            )
+        built = [b for b in built if len(b[2]) > 1]
+    env: dict[str, Any] = {}
+    for g, run, entry in built:
+        runs = env.setdefault(g.identity[0].lower(), {}).setdefault(algorithm_name(g), {})
+        runs[_run_key(run, runs)] = entry
+    entries = [(t, a, r, e) for t, algos in env.items() for a, runs in algos.items() for r, e in runs.items()]
+    if not entries:
+        return {env_name: env}, notes
+
+    # the same evaluation steps in every run: the first k
+    counts = {(t, a, r): sum(1 for s in e if s != ABSOLUTE) for t, a, r, e in entries}
+    k = min(counts.values())
+    if len(set(counts.values())) > 1:
+        longer = sorted(f"{t}/{a}/{r} ({c})" for (t, a, r), c in counts.items() if c > k)
+        notes.append(
+            f"runs have different numbers of evaluations ({min(counts.values())}..{max(counts.values())}): "
+            f"only the first {k} are kept (runs with more: {', '.join(longer)})"
+        )
+    for t, a, r, e in entries:
+        for i in range(k, counts[(t, a, r)]):
+            del e[f"step_{i}"]
+    if k == 0:
+        notes.append("no run has a periodic evaluation (trainer.eval_every=0?): marl-eval needs at least one step")
+
+    # the same metrics everywhere (steps and absolute_metrics, every run)
+    per_block = [set(block) - {"step_count"} for _, _, _, e in entries for block in e.values()]
+    common = set.intersection(*per_block) if per_block else set()
+    dropped = sorted(set.union(*per_block) - common) if per_block else []
+    if dropped:
+        notes.append(
+            "metrics not in every evaluation step and absolute_metrics of every run, left out: "
+            + ", ".join(dropped)
+        )
+    for _, _, _, e in entries:
+        for block in e.values():
+            for m in [m for m in block if m != "step_count" and m not in common]:
+                del block[m]
+        e[ABSOLUTE] = {m: e[ABSOLUTE][m] for m in sorted(e[ABSOLUTE])}
+
+    # what cannot be fixed without dropping runs or algorithms: said, not hidden
+    for t, algos in env.items():
+        seed_sets = {a: sorted(runs) for a, runs in algos.items()}
+        if len({tuple(v) for v in seed_sets.values()}) > 1:
+            notes.append(
+                f"task {t}: the algorithms have different runs ("
+                + "; ".join(f"{a}: {', '.join(v)}" for a, v in seed_sets.items())
+                + "): marl-eval looks every algorithm's runs up by the first one's names"
+            )
+    algo_sets = {t: sorted(algos) for t, algos in env.items()}
+    if len({tuple(v) for v in algo_sets.values()}) > 1:
+        notes.append(
+            "the tasks have different algorithms ("
+            + "; ".join(f"{t}: {', '.join(v)}" for t, v in algo_sets.items())
+            + "): marl-eval compares only the algorithms every task has"
+        )
+    return {env_name: env}, notes

@@ -104,3 +104,84 @@ def plot_learning_curve(
     for label, (x, mean, std) in curves.items():
         _band(ax, x, mean, std, label)
     return _finish(fig, ax, path, "iteration", column, f"{column} (mean ± std over seeds)", {"fontsize": 7})
+
+
+def plot_interval_estimates(
+    estimates: Mapping[str, Mapping[str, Mapping[str, float]]], path: Path, title: str
+) -> Path:
+    """One panel per metric, one row per group: the IQM (dot) and its 95% bootstrap CI (bar).
+
+    ``estimates[metric][label] = {"iqm", "iqm_lo", "iqm_hi", ...}`` (:func:`scarlib.report.stats.interval_estimates`).
+    """
+    metrics = list(estimates)
+    labels = sorted({label for m in metrics for label in estimates[m]})
+    cols = min(3, max(1, len(metrics)))
+    rows = (len(metrics) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 0.5 + (0.45 * len(labels) + 0.9) * rows),
+                             dpi=100, squeeze=False)
+    colors = {label: f"C{i}" for i, label in enumerate(labels)}
+    for ax, metric in zip(axes.flat, metrics, strict=False):
+        for y, label in enumerate(labels):
+            e = estimates[metric].get(label)
+            if e is None:
+                continue
+            ax.plot([e["iqm_lo"], e["iqm_hi"]], [y, y], color=colors[label], linewidth=6, alpha=0.45,
+                    solid_capstyle="butt")
+            ax.plot([e["iqm"]], [y], "o", color=colors[label], markersize=5)
+        ax.set_yticks(range(len(labels)))
+        ax.set_yticklabels(labels if ax in axes[:, 0] else [""] * len(labels), fontsize=7)
+        ax.set_ylim(-0.6, len(labels) - 0.4)
+        ax.set_title(metric, fontsize=9)
+        ax.tick_params(axis="x", labelsize=7)
+        ax.grid(alpha=0.3, axis="x")
+    for ax in list(axes.flat)[len(metrics):]:
+        ax.axis("off")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_probability_of_improvement(rows: list[dict[str, Any]], path: Path, title: str) -> Path:
+    """One bar per comparison: P(A better than B) and its 95% bootstrap CI, 0.5 (no difference) marked.
+
+    ``rows = [{"a", "b", "metric", "better", "p", "lo", "hi"}]``."""
+    fig, ax = plt.subplots(figsize=(9, 0.9 + 0.6 * max(1, len(rows))), dpi=100)
+    for y, r in enumerate(rows):
+        ax.plot([r["lo"], r["hi"]], [y, y], color="tab:blue", linewidth=6, alpha=0.45, solid_capstyle="butt")
+        ax.plot([r["p"]], [y], "o", color="tab:blue", markersize=5)
+    ax.axvline(0.5, color="grey", linestyle="--", linewidth=1)
+    ax.set_yticks(range(len(rows)))
+    ax.set_yticklabels(
+        [f"{r['metric']} ({r.get('better', '?')} is better)\nA = {r['a']}\nB = {r['b']}" for r in rows], fontsize=7
+    )
+    ax.set_xlim(-0.02, 1.02)
+    ax.set_ylim(-0.6, len(rows) - 0.4)
+    ax.set_xlabel("P(A better than B)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3, axis="x")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_performance_profile(
+    taus: Any, profiles: Mapping[str, Mapping[str, Any]], metric: str, path: Path, title: str
+) -> Path:
+    """Fraction of runs with a score above τ, one line (and its 95% bootstrap band) per group.
+
+    ``profiles[label] = {"profile", "lo", "hi"}`` (:func:`scarlib.report.stats.performance_profile`)."""
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    x = np.asarray(taus, dtype=float)
+    for label, p in profiles.items():
+        line = ax.plot(x, _arr(p["profile"]), label=label, drawstyle="steps-post")[0]
+        ax.fill_between(x, _arr(p["lo"]), _arr(p["hi"]), alpha=0.2, color=line.get_color(), linewidth=0,
+                        step="post")
+    ax.set_ylim(-0.02, 1.02)
+    return _finish(fig, ax, path, f"τ ({metric})", f"fraction of runs with {metric} > τ", title, {"fontsize": 7})

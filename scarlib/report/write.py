@@ -12,9 +12,21 @@ from pathlib import Path
 from typing import Any
 
 from scarlib.report import aggregate as agg
+from scarlib.report import stats
 from scarlib.report.collect import Collection, Run, collect
 from scarlib.report.marl_eval import to_marl_eval
-from scarlib.report.plots import plot_learning_curve
+from scarlib.report.plots import (
+    plot_interval_estimates,
+    plot_learning_curve,
+    plot_performance_profile,
+    plot_probability_of_improvement,
+)
+
+#: Which way is better, for the metrics that have one (+1: higher, -1: lower); the others (distances whose
+#: target is near δ) get an IQM but no probability of improvement or performance profile.
+DIRECTION = {"return": 1, "reward_mean": 1, "collision_fraction": -1, "leader_distance_mean": -1}
+#: The score of the performance profiles: the first of these that every group of a task has.
+PROFILE_METRICS = ("return", "reward_mean")
 
 
 def fmt(x: Any) -> str:
@@ -93,7 +105,9 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> dict[st
     md += [
         f"{len(runs)} finished run(s) in {len(groups)} group(s), grouped by (task, algorithm, mode, "
         "observation) and any other setting that varies, across seeds. Statistics over seeds: mean ± sample "
-        "std (ddof=1); 95% CI = mean ± t(0.975, n−1)·std/√n.",
+        "std (ddof=1); 95% CI = mean ± t(0.975, n−1)·std/√n; and, with rliable, the interquartile mean (IQM) "
+        "with 95% stratified-bootstrap CIs, probabilities of improvement and performance profiles "
+        "(section *Interquartile mean, probability of improvement, performance profiles*).",
         "",
     ]
     if data["left_out"] or data["skipped_files"]:
@@ -200,6 +214,8 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> dict[st
             if isinstance(p, str) and (first.path / p).is_file():
                 md += [f"![{p} (seed {first.seed})]({os.path.relpath(first.path / p, out)})", ""]
 
+    md += _rliable_section(groups, data, out, fig_dir)
+
     md += [
         "## Wall time and throughput",
         "",
@@ -241,12 +257,148 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> dict[st
             md.append(r.eval["command"])
     md.append(f"scarlib-report path={shlex.quote(str(root))}")
     md += ["```", ""]
-    md += ["Files: `report.json` (the numbers above), `marl_eval.json` (marl-eval raw-data format).", ""]
+    marl, notes = to_marl_eval(groups)
+    data["marl_eval_notes"] = notes
+    md += [
+        "## Files",
+        "",
+        "`report.json` (the numbers above); `marl_eval.json`: marl-eval's raw-data layout (as BenchMARL writes "
+        "it): `{\"scarlib\": {task: {algorithm: {\"seed_<s>\": {\"step_<i>\": {\"step_count\", metric: [...]}, "
+        "\"absolute_metrics\": {metric: [...]}}}}}}`; each step is one periodic evaluation (its mean over the "
+        "evaluation episodes), `absolute_metrics` the final policy's per-episode values (eval/eval.json at the "
+        "training N, else the last periodic evaluation), every step under the same metric names.",
+        "",
+    ]
+    if notes:
+        md += ["To keep marl_eval.json consistent (marl-eval's `DiagnoseData` checks):", ""]
+        md += [f"- {n}" for n in notes] + [""]
 
     (out / "report.md").write_text("\n".join(md))
     (out / "report.json").write_text(json.dumps(_clean(data), indent=1, allow_nan=False))
-    (out / "marl_eval.json").write_text(json.dumps(_clean(to_marl_eval(groups)), indent=1, allow_nan=False))
+    (out / "marl_eval.json").write_text(json.dumps(_clean(marl), indent=1, allow_nan=False))
     return data
+
+
+def _ci(lo: float, hi: float) -> str:
+    return f"[{fmt(lo)}, {fmt(hi)}]"
+
+
+def _metric_order(metrics: Sequence[str]) -> list[str]:
+    return [m for m in agg.EVAL_METRICS if m in metrics] + sorted(set(metrics) - set(agg.EVAL_METRICS))
+
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in text)
+
+
+def _rliable_section(groups: Sequence[agg.Group], data: dict[str, Any], out: Path, fig_dir: Path) -> list[str]:
+    """IQM with stratified-bootstrap CIs per group and metric, probability of improvement between the
+    groups of a task, performance profiles (rliable); figures under ``fig_dir``; numbers into ``data``."""
+    md = ["## Interquartile mean, probability of improvement, performance profiles", ""]
+    ok, why = stats.available()
+    data["rliable"] = {"available": ok}
+    if not ok:
+        data["rliable"]["reason"] = why
+        return md + [
+            f"Not computed: rliable does not import here ({why}). Install it with "
+            "`pip install 'rliable>=1.2' 'pandas<3'` and run scarlib-report again.",
+            "",
+        ]
+    md += [
+        "Scores: each run's final evaluation, one score per seed (the values of the Evaluation tables: "
+        "eval/eval.json's mean over its evaluation episodes, else the last periodic evaluation); each group is "
+        "one task. Computed with rliable (Agarwal et al., NeurIPS 2021): IQM = `rliable.metrics.aggregate_iqm` "
+        "(25% trimmed mean: floor(n/4) scores cut from each end; with 3 seeds none is cut, so the IQM is the "
+        f"mean); 95% CIs by stratified bootstrap (`get_interval_estimates`, percentile method, {stats.REPS:,} "
+        f"resamples, seed {stats.SEED}). With n seeds a bootstrap has at most C(2n−1, n) distinct resamples "
+        "(10 for 3 seeds): read these CIs as rough. Probability of improvement P(A better than B) = P(A > B) + "
+        "½·P(A = B) over all pairs of their seeds (`metrics.probability_of_improvement`, Mann–Whitney U / "
+        "(n_A·n_B)), for the metrics with a better direction ("
+        + ", ".join(f"`{m}` {'higher' if d > 0 else 'lower'}" for m, d in DIRECTION.items())
+        + " is better), its CI from independent stratified resampling of A and B.",
+        "",
+    ]
+    per_group = []
+    for g in groups:
+        values, _ = agg.eval_values(g)
+        per_group.append(values)
+    ns = sorted({n for v in per_group for n in v}, key=agg._n_key)
+    comparisons: list[dict[str, Any]] = []
+    profiles_out: dict[str, Any] = {}
+    if not ns:
+        return md + ["No evaluation data.", ""]
+    for n in ns:
+        md += [f"### N = {n}", ""]
+        estimates: dict[str, dict[str, dict[str, float]]] = {}
+        rows = []
+        for g, values, gdata in zip(groups, per_group, data["groups"], strict=True):
+            metrics = values.get(n, {})
+            keyed = {m: v for m, v in metrics.items() if v}
+            est = stats.interval_estimates(keyed) if keyed else {}
+            gdata.setdefault("stats", {})[n] = {
+                m: {**e, "std": agg.stats(keyed[m])["std"], "values": keyed[m]} for m, e in est.items()
+            }
+            for m in _metric_order(list(est)):
+                e = est[m]
+                s = agg.stats(keyed[m])
+                estimates.setdefault(m, {})[g.label] = e
+                rows.append([g.label, m, fmt(e["iqm"]), _ci(e["iqm_lo"], e["iqm_hi"]),
+                             f"{fmt(s['mean'])} ± {fmt(s['std'])}", _ci(e["mean_lo"], e["mean_hi"]), e["n"]])
+        md += _table(["group", "metric", "IQM", "IQM 95% CI (bootstrap)", "mean ± std", "mean 95% CI (bootstrap)",
+                      "seeds"], rows)
+        if estimates:
+            png = plot_interval_estimates(
+                {m: estimates[m] for m in _metric_order(list(estimates))},
+                fig_dir / f"iqm_n{_slug(n)}.png",
+                f"IQM and 95% stratified-bootstrap CI over seeds, N = {n}",
+            )
+            md += [f"![IQM, N = {n}]({_rel(png, out)})", ""]
+
+        # probability of improvement and performance profiles: between the groups of one task
+        by_task: dict[str, list[int]] = {}
+        for i, g in enumerate(groups):
+            if per_group[i].get(n):
+                by_task.setdefault(g.identity[0], []).append(i)
+        poi_rows = []
+        for task, idx in by_task.items():
+            for a_pos, ia in enumerate(idx):
+                for ib in idx[a_pos + 1 :]:
+                    for m, sign in DIRECTION.items():
+                        va, vb = per_group[ia][n].get(m), per_group[ib][n].get(m)
+                        if not va or not vb:
+                            continue
+                        p = stats.probability_of_improvement([sign * x for x in va], [sign * x for x in vb])
+                        row = {"task": task, "n_agents": n, "metric": m, "better": "higher" if sign > 0 else "lower",
+                               "a": groups[ia].label, "b": groups[ib].label, "n_a": len(va), "n_b": len(vb), **p}
+                        comparisons.append(row)
+                        poi_rows.append(row)
+        if poi_rows:
+            md += ["Probability of improvement:", ""]
+            md += _table(["metric (better)", "A", "B", "P(A better than B)", "95% CI", "seeds A, B"], [
+                [f"{r['metric']} ({r['better']})", r["a"], r["b"], fmt(r["p"]), _ci(r["lo"], r["hi"]),
+                 f"{r['n_a']}, {r['n_b']}"]
+                for r in poi_rows
+            ])
+            png = plot_probability_of_improvement(poi_rows, fig_dir / f"poi_n{_slug(n)}.png",
+                                                  f"Probability of improvement, N = {n}")
+            md += [f"![probability of improvement, N = {n}]({_rel(png, out)})", ""]
+        for task, idx in by_task.items():
+            metric = next((m for m in PROFILE_METRICS if all(per_group[i][n].get(m) for i in idx)), None)
+            if metric is None:
+                continue
+            scores = {groups[i].label: per_group[i][n][metric] for i in idx}
+            taus = stats.taus_for(scores)
+            prof = stats.performance_profile(scores, taus)
+            profiles_out.setdefault(n, {})[task] = {"metric": metric, "taus": taus.tolist(), "profiles": prof}
+            png = plot_performance_profile(
+                taus, prof, metric, fig_dir / f"profile_{_slug(task)}_{metric}_n{_slug(n)}.png",
+                f"{task}: performance profile of {metric}, N = {n} (95% bootstrap bands)",
+            )
+            md += [f"Performance profile of `{metric}` ({task}): the fraction of runs with a score above τ.", "",
+                   f"![performance profile, {task}, N = {n}]({_rel(png, out)})", ""]
+    data["comparisons"] = comparisons
+    data["profiles"] = profiles_out
+    return md
 
 
 def _baseline_rows(runs: Sequence[Run]) -> list[list[Any]]:
