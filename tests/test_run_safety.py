@@ -169,7 +169,8 @@ def test_a_checkpoint_of_another_format_is_refused(tmp_path, finished_run):
     state["format_version"] = 1
     (run / "checkpoints" / "last.pt").unlink()
     torch.save(state, run / "checkpoints" / "last.pt")
-    with pytest.raises(CheckpointError, match=r"format version 1; this scarlib reads version 3"):
+    with pytest.raises(CheckpointError, match=r"format version 1; this scarlib reads version 3 "
+                                              r"\(use the scarlib version that wrote it\)$"):
         load_checkpoint(run)
 
 

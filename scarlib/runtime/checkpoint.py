@@ -27,6 +27,10 @@ class CheckpointError(RuntimeError):
     """A checkpoint is missing, truncated, corrupt, of another format, or not inside a run directory."""
 
 
+class CheckpointFormatError(CheckpointError):
+    """An intact checkpoint written in another layout version than this scarlib reads."""
+
+
 class StorageError(OSError):
     """Writing a run's file failed (e.g. ENOSPC); ``str()`` is one line naming the path and the errno."""
 
@@ -145,7 +149,7 @@ def _read(file: Path) -> dict[str, Any]:
         raise CheckpointError(f"checkpoint {file} is not a scarlib checkpoint (missing 'iteration'/'config')")
     found = state.get("format_version", 1)
     if found != FORMAT_VERSION:
-        raise CheckpointError(
+        raise CheckpointFormatError(
             f"checkpoint {file} has format version {found}; this scarlib reads version {FORMAT_VERSION} "
             "(use the scarlib version that wrote it)"
         )
@@ -179,6 +183,8 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     file = resolve_checkpoint(path)
     try:
         return _read(file)
+    except CheckpointFormatError:
+        raise
     except CheckpointError as err:
         intact = newest_intact(file.parent, before=file)
         if intact is None:
