@@ -362,7 +362,13 @@ class Trainer:
                  c.task.name, c.algorithm.name, c.mode.name, self.n_agents, start + 1, t.iterations, self.run_dir)
         collector = self._collector(t.iterations - start)
         if state:
-            self.load_state_dict(state, collector)
+            try:
+                self.load_state_dict(state, collector)
+            except CheckpointError:
+                raise
+            except (KeyError, ValueError, TypeError, RuntimeError) as err:
+                raise CheckpointError(f"checkpoint {self.last_checkpoint} does not fit this run "
+                                      f"({type(err).__name__}: {err}); nothing was changed") from None
             self._check_space()
         self.run_dir.mkdir(parents=True, exist_ok=True)
         sinks = make_sinks(self.cfg.logger, self.run_dir, self.columns, resume_after=start if state else None,
