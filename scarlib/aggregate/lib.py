@@ -53,6 +53,7 @@ __all__ = [
 
 INF = math.inf
 Metric = Callable[[], NbrField]
+_OFF_ROUTE = 1e30
 
 
 def hop_metric() -> NbrField:
@@ -87,10 +88,11 @@ def _relax(
     """
     nd = nbr(d) + metric()
     best = min_hood(nd)
-    hops_on_best = mux(nd <= best, nbr(h), INF)  # the neighbours a shortest route can go through
-    ix = argmin_hood(hops_on_best) if choose else None
-    hops = (min_hood(hops_on_best) if ix is None else hops_on_best[ix]) + 1.0
-    hops = mux(hops < 1.0, 1.0, hops)  # a corrupted negative count must not buy a stale value time
+    # hop counts through each neighbour; one off the shortest routes (slack > 0) is pushed past any real count
+    # (a multiply-add: cheaper than a masked select, and exact unless the slack is ~1e-27 or less)
+    hops_via = nbr(h) + (nd - best) * _OFF_ROUTE
+    ix = argmin_hood(hops_via) if choose else None
+    hops = (min_hood(hops_via) if ix is None else hops_via[ix]).clamp_min(0.0) + 1.0  # corrupt counts < 0
     ok = (best < INF) & (hops < mid().shape[1])
     if ix is not None:
         ix = NbrIndex(ix.slot, ix.valid & ok & ~source)
