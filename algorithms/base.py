@@ -106,8 +106,12 @@ class Algorithm(ABC):
     exploration_keys: tuple[str, ...] = ()
     #: The optimizer step over the learnable parameters (built by each subclass's ``__init__``).
     gradient_step: GradientStep
-    #: Which config keys mean "minibatch size" and "optimizer steps per iteration" (for scarlib-bench).
-    bench_keys: dict[str, str] = {}
+    @classmethod
+    def set_update_work(cls, algorithm_cfg: Any, frames_per_batch: int, minibatch_size: int | None = None,
+                        optimizer_steps: int | None = None) -> None:
+        """Set, in ``algorithm_cfg``, the minibatch size (frames) and the number of optimizer steps per iteration:
+        the same quantities for every algorithm (scarlib-bench's ``--minibatch-size``/``--optimizer-steps``)."""
+        raise NotImplementedError(f"{cls.__name__} does not declare how to set its update work")
 
     def __init__(self, *, env: EnvInfo, mode: Mapping[str, Any], model: Mapping[str, Any], name: str,
                  device: str = "cpu", max_updates_per_iteration: int | None = None) -> None:

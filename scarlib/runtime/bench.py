@@ -96,14 +96,11 @@ def bench_train(algorithm: str = "dqn", mode: str = "ctde", task: str = "flockin
     try:
         cfg = compose_config([*overrides, *extra])
         if minibatch_size or optimizer_steps:
-            # The algorithm declares which of its keys mean "minibatch size" and "optimizer steps".
+            # The algorithm says how its own keys give this minibatch size and this many optimizer steps.
             from hydra.utils import get_class
 
-            keys = get_class(cfg.algorithm._target_).bench_keys
-            if minibatch_size:
-                cfg.algorithm[keys["minibatch_size"]] = minibatch_size
-            if optimizer_steps:
-                cfg.algorithm[keys["optimizer_steps"]] = optimizer_steps
+            get_class(cfg.algorithm._target_).set_update_work(cfg.algorithm, int(cfg.trainer.frames_per_batch),
+                                                             minibatch_size, optimizer_steps)
     except Exception as err:  # noqa: BLE001 - Hydra/OmegaConf composition errors have many types
         raise BenchArgumentError(_config_error(err)) from err
     with tempfile.TemporaryDirectory() as tmp:
