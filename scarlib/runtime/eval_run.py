@@ -394,43 +394,35 @@ def evaluate_run(
     command = eval_command(run_dir, n_agents, seeds, steps, render, record, baselines, env_seed)
     from contextlib import ExitStack
 
-    with ExitStack() as stack:
+    with ExitStack() as stack:  # the live view (if asked for) serves every rollout below
         view = None
         if live:
             from scarlib.logging.live import LiveView
 
             view = stack.enter_context(LiveView(live_port, delta=float(cfg.task.delta)))
             print(f"live view: in the Foxglove app, Open connection -> {view.url}", file=sys.stderr)
-        return _evaluate_and_write(run_dir, cfg, state, policies, n_agents, seeds, steps, render, record,
-                                   baselines, env_seed, device, overrides, stay, heuristic_description, notes,
-                                   command, probe, write, view)
-
-
-def _evaluate_and_write(run_dir, cfg, state, policies, n_agents, seeds, steps, render, record, baselines, env_seed,
-                        device, overrides, stay, heuristic_description, notes, command, probe, write, view):
-    """Evaluate into a staging directory and swap it in only when the whole evaluation succeeded."""
-    if not write:
-        return _evaluate(
-            run_dir, None, cfg, state, policies, n_agents, seeds, steps, render, record, baselines, env_seed,
-            device, overrides, stay, heuristic_description, notes, command, probe, live=view,
-        )
-    with _run_lock(run_dir, command):
-        stage = Path(tempfile.mkdtemp(prefix=f".eval-tmp-{os.getpid()}-", dir=run_dir))
-        keep = False
-        try:
-            out = _evaluate(
-                run_dir, stage, cfg, state, policies, n_agents, seeds, steps, render, record, baselines,
-                env_seed, device, overrides, stay, heuristic_description, notes, command, probe, live=view,
+        if not write:
+            return _evaluate(
+                run_dir, None, cfg, state, policies, n_agents, seeds, steps, render, record, baselines, env_seed,
+                device, overrides, stay, heuristic_description, notes, command, probe, live=view,
             )
+        with _run_lock(run_dir, command):
+            stage = Path(tempfile.mkdtemp(prefix=f".eval-tmp-{os.getpid()}-", dir=run_dir))
+            keep = False
             try:
-                _commit(stage, run_dir, [Path(p).name for p in out["recordings"].values()])
-            except EvalCommitError:
-                keep = True  # it holds the previous evaluation now
-                raise
-        finally:
-            if not keep:
-                shutil.rmtree(stage, ignore_errors=True)  # only the directory this invocation created
-    return out
+                out = _evaluate(
+                    run_dir, stage, cfg, state, policies, n_agents, seeds, steps, render, record, baselines,
+                    env_seed, device, overrides, stay, heuristic_description, notes, command, probe, live=view,
+                )
+                try:
+                    _commit(stage, run_dir, [Path(p).name for p in out["recordings"].values()])
+                except EvalCommitError:
+                    keep = True  # it holds the previous evaluation now
+                    raise
+            finally:
+                if not keep:
+                    shutil.rmtree(stage, ignore_errors=True)  # only the directory this invocation created
+        return out
 
 
 def _evaluate(
