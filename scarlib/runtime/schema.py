@@ -229,6 +229,7 @@ class VDNConfig(DQNConfig):
     _target_: str = "scarlib.algorithms.vdn.VDN"
     name: str = "vdn"
     double_dqn: bool = False  # QMixerLoss has no double-Q variant
+    mixer: str = one_of("team", "team", "neighbourhood")  # team: textbook Σ over all N; neighbourhood: vdn_local
 
 
 @dataclass
