@@ -254,7 +254,7 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> dict[st
         if cmd:
             md.append(f"{cmd}  # -> {_rel(r.path, root)}")
         if r.eval and r.eval.get("command"):
-            md.append(r.eval["command"])
+            md.append(_as_found(str(r.eval["command"]), r.path))
     md.append(f"scarlib-report path={shlex.quote(str(root))}")
     md += ["```", ""]
     marl, notes = to_marl_eval(groups)
@@ -277,6 +277,26 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> dict[st
     (out / "report.json").write_text(json.dumps(_clean(data), indent=1, allow_nan=False))
     (out / "marl_eval.json").write_text(json.dumps(_clean(marl), indent=1, allow_nan=False))
     return data
+
+
+def _as_found(command: str, run_path: Path) -> str:
+    """``command`` with its ``run_dir=`` written as the report found the run (scarlib-eval records the
+    absolute path: a report made from a relative ``path=`` then names no machine's folders)."""
+    try:
+        words = shlex.split(command)
+    except ValueError:
+        return command
+    out = []
+    for w in words:
+        if w.startswith("run_dir="):
+            given = Path(w[len("run_dir=") :])
+            try:
+                if given.resolve() == run_path.resolve():
+                    w = f"run_dir={run_path}"
+            except OSError:
+                pass
+        out.append(w)
+    return shlex.join(out)
 
 
 def _ci(lo: float, hi: float) -> str:
