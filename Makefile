@@ -20,6 +20,8 @@ $(RUNTIME): pyproject.toml $(LOCK) | $(VENV)/bin/python
 
 $(DEV): pyproject.toml $(LOCK) | $(VENV)/bin/python
 	$(VENV)/bin/pip install --quiet -c $(LOCK) -e '.[dev]'
+	# marl-eval's own layout checks for the report tests; it pins pandas==1.4.4 (no build here): no deps
+	$(VENV)/bin/pip install --quiet --no-deps id-marl-eval==0.0.4 colorama==0.4.6
 	touch $@ $(RUNTIME)
 
 train: $(RUNTIME)
