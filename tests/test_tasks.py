@@ -408,3 +408,23 @@ def test_symmetric_links_give_a_clump_its_route_to_the_leader():
     assert obs.shape == (1, 16, 2 * K + 2)
     assert (obs[0, 9:15, -2] < 0).all()  # every clump member now points toward the leader side (via 4.5)
     assert torch.allclose(obs[0, :15, : 2 * K], knn(state.positions, k=K).vec[0, :15].flatten(1))
+
+
+@pytest.mark.parametrize("preset", ["leader_ctde_dqn", "leader_ctde_ppo"])
+def test_leader_presets_weight_the_distance_so_collisions_dominate(preset):
+    from scarlib.runtime.config import build_env, compose_config
+
+    cfg = compose_config([f"experiment={preset}"])
+    assert cfg.algorithm.name == preset.split("_")[-1]
+    assert cfg.observation.name == "leader_scaled" and cfg.task.leader_distance_weight == pytest.approx(0.1)
+    env = build_env(cfg.task, cfg.observation, 1, seed=0, n_agents=10)
+    assert isinstance(env.task, LinkedFollowTheLeader)
+    # a follower 0.1 (δ/2) from a neighbour, 5 from the leader: moving 0.05 away from the neighbour
+    # gains more collision reward than the 0.05 of leader distance it may cost
+    task = env.task
+    near = task.collision(torch.tensor(0.1)) - task.collision(torch.tensor(0.15))
+    assert -near > task.leader_distance_weight * 0.05 * 10  # even over a 1/(1-γ) = 10-step horizon
+    state = world([(0.0, 0.0), (0.1, 0.0), *[(1.0 + i, 2.0) for i in range(8)], (3.0, 4.0)])
+    r = task.rewards(state, task.topology(state))
+    assert r["distance_to_leader"][0, 0].item() == pytest.approx(-0.5, abs=1e-5)  # 0.1 x the 3-4-5 distance
+    assert r["collision"][0, 0].item() == pytest.approx(2 * math.log(0.5), abs=1e-5)
