@@ -84,3 +84,9 @@ def test_local_loss_is_the_neighbourhood_td_loss():
 def test_unknown_mixer_is_refused():
     with pytest.raises(ValueError, match="algorithm.mixer"):
         validate_config(compose_config([*FAST, "algorithm=vdn", "algorithm.mixer=qmix"]))
+
+
+def test_flocking_preset_uses_the_neighbourhood_mixer():
+    cfg = compose_config(["experiment=flocking_ctde_vdn"])
+    assert (cfg.algorithm.name, cfg.algorithm.mixer, cfg.algorithm.double_dqn) == ("vdn", "neighbourhood", False)
+    assert compose_config(["experiment=flocking_ctde_vdn", "algorithm=vdn"]).algorithm.mixer == "team"
