@@ -234,7 +234,7 @@ def test_checkpoint_on_a_full_disk_names_the_path_and_removes_its_temp_file(tmp_
 def small_disk(tmp_path):
     mount = tmp_path / "M"
     mount.mkdir()
-    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=40m", "tmpfs", str(mount)],
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=320k", "tmpfs", str(mount)],
                                            capture_output=True).returncode != 0:
         pytest.skip("needs root to mount a small tmpfs")
     yield mount

@@ -306,8 +306,9 @@ class Trainer:
         ) from None
 
     def _check_space(self) -> None:
-        """Before a resume rewrites anything: room for at least one more checkpoint of the same size."""
-        need = self.last_checkpoint.stat().st_size if self.last_checkpoint is not None else 0
+        """Before a resume rewrites anything: room for the next checkpoint, which is larger than the last one while
+        the replay buffer fills (1.5 times the last, plus 1 MiB for the metrics and logs)."""
+        need = int(1.5 * self.last_checkpoint.stat().st_size) + 2**20 if self.last_checkpoint is not None else 0
         free = shutil.disk_usage(self.run_dir).free
         if free < need:
             raise StorageError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)}: {free} bytes free, a checkpoint needs "
@@ -357,9 +358,6 @@ class Trainer:
 
     def _run(self, state: dict[str, Any] | None, start: int) -> dict[str, Any]:
         t = self.cfg.trainer
-        c = self.cfg
-        log.info("%s %s/%s/%s, %d agents, iterations %d..%d, in %s", "resuming" if state else "training",
-                 c.task.name, c.algorithm.name, c.mode.name, self.n_agents, start + 1, t.iterations, self.run_dir)
         collector = self._collector(t.iterations - start)
         if state:
             try:
@@ -370,6 +368,9 @@ class Trainer:
                 raise CheckpointError(f"checkpoint {self.last_checkpoint} does not fit this run "
                                       f"({type(err).__name__}: {err}); nothing was changed") from None
             self._check_space()
+        c = self.cfg
+        log.info("%s %s/%s/%s, %d agents, iterations %d..%d, in %s", "resuming" if state else "training",
+                 c.task.name, c.algorithm.name, c.mode.name, self.n_agents, start + 1, t.iterations, self.run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         sinks = make_sinks(self.cfg.logger, self.run_dir, self.columns, resume_after=start if state else None,
                            config=OmegaConf.to_container(self.cfg, resolve=True))
