@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _cli import default_signals
 from foxglove.messages import PointCloud, SceneUpdate
 from mcap.reader import make_reader
 
@@ -246,6 +247,7 @@ def _run_child(
         stdout=subprocess.PIPE,
         text=True,
         env=env,
+        preexec_fn=default_signals,
     )
     lines = []
     assert proc.stdout is not None

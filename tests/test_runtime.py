@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from _cli import BIN, run_cli
+from _cli import BIN, default_signals, run_cli
 
 from scarlib.runtime.checkpoint import CheckpointError, load_checkpoint
 from scarlib.runtime.config import compose_config
@@ -94,7 +94,7 @@ def uninterrupted(tmp_path_factory) -> Path:
 def test_kill_and_resume_matches_uninterrupted_run(tmp_path, uninterrupted, sig):
     killed = tmp_path / "killed"
     proc = subprocess.Popen([str(BIN / "scarlib-train"), *KILL_ARGS, f"hydra.run.dir={killed}"], cwd=tmp_path,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=default_signals)
     deadline = time.time() + 120
     while not (killed / "checkpoints" / "iter_000004.pt").exists() and time.time() < deadline:
         time.sleep(0.02)
