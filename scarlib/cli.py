@@ -107,22 +107,11 @@ class RunDirectoryGuard(Callback):
             sys.exit(1)
 
 
-def _record_job_failure(run_dir: Path, error: BaseException, command: str) -> None:
-    from scarlib.runtime.checkpoint import write_atomically
-
-    record = {"status": "failed", "error": str(error), "type": type(error).__name__, "iteration": 0,
-              "command": command}
-    try:
-        write_atomically(run_dir / "failure.json", json.dumps(record, indent=2).encode())
-    except OSError:
-        pass
-
-
 @hydra.main(version_base=None, config_path="pkg://scarlib.conf", config_name="config")
 def _train(cfg: DictConfig) -> float | None:
     from scarlib.runtime.checkpoint import CheckpointError, StorageError
     from scarlib.runtime.collector_state import CollectorStateError
-    from scarlib.runtime.rundir import LOCK_NAME, RunDirectoryError
+    from scarlib.runtime.rundir import LOCK_NAME, RunDirectoryError, write_failure
     from scarlib.runtime.trainer import NumericError, RunFinished, Trainer, command_line
 
     hc = HydraConfig.get()
@@ -133,7 +122,7 @@ def _train(cfg: DictConfig) -> float | None:
     def failed(err: BaseException, code: int, written_by_trainer: bool) -> None:
         if sweep:  # recorded in the job's directory; the sweep goes on and exits non-zero at its end
             if not written_by_trainer:
-                _record_job_failure(run_dir, err, command)
+                write_failure(run_dir, err, 0, "no checkpoint was written (the job failed before training)", command)
             print(f"error: job {hc.job.num} ({' '.join(hc.overrides.task)}): {err}", file=sys.stderr)
             return
         if not written_by_trainer and _OWNERSHIP is not None:

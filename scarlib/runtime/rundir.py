@@ -31,6 +31,24 @@ def existing_run_markers(path: Path) -> list[str]:
     return [m for m in RUN_MARKERS if (path / m).exists()]
 
 
+def write_failure(run_dir: Path, error: BaseException, iteration: int, kept: str, command: str) -> None:
+    """``<run_dir>/failure.json``: why and where a run stopped and what is left to resume from (best effort: the
+    disk may be the reason it stopped).
+
+    Example::
+
+        write_failure(Path("outputs/runs/x"), err, iteration=12, kept="iter_000010.pt is kept", command=cmd)
+    """
+    from scarlib.runtime.checkpoint import write_atomically
+
+    record = {"status": "failed", "error": str(error), "type": type(error).__name__, "iteration": iteration,
+              "last_checkpoint": kept, "command": command}
+    try:
+        write_atomically(Path(run_dir) / "failure.json", json.dumps(record, indent=2).encode())
+    except OSError:
+        pass
+
+
 class RunLock:
     """Hold ``<run_dir>/.scarlib.lock`` exclusively, or fail naming the process that holds it.
 

@@ -41,7 +41,7 @@ from scarlib.runtime.collector_state import pending_observation, restore_pending
 from scarlib.runtime.config import build_algorithm, build_env, validate_config
 from scarlib.runtime.evaluation import final_metrics, greedy_rollout
 from scarlib.runtime.export import export_policy
-from scarlib.runtime.rundir import RunLock
+from scarlib.runtime.rundir import RunLock, write_failure
 
 TIMING_COLUMNS = ["iteration", "wall_s", "collect_s", "train_s", "eval_s", "agent_steps_per_s"]
 EVAL_METRICS = ("nn_dist_mean", "nn_dist_min", "min_pair_distance", "collision_fraction", "reward_mean")
@@ -315,13 +315,7 @@ class Trainer:
                                f"{need}; nothing was changed", str(self.run_dir))
 
     def _write_failure(self, error: BaseException) -> None:
-        """``failure.json``: why and where the run stopped (best effort: the disk may be full)."""
-        record = {"status": "failed", "error": str(error), "type": type(error).__name__,
-                  "iteration": self.iteration, "last_checkpoint": self._kept(), "command": self.command}
-        try:
-            write_atomically(self.run_dir / "failure.json", json.dumps(record, indent=2).encode())
-        except OSError:
-            pass
+        write_failure(self.run_dir, error, self.iteration, self._kept(), self.command)
 
     # -- the loop -------------------------------------------------------------------------------
     def run(self, resume: str | Path | None = None) -> dict[str, Any]:
