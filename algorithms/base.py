@@ -211,7 +211,9 @@ def load_replay_buffer_state(buffer: ReplayBuffer, state: dict[str, Any]) -> Non
     buffer.load_state_dict({**state, "_storage": {**buffer.storage.state_dict(), "_len": state["_storage"]["_len"]}})
 
 
-CLIPPERS = {"value": nn.utils.clip_grad_value_, "norm": nn.utils.clip_grad_norm_}
+#: clip(params, max_value, total_norm): the norm clipper reuses the gradient norm the finiteness check computed
+CLIPPERS = {"value": lambda params, max_value, total_norm: nn.utils.clip_grad_value_(params, max_value),
+            "norm": nn.utils.clip_grads_with_norm_}
 
 
 class NumericError(RuntimeError):
@@ -253,7 +255,7 @@ class GradientStep:
             raise NumericError(f"the gradient norm is {norm.item()} at optimizer step {self.steps}; "
                                "no update was applied")
         if self.max_value > 0:
-            self.clip(self.params, self.max_value)
+            self.clip(self.params, self.max_value, norm)
         try:
             self.optimizer.step()
         except RuntimeError as err:  # e.g. Adam's step size overflows float32 for a huge lr
