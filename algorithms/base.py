@@ -67,6 +67,10 @@ def require_positive(**values: float) -> None:
             raise ValueError(f"algorithm.{key} must be > 0 (got {value})")
 
 
+#: ``model.linear``: the layer class of every MLP (see :mod:`scarlib.algorithms.layers` for when widening helps).
+LINEAR_LAYERS = {"torch": nn.Linear, "widening": Linear}
+
+
 def make_mlp(
     env: EnvInfo,
     n_outputs: int,
@@ -84,7 +88,8 @@ def make_mlp(
         depth=len(model["hidden"]),
         num_cells=list(model["hidden"]),
         activation_class=choose("model.activation", model["activation"], ACTIVATIONS),
-        layer_class=Linear,  # nn.Linear with a faster weight gradient for the widening input layer
+        # runs configured before model.linear existed trained with the widening layer: they resume with it
+        layer_class=choose("model.linear", model.get("linear", "widening"), LINEAR_LAYERS),
     )
 
 

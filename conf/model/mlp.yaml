@@ -5,3 +5,4 @@ defaults:
 hidden: [64, 64]
 activation: relu
 input_size: null
+linear: torch         # widening: faster weight gradient on some CPUs (measure with scarlib-bench first)

@@ -168,6 +168,9 @@ class ModelConfig:
     hidden: list[int] = ranged(low=1, factory=lambda: [64, 64])  # each layer's width
     activation: str = one_of("relu", *ACTIVATION_NAMES)
     input_size: int | None = ranged(None, 1)  # None: taken from the observation spec
+    # "widening": scarlib.algorithms.layers.Linear (a faster weight gradient for widening layers on some CPUs;
+    # same results up to float rounding order); "torch": nn.Linear
+    linear: str = one_of("torch", "torch", "widening")
 
 
 @dataclass
