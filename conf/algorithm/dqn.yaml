@@ -1,7 +1,7 @@
 # DQN, double Q-learning with a hard-synced target network; one shared Q-net (ctde) or one per agent (dtde).
 # `algorithm=dqn_original` restores the original ScaRLib hyper-parameters.
 defaults:
-  - base_dqn
+  - /schema_dqn@_here_
   - _self_
 
 lr: 1.0e-3

@@ -2,7 +2,7 @@
 # hard target sync every 100 updates, Smooth-L1, gradient value clip 1.0, MLP 64-64. The original decayed
 # epsilon exponentially per episode (0.9 * 0.9^t, floor 0.01); TorchRL's EGreedyModule decays linearly.
 defaults:
-  - base_dqn
+  - /schema_dqn@_here_
   - _self_
 
 lr: 5.0e-4

@@ -1,7 +1,7 @@
 # PPO with GAE; critic: local (IPPO, each agent's value from its own observation) or centralized (MAPPO).
 # minibatch_size is in frames (one env step, all agents), clamped to the collected batch.
 defaults:
-  - base_ppo
+  - /schema_ppo@_here_
   - _self_
 
 lr: 3.0e-4

@@ -1,7 +1,7 @@
 # Value decomposition (VDN): per-agent Q values summed by a VDN mixer, trained on the team reward (ctde only).
 # Exploration, buffer and target updates as DQN. QMixerLoss has no double-Q variant.
 defaults:
-  - base_vdn
+  - /schema_vdn@_here_
   - _self_
 
 lr: 1.0e-3

@@ -1,6 +1,6 @@
 # Centralised training, decentralised execution: one shared policy trained on all agents' experience.
 defaults:
-  - base_mode
+  - /schema_mode@_here_
   - _self_
 
 name: ctde

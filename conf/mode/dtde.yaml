@@ -1,6 +1,6 @@
 # Decentralised training and execution: one parameter set per agent, each trained on its own experience.
 defaults:
-  - base_mode
+  - /schema_mode@_here_
   - _self_
 
 name: dtde

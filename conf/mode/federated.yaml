@@ -2,7 +2,7 @@
 # every `gossip.every` iterations each agent averages its parameters with its neighbours' (Metropolis weights,
 # symmetrised k-NN graph of environment 0) through an aggregate program; no central learner.
 defaults:
-  - base_federated
+  - /schema_federated@_here_
   - _self_
 
 name: federated

@@ -1,5 +1,5 @@
 defaults:
-  - base_model
+  - /schema_model@_here_
   - _self_
 
 hidden: [64, 64]

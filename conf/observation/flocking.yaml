@@ -1,6 +1,6 @@
 # The k nearest neighbours' relative positions, sorted by distance, zero-padded (2k numbers).
 defaults:
-  - base_observation
+  - /schema_observation@_here_
   - _self_
 
 name: flocking

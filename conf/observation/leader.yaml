@@ -1,6 +1,6 @@
 # Neighbour vectors + the direction toward the leader along the aggregate gradient (2k + 2 numbers).
 defaults:
-  - base_observation
+  - /schema_observation@_here_
   - _self_
 
 name: leader

@@ -3,7 +3,7 @@
 # the number of agents linked to the base. Reward = spread (min(d1, r) - r) + connectivity (c/N - 1, c = agents
 # linked to the base, 0 for a cut-off agent). 9 actions.
 defaults:
-  - base_coverage
+  - /schema_coverage@_here_
   - _self_
 
 n_agents: 50

@@ -1,6 +1,6 @@
 # Cohesion and collision (thesis 6.1, code scale): 8 moves of 0.05 per axis, delta = 0.2.
 defaults:
-  - base_flocking
+  - /schema_flocking@_here_
   - _self_
 
 n_agents: 50

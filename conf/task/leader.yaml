@@ -1,6 +1,6 @@
 # Follow the leader (thesis 6.2): 9 actions, a scripted leader device, reward = collision - distance.
 defaults:
-  - base_leader
+  - /schema_leader@_here_
   - _self_
 
 n_agents: 50

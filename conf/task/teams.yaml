@@ -1,7 +1,7 @@
 # Teams: leaders elected by the S block every step (grain g), partitions by G (each device joins the team of
 # its nearest leader); reward = collision - distance to the own team's leader. 9 actions (8 moves + stay).
 defaults:
-  - base_teams
+  - /schema_teams@_here_
   - _self_
 
 n_agents: 50

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib
+import inspect
 from collections.abc import Sequence
 from typing import Any
 
@@ -54,6 +56,7 @@ def _instantiate(node: DictConfig, **kwargs: Any) -> Any:
 
 def build_task(task_cfg: DictConfig, **overrides: Any):
     """Instantiate a task (validates its numbers before any work)."""
+    import_target(task_cfg, "task")  # a user's task that cannot be imported: say so, not a traceback
     return _instantiate(task_cfg, **overrides)
 
 
@@ -63,6 +66,7 @@ def build_env(task_cfg: DictConfig, observation_cfg: DictConfig, num_envs: int, 
     from scarlib.envs.swarm_env import SwarmEnv
 
     task = build_task(task_cfg, **task_overrides)
+    import_target(observation_cfg, "observation")
     observation = _instantiate(observation_cfg)
     return SwarmEnv(task, observation, num_envs=num_envs, seed=seed, device=device)
 
@@ -83,9 +87,72 @@ def build_algorithm(cfg: DictConfig, env):
     return factory(env=info, mode=to_container(cfg.mode), model=to_container(cfg.model), device=cfg.device)
 
 
+def import_target(node: DictConfig, key: str) -> Any:
+    """The class or function ``node._target_`` names, or a ``ValueError`` that says why it cannot be imported."""
+    target = str(node.get("_target_"))
+    module, _, attribute = target.rpartition(".")
+    try:
+        return getattr(importlib.import_module(module), attribute)
+    except (ImportError, AttributeError, ValueError) as err:
+        raise ValueError(
+            f"{key}._target_={target} cannot be imported ({type(err).__name__}: {err}); a task or observation "
+            "of your own must be importable: put its package on PYTHONPATH or install it"
+        ) from None
+
+
+def _constructor_parameters(target: Any) -> dict[str, inspect.Parameter] | None:
+    """Named parameters of ``target``'s constructor, following ``**kwargs`` up the base classes (None: anything goes)."""
+    inits = [vars(k)["__init__"] for k in target.__mro__ if "__init__" in vars(k)] if inspect.isclass(target) \
+        else [target]
+    params: dict[str, inspect.Parameter] = {}
+    for init in inits:
+        if init is object.__init__:
+            return params
+        forwards = False
+        for name, p in inspect.signature(init, eval_str=True).parameters.items():
+            if p.kind is p.VAR_KEYWORD:
+                forwards = True
+            elif p.kind is not p.VAR_POSITIONAL and name != "self":
+                params.setdefault(name, p)
+        if not forwards:
+            return params
+    return None
+
+
+_SIMPLE_TYPES = {int: (int,), float: (int, float), bool: (bool,), str: (str,)}
+
+
+def check_constructor_keys(node: DictConfig, key: str) -> None:
+    """Every key of ``node`` must be a parameter of its ``_target_``'s constructor, of the annotated simple type.
+
+    The check behind open schemas (``/schema_task@_here_``): a user's task declares its own keys in its
+    constructor, and a typo in its YAML or on the command line fails here, before any work starts.
+
+    Example::
+
+        check_constructor_keys(OmegaConf.create({"_target_": "scarlib.tasks.flocking.Flocking", "n_agnets": 5}),
+                               "task")   # ValueError: task.n_agnets is not a key of ...; allowed keys: ...
+    """
+    params = _constructor_parameters(import_target(node, key))
+    if params is None:
+        return
+    for name in node:
+        if str(name).startswith("_"):
+            continue
+        if name not in params:
+            raise ValueError(f"{key}.{name} is not a key of {key}={node.get('name', '?')} ({node._target_}); "
+                             f"allowed keys: {', '.join(sorted(params))}")
+        expected, value = params[str(name)].annotation, node[name]
+        if expected in _SIMPLE_TYPES and value is not None and (
+                not isinstance(value, _SIMPLE_TYPES[expected]) or (expected is not bool and isinstance(value, bool))):
+            raise ValueError(f"{key}.{name}={value!r} is not valid; allowed values: a {expected.__name__}")
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Every value against its schema's domain, then checks that span groups, before any work starts."""
     check_domains(cfg)
+    for key in ("task", "observation"):  # open schemas: keys of a user's own are checked by the constructor
+        check_constructor_keys(cfg[key], key)
     from scarlib.logging.sinks import check_loggers
 
     check_loggers(cfg.logger)  # a missing backend package: one line naming the extra, before any work

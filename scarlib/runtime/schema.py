@@ -286,22 +286,23 @@ class Config:
     resume: str | None = None
 
 
+#: Schema nodes, stored outside every config group so that they are not options (``--help`` does not list them and
+#: ``algorithm=schema_dqn`` is not a choice): a group's YAML extends one with ``- /schema_dqn@_here_``.
+SCHEMAS: dict[str, type] = {}
+#: Open schemas: their keys are typed and checked, and a user's task or observation may add keys of its own, which
+#: :func:`scarlib.runtime.config.check_constructor_keys` checks against the target's constructor before any work.
+OPEN_SCHEMAS = ("schema_task", "schema_observation")
+
+
 def register_configs() -> None:
-    """Register every schema; YAML files extend them via their defaults list."""
+    """Register the primary config and every schema; YAML files extend them via their defaults list."""
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
-    cs.store(group="task", name="base_task", node=TaskConfig)  # for users' own tasks
-    cs.store(group="task", name="base_flocking", node=FlockingConfig)
-    cs.store(group="task", name="base_leader", node=LeaderConfig)
-    cs.store(group="observation", name="base_observation", node=ObservationConfig)
-    cs.store(group="model", name="base_model", node=ModelConfig)
-    cs.store(group="mode", name="base_mode", node=ModeConfig)
-    cs.store(group="mode", name="base_federated", node=FederatedModeConfig)
-    cs.store(group="algorithm", name="base_dqn", node=DQNConfig)
-    cs.store(group="algorithm", name="base_vdn", node=VDNConfig)
-    cs.store(group="algorithm", name="base_ppo", node=PPOConfig)
-    cs.store(group="task", name="base_teams", node=TeamsConfig)
-    cs.store(group="task", name="base_coverage", node=CoverageConfig)
+    for name, schema in SCHEMAS.items():
+        node = OmegaConf.structured(schema)
+        if name in OPEN_SCHEMAS:
+            OmegaConf.set_struct(node, False)
+        cs.store(name=name, node=node)
 
 
 @dataclass
@@ -330,3 +331,19 @@ class CoverageConfig(TaskConfig):
     spawn_rounds: int = ranged(60, 1)  # structure-program rounds at spawn
     spread_weight: float = ranged(1.0, 0)
     connectivity_weight: float = ranged(1.0, 0)
+
+
+SCHEMAS.update({
+    "schema_task": TaskConfig,  # for users' own tasks (open: they may add keys of their own)
+    "schema_flocking": FlockingConfig,
+    "schema_leader": LeaderConfig,
+    "schema_teams": TeamsConfig,
+    "schema_coverage": CoverageConfig,
+    "schema_observation": ObservationConfig,  # for built-in and users' own observations (open too)
+    "schema_model": ModelConfig,
+    "schema_mode": ModeConfig,
+    "schema_federated": FederatedModeConfig,
+    "schema_dqn": DQNConfig,
+    "schema_vdn": VDNConfig,
+    "schema_ppo": PPOConfig,
+})
