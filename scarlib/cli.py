@@ -174,18 +174,81 @@ def train() -> None:
     _train()
 
 
-def evaluate() -> None:
-    """``scarlib-eval run_dir=PATH [n_agents=[50,100,200]] [seeds=16] [steps=100] [render=false]``."""
-    from scarlib.runtime.eval_cli import main
+def _command(config_name: str, run: Any) -> int:
+    """Run ``run(cfg)`` as the Hydra app ``config_name`` (``conf/<name>.yaml`` over its schema) on ``sys.argv``.
 
-    sys.exit(main(sys.argv[1:]))
+    Returns the exit code: ``run``'s, 2 for a value outside its schema's domain (one line naming the key and what
+    is allowed), Hydra's own for a malformed override or an unknown key.
+    """
+    from scarlib.runtime.schema import check_domains
+
+    code = 0
+
+    @hydra.main(version_base=None, config_path="pkg://scarlib.conf", config_name=config_name)
+    def app(cfg: DictConfig) -> None:
+        nonlocal code
+        try:
+            missing = sorted(OmegaConf.missing_keys(cfg))
+            if missing:
+                raise ValueError(f"{', '.join(f'{k}=' for k in missing)} is required (--help lists the options)")
+            check_domains(cfg)
+        except ValueError as err:
+            print(f"error: {err}", file=sys.stderr)
+            code = 2
+            return
+        code = run(cfg)
+
+    try:
+        app()
+    except SystemExit as exit_:  # --help, --cfg, or Hydra's refusal of an override
+        return int(exit_.code or 0)
+    return code
+
+
+def _argv(argv: list[str] | None, prog: str) -> Any:
+    """``sys.argv`` set to ``[prog, *argv]`` for the call (in-process use, e.g. the tests)."""
+    import contextlib
+
+    @contextlib.contextmanager
+    def swapped():
+        saved = sys.argv
+        sys.argv = [prog, *(saved[1:] if argv is None else argv)]
+        try:
+            yield
+        finally:
+            sys.argv = saved
+
+    return swapped()
+
+
+def evaluate_main(argv: list[str] | None = None) -> int:
+    """``scarlib-eval run_dir=PATH [key=value ...]`` (``--help`` lists the options); returns the exit code."""
+    from scarlib.runtime.eval_cli import run
+
+    with _argv(argv, "scarlib-eval"):
+        return _command("eval", run)
+
+
+def report_main(argv: list[str] | None = None) -> int:
+    """``scarlib-report path=PATH [out=PATH]``; returns the exit code."""
+    from scarlib.report.cli import run
+
+    with _argv(argv, "scarlib-report"):
+        return _command("report", run)
+
+
+def evaluate() -> None:
+    """Console entry point of ``scarlib-eval``."""
+    from scarlib.runtime.cpu import configure_cpu
+
+    _plain_logging()
+    configure_cpu()  # process-wide, so here: one torch thread per core, freed activation memory reused
+    sys.exit(evaluate_main())
 
 
 def report() -> None:
-    """``scarlib-report path=PATH``."""
-    from scarlib.report.cli import main
-
-    sys.exit(main(sys.argv[1:]))
+    """Console entry point of ``scarlib-report``."""
+    sys.exit(report_main())
 
 
 def bench() -> None:

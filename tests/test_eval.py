@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from scarlib.cli import evaluate_main as main
 from scarlib.logging.mcap_recorder import read_recording
 from scarlib.runtime.checkpoint import CheckpointError
 from scarlib.runtime.config import compose_config
-from scarlib.runtime.eval_cli import main
 from scarlib.runtime.eval_run import EvalError, evaluate_run
 from scarlib.runtime.trainer import Trainer
 
@@ -112,9 +112,9 @@ def test_reproducible(ctde_run, evaluated):
 def test_cli_ok_and_unknown_key(ctde_run, capsys):
     assert main([f"run_dir={ctde_run}", "n_agents=[8]", "seeds=2", "steps=2", "record=false"]) == 0
     assert "n_agents=8: " in capsys.readouterr().out
-    assert main([f"run_dir={ctde_run}", "sedes=2"]) == 2
+    assert main([f"run_dir={ctde_run}", "sedes=2"]) == 1  # Hydra refuses a key the schema does not have
     err = capsys.readouterr().err
-    assert "unknown key(s): sedes" in err and "allowed keys: run_dir, n_agents, seeds" in err
+    assert "Key 'sedes' not in 'EvalConfig'" in err and "Traceback" not in err
 
 
 def test_dtde_other_n_fails(dtde_run, capsys):
@@ -136,3 +136,21 @@ def test_missing_checkpoint_fails(tmp_path, capsys):
     assert main([f"run_dir={empty}"]) != 0
     assert "has no checkpoint" in capsys.readouterr().err
     assert main([]) == 2
+
+
+def test_a_sweep_directory_evaluates_each_of_its_runs(ctde_run, dtde_run, tmp_path, capsys):
+    import shutil
+
+    sweep = tmp_path / "sweep"
+    for i, run in enumerate((ctde_run, dtde_run)):
+        shutil.copytree(run, sweep / f"{i}_job" / "run", ignore=shutil.ignore_patterns("eval", "recordings"))
+    (sweep / "multirun.yaml").write_text("{}\n")
+    assert main([f"run_dir={sweep}", "n_agents=[8]", "seeds=2", "steps=2", "record=false", "baselines=false"]) == 0
+    out = capsys.readouterr().out
+    for i in range(2):
+        ev = json.loads((sweep / f"{i}_job" / "run" / "eval" / "eval.json").read_text())
+        assert set(ev["summary"]) == {"8"} and ev["summary"]["8"]["n_seeds"] == 2
+        assert f"== {sweep / f'{i}_job' / 'run'}" in out
+    (sweep / "1_job" / "run" / "checkpoints" / "last.pt").write_bytes(b"torn")  # one bad run: exit != 0, named
+    assert main([f"run_dir={sweep}", "n_agents=[8]", "seeds=2", "steps=2", "record=false"]) == 3
+    assert f"1 of 2 runs were not evaluated: {sweep / '1_job' / 'run'}" in capsys.readouterr().err

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch
 
+from scarlib.cli import evaluate_main as main
 from scarlib.logging.mcap_recorder import read_recording
 from scarlib.runtime import eval_run
 from scarlib.runtime.config import compose_config
-from scarlib.runtime.eval_cli import main
 from scarlib.runtime.eval_run import EvalError, evaluate_run
 from scarlib.runtime.trainer import Trainer
 from scarlib.tasks.flocking import Flocking
@@ -62,30 +62,34 @@ def assert_consistent(run: Path) -> None:
 
 
 @pytest.mark.parametrize(
-    ("args", "message"),
+    ("args", "code", "message"),
     [
-        (["n_agents=[8,3]"], "n_agents=[8,3]: 3 is not valid for task=flocking with k=5 neighbours per agent "
-                             "(task.n_agents must be > k=5 (got 3)); allowed values: integers > 5"),
-        (["n_agents=[8,8]"], "n_agents=[8,8] lists 8 more than once; allowed values: distinct positive integers"),
-        (["n_agents=[8,0]"], "n_agents=[8,0] is not valid; allowed values: a positive integer or a non-empty list"),
-        (["n_agents=[]"], "n_agents=[] is not valid; allowed values"),
-        (["seeds=0"], "seeds=0 is not valid; allowed values: an integer >= 1"),
-        (["seeds=abc"], "seeds='abc' is not valid; allowed values: an integer >= 1"),
-        (["steps=-1"], "steps=-1 is not valid; allowed values: an integer >= 1"),
-        (["steps=2.5"], "steps=2.5 is not valid; allowed values: an integer >= 1"),
-        (["env_seed=-3"], "env_seed=-3 is not valid; allowed values: an integer >= 0"),
-        (["record=maybe"], "record='maybe' is not valid; allowed values: true, false"),
-        (["device=tpu"], "device='tpu' is not valid; allowed values: cpu, cuda, cuda:<index>"),
-        (["sedes=2"], "unknown key(s): sedes; allowed keys: run_dir, n_agents, seeds"),
+        (["n_agents=[8,3]"], 2, "n_agents=[8,3]: 3 is not valid for task=flocking with k=5 neighbours per agent "
+                                "(task.n_agents must be > k=5 (got 3)); allowed values: integers > 5"),
+        (["n_agents=[8,8]"], 2, "n_agents=[8,8] lists 8 more than once; allowed values: distinct positive integers"),
+        (["n_agents=[8,0]"], 2, "n_agents=[8,0] is not valid; allowed values: a positive integer or a non-empty "
+                                "list"),
+        (["n_agents=[]"], 2, "n_agents=[] is not valid; allowed values"),
+        (["seeds=0"], 2, "seeds=0 is not valid; allowed range: [1, inf)"),
+        (["steps=-1"], 2, "steps=-1 is not valid; allowed range: [1, inf)"),
+        (["env_seed=-3"], 2, "env_seed=-3 is not valid; allowed range: [0, "),
+        (["device=tpu"], 2, "device='tpu' is not valid; allowed values: cpu, cuda, cuda:<index>"),
+        # refused by Hydra against the schema's types and keys (its own message, exit code 1)
+        (["seeds=abc"], 1, "Value 'abc' of type 'str' could not be converted to Integer\n    full_key: seeds"),
+        (["steps=2.5"], 1, "Value '2.5' of type 'float' could not be converted to Integer\n    full_key: steps"),
+        (["record=maybe"], 1, "Value 'maybe' is not a valid bool (type str)\n    full_key: record"),
+        (["sedes=2"], 1, "Key 'sedes' not in 'EvalConfig'"),
     ],
 )
-def test_bad_arguments_fail_first_and_change_nothing(evaluated, capsys, args, message):
+def test_bad_arguments_fail_first_and_change_nothing(evaluated, capsys, args, code, message):
     before = snapshot(evaluated)
-    assert main([f"run_dir={evaluated}", "seeds=2", "steps=5", *args]) == 2
+    assert main([f"run_dir={evaluated}", "seeds=2", "steps=5", *args]) == code
     err = capsys.readouterr().err
-    assert err.startswith(f"error: {message}"), err
-    if not args[0].startswith("sedes"):
+    if code == 2:
+        assert err.startswith(f"error: {message}"), err
         assert len(err.strip().splitlines()) == 1, err  # one line
+    else:
+        assert message in err and "Traceback" not in err, err
     assert snapshot(evaluated) == before
     assert_consistent(evaluated)
 

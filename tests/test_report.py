@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from scarlib.report.cli import main
+from scarlib.cli import report_main as main
 from scarlib.runtime.config import compose_config
 from scarlib.runtime.eval_run import evaluate_run
 from scarlib.runtime.trainer import Trainer
@@ -149,8 +149,8 @@ def test_single_run_and_errors(multirun, tmp_path, capsys):
     assert list(single["scarlib"]["flocking"]["dqn_ctde"]) == ["seed_0"]
     assert marl_eval_layout_problems(single) == []
     assert main([f"path={tmp_path / 'nothing'}"]) == 2
-    assert main(["pth=x"]) == 2
-    assert "allowed keys: path, out" in capsys.readouterr().err
+    assert main(["pth=x"]) == 1  # Hydra: Key 'pth' not in 'ReportConfig'
+    assert "Key 'pth' not in 'ReportConfig'" in capsys.readouterr().err
 
 
 def _copy(src: Path, dst: Path) -> Path:

@@ -31,7 +31,8 @@ class Spread(Task):
     def rewards(self, state, topo):
         return {"spacing": -(topo.dist[:, : self.n_agents, 0] - self.pull).abs()}
 '''
-SPREAD_YAML = "defaults:\n  - /schema_task@_here_\n  - _self_\n_target_: mytasks.spread.Spread\nname: spread\npull: 0.5\n"
+SPREAD_YAML = ("defaults:\n  - /schema_task@_here_\n  - _self_\n"
+               "_target_: mytasks.spread.Spread\nname: spread\npull: 0.5\n")
 
 
 @pytest.fixture

@@ -1,40 +1,18 @@
-"""``scarlib-report path=PATH [out=PATH]``: a thin shell over :func:`scarlib.report.write.build_report`."""
+"""The body of ``scarlib-report`` (a Hydra app, :func:`scarlib.cli.report_main`) over
+:func:`scarlib.report.write.build_report`."""
 
 from __future__ import annotations
 
 import os
 import sys
 import traceback
-from collections.abc import Sequence
 
-from omegaconf import OmegaConf
-
-USAGE = "usage: scarlib-report path=PATH [out=PATH]   (a run directory or a Hydra multirun directory)"
-ALLOWED = ("path", "out")
+from omegaconf import DictConfig
 
 
-def main(argv: Sequence[str]) -> int:
-    if any(a in ("-h", "--help", "help") for a in argv):
-        print(USAGE)
-        return 0
-    bad = [a for a in argv if "=" not in a or a.startswith("-")]
-    if bad:
-        print(
-            f"error: arguments must be key=value (got {' '.join(bad)}); allowed keys: {', '.join(ALLOWED)}\n"
-            f"{USAGE}",
-            file=sys.stderr,
-        )
-        return 2
-    try:
-        args = OmegaConf.to_container(OmegaConf.from_dotlist(list(argv)))
-    except Exception as err:  # noqa: BLE001
-        print(f"error: cannot parse arguments: {err}", file=sys.stderr)
-        return 2
-    unknown = sorted(set(args) - set(ALLOWED))
-    if unknown or not args.get("path"):
-        msg = f"unknown key(s): {', '.join(unknown)}" if unknown else "path=PATH is required"
-        print(f"error: {msg}; allowed keys: {', '.join(ALLOWED)}\n{USAGE}", file=sys.stderr)
-        return 2
+def run(cfg: DictConfig) -> int:
+    """Write the report of ``cfg.path`` into ``cfg.out`` (default: ``cfg.path``); returns the exit code."""
+    args = {"path": cfg.path, "out": cfg.out}
     from scarlib.report.write import build_report
 
     try:

@@ -144,7 +144,8 @@ def check_constructor_keys(node: DictConfig, key: str) -> None:
                              f"allowed keys: {', '.join(sorted(params))}")
         expected, value = params[str(name)].annotation, node[name]
         if expected in _SIMPLE_TYPES and value is not None and (
-                not isinstance(value, _SIMPLE_TYPES[expected]) or (expected is not bool and isinstance(value, bool))):
+                not isinstance(value, _SIMPLE_TYPES[expected])
+                or (expected is not bool and isinstance(value, bool))):
             raise ValueError(f"{key}.{name}={value!r} is not valid; allowed values: a {expected.__name__}")
 
 

@@ -51,19 +51,6 @@ from scarlib.runtime.evaluation import greedy_rollout
 
 #: Metrics every task reports (the original's exporter); tasks may add more (``leader_distance_mean``).
 CORE_METRICS = ("nn_dist_mean", "nn_dist_min", "min_pair_distance", "collision_fraction")
-DEFAULTS: dict[str, Any] = {
-    "run_dir": None,
-    "n_agents": None,  # None: [50, 100, 200] for a shared (ctde) policy, the run's own N for dtde
-    "seeds": 16,
-    "steps": 100,
-    "render": False,
-    "record": True,
-    "baselines": True,
-    "env_seed": 0,
-    "device": "cpu",
-    "live": False,  # serve the recordings' channels to the Foxglove app while evaluating
-    "live_port": 8765,  # 0: any free port
-}
 DEFAULT_N = (50, 100, 200)
 
 
@@ -248,33 +235,31 @@ def _list_text(values: Any) -> str:
     return repr(values)
 
 
-def validate_args(
-    n_agents: Any = None,
-    seeds: Any = 16,
-    steps: Any = 100,
-    render: Any = False,
-    record: Any = True,
-    baselines: Any = True,
-    env_seed: Any = 0,
-    device: Any = "cpu",
-    live: Any = False,
-    live_port: Any = 8765,
-) -> None:
+def validate_args(n_agents: Any = None, device: Any = "cpu", **options: Any) -> None:
     """Raise :class:`EvalError` (one line: the key, what it got, the allowed values) for the first bad argument.
 
-    Task- and mode-dependent checks of ``n_agents`` (``N > k``, a dtde policy's own N) come after the run is
-    loaded, still before any work (:func:`check_n_agents`).
+    ``options`` (seeds, steps, ...) are checked against :class:`~scarlib.runtime.schema.EvalConfig`'s types and
+    domains, as on the command line. Task- and mode-dependent checks of ``n_agents`` (``N > k``, a dtde policy's
+    own N) come after the run is loaded, still before any work (:func:`check_n_agents`).
     """
-    for key, value in (("seeds", seeds), ("steps", steps)):
-        if not _is_int(value) or value < 1:
-            raise EvalError(f"{key}={value!r} is not valid; allowed values: an integer >= 1")
-    if not _is_int(env_seed) or env_seed < 0:
-        raise EvalError(f"env_seed={env_seed!r} is not valid; allowed values: an integer >= 0")
-    if not _is_int(live_port) or not 0 <= live_port <= 65535:
-        raise EvalError(f"live_port={live_port!r} is not valid; allowed values: an integer in [0, 65535]")
-    for key, value in (("render", render), ("record", record), ("baselines", baselines), ("live", live)):
-        if not isinstance(value, bool):
-            raise EvalError(f"{key}={value!r} is not valid; allowed values: true, false")
+    from scarlib.runtime.schema import EvalConfig, check_domains
+
+    schema = OmegaConf.structured(EvalConfig)
+    for key, value in options.items():
+        if key not in schema:
+            raise EvalError(f"{key} is not an evaluation option; allowed: {', '.join(schema)}")
+        try:
+            schema[key] = value
+        except Exception:  # noqa: BLE001 - OmegaConf's validation errors have several types
+            kind = OmegaConf.get_type(schema, key)
+            allowed = "true, false" if kind is bool else f"a {getattr(kind, '__name__', kind)}"
+            raise EvalError(f"{key}={value!r} is not valid; allowed values: {allowed}") from None
+        if isinstance(value, bool) and OmegaConf.get_type(schema, key) is not bool:
+            raise EvalError(f"{key}={value!r} is not valid; allowed values: an integer")
+    try:
+        check_domains(schema)
+    except ValueError as err:
+        raise EvalError(str(err)) from None
     if n_agents is not None:
         values = list(n_agents) if isinstance(n_agents, (list, tuple)) else None
         if not values or not all(_is_int(n) and n >= 1 for n in values):
@@ -366,7 +351,8 @@ def evaluate_run(
     """
     if isinstance(n_agents, int) and not isinstance(n_agents, bool):
         n_agents = [n_agents]
-    validate_args(n_agents, seeds, steps, render, record, baselines, env_seed, device, live, live_port)
+    validate_args(n_agents, device, seeds=seeds, steps=steps, render=render, record=record, baselines=baselines,
+                  env_seed=env_seed, live=live, live_port=live_port)
     run_dir = Path(run_dir).resolve()
     cfg, algorithm, state = load_run(run_dir, device)
     own_n = int(cfg.task.n_agents)

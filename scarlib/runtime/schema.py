@@ -333,7 +333,35 @@ class CoverageConfig(TaskConfig):
     connectivity_weight: float = ranged(1.0, 0)
 
 
+# -- commands other than training -----------------------------------------------------------------
+@dataclass
+class EvalConfig:
+    """``scarlib-eval``: a run's greedy policy at several N over many seeds, with the task's baselines."""
+
+    run_dir: str = MISSING  # a run directory (checkpoints/last.pt), or a sweep directory: each of its runs
+    n_agents: Any = None  # N or [N, ...]; None: [50, 100, 200] for a shared (ctde) policy, the run's own N for dtde
+    seeds: int = ranged(16, 1)  # layouts per N, one batched environment each
+    steps: int = ranged(100, 1)
+    render: bool = False  # per-N episode GIF and first/last frames
+    record: bool = True  # recordings/eval_n<N>.mcap
+    baselines: bool = True  # random, stand_still and the task's heuristic
+    env_seed: int = ranged(0, 0, MAX_SEED)  # generator of the layouts
+    device: str = "cpu"
+    live: bool = False  # serve the recordings' channels to the Foxglove app while evaluating
+    live_port: int = ranged(8765, 0, 65535)  # 0: any free port
+
+
+@dataclass
+class ReportConfig:
+    """``scarlib-report``: report.md/report.json/marl_eval.json over a run or a sweep."""
+
+    path: str = MISSING  # a run directory, a Hydra multirun directory, or a directory of runs
+    out: str | None = None  # where to write (default: path)
+
+
 SCHEMAS.update({
+    "schema_eval": EvalConfig,
+    "schema_report": ReportConfig,
     "schema_task": TaskConfig,  # for users' own tasks (open: they may add keys of their own)
     "schema_flocking": FlockingConfig,
     "schema_leader": LeaderConfig,
