@@ -1,9 +1,8 @@
 """Read back the MCAP recordings of :mod:`scarlib.logging.mcap_recorder`, complete or truncated.
 
 Sequential (non-seeking) reading in file order, so a file cut short (a killed writer) reads up to its last
-complete chunk. Messages are decoded with the schema each file carries: ``foxglove.PointCloud`` through
-protobuf (the FileDescriptorSet in the file), ``/metrics`` as JSON; no regular expressions. Files of the
-recorder before foxglove-sdk (JSON ``foxglove.SceneUpdate`` on ``/swarm``) still read back.
+complete chunk. Messages are decoded with the schema each file carries (protobuf from its FileDescriptorSet,
+``/metrics`` as JSON; no regular expressions). Older files (JSON ``foxglove.SceneUpdate`` on ``/swarm``) still read.
 
 Example::
 
@@ -14,10 +13,11 @@ Example::
 from __future__ import annotations
 
 import functools
+import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
@@ -30,8 +30,7 @@ SWARM_TOPIC, POINTS_TOPIC, METRICS_TOPIC = "/swarm", "/swarm/points", "/metrics"
 METADATA_NAME, RECORDING_INFO_NAME = "scarlib", "scarlib.recording"
 END_RECORD_NAME = "scarlib.end"  #: written by close(): {"complete": "true"|"false", "steps": ..., "reason": ...}
 END_RECORD_KEY = "end_record"  #: "scarlib.recording" key saying that the file ends with an end record
-
-
+_NUMPY_TYPES = {1: "u1", 2: "i1", 3: "<u2", 4: "<i2", 5: "<u4", 6: "<i4", 7: "<f4", 8: "<f8"}  # PackedElementField
 
 
 @dataclass
@@ -65,48 +64,14 @@ class Recording:
         return float(value) if value else None
 
 
-class _StrictStream:
-    """File wrapper that turns a short read (truncated file) into ``EndOfFile``; not seekable on purpose."""
+class _StrictFile(io.BufferedReader):
+    """A file whose short read (a truncated file) raises ``EndOfFile``, which ``mcap`` alone does not."""
 
-    def __init__(self, f: IO[bytes]) -> None:
-        self._f = f
-
-    def read(self, n: int = -1) -> bytes:
-        data = self._f.read(n)
+    def read(self, n: int | None = -1) -> bytes:
+        data = super().read(n)
         if n is not None and n > 0 and len(data) < n:
             raise EndOfFile()
         return data
-
-    def seekable(self) -> bool:
-        return False
-
-
-def _iter_records(path: str | Path):
-    """Yield ``(record, None)`` for every complete record (a truncated chunk yields nothing), then
-    ``(None, footer_read)``."""
-    with open(path, "rb") as f:
-        footer = False
-        try:
-            for record in StreamReader(_StrictStream(f)).records:  # type: ignore[arg-type]
-                yield record, None
-            footer = True
-        except (EndOfFile, RecordLengthLimitExceeded):  # cut short, or a chunk whose length was never written
-            pass
-        yield None, footer
-
-
-def _completeness(footer: bool, info: dict[str, str], end: dict[str, str] | None, steps: int) -> tuple[bool, str]:
-    if not footer:
-        return False, f"truncated: no footer (the writer did not close it), {steps} complete step(s) read"
-    if info.get(END_RECORD_KEY) != "true":  # written before end records existed: the footer is all we have
-        return True, "complete (footer present; older recording without an end record)"
-    if end is None:
-        return False, "incomplete: no end record"
-    if end.get("complete") != "true":
-        return False, f"incomplete: {end.get('reason', 'marked incomplete')}"
-    if info.get("expected_steps") and int(info["expected_steps"]) != steps:
-        return False, f"incomplete: {steps} of {info['expected_steps']} steps read"
-    return True, "complete"
 
 
 @functools.lru_cache(maxsize=8)
@@ -120,9 +85,6 @@ def message_class(name: str, data: bytes) -> Any:
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
 
 
-_NUMPY_TYPES = {1: "u1", 2: "i1", 3: "<u2", 4: "<i2", 5: "<u4", 6: "<i4", 7: "<f4", 8: "<f8"}
-
-
 def _decode_points(cloud: Any) -> tuple[np.ndarray, np.ndarray | None]:
     """A ``foxglove.PointCloud`` -> (positions [B, N, 2] float32, leader [B, N] or None), from its fields."""
     fields = {f.name: f for f in cloud.fields}
@@ -130,8 +92,7 @@ def _decode_points(cloud: Any) -> tuple[np.ndarray, np.ndarray | None]:
                       "offsets": [f.offset for f in fields.values()], "itemsize": cloud.point_stride})
     points = np.frombuffer(cloud.data, dtype)
     env = points["env"].astype(np.int64) if "env" in fields else np.zeros(len(points), np.int64)
-    points = points[np.argsort(env, kind="stable")]
-    b = int(env.max()) + 1 if len(env) else 1
+    points, b = points[np.argsort(env, kind="stable")], int(env.max()) + 1 if len(env) else 1
     pos = np.stack([points["x"], points["y"]], -1).astype(np.float32).reshape(b, -1, 2)
     return pos, points["leader"].astype(bool).reshape(b, -1) if "leader" in fields else None
 
@@ -149,43 +110,60 @@ def _decode_legacy_scene(data: bytes) -> tuple[np.ndarray, np.ndarray | None]:
     return pos.astype(np.float32), lead if any_leader else None
 
 
+def _completeness(footer: bool, info: dict[str, str], end: dict[str, str] | None, steps: int) -> tuple[bool, str]:
+    if not footer:
+        return False, f"truncated: no footer (the writer did not close it), {steps} complete step(s) read"
+    if info.get(END_RECORD_KEY) != "true":  # written before end records existed: the footer is all we have
+        return True, "complete (footer present; older recording without an end record)"
+    if end is None:
+        return False, "incomplete: no end record"
+    if end.get("complete") != "true":
+        return False, f"incomplete: {end.get('reason', 'marked incomplete')}"
+    if info.get("expected_steps") and int(info["expected_steps"]) != steps:
+        return False, f"incomplete: {steps} of {info['expected_steps']} steps read"
+    return True, "complete"
+
+
 def _scan(path: str | Path, decode: bool) -> dict[str, Any]:
     """Everything :func:`read_recording` and :func:`recording_summary` need, in one sequential pass."""
     schemas: dict[int, Schema] = {}
     channels: dict[int, tuple[str, Schema | None]] = {}
     out: dict[str, Any] = {"topics": {}, "metadata": {}, "frames": {}, "metrics": {}, "legacy": False,
-                           "footer": False, "message_count": 0, "start": None, "end": None}
-    for record, footer in _iter_records(path):
-        if record is None:
-            out["footer"] = bool(footer)
-        elif isinstance(record, Schema):
-            schemas[record.id] = record
-        elif isinstance(record, Channel):
-            schema = schemas.get(record.schema_id)
-            channels[record.id] = (record.topic, schema)
-            out["topics"].setdefault(record.topic, {
-                "schema": schema.name if schema else "", "schema_encoding": schema.encoding if schema else "",
-                "message_encoding": record.message_encoding, "messages": 0})
-        elif isinstance(record, Metadata):
-            out["metadata"][record.name] = dict(record.metadata)
-        elif isinstance(record, Message):
-            topic, schema = channels[record.channel_id]
-            out["topics"][topic]["messages"] += 1
-            out["message_count"] += 1
-            out["start"] = min(record.log_time, out["start"] if out["start"] is not None else record.log_time)
-            out["end"] = max(record.log_time, out["end"] or 0)
-            if topic == POINTS_TOPIC and schema is not None:
-                out["frames"][record.log_time] = (
-                    _decode_points(message_class(schema.name, schema.data).FromString(record.data)) if decode else None)
-            elif topic == SWARM_TOPIC and schema is not None and schema.encoding == "jsonschema":
-                out["legacy"] = True  # older files: JSON scene, step in the sequence number
-                out["frames"][record.sequence] = _decode_legacy_scene(record.data) if decode else None
-            elif topic == METRICS_TOPIC and decode:
-                out["metrics"][record.log_time] = json.loads(record.data)
+                           "footer": False, "times": []}
+    with _StrictFile(io.FileIO(path)) as f:
+        try:
+            for record in StreamReader(f).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    schema = channels.setdefault(record.id, (record.topic, schemas.get(record.schema_id)))[1]
+                    out["topics"].setdefault(record.topic, {
+                        "schema": schema.name if schema else "", "schema_encoding": schema.encoding if schema else "",
+                        "message_encoding": record.message_encoding, "messages": 0})
+                elif isinstance(record, Metadata):
+                    out["metadata"][record.name] = dict(record.metadata)
+                elif isinstance(record, Message):
+                    _add_message(out, record, *channels[record.channel_id], decode)
+            out["footer"] = True
+        except (EndOfFile, RecordLengthLimitExceeded):  # cut short, or a chunk whose length was never written
+            pass
     info = out["metadata"].get(RECORDING_INFO_NAME, {})
     out["complete"], out["status"] = _completeness(out["footer"], info, out["metadata"].get(END_RECORD_NAME),
                                                    len(out["frames"]))
     return out
+
+
+def _add_message(out: dict[str, Any], record: Message, topic: str, schema: Schema | None, decode: bool) -> None:
+    out["topics"][topic]["messages"] += 1
+    out["times"].append(record.log_time)
+    if topic == POINTS_TOPIC and schema is not None:
+        out["frames"][record.log_time] = (
+            _decode_points(message_class(schema.name, schema.data).FromString(record.data)) if decode else None)
+    elif topic == SWARM_TOPIC and schema is not None and schema.encoding == "jsonschema":
+        out["legacy"] = True  # older files: JSON scene, step in the sequence number
+        out["frames"][record.sequence] = _decode_legacy_scene(record.data) if decode else None
+    elif topic == METRICS_TOPIC and decode:
+        out["metrics"][record.log_time] = json.loads(record.data)
 
 
 def read_recording(path: str | Path) -> Recording:
@@ -198,19 +176,17 @@ def read_recording(path: str | Path) -> Recording:
     """
     scan = _scan(path, decode=True)
     info = scan["metadata"].get(RECORDING_INFO_NAME, {})
-    dt_ns = float(info.get("dt") or 1.0) * 1e9
-    if scan["legacy"]:
-        frames = scan["frames"]
-        metrics = {int(m["step"]): m for m in scan["metrics"].values()}
-    else:  # a frame's step is that of the /metrics message of the same time (both are in the same chunk)
-        step_of = {t: int(m["step"]) for t, m in scan["metrics"].items()}
-        frames = {step_of.get(t, round(t / dt_ns)): f for t, f in scan["frames"].items()}
-        metrics = {step_of[t]: m for t, m in scan["metrics"].items() if t in scan["frames"]}
+    frames, found = scan["frames"], scan["metrics"]
+    metrics = {int(m["step"]): m for t, m in found.items() if scan["legacy"] or t in frames}
+    if not scan["legacy"]:  # a frame's step is that of the /metrics message of the same time (same chunk)
+        dt_ns = float(info.get("dt") or 1.0) * 1e9
+        frames = {int(found[t]["step"]) if t in found else round(t / dt_ns): f for t, f in frames.items()}
     steps = np.asarray(sorted(frames), dtype=np.int64)
     positions = np.stack([frames[s][0] for s in steps]) if len(steps) else np.zeros((0, 0, 0, 2), np.float32)
-    has_leader = len(steps) and any(frames[s][1] is not None for s in steps)
-    leader = np.stack([frames[s][1] if frames[s][1] is not None else np.zeros(frames[s][0].shape[:2], bool)
-                       for s in steps]) if has_leader else None
+    leader = None
+    if any(frames[s][1] is not None for s in steps):
+        leader = np.stack([frames[s][1] if frames[s][1] is not None else np.zeros(frames[s][0].shape[:2], bool)
+                           for s in steps])
     return Recording(positions=positions, leader=leader, metrics=[metrics[s] for s in sorted(metrics)],
                      metadata=scan["metadata"].get(METADATA_NAME, {}), steps=steps, complete=scan["complete"],
                      info=info, status=scan["status"])
@@ -224,6 +200,7 @@ def recording_summary(path: str | Path) -> dict[str, Any]:
         recording_summary("eval_0.mcap")["topics"]["/swarm/points"]["messages"]   # -> T
     """
     scan = _scan(path, decode=False)
-    return {"topics": scan["topics"], "message_count": scan["message_count"], "metadata": list(scan["metadata"]),
-            "start_time_ns": scan["start"], "end_time_ns": scan["end"], "footer": scan["footer"],
-            "complete": scan["complete"], "status": scan["status"]}
+    times = scan["times"]
+    return {"topics": scan["topics"], "message_count": len(times), "metadata": list(scan["metadata"]),
+            "start_time_ns": min(times, default=None), "end_time_ns": max(times, default=None),
+            "footer": scan["footer"], "complete": scan["complete"], "status": scan["status"]}

@@ -1,23 +1,17 @@
 """Record swarm episodes as MCAP files on Foxglove's maintained schemas (``foxglove-sdk`` encodes and writes).
 
-Channels, each with its schema in the file:
+- ``/swarm/points``: ``foxglove.PointCloud``, each step's agents as 16-byte points ``x, y, z`` float32 (z = 0),
+  ``leader`` uint8 (only with a leader mask), ``env`` uint16: compact at any N, what :func:`read_recording` reads.
+- ``/swarm``: ``foxglove.SceneUpdate`` of the first ``scene_max_agents // N`` environments (entity ``env/<b>``,
+  a sphere of diameter δ per agent, leaders 2δ in red, links as a ``LINE_LIST``); ~4 µs a sphere, so kept small.
+- ``/metrics``: ``scarlib.Metrics`` (JSON schema, JSON): ``{"step": int, ...}``, null for non-finite values.
 
-- ``/swarm/points``: ``foxglove.PointCloud`` (protobuf), one per step, every agent of every environment as a
-  16-byte point: ``x, y, z`` float32 (z = 0), ``leader`` uint8 (a field only when a leader mask was given),
-  ``env`` uint16. Compact at any N; this is what :func:`read_recording` reads.
-- ``/swarm``: ``foxglove.SceneUpdate`` (protobuf) of the first ``scene_max_agents // N`` environments (none
-  when N is larger): an entity per environment (``env/<b>``), a sphere of diameter δ per agent (leaders 2δ,
-  red), neighbour links as a ``LINE_LIST``. Spheres cost ~4 µs each, so this view is kept small.
-- ``/metrics``: ``scarlib.Metrics`` (JSON schema, JSON): ``{"step": int, ...}`` (null for non-finite values).
+Metadata ``"scarlib"`` (run config, seed, ...), ``"scarlib.recording"`` (delta, dt, expected steps) and, from
+``close()``, ``"scarlib.end"`` (complete or not, and why). ``log_time = publish_time = stamp = step * dt``.
 
-plus metadata records ``"scarlib"`` (run config, seed, ...), ``"scarlib.recording"`` (delta, dt, expected
-steps) and, written by ``close()``, ``"scarlib.end"`` (complete or not, and why). Times are simulation time:
-``log_time = publish_time = message timestamp = step * dt`` seconds, in nanoseconds.
-
-Crash safety: chunks close only at step boundaries and go to the OS at once, so a SIGKILLed run's file reads
-back to its last chunk; open recorders are closed at exit and on SIGINT / SIGTERM (an ignored signal stays
-ignored). Such a file, or one short of its steps, never reads back as complete. Importing this module installs
-no handler: the first open recorder does, and the last one to close puts the previous ones back.
+Crash safety: chunks close at step boundaries and go to the OS at once: a SIGKILLed run's file reads back to
+its last chunk. The first open recorder (not the import) installs an atexit hook and SIGINT / SIGTERM handlers
+(an ignored signal stays ignored) that close open recorders (as incomplete) and chain to the previous handler.
 
 Example::
 
@@ -30,6 +24,7 @@ Example::
 from __future__ import annotations
 
 import atexit
+import contextlib
 import json
 import math
 import os
@@ -37,27 +32,17 @@ import signal
 import sys
 import threading
 import weakref
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import foxglove  # imported before any recorder registers its exit hook: ours runs before the SDK's shutdown
 import numpy as np
 from foxglove import messages as fm
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
-from scarlib.logging.mcap_reader import (
-    END_RECORD_KEY,
-    END_RECORD_NAME,
-    METADATA_NAME,
-    METRICS_TOPIC,
-    POINTS_TOPIC,
-    RECORDING_INFO_NAME,
-    SWARM_TOPIC,
-    Recording,
-    read_recording,
-    recording_summary,
-)
+from . import mcap_reader as _reader
+from .mcap_reader import METRICS_TOPIC, POINTS_TOPIC, SWARM_TOPIC, Recording, read_recording, recording_summary
 
 __all__ = ["McapRecorder", "Recording", "StepEncoder", "read_recording", "recording_summary", "METRICS_SCHEMA",
            "SWARM_TOPIC", "POINTS_TOPIC", "METRICS_TOPIC"]
@@ -69,18 +54,12 @@ METRICS_SCHEMA: dict[str, Any] = {
     "properties": {"step": {"type": "integer", "minimum": 0, "description": "Environment step"}},
     "additionalProperties": {"type": ["number", "null"]},
 }
-_SCHEMAS = {  # topic -> (schema, message encoding): the SDK's own schemas for foxglove types
-    POINTS_TOPIC: (fm.PointCloud.get_schema(), "protobuf"),
-    SWARM_TOPIC: (fm.SceneUpdate.get_schema(), "protobuf"),
-    METRICS_TOPIC: (foxglove.Schema(name="scarlib.Metrics", encoding="jsonschema",
-                                    data=json.dumps(METRICS_SCHEMA).encode()), "json"),
-}
 _POINT = np.dtype({"names": ["x", "y", "z", "leader", "env"], "formats": ["<f4", "<f4", "<f4", "u1", "<u2"],
                    "offsets": [0, 4, 8, 12, 14], "itemsize": 16})
 _T = fm.PackedElementFieldNumericType
-_TYPES = {"x": _T.Float32, "y": _T.Float32, "z": _T.Float32, "leader": _T.Uint8, "env": _T.Uint16}
-_FIELDS, _FIELDS_NO_LEADER = ([fm.PackedElementField(name=n, offset=_POINT.fields[n][1], type=t)
-                               for n, t in _TYPES.items() if leader or n != "leader"] for leader in (True, False))
+_FIELDS = {lead: [fm.PackedElementField(name=n, offset=_POINT.fields[n][1], type=t) for n, t in
+                  (("x", _T.Float32), ("y", _T.Float32), ("z", _T.Float32), ("leader", _T.Uint8), ("env", _T.Uint16))
+                  if lead or n != "leader"] for lead in (True, False)}
 _IDENTITY = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
 _ORIGIN = fm.Pose(position=fm.Vector3(x=0.0, y=0.0, z=0.0), orientation=_IDENTITY)
 _AGENT, _LEADER = fm.Color(r=0.12, g=0.47, b=0.71, a=0.9), fm.Color(r=0.89, g=0.10, b=0.11, a=1.0)
@@ -88,13 +67,19 @@ _LINK = fm.Color(r=0.5, g=0.5, b=0.5, a=0.6)
 
 
 def open_channel(topic: str, context: foxglove.Context) -> foxglove.Channel:
-    """A channel of ``topic`` with its schema, in ``context`` (a file's or a live server's)."""
-    schema, encoding = _SCHEMAS[topic]
-    return foxglove.Channel(topic, schema=schema, message_encoding=encoding, context=context)
+    """A channel of ``topic`` with its schema (the SDK's own for foxglove types), in a file's or server's context."""
+    if topic == METRICS_TOPIC:  # a dict schema: JSON encoding, named by its title
+        return foxglove.Channel(topic, schema=METRICS_SCHEMA, context=context)
+    schema = {POINTS_TOPIC: fm.PointCloud, SWARM_TOPIC: fm.SceneUpdate}[topic].get_schema()
+    return foxglove.Channel(topic, schema=schema, message_encoding="protobuf", context=context)
 
 
 def _to_numpy(x: Any) -> np.ndarray:
     return np.asarray(x.detach().cpu().numpy() if hasattr(x, "detach") else x)  # torch without importing it
+
+
+def _finite(value: Any) -> float | None:
+    return v if math.isfinite(v := float(value.item() if hasattr(value, "item") else value)) else None
 
 
 class StepEncoder:
@@ -114,25 +99,20 @@ class StepEncoder:
         lead = None if leader_mask is None else _to_numpy(leader_mask).astype(bool).reshape(b, n)
         if self.size is None:  # default agent size: 1/40 of the first frame's extent
             finite = pos[np.isfinite(pos).all(-1)]
-            extent = float(np.ptp(finite, axis=0).max()) if finite.size else 0.0
-            self.size = extent / 40.0 if extent > 0 else 0.1
+            self.size = (float(np.ptp(finite, axis=0).max()) / 40.0 if finite.size else 0.0) or 0.1
         ns = int(round(step * self.dt * 1e9))
         stamp = fm.Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
         points = np.zeros(b * n, _POINT)
-        points["x"], points["y"] = pos[..., 0].ravel(), pos[..., 1].ravel()
-        points["env"] = np.repeat(np.arange(b), n)
+        points["x"], points["y"], points["env"] = pos[..., 0].ravel(), pos[..., 1].ravel(), np.repeat(np.arange(b), n)
         if lead is not None:
             points["leader"] = lead.ravel()
         cloud = fm.PointCloud(timestamp=stamp, frame_id=FRAME_ID, pose=_ORIGIN, point_stride=_POINT.itemsize,
-                              fields=_FIELDS if lead is not None else _FIELDS_NO_LEADER,
-                              data=points.tobytes())
+                              fields=_FIELDS[lead is not None], data=points.tobytes())
         out = [(POINTS_TOPIC, cloud.encode())]
         envs = min(b, self.scene_max_agents // max(n, 1))
         if envs:
-            nbrs = None
-            if neighbours is not None and self.links:
-                nbrs = [_to_numpy(a).reshape(b, n, -1)[:envs] for a in neighbours]
-            out.append((SWARM_TOPIC, self._scene(stamp, pos[:envs], None if lead is None else lead[:envs], nbrs)))
+            nbrs = [_to_numpy(a).reshape(b, n, -1) for a in neighbours] if neighbours and self.links else None
+            out.append((SWARM_TOPIC, self._scene(stamp, pos[:envs], lead, nbrs)))
         values = {"step": int(step), **{str(k): _finite(v) for k, v in (metrics or {}).items()}}
         out.append((METRICS_TOPIC, json.dumps(values, separators=(",", ":"), allow_nan=False).encode()))
         return ns, out
@@ -142,23 +122,21 @@ class StepEncoder:
         s = float(self.size or 0.1)
         small, big = fm.Vector3(x=s, y=s, z=s), fm.Vector3(x=2 * s, y=2 * s, z=2 * s)
         entities = []
-        for b in range(pos.shape[0]):
-            is_lead = lead[b] if lead is not None else np.zeros(pos.shape[1], bool)
-            ok = np.isfinite(pos[b]).all(-1)  # non-finite agents are left out of the scene (kept in the cloud)
+        for b, xy in enumerate(pos):
+            is_lead = lead[b] if lead is not None else np.zeros(len(xy), bool)
+            ok = np.isfinite(xy).all(-1)  # non-finite agents are left out of the scene (kept in the cloud)
             spheres = [fm.SpherePrimitive(pose=fm.Pose(position=fm.Vector3(x=x, y=y, z=0.0), orientation=_IDENTITY),
                                           size=big if ld else small, color=_LEADER if ld else _AGENT)
-                       for (x, y), ld in zip(pos[b][ok].tolist(), is_lead[ok].tolist(), strict=True)]
-            meta = [fm.KeyValuePair(key="n_agents", value=str(pos.shape[1]))]
+                       for (x, y), ld in zip(xy[ok].tolist(), is_lead[ok].tolist(), strict=True)]
+            meta = [fm.KeyValuePair(key="n_agents", value=str(len(xy)))]
             if lead is not None:
                 meta.append(fm.KeyValuePair(key="leaders", value=json.dumps(np.flatnonzero(lead[b]).tolist())))
             lines = []
             if nbrs is not None:
                 i, j = np.nonzero(nbrs[1][b].astype(bool))
                 k = nbrs[0][b][i, j].astype(np.int64)
-                keep = (k >= 0) & (k < len(ok))
-                i, k = i[keep], k[keep]
-                i, k = i[ok[i] & ok[k]], k[ok[i] & ok[k]]
-                ends = np.stack([pos[b][i], pos[b][k]], axis=1).reshape(-1, 2).tolist()
+                keep = (k >= 0) & (k < len(ok)) & ok[i] & ok[np.clip(k, 0, len(ok) - 1)]  # no link to a NaN agent
+                ends = np.stack([xy[i[keep]], xy[k[keep]]], axis=1).reshape(-1, 2).tolist()
                 lines.append(fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, pose=_ORIGIN, thickness=s / 5,
                                               points=[fm.Point3(x=x, y=y, z=0.0) for x, y in ends], color=_LINK))
             entities.append(fm.SceneEntity(timestamp=stamp, frame_id=FRAME_ID, id=f"env/{b}",
@@ -166,24 +144,12 @@ class StepEncoder:
         return fm.SceneUpdate(entities=entities).encode()
 
 
-def _finite(value: Any) -> float | None:
-    v = float(value.item() if hasattr(value, "item") else value)
-    return v if math.isfinite(v) else None
-
-
-# -- crash safety -------------------------------------------------------------------------------------------
-# Nothing is installed at import. The first open recorder registers an atexit hook and, from the main thread,
-# a handler for SIGINT / SIGTERM, except for a signal set to SIG_IGN (e.g. SIGINT in a background job: it must
-# stay ignored) or set outside Python. When the last open recorder closes, the previous handlers are put back
-# (if ours is still installed) and the hook is removed. A recorder closed by a signal or at exit writes a valid
-# file (footer, summary) that reads back as *incomplete* (its end record says why).
+# -- crash safety: exit hook and signal handlers from the first recorder opened to the last closed -----------
 
 _OPEN: weakref.WeakSet[McapRecorder] = weakref.WeakSet()
-_PREVIOUS_HANDLERS: dict[int, Any] = {}
-_PENDING_SIGNALS: list[int] = []
+_PREVIOUS: dict[int, Any] = {}  # signal -> the handler ours replaced
+_PENDING: list[int] = []  # signals that came while a step was written (the writer is not re-entrant)
 _LOCK = threading.RLock()
-_HANDLED_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-_ATEXIT_REGISTERED = False
 
 
 def _close_all(reason: str = "the process exited before close()") -> None:
@@ -191,9 +157,12 @@ def _close_all(reason: str = "the process exited before close()") -> None:
         rec._close(interrupted=True, reason=reason)
 
 
-def _chain(signum: int, frame: Any) -> None:
-    """Close every open recorder, then behave as the handler that was installed before ours."""
-    previous = _PREVIOUS_HANDLERS.get(signum, signal.SIG_DFL)
+def _on_signal(signum: int, frame: Any) -> None:
+    """Close every open recorder, then act as the handler installed before ours (later, if mid-step)."""
+    if any(rec._busy for rec in list(_OPEN)):
+        _PENDING.append(signum)
+        return
+    previous = _PREVIOUS.get(signum, signal.SIG_DFL)
     _close_all(f"interrupted by {signal.Signals(signum).name}")  # the last close puts the previous handlers back
     if callable(previous):
         previous(signum, frame)
@@ -202,50 +171,27 @@ def _chain(signum: int, frame: Any) -> None:
         os.kill(os.getpid(), signum)
 
 
-def _on_signal(signum: int, frame: Any) -> None:
-    if any(rec._busy for rec in list(_OPEN)):  # mid-step: let it finish (the writer is not re-entrant)
-        _PENDING_SIGNALS.append(signum)
-    else:
-        _chain(signum, frame)
-
-
-def _run_pending_signals() -> None:
-    while _PENDING_SIGNALS:
-        _chain(_PENDING_SIGNALS.pop(0), None)
-
-
 def _install_handlers() -> None:
-    global _ATEXIT_REGISTERED
-    if not _ATEXIT_REGISTERED:
-        atexit.register(_close_all)
-        _ATEXIT_REGISTERED = True
+    atexit.unregister(_close_all)  # registered once
+    atexit.register(_close_all)
     if threading.current_thread() is not threading.main_thread():
         return  # signal handlers can only be installed from the main thread; atexit still applies
-    for signum in _HANDLED_SIGNALS:
+    for signum in (signal.SIGINT, signal.SIGTERM):
         current = signal.getsignal(signum)
-        if current is _on_signal or current == signal.SIG_IGN or current is None:
-            continue  # ours already; ignored on purpose; or set outside Python (we could not restore it)
-        try:
-            signal.signal(signum, _on_signal)
-        except (ValueError, OSError):  # pragma: no cover - exotic embedders
-            continue
-        _PREVIOUS_HANDLERS[signum] = current
+        if current not in (_on_signal, signal.SIG_IGN, None):  # not ours, ignored on purpose, or set outside Python
+            with contextlib.suppress(ValueError, OSError):  # exotic embedders
+                signal.signal(signum, _on_signal)
+                _PREVIOUS[signum] = current
 
 
 def _restore_handlers() -> None:
-    global _ATEXIT_REGISTERED
-    if _ATEXIT_REGISTERED:
-        atexit.unregister(_close_all)
-        _ATEXIT_REGISTERED = False
+    atexit.unregister(_close_all)
     if threading.current_thread() is not threading.main_thread():
         return  # ours stays; with no recorder open it only passes signals on to the previous handler
-    for signum, previous in list(_PREVIOUS_HANDLERS.items()):
+    while _PREVIOUS:
+        signum, previous = _PREVIOUS.popitem()
         if signal.getsignal(signum) is _on_signal:
             signal.signal(signum, previous)
-        del _PREVIOUS_HANDLERS[signum]
-
-
-# -- writer -------------------------------------------------------------------------------------------------
 
 
 class McapRecorder:
@@ -254,21 +200,17 @@ class McapRecorder:
     Args:
         path: output ``.mcap`` file (parent directories are created; an existing file is replaced).
         metadata: run description, the ``"scarlib"`` metadata record (values converted to str).
-        delta: collision distance δ: scene spheres have diameter δ (leaders 2δ). Default: 1/40 of the first
-            frame's extent.
+        delta: collision distance δ, the spheres' diameter; default 1/40 of the first frame's extent.
         links: draw neighbour links in the scene when ``add_step`` gets ``neighbours``.
-        chunk_size: bytes (uncompressed) after which the current chunk is closed and flushed to the OS, at a
-            step boundary.
+        chunk_size: uncompressed bytes after which the chunk is closed and flushed, at a step boundary.
         dt: simulation seconds per step, for timestamps.
         compression: ``"zstd"``, ``"lz4"`` or ``"none"``.
-        expected_steps: ``add_step`` calls that make the whole episode (e.g. ``steps + 1`` with the spawn
-            layout); a file closed with another count reads back incomplete. None: any number.
-        scene_max_agents: the ``/swarm`` scene holds the first ``scene_max_agents // N`` environments (0: none).
-        live: a :class:`~scarlib.logging.live.LiveView` that gets the same messages while they are written.
+        expected_steps: ``add_step`` calls of a whole episode (``steps + 1`` with the spawn layout), or None.
+        scene_max_agents: the ``/swarm`` scene holds the first ``scene_max_agents // N`` environments.
+        live: a :class:`~scarlib.logging.live.LiveView` that gets the same messages.
 
-    A file reads back as complete only when it has its footer *and* an end record saying so, which ``close()``
-    writes only when called normally: not from a signal or exit handler, not while an exception propagates,
-    and with ``expected_steps`` reached. ``close(complete=False)`` marks it incomplete on purpose.
+    A file reads back complete only with its footer and an end record saying so: from a normal ``close()``
+    (no signal or exit handler, no exception propagating, not ``complete=False``) with ``expected_steps`` reached.
     """
 
     def __init__(self, path: str | Path, metadata: Mapping[str, Any] | None = None, *, delta: float | None = None,
@@ -276,86 +218,78 @@ class McapRecorder:
                  expected_steps: int | None = None, scene_max_agents: int = 200, live: Any = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.delta = None if delta is None else float(delta)
         self.expected_steps = None if expected_steps is None else int(expected_steps)
-        self.delta, self.chunk_size, self.live = None if delta is None else float(delta), int(chunk_size), live
+        self.chunk_size, self.live = int(chunk_size), live
         self.encoder = StepEncoder(self.delta, links=links, dt=dt, scene_max_agents=scene_max_agents)
         self.steps_written = self._pending_bytes = 0
-        self._busy = self._closed = self._interrupted = False
-        self._file: IO[bytes] = open(self.path, "wb")  # ours, to fsync it at close
-        self._context = foxglove.Context()  # this file's channels only
-        options = MCAPWriteOptions(compression={"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4,
-                                                "none": None}[compression],
-                                   compression_level=1, compression_threads=0,  # fast zstd, in this thread
-                                   chunk_size=None, profile="",  # chunks are closed by us, at step boundaries
-                                   disable_seeking=True)  # a chunk goes out whole: no placeholder header on disk
-        self._writer = foxglove.open_mcap(self._file, context=self._context, writer_options=options)
+        self._busy = self.closed = self._interrupted = False
         self._channels: dict[str, foxglove.Channel] = {}
-        self._writer.write_metadata(METADATA_NAME, {str(k): str(v) for k, v in (metadata or {}).items()})
-        self._writer.write_metadata(RECORDING_INFO_NAME, {
-            "delta": "" if delta is None else repr(self.delta), "dt": repr(float(dt)), "links": str(links),
-            END_RECORD_KEY: "true", "expected_steps": "" if expected_steps is None else str(self.expected_steps)})
+        self._context = foxglove.Context()  # this file's channels only
+        self._file = open(self.path, "wb")  # ours, to fsync it at close
+        options = MCAPWriteOptions(
+            compression={"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}[compression],
+            compression_level=1, compression_threads=0,  # fast zstd, in this thread
+            chunk_size=None, profile="",  # chunks are closed by us, at step boundaries
+            disable_seeking=True)  # a chunk goes out whole: no placeholder header on disk
+        self._writer = foxglove.open_mcap(self._file, context=self._context, writer_options=options)
+        self._writer.write_metadata(_reader.METADATA_NAME, {str(k): str(v) for k, v in (metadata or {}).items()})
+        info = {"delta": "" if delta is None else repr(self.delta), "dt": repr(float(dt)), "links": str(links),
+                "expected_steps": "" if expected_steps is None else str(self.expected_steps)}
+        self._writer.write_metadata(_reader.RECORDING_INFO_NAME, {**info, _reader.END_RECORD_KEY: "true"})
         self._writer.flush()  # header + metadata on disk (schemas and channels go with the first chunk)
-        with _LOCK:
-            _OPEN.add(self)
+        _OPEN.add(self)
         _install_handlers()
 
     def __enter__(self) -> McapRecorder:
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
-        if exc_type is not None:
-            self.close(complete=False, reason=f"the with block raised {exc_type.__name__}")
-        else:
-            self.close()
+        reason = "" if exc_type is None else f"the with block raised {exc_type.__name__}"
+        self.close(None if exc_type is None else False, reason)
 
-    @property
-    def closed(self) -> bool:
-        return self._closed
+    @contextlib.contextmanager
+    def _writing(self) -> Iterator[None]:
+        """Signals that come meanwhile are handled afterwards (the writer is not re-entrant)."""
+        busy, self._busy = self._busy, True
+        try:
+            yield
+        finally:
+            self._busy = busy
+        while not busy and _PENDING and not any(rec._busy for rec in list(_OPEN)):
+            _on_signal(_PENDING.pop(0), None)
 
     def add_step(self, step: int, positions: Any, leader_mask: Any = None, metrics: Mapping[str, float] | None = None,
                  neighbours: tuple[Any, Any] | None = None) -> None:
         """Record one step of all environments: ``positions [B, N, 2]`` (or ``[N, 2]``), torch or numpy;
         ``leader_mask [B, N]`` bool or None; ``metrics`` scalars; ``neighbours = (idx, mask) [B, N, K]``."""
-        if self._closed:
+        if self.closed:
             if self._interrupted:
                 return  # closed by a signal / exit handler while the caller was still running
             raise RuntimeError(f"McapRecorder({self.path}) is closed")
         ns, messages = self.encoder.encode(step, positions, leader_mask, metrics, neighbours)
-        self._busy = True
-        try:
+        with self._writing():
             for topic, data in messages:
-                if topic not in self._channels:
+                if topic not in self._channels:  # opened on first use: no /swarm channel for large swarms
                     self._channels[topic] = open_channel(topic, self._context)
                 self._channels[topic].log(data, log_time=ns)
                 self._pending_bytes += len(data)
             self.steps_written += 1
             if self._pending_bytes >= self.chunk_size:
                 self.flush()
-        finally:
-            self._busy = False
         if self.live is not None:
             self.live.publish(messages)
-        _run_pending_signals()
 
     def flush(self) -> None:
         """Close the current chunk (if it holds messages) and push everything to the OS."""
-        if self._closed:
-            return
-        busy, self._busy = self._busy, True
-        try:
-            self._writer.flush()
-            self._pending_bytes = 0
-        finally:
-            self._busy = busy
-        if not busy:
-            _run_pending_signals()
+        if not self.closed:
+            with self._writing():
+                self._writer.flush()
+                self._pending_bytes = 0
 
     def close(self, complete: bool | None = None, reason: str = "") -> None:
-        """Write the end record, summary and footer, and close the file. Idempotent.
-
-        ``complete=None``: complete unless an exception is propagating (``close()`` in the ``finally`` block of
-        a failed rollout) or ``expected_steps`` was not reached. ``reason``: why not, kept in the end record.
-        """
+        """Write the end record (``complete=None``: complete unless an exception is propagating, as in a failed
+        rollout's ``finally``, or ``expected_steps`` was not reached; ``reason``: why not), summary and footer."""
         if complete is None:
             error = sys.exc_info()[0]
             complete, reason = (True, reason) if error is None else (False, f"closed while {error.__name__} was raised")
@@ -367,16 +301,16 @@ class McapRecorder:
 
     def _close(self, interrupted: bool, complete: bool = False, reason: str = "") -> None:
         with _LOCK:
-            if self._closed:
+            if self.closed:
                 return
-            self._closed, self._interrupted = True, interrupted
+            self.closed, self._interrupted = True, interrupted
             _OPEN.discard(self)
             last = not _OPEN
         try:
             if not self._busy:  # never from inside add_step (the writer is not re-entrant)
                 self._writer.flush()  # the pending chunk goes before the end record
                 end = {"complete": str(bool(complete)).lower(), "steps": str(self.steps_written)}
-                self._writer.write_metadata(END_RECORD_NAME, end if complete else {**end, "reason": reason or "?"})
+                self._writer.write_metadata(_reader.END_RECORD_NAME, end if complete else {**end, "reason": reason})
             self._writer.close()
             for channel in self._channels.values():
                 channel.close()
@@ -389,7 +323,7 @@ class McapRecorder:
 
     def __del__(self) -> None:  # best effort if the user forgot close()
         try:
-            if not self._closed:
+            if not self.closed:
                 self._close(interrupted=True, reason="never closed (garbage-collected)")
         except Exception:  # never raise from a finalizer
             pass
