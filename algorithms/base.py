@@ -115,7 +115,7 @@ class Algorithm(ABC):
     def set_update_work(cls, algorithm_cfg: Any, frames_per_batch: int, minibatch_size: int | None = None,
                         optimizer_steps: int | None = None) -> None:
         """Set, in ``algorithm_cfg``, the minibatch size (frames) and the number of optimizer steps per iteration:
-        the same quantities for every algorithm (scarlib-bench's ``--minibatch-size``/``--optimizer-steps``)."""
+        the same quantities for every algorithm (scarlib-bench's ``minibatch_size``/``optimizer_steps``)."""
         raise NotImplementedError(f"{cls.__name__} does not declare how to set its update work")
 
     def __init__(self, *, env: EnvInfo, mode: Mapping[str, Any], model: Mapping[str, Any], name: str,

@@ -67,7 +67,7 @@ class PPO(Algorithm):
             per_epoch = max(1, frames_per_batch // min(int(algorithm_cfg.minibatch_size), frames_per_batch))
             if optimizer_steps % per_epoch:
                 raise ValueError(
-                    f"--optimizer-steps {optimizer_steps} is not a whole number of PPO epochs of {per_epoch} "
+                    f"optimizer_steps={optimizer_steps} is not a whole number of PPO epochs of {per_epoch} "
                     f"minibatches ({frames_per_batch} frames / minibatch {algorithm_cfg.minibatch_size}); "
                     f"allowed: multiples of {per_epoch}"
                 )

@@ -175,7 +175,7 @@ def train() -> None:
 
 
 def _command(config_name: str, run: Any) -> int:
-    """Run ``run(cfg)`` as the Hydra app ``config_name`` (``conf/<name>.yaml`` over its schema) on ``sys.argv``.
+    """Run ``run(cfg)`` as the Hydra app ``config_name`` (``scarlib/commands/<name>.yaml``) on ``sys.argv``.
 
     Returns the exit code: ``run``'s, 2 for a value outside its schema's domain (one line naming the key and what
     is allowed), Hydra's own for a malformed override or an unknown key.
@@ -184,7 +184,7 @@ def _command(config_name: str, run: Any) -> int:
 
     code = 0
 
-    @hydra.main(version_base=None, config_path="pkg://scarlib.conf", config_name=config_name)
+    @hydra.main(version_base=None, config_path="pkg://scarlib.commands", config_name=config_name)
     def app(cfg: DictConfig) -> None:
         nonlocal code
         try:
@@ -251,8 +251,21 @@ def report() -> None:
     sys.exit(report_main())
 
 
-def bench() -> None:
-    """``scarlib-bench {aggregate,env,train} [options] [--json]``."""
-    from scarlib.runtime.bench import main
+def bench_main(argv: list[str] | None = None) -> int:
+    """``scarlib-bench [aggregate|env|train] [key=value ...]``; returns the exit code."""
+    from scarlib.runtime.bench import run
 
-    sys.exit(main(sys.argv[1:]))
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args and args[0] in ("aggregate", "env", "train"):  # the benchmark as a first word, like a subcommand
+        args[0] = f"what={args[0]}"
+    with _argv(args, "scarlib-bench"):
+        return _command("bench", run)
+
+
+def bench() -> None:
+    """Console entry point of ``scarlib-bench``; the thread count is process-wide, so it is set here."""
+    from scarlib.runtime.cpu import configure_cpu
+
+    threads = [a.split("=", 1)[1] for a in sys.argv[1:] if a.startswith("threads=")]
+    configure_cpu(int(threads[-1]) if threads and threads[-1].isdigit() else 0)
+    sys.exit(bench_main())

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 
+from scarlib.cli import bench_main
 from scarlib.runtime import bench
 
 
@@ -12,9 +13,7 @@ from scarlib.runtime import bench
 def no_work(monkeypatch) -> list[str]:
     """Replace every benchmark with a recorder of calls: a refused option must never reach one."""
     calls: list[str] = []
-    import scarlib.aggregate.bench as agg
-
-    monkeypatch.setattr(agg, "bench_gradient", lambda **kw: calls.append("aggregate") or {})
+    monkeypatch.setattr(bench, "bench_gradient", lambda **kw: calls.append("aggregate") or {})
     monkeypatch.setattr(bench, "bench_env", lambda *a, **kw: calls.append("env") or {})
     import scarlib.runtime.cpu as cpu
 
@@ -25,35 +24,39 @@ def no_work(monkeypatch) -> list[str]:
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["aggregate", "--n", "0"], "argument --n: 0 is out of range; allowed range: integers >= 1"),
-        (["aggregate", "--num-envs", "-1"], "argument --num-envs: -1 is out of range; allowed range: integers >= 1"),
-        (["aggregate", "--rounds", "x"], "argument --rounds: 'x' is not an integer; allowed range: integers >= 1"),
-        (["env", "--n-agents", "0"], "argument --n-agents: 0 is out of range; allowed range: integers >= 1"),
-        (["env", "--num-envs", "-1"], "argument --num-envs: -1 is out of range; allowed range: integers >= 1"),
-        (["env", "--steps", "0"], "argument --steps: 0 is out of range; allowed range: integers >= 1"),
-        (["env", "--sweep-n", "50,0"], "argument --sweep-n: '50,0': 0 is out of range; allowed range: integers >= 1"),
-        (["env", "--n-agents", "3"], "--n-agents: task.n_agents must be > k=5 (got 3)"),
-        (["env", "--sweep-n", "50,3"], "--sweep-n: task.n_agents must be > k=5 (got 3)"),
-        (["env", "--task", "nope"], "--task: In 'config': Could not find 'task/nope'"),
-        (["train", "--frames-per-batch", "0"], "argument --frames-per-batch: 0 is out of range; allowed range"),
-        (["train", "--iterations", "0"], "argument --iterations: 0 is out of range; allowed range: integers >= 1"),
-        (["train", "--hidden", "64,0"], "argument --hidden: '64,0': 0 is out of range; allowed range: integers >= 1"),
-        (["train", "--threads", "-1"], "argument --threads: -1 is out of range; allowed range: integers >= 0"),
-        (["train", "--algorithm", "nope"], "--algorithm: In 'config': Could not find 'algorithm/nope'"),
-        (["train", "--n-agents", "3"], "--n-agents: task.n_agents must be > k=5 (got 3)"),
+        (["aggregate", "n_agents=0"], "n_agents=0 is not valid; allowed range: [1, inf)"),
+        (["aggregate", "num_envs=-1"], "num_envs=-1 is not valid; allowed range: [1, inf)"),
+        (["env", "steps=0"], "steps=0 is not valid; allowed range: [1, inf)"),
+        (["env", "sweep_n=[50,0]"], "sweep_n=[50, 0] is not valid; allowed range: [1, inf)"),
+        (["env", "n_agents=3"], "n_agents: task.n_agents must be > k=5 (got 3)"),
+        (["env", "sweep_n=[50,3]"], "sweep_n: task.n_agents must be > k=5 (got 3)"),
+        (["env", "task=nope"], "task: In 'config': Could not find 'task/nope'"),
+        (["train", "frames_per_batch=0"], "frames_per_batch=0 is not valid; allowed range: [1, inf)"),
+        (["train", "iterations=0"], "iterations=0 is not valid; allowed range: [1, inf)"),
+        (["train", "hidden=[64,0]"], "hidden=[64, 0] is not valid; allowed range: [1, inf)"),
+        (["train", "threads=-1"], "threads=-1 is not valid; allowed range: [0, inf)"),
+        (["train", "algorithm=nope"], "algorithm: In 'config': Could not find 'algorithm/nope'"),
+        (["train", "n_agents=3"], "n_agents: task.n_agents must be > k=5 (got 3)"),
+        (["what=nope"], "what='nope' is not valid; allowed values: ['aggregate', 'env', 'train']"),
     ],
 )
 def test_bad_option_exits_2_before_any_work(argv, message, no_work, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        bench.main([*argv, "--json"])
-    assert exit_info.value.code == 2
+    assert bench_main([*argv, "json=true"]) == 2
     captured = capsys.readouterr()
-    assert f"scarlib-bench {argv[0]}: error: {message}" in captured.err, captured.err
-    assert "Traceback" not in captured.err and captured.out == ""
+    assert captured.err.startswith(f"error: {message}"), captured.err
+    assert len(captured.err.strip().splitlines()) == 1 and captured.out == ""
     assert no_work == []
 
 
-def test_good_options_still_run(no_work):
-    assert bench.main(["aggregate", "--n", "10", "--num-envs", "1", "--rounds", "1", "--json"]) == 0
-    assert bench.main(["env", "--sweep-n", "8,9", "--json"]) == 0
+def test_types_and_keys_are_refused_by_hydra(no_work, capsys):
+    assert bench_main(["aggregate", "steps=x"]) == 1
+    assert "Value 'x' of type 'str' could not be converted to Integer" in capsys.readouterr().err
+    assert bench_main(["env", "n_agnets=5"]) == 1
+    assert "Key 'n_agnets' not in 'BenchConfig'" in capsys.readouterr().err
+    assert no_work == []
+
+
+def test_good_options_still_run(no_work, capsys):
+    assert bench_main(["aggregate", "n_agents=10", "num_envs=1", "steps=1", "json=true"]) == 0
+    assert bench_main(["env", "sweep_n=[8,9]", "json=true"]) == 0
     assert no_work == ["aggregate", "env", "env"]

@@ -1,11 +1,10 @@
-"""``scarlib-bench``: throughput of the aggregate engine, the env and end-to-end training.
+"""``scarlib-bench``: throughput of the aggregate engine, the env and end-to-end training (every benchmark's home).
 
-Each benchmark prints one JSON object per line with ``--json``, a readable table otherwise.
+Each benchmark prints one line per measurement: ``key=value`` pairs, or one JSON object with ``json=true``.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import resource
 import tempfile
@@ -17,6 +16,8 @@ from typing import Any
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from scarlib.runtime.trainer import TrainerCallback
+
 
 def peak_rss_mb() -> float:
     """Peak resident set size of this process so far, in MiB."""
@@ -27,20 +28,20 @@ class BenchArgumentError(ValueError):
     """A benchmark setting that cannot run (the message names the option and what is allowed)."""
 
 
-#: Config keys the options set, to name the option in an error about the key.
+#: Config keys of scarlib-train that the bench's options set, to name the option in an error about the key.
 _OPTION_OF_KEY = {
-    "task.n_agents": "--n-agents",
-    "trainer.num_envs": "--num-envs",
-    "num_envs": "--num-envs",
-    "trainer.frames_per_batch": "--frames-per-batch",
-    "trainer.iterations": "--iterations",
-    "model.hidden": "--hidden",
-    "'algorithm": "--algorithm",
-    "algorithm=": "--algorithm",
-    "'mode": "--mode",
-    "mode=": "--mode",
-    "'task": "--task",
-    "task=": "--task",
+    "task.n_agents": "n_agents",
+    "trainer.num_envs": "num_envs",
+    "num_envs": "num_envs",
+    "trainer.frames_per_batch": "frames_per_batch",
+    "trainer.iterations": "iterations",
+    "model.hidden": "hidden",
+    "'algorithm": "algorithm",
+    "algorithm=": "algorithm",
+    "'mode": "mode",
+    "mode=": "mode",
+    "'task": "task",
+    "task=": "task",
 }
 
 
@@ -49,6 +50,33 @@ def _config_error(err: BaseException) -> str:
     text = " ".join(str(err).split("Config search path")[0].split())
     options = sorted({opt for key, opt in _OPTION_OF_KEY.items() if key in text})
     return f"{', '.join(options)}: {text}" if options else text
+
+
+def bench_gradient(n: int = 1000, num_envs: int = 64, rounds: int = 100, k: int = 5,
+                   warmup: int = 10) -> dict[str, Any]:
+    """Time ``rounds`` gradient rounds of the aggregate engine (kNN topology built once, random positions, fixed
+    seed); sets nothing global.
+
+    Example::
+
+        bench_gradient(n=1000, num_envs=64)["device_rounds_per_s"]   # devices x rounds per second
+    """
+    from scarlib.aggregate.engine import AggregateEngine
+    from scarlib.aggregate.lib import distance_to
+    from scarlib.aggregate.primitives import sense
+    from scarlib.aggregate.topology import knn
+
+    gen = torch.Generator().manual_seed(0)
+    positions = torch.rand(num_envs, n, 2, generator=gen) * (n**0.5 / 10)
+    topo = knn(positions, k=k)
+    sensors = {"source": torch.arange(n).expand(num_envs, n) == 0}
+    engine = AggregateEngine(lambda: distance_to(sense("source")), num_envs, n)
+    engine.step(topo, sensors, rounds=warmup)
+    start = time.perf_counter()
+    engine.step(topo, sensors, rounds=rounds)
+    elapsed = time.perf_counter() - start
+    return {"bench": "aggregate", "n_agents": n, "num_envs": num_envs, "rounds": rounds, "k": k,
+            "device_rounds_per_s": num_envs * n * rounds / elapsed, "round_ms": 1000.0 * elapsed / rounds}
 
 
 def bench_env(task: str = "flocking", n_agents: int = 50, num_envs: int = 64, steps: int = 200,
@@ -103,19 +131,18 @@ def bench_train(algorithm: str = "dqn", mode: str = "ctde", task: str = "flockin
                                                              minibatch_size, optimizer_steps)
     except Exception as err:  # noqa: BLE001 - Hydra/OmegaConf composition errors have many types
         raise BenchArgumentError(_config_error(err)) from err
+    probe = _TrainProbe(count_flop=iterations > 1)
     with tempfile.TemporaryDirectory() as tmp:
         try:
-            trainer = Trainer(cfg, Path(tmp), command="scarlib-bench train")
+            trainer = Trainer(cfg, Path(tmp), command="scarlib-bench train", callbacks=[probe])
         except ValueError as err:  # a setting the trainer refuses, before any work
             raise BenchArgumentError(_config_error(err)) from err
-        # Counting slows the counted update: only when that iteration is left out of the timing below.
-        flop_counter = _count_first_update_flop(trainer.algorithm) if iterations > 1 else None
         trainer.run()
-        rows = (Path(tmp) / "timings.csv").read_text().splitlines()[1:]
     # The first iteration pays one-off costs (lazy buffer allocation, warm caches): report the rest.
-    body = [list(map(float, r.split(","))) for r in rows[1:]] or [list(map(float, rows[0].split(",")))]
-    collect_s = sum(r[2] for r in body)
-    train_s = sum(r[3] for r in body)
+    body = probe.timings[1:] or probe.timings
+    collect_s = sum(t["collect_s"] for t in body)
+    train_s = sum(t["train_s"] for t in body)
+    flop_counter = probe.counter if iterations > 1 else None
     fpb = cfg.trainer.frames_per_batch
     agent_steps = len(body) * fpb * n_agents
     result = {"bench": "train", "algorithm": algorithm, "mode": mode, "task": task, "n_agents": n_agents,
@@ -133,22 +160,27 @@ def bench_train(algorithm: str = "dqn", mode: str = "ctde", task: str = "flockin
     return result
 
 
-def _count_first_update_flop(algorithm) -> MatmulFlopCounter:
-    """Count the matmul FLOPs of the algorithm's first ``update()`` (an iteration the timing leaves out).
+class _TrainProbe(TrainerCallback):
+    """Trainer callback of ``bench_train``: each iteration's timings, and the matmul FLOPs of the first update
+    (an iteration the timing leaves out: counting slows the ops it sees). Every iteration runs the same number of
+    optimizer steps on equally sized minibatches, so that count is the per-iteration figure."""
 
-    Every iteration runs the same number of optimizer steps on equally sized minibatches, so the returned
-    counter's ``flop`` (filled in once that update has run) is the per-iteration figure.
-    """
-    counter = MatmulFlopCounter()
-    update = algorithm.update
+    def __init__(self, count_flop: bool) -> None:
+        self.timings: list[dict[str, float]] = []
+        self.counter = MatmulFlopCounter()
+        self._count = count_flop
 
-    def counted() -> dict[str, float]:
-        algorithm.update = update  # only the first call is counted (the counter slows the ops it sees)
-        with counter:
-            return update()
+    def on_update_start(self, trainer: Any) -> None:
+        if self._count:
+            self.counter.__enter__()
 
-    algorithm.update = counted
-    return counter
+    def on_update_end(self, trainer: Any) -> None:
+        if self._count:
+            self.counter.__exit__(None, None, None)
+            self._count = False
+
+    def on_iteration_logged(self, trainer: Any, row: dict[str, Any], timing: dict[str, float]) -> None:
+        self.timings.append(dict(timing))
 
 
 class MatmulFlopCounter(TorchDispatchMode):
@@ -197,95 +229,27 @@ def _print(result: dict[str, Any], as_json: bool) -> None:
         print("  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in result.items()), flush=True)
 
 
-def int_at_least(low: int):
-    """An argparse type: an integer >= ``low`` (the error names the allowed range)."""
+def run(cfg: Any) -> int:
+    """The body of ``scarlib-bench`` (a Hydra app, :func:`scarlib.cli.bench_main`): run the benchmark ``cfg.what``;
+    a setting that cannot run is one line (exit code 2) before any timing."""
+    import sys
 
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer; allowed range: integers >= {low}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"{value} is out of range; allowed range: integers >= {low}")
-        return value
-
-    parse.__name__ = f"integer >= {low}"
-    return parse
-
-
-def int_list(low: int = 1):
-    """An argparse type: comma-separated integers, each >= ``low`` (e.g. ``256,256``)."""
-    one = int_at_least(low)
-
-    def parse(text: str) -> list[int]:
-        parts = [p.strip() for p in text.split(",")]
-        if not text.strip() or any(not p for p in parts):
-            raise argparse.ArgumentTypeError(
-                f"{text!r} is not a comma-separated list; allowed: integers >= {low}, e.g. 50,100"
-            )
-        try:
-            return [one(p) for p in parts]
-        except argparse.ArgumentTypeError as err:
-            raise argparse.ArgumentTypeError(f"{text!r}: {err}") from None
-
-    parse.__name__ = f"list of integers >= {low}"
-    return parse
-
-
-POSITIVE = int_at_least(1)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Parse and check every option (exit code 2 and a message naming the option on a bad one), then run."""
-    parser = argparse.ArgumentParser(prog="scarlib-bench", description=__doc__)
-    sub = parser.add_subparsers(dest="bench", required=True)
-    agg = sub.add_parser("aggregate", help="gradient device-rounds/s")
-    agg.add_argument("--n", type=POSITIVE, default=1000, help="devices per environment (>= 1)")
-    agg.add_argument("--num-envs", type=POSITIVE, default=64, help=">= 1")
-    agg.add_argument("--rounds", type=POSITIVE, default=100, help=">= 1")
-    env = sub.add_parser("env", help="random-action agent-steps/s, observation program included")
-    env.add_argument("--task", default="flocking")
-    env.add_argument("--n-agents", type=POSITIVE, default=50, help="> the task's k")
-    env.add_argument("--num-envs", type=POSITIVE, default=64, help=">= 1")
-    env.add_argument("--steps", type=POSITIVE, default=200, help=">= 1")
-    env.add_argument("--sweep-n", type=int_list(1), default=None, help="comma-separated N values, one line each")
-    tr = sub.add_parser("train", help="end-to-end training agent-steps/s")
-    tr.add_argument("--algorithm", default="dqn")
-    tr.add_argument("--mode", default="ctde")
-    tr.add_argument("--task", default="flocking")
-    tr.add_argument("--n-agents", type=POSITIVE, default=50, help="> the task's k")
-    tr.add_argument("--num-envs", type=POSITIVE, default=8, help=">= 1")
-    tr.add_argument("--frames-per-batch", type=POSITIVE, default=None, help=">= 1")
-    tr.add_argument("--minibatch-size", type=POSITIVE, default=None, help=">= 1")
-    tr.add_argument("--optimizer-steps", type=POSITIVE, default=None, help=">= 1")
-    tr.add_argument("--hidden", type=int_list(1), default=None, help="e.g. 256,256 (each >= 1)")
-    tr.add_argument("--iterations", type=POSITIVE, default=5, help=">= 1")
-    tr.add_argument("overrides", nargs="*", help="extra Hydra overrides")
-    for p in (agg, env, tr):
-        p.add_argument("--json", action="store_true")
-        p.add_argument("--threads", type=int_at_least(0), default=0, help="torch threads (0: one per core)")
-    args = parser.parse_args(argv)
-    sub_parser = {"aggregate": agg, "env": env, "train": tr}[args.bench]
-    from scarlib.runtime.cpu import configure_cpu
-
-    configure_cpu(args.threads)
     try:
-        if args.bench == "aggregate":
-            from scarlib.aggregate.bench import bench_gradient
-
-            _print(bench_gradient(n=args.n, num_envs=args.num_envs, rounds=args.rounds), args.json)
-        elif args.bench == "env":
-            ns = args.sweep_n or [args.n_agents]
+        if cfg.what == "aggregate":
+            _print(bench_gradient(n=cfg.n_agents, num_envs=cfg.num_envs, rounds=cfg.steps), cfg.json)
+        elif cfg.what == "env":
+            ns = list(cfg.sweep_n or [cfg.n_agents])
             for n in ns:  # every N is checked before the first one is timed
-                _check_env(args.task, n, "--sweep-n" if args.sweep_n else "--n-agents")
+                _check_env(cfg.task, n, "sweep_n" if cfg.sweep_n else "n_agents")
             for n in ns:
-                _print(bench_env(args.task, n, args.num_envs, args.steps), args.json)
+                _print(bench_env(cfg.task, n, cfg.num_envs, cfg.steps), cfg.json)
         else:
-            _print(bench_train(args.algorithm, args.mode, args.task, args.n_agents, args.num_envs,
-                               args.frames_per_batch, args.minibatch_size, args.optimizer_steps, args.hidden,
-                               args.iterations, args.overrides), args.json)
+            _print(bench_train(cfg.algorithm, cfg.mode, cfg.task, cfg.n_agents, cfg.num_envs, cfg.frames_per_batch,
+                               cfg.minibatch_size, cfg.optimizer_steps, cfg.hidden, cfg.iterations,
+                               list(cfg.overrides)), cfg.json)
     except BenchArgumentError as err:
-        sub_parser.error(str(err))  # usage + "error: ...", exit code 2
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -297,6 +261,6 @@ def _check_env(task: str, n_agents: int, option: str) -> None:
         make_env(task, num_envs=1, n_agents=n_agents)
     except Exception as err:  # noqa: BLE001 - an unknown task (Hydra) or a value the task refuses
         text = _config_error(err)
-        if "--n-agents" in text and option != "--n-agents":
-            text = text.replace("--n-agents", option, 1)
+        if text.startswith("n_agents") and option != "n_agents":
+            text = text.replace("n_agents", option, 1)
         raise BenchArgumentError(text) from err

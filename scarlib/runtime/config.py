@@ -101,7 +101,7 @@ def import_target(node: DictConfig, key: str) -> Any:
 
 
 def _constructor_parameters(target: Any) -> dict[str, inspect.Parameter] | None:
-    """Named parameters of ``target``'s constructor, following ``**kwargs`` up the base classes (None: anything goes)."""
+    """Named parameters of ``target``'s constructor, following ``**kwargs`` up the bases (None: anything goes)."""
     inits = [vars(k)["__init__"] for k in target.__mro__ if "__init__" in vars(k)] if inspect.isclass(target) \
         else [target]
     params: dict[str, inspect.Parameter] = {}

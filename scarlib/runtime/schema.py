@@ -359,8 +359,31 @@ class ReportConfig:
     out: str | None = None  # where to write (default: path)
 
 
+@dataclass
+class BenchConfig:
+    """``scarlib-bench``: throughput of the aggregate engine, the env, or end-to-end training."""
+
+    what: str = one_of("train", "aggregate", "env", "train")  # also the first argument: scarlib-bench env ...
+    task: str = "flocking"  # env, train
+    n_agents: int = ranged(50, 1)  # env, train (aggregate: devices)
+    sweep_n: list[int] | None = ranged(None, 1)  # env: one line per N
+    num_envs: int = ranged(8, 1)  # environments in the batch
+    steps: int = ranged(200, 1)  # env steps / aggregate rounds, timed
+    algorithm: str = "dqn"  # train
+    mode: str = "ctde"  # train
+    frames_per_batch: int | None = ranged(None, 1)  # train; None: the preset's
+    minibatch_size: int | None = ranged(None, 1)  # train: frames per minibatch, for every algorithm
+    optimizer_steps: int | None = ranged(None, 1)  # train: optimizer steps per iteration, for every algorithm
+    hidden: list[int] | None = ranged(None, 1)  # train: e.g. [256,256]
+    iterations: int = ranged(5, 1)  # train (the first is left out of the timing)
+    overrides: list[str] = field(default_factory=list)  # train: more scarlib-train overrides
+    json: bool = False  # one JSON object per line instead of key=value
+    threads: int = ranged(0, 0)  # torch intra-op threads; 0 = one per core
+
+
 SCHEMAS.update({
     "schema_eval": EvalConfig,
+    "schema_bench": BenchConfig,
     "schema_report": ReportConfig,
     "schema_task": TaskConfig,  # for users' own tasks (open: they may add keys of their own)
     "schema_flocking": FlockingConfig,
