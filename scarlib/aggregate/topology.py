@@ -7,7 +7,9 @@ sorted by distance ascending (ties broken by the lower device index), with a val
 
 * ``N < GRID_MIN_N``: brute force, row-chunked (memory ``B * chunk * N``), a single ``topk`` per chunk; when
   the ``k+1`` smallest distances of a row are not all distinct, the exact (distance, index) rule is applied.
-* ``N >= GRID_MIN_N``: a uniform grid (cell list). Devices are bucketed into square cells holding about
+* ``N >= GRID_MIN_N``, on CPU with scipy installed: scipy's kd-tree proposes each device's nearest, and the
+  brute force's arithmetic and rules confirm them (:mod:`scarlib.aggregate.kdtree`).
+* ``N >= GRID_MIN_N`` otherwise: a uniform grid (cell list). Devices are bucketed into square cells holding about
   ``GRID_CELL_OCCUPANCY`` devices; each device's candidates are the devices of its 3x3 cells (three contiguous
   runs of the cell-sorted order). A row is accepted only when it is provably exact: its ``k`` nearest
   candidates have distinct distances, the next candidate is strictly farther, and the ``k``-th is closer than
@@ -22,12 +24,16 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from scarlib.aggregate import kdtree
+
 __all__ = ["Topology", "knn", "radius"]
 
 #: Upper bound on the number of pairwise distances held at once by the chunked search (elements).
 CHUNK_ELEMENTS = 1 << 22
 #: From this many devices per environment on, ``knn`` uses the grid search (``method="auto"``).
 GRID_MIN_N = 400
+#: ``knn(method=...)``: how the neighbours are found (the same result for every one).
+METHODS = ("auto", "brute", "grid", "kdtree")
 #: Mean number of devices per grid cell the cell side is chosen for.
 GRID_CELL_OCCUPANCY = 4.0
 #: Upper bound on the number of candidate distances held at once by the grid search (elements).
@@ -41,6 +47,7 @@ class Topology:
     Example:
         >>> t = knn(torch.rand(2, 10, 2), k=3)
         >>> t.idx.shape, t.mask.shape, t.vec.shape, t.dist.shape  # [B,N,K], [B,N,K], [B,N,K,2], [B,N,K]
+        (torch.Size([2, 10, 3]), torch.Size([2, 10, 3]), torch.Size([2, 10, 3, 2]), torch.Size([2, 10, 3]))
     """
 
     idx: Tensor  #: long [B, N, K] neighbour device index (a valid index, e.g. self, where masked)
@@ -299,8 +306,8 @@ def knn(
 
     With ``symmetric=True`` the edge set is closed under reversal (i hears j if either is among the other's k
     nearest) and K grows to the maximum degree. ``chunk_elements`` bounds the brute force's memory (default:
-    automatic). ``method``: ``"auto"`` (grid from ``GRID_MIN_N`` devices on), ``"brute"`` or ``"grid"``; all
-    give identical results.
+    automatic). ``method``: ``"auto"`` (from ``GRID_MIN_N`` devices on: scipy's kd-tree on CPU when scipy is
+    installed, else the grid), ``"brute"``, ``"grid"`` or ``"kdtree"``; all give identical results.
 
     Example:
         >>> pos = torch.rand(4, 100, 2)
@@ -309,16 +316,22 @@ def knn(
     """
     if positions.dim() != 3 or positions.shape[-1] != 2:
         raise ValueError(f"positions must be [B, N, 2], got {tuple(positions.shape)}")
-    if method not in ("auto", "brute", "grid"):
-        raise ValueError(f"method must be 'auto', 'brute' or 'grid' (got {method!r})")
+    if method not in METHODS:
+        raise ValueError(f"method={method!r} is not valid; allowed values: {list(METHODS)}")
+    if method == "kdtree" and not kdtree.available():
+        raise ValueError("method='kdtree' needs scipy (pip install scipy); allowed without it: auto, brute, grid")
     b, n, _ = positions.shape
     ke = min(k, n - 1)
     dev = positions.device
+    idx: Tensor | None
     if ke <= 0:
         idx = torch.zeros(b, n, 0, dtype=torch.long, device=dev)
     else:
         idx = None
-        if method == "grid" or (method == "auto" and n >= GRID_MIN_N):
+        large = method == "auto" and n >= GRID_MIN_N
+        if method == "kdtree" or (large and dev.type == "cpu" and kdtree.available()):
+            idx = kdtree.kdtree_knn_idx(positions, ke, _brute_rows, chunk_elements)
+        elif method == "grid" or large:
             idx = _grid_knn_idx(positions, ke, chunk_elements)
         if idx is None:
             idx = _brute_knn_idx(positions, ke, chunk_elements)
@@ -360,7 +373,8 @@ def radius(
     Example:
         >>> pos = torch.rand(2, 50, 2)
         >>> topo = radius(pos, 0.2)
-        >>> topo.dist[topo.mask].max() <= 0.2
+        >>> bool((topo.dist[topo.mask] <= 0.2).all())
+        True
     """
     b, n, _ = positions.shape
     rows = _chunk_rows(b, n, chunk_elements)
