@@ -12,7 +12,7 @@ DEV := $(VENV)/.scarlib-dev
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
 
-# The runtime install (what `scarlib-train` needs); the dev install adds pytest, ruff, the launcher plugins, the
+# The runtime install (what `scarlib-train` needs); the dev install adds pytest, ruff, mypy, the launcher plugins, the
 # wandb and mlflow loggers and pdoc.
 $(RUNTIME): pyproject.toml $(LOCK) | $(VENV)/bin/python
 	$(VENV)/bin/pip install --quiet -c $(LOCK) -e .
@@ -36,6 +36,8 @@ test-fast: $(DEV)
 
 lint: $(DEV)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
 
 # The API reference from the docstrings: docs/api/index.html (pdoc; no network needed). docs/pdoc_modules.py
 # names the modules (a package's __all__ would hide its submodules from pdoc).

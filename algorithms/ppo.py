@@ -166,6 +166,7 @@ class PPO(Algorithm):
     def update(self) -> dict[str, float]:
         if not self._fresh:
             raise RuntimeError("PPO.update() needs a new batch: call process(batch) first")
+        assert self.buffer is not None  # process() made it
         minibatches = max(1, self._frames // min(self.minibatch_size, self._frames))
         totals = dict.fromkeys(self.loss_keys, torch.zeros((), device=self.device))
         # epochs x minibatches steps; the sampler (drop_last) gives each epoch a fresh permutation of the frames

@@ -122,6 +122,8 @@ class VDN(DQN):
         if double_dqn:
             raise ValueError("algorithm.double_dqn=true is not supported by vdn (QMixerLoss); "
                              "set algorithm.double_dqn=false")
+        done: str | tuple[str, str]  # a key of the team or of each agent
+        terminated: str | tuple[str, str]
         if self.mixer_kind == "team":
             self.mixer = TensorDictModule(
                 VDNMixer(n_agents=self.env.n_agents, device=self.device),

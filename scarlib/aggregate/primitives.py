@@ -310,6 +310,7 @@ def nbr_range() -> NbrField:
         tensor([[1., 1., 2.]])
     """
     topo = current().topology
+    assert topo is not None  # set by AggregateEngine.step
     return NbrField(topo.dist, topo.mask, lambda: _zeros(topo, topo.dist.shape[:2], topo.dist.dtype))
 
 
@@ -325,6 +326,7 @@ def nbr_vector() -> NbrField:
                  [-2.,  0.]]])
     """
     topo = current().topology
+    assert topo is not None  # set by AggregateEngine.step
     return NbrField(topo.vec, topo.mask, lambda: _zeros(topo, (*topo.vec.shape[:2], 2), topo.vec.dtype))
 
 
@@ -352,6 +354,7 @@ def _all_valid(mask: Tensor) -> bool:
     if not _ACTIVE:
         return False
     topo = _ACTIVE[-1].topology
+    assert topo is not None  # set by AggregateEngine.step
     if mask is not topo.mask:
         return False
     full = topo._cache.get("all_valid")

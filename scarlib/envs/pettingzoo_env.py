@@ -8,6 +8,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
+from tensordict import TensorDictBase
 
 from scarlib.envs.swarm_env import SwarmEnv
 
@@ -35,7 +36,7 @@ class SwarmParallelEnv(ParallelEnv):
             a: spaces.Box(-np.inf, np.inf, shape=(env.obs_size,), dtype=np.float32) for a in self.possible_agents
         }
         self._act_space = {a: spaces.Discrete(env.task.n_actions) for a in self.possible_agents}
-        self._td = None
+        self._td: TensorDictBase | None = None
 
     def observation_space(self, agent: str) -> spaces.Space:
         return self._obs_space[agent]
@@ -60,6 +61,8 @@ class SwarmParallelEnv(ParallelEnv):
         if missing:
             raise ValueError(f"actions missing for agents {missing[:5]}{'...' if len(missing) > 5 else ''}")
         act = torch.tensor([int(actions[a]) for a in self.possible_agents], dtype=torch.long).view(1, -1)
+        if self._td is None:
+            raise RuntimeError("SwarmParallelEnv.step() before reset()")
         self._td.set(("agents", "action"), act)
         out = self.env.step(self._td).get("next")
         self._td = out.clone()

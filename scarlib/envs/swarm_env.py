@@ -7,6 +7,8 @@ batch shape ``[B, N]`` (observation, action, reward, done/terminated/truncated, 
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
@@ -112,6 +114,7 @@ class SwarmEnv(EnvBase):
     # -- dynamics -------------------------------------------------------------------------------
     def _observe(self) -> TensorDict:
         """Advance the world's neighbour graph and run the observation program on it."""
+        assert self.state is not None  # set by _reset, _step or load_state_dict before this
         self.topology = self.task.topology(self.state)
         obs = self.engine.step(self.topology, self.task.sensors(self.state), rounds=self.observation.rounds_per_step)
         return obs[:, : self.n_agents]
@@ -156,10 +159,13 @@ class SwarmEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         actions = tensordict.get((AGENTS, "action"))
+        if self.state is None:
+            raise RuntimeError("SwarmEnv.step() before reset(): there is no world state to move")
         self.state = self.task.move(self.state, actions, self.generator)
         obs = self._observe()
+        assert self.topology is not None  # set by _observe
         components = self.task.rewards(self.state, self.topology)
-        reward = sum(components.values())
+        reward = cast(torch.Tensor, sum(components.values()))  # one tensor per component, at least one
         flags = self._flags(self.state.step >= self.task.episode_length)
         agents = {
             "observation": obs,
@@ -184,6 +190,8 @@ class SwarmEnv(EnvBase):
     # -- introspection for evaluation and recording ---------------------------------------------
     def world_metrics(self) -> dict[str, torch.Tensor]:
         """Distance metrics ``[B]`` of the current state (as the original's exporter defines them)."""
+        if self.state is None or self.topology is None:
+            raise RuntimeError("SwarmEnv.world_metrics() before reset(): there is no world state")
         return self.task.metrics(self.state, self.topology)
 
     def state_dict(self, *args, **kwargs) -> dict:

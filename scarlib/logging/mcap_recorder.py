@@ -57,6 +57,7 @@ METRICS_SCHEMA: dict[str, Any] = {
 _POINT = np.dtype({"names": ["x", "y", "z", "leader", "env"], "formats": ["<f4", "<f4", "<f4", "u1", "<u2"],
                    "offsets": [0, 4, 8, 12, 14], "itemsize": 16})
 _T = fm.PackedElementFieldNumericType
+assert _POINT.fields is not None  # a structured dtype
 _FIELDS = {lead: [fm.PackedElementField(name=n, offset=_POINT.fields[n][1], type=t) for n, t in
                   (("x", _T.Float32), ("y", _T.Float32), ("z", _T.Float32), ("leader", _T.Uint8), ("env", _T.Uint16))
                   if lead or n != "leader"] for lead in (True, False)}
@@ -70,7 +71,9 @@ def open_channel(topic: str, context: foxglove.Context) -> foxglove.Channel:
     """A channel of ``topic`` with its schema (the SDK's own for foxglove types), in a file's or server's context."""
     if topic == METRICS_TOPIC:  # a dict schema: JSON encoding, named by its title
         return foxglove.Channel(topic, schema=METRICS_SCHEMA, context=context)
-    schema = {POINTS_TOPIC: fm.PointCloud, SWARM_TOPIC: fm.SceneUpdate}[topic].get_schema()
+    kinds: dict[str, type[fm.PointCloud] | type[fm.SceneUpdate]] = {POINTS_TOPIC: fm.PointCloud,
+                                                                    SWARM_TOPIC: fm.SceneUpdate}
+    schema = kinds[topic].get_schema()
     return foxglove.Channel(topic, schema=schema, message_encoding="protobuf", context=context)
 
 

@@ -10,7 +10,7 @@ Example::
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import imageio.v3 as iio
 import numpy as np
@@ -74,7 +74,8 @@ def _draw(
         k = idx.reshape(len(pos), -1)[i, j]
         ok = (k >= 0) & (k < len(pos))
         segments = np.stack([pos[i[ok]], pos[k[ok]]], axis=1)
-        ax.add_collection(LineCollection(segments, colors="0.6", linewidths=0.6, alpha=0.7, zorder=1))
+        ax.add_collection(LineCollection(segments,  # type: ignore[arg-type]  # stubs reject (M, 2, 2) arrays
+                                         colors="0.6", linewidths=0.6, alpha=0.7, zorder=1))
     if delta:
         finite = pos[np.isfinite(pos).all(-1)]
         circles = [Circle((float(x), float(y)), radius=delta / 2) for x, y in finite]
@@ -90,7 +91,7 @@ def _draw(
 
 def _frame(fig: Figure) -> np.ndarray:
     fig.canvas.draw()
-    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    return np.asarray(cast(FigureCanvasAgg, fig.canvas).buffer_rgba())[..., :3].copy()  # _new_figure's canvas
 
 
 def render_png(

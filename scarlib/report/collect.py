@@ -18,7 +18,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from omegaconf import OmegaConf
 
@@ -190,7 +190,7 @@ def _load_config(path: Path) -> dict[str, Any]:
     seed = out.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise FileProblem(f"seed={seed!r} is not an integer")
-    return out
+    return cast(dict[str, Any], out)
 
 
 def _check_eval(ev: Any) -> dict[str, Any]:

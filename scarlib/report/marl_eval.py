@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, TypeGuard
 
 from scarlib.report.aggregate import Group
 from scarlib.report.collect import Run
@@ -47,7 +47,7 @@ ABSOLUTE = "absolute_metrics"
 _NOT_METRICS = ("n_agents", "seed", "series")
 
 
-def _finite(v: Any) -> bool:
+def _finite(v: Any) -> TypeGuard[float]:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 

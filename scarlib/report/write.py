@@ -209,8 +209,9 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> dict[st
             md += ["Baselines (eval/eval.json, mean over runs of each run's mean over eval seeds):", ""]
             md += _table(["baseline", "N", "nn_dist_mean", "nn_dist_min", "collision_fraction"], base_rows)
         first = next((r for r in g.runs if r.eval), None)
-        plots = first.eval.get("plots", []) if first else []
+        plots = first.eval.get("plots", []) if first and first.eval else []
         for p in plots if isinstance(plots, list) else []:
+            assert first is not None  # the plots are its eval's
             if isinstance(p, str) and (first.path / p).is_file():
                 md += [f"![{p} (seed {first.seed})]({os.path.relpath(first.path / p, out)})", ""]
 
@@ -379,7 +380,7 @@ def _rliable_section(groups: Sequence[agg.Group], data: dict[str, Any], out: Pat
         for i, g in enumerate(groups):
             if per_group[i].get(n):
                 by_task.setdefault(g.identity[0], []).append(i)
-        poi_rows = []
+        poi_rows: list[dict[str, Any]] = []
         for task, idx in by_task.items():
             for a_pos, ia in enumerate(idx):
                 for ib in idx[a_pos + 1 :]:

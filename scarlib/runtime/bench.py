@@ -11,12 +11,15 @@ import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from scarlib.runtime.trainer import TrainerCallback
+
+if TYPE_CHECKING:
+    from scarlib.algorithms.base import Algorithm
 
 
 def peak_rss_mb() -> float:
@@ -127,8 +130,8 @@ def bench_train(algorithm: str = "dqn", mode: str = "ctde", task: str = "flockin
             # The algorithm says how its own keys give this minibatch size and this many optimizer steps.
             from hydra.utils import get_class
 
-            get_class(cfg.algorithm._target_).set_update_work(cfg.algorithm, int(cfg.trainer.frames_per_batch),
-                                                             minibatch_size, optimizer_steps)
+            algo_cls = cast("type[Algorithm]", get_class(cfg.algorithm._target_))
+            algo_cls.set_update_work(cfg.algorithm, int(cfg.trainer.frames_per_batch), minibatch_size, optimizer_steps)
     except Exception as err:  # noqa: BLE001 - Hydra/OmegaConf composition errors have many types
         raise BenchArgumentError(_config_error(err)) from err
     probe = _TrainProbe(count_flop=iterations > 1)

@@ -140,7 +140,7 @@ def check_constructor_keys(node: DictConfig, key: str) -> None:
         if str(name).startswith("_"):
             continue
         if name not in params:
-            raise ValueError(f"{key}.{name} is not a key of {key}={node.get('name', '?')} ({node._target_}); "
+            raise ValueError(f"{key}.{name!s} is not a key of {key}={node.get('name', '?')} ({node._target_}); "
                              f"allowed keys: {', '.join(sorted(params))}")
         expected, value = params[str(name)].annotation, node[name]
         if expected in _SIMPLE_TYPES and value is not None and (

@@ -7,7 +7,7 @@ import os
 import sys
 import traceback
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -61,7 +61,7 @@ def run(cfg: DictConfig) -> int:
     """Evaluate ``cfg.run_dir`` (or each run of a sweep directory); the exit code is the worst run's."""
     from scarlib.runtime.eval_run import validate_args
 
-    args = OmegaConf.to_container(cfg, resolve=True)
+    args = cast(dict[str, Any], OmegaConf.to_container(cfg, resolve=True))  # a DictConfig gives a dict
     try:
         validate_args(**{k: v for k, v in args.items() if k != "run_dir"})
     except ValueError as err:

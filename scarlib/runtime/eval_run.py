@@ -441,7 +441,6 @@ def _evaluate(
     mean_series: dict[str, dict[str, Any]] = {}
     recordings: dict[str, str] = {}
     renders: dict[str, dict[str, str]] = {}
-    write = stage is not None
 
     def make_env(n: int):
         return build_env(
@@ -451,7 +450,7 @@ def _evaluate(
     for n in n_agents:
         env = make_env(n)
         recorder = None
-        if record and write:
+        if record and stage is not None:
             from scarlib.logging.mcap_recorder import McapRecorder
 
             rel = Path("recordings") / f"eval_n{n}.mcap"
@@ -535,7 +534,7 @@ def _evaluate(
             "command": command,
         }
     )
-    if write:
+    if stage is not None:
         eval_dir = stage / "eval"
         eval_dir.mkdir(parents=True, exist_ok=True)
         from scarlib.report.plots import plot_eval
@@ -544,9 +543,9 @@ def _evaluate(
         if render and record:
             from scarlib.logging.render import render_recording
 
-            for n, rel in recordings.items():
-                paths = render_recording(stage / rel, eval_dir, env=0)
-                renders[n] = {k: str(Path(p).relative_to(stage)) for k, p in paths.items()}
+            for n_key, rec in recordings.items():
+                paths = render_recording(stage / rec, eval_dir, env=0)
+                renders[n_key] = {k: str(Path(p).relative_to(stage)) for k, p in paths.items()}
             out["renders"] = renders
         elif render:
             out["notes"].append(

@@ -38,7 +38,7 @@ import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -99,7 +99,7 @@ class GreedyPolicy(nn.Module):
     @property
     def n_agents(self) -> int | None:
         """The fixed number of agents of per-agent parameters (``None``: shared, any ``N``)."""
-        return None if self.shared else int(self.layers[0].weight.shape[0])
+        return None if self.shared else int(cast(torch.Tensor, self.layers[0].weight).shape[0])
 
     def q_values(self, observation: torch.Tensor) -> torch.Tensor:
         """The network's output ``[B, N, n_actions]`` (Q-values or logits)."""
@@ -107,14 +107,15 @@ class GreedyPolicy(nn.Module):
         x = observation
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
+            weight, bias = cast(torch.Tensor, layer.weight), cast(torch.Tensor, layer.bias)  # set in __init__
             if self.shared:
-                x = F.linear(x, layer.weight, layer.bias)
+                x = F.linear(x, weight, bias)
             else:
                 # One network per agent, with the ops (and layouts) that torch.vmap runs for TorchRL's
                 # MultiAgentMLP: a batched product over agents, then the bias (vmap itself does not export).
-                n, out = layer.bias.shape
-                h = torch.bmm(x.permute(1, 0, 2), layer.weight.transpose(1, 2))
-                x = (layer.bias.view(n, 1, out) + h).permute(1, 0, 2)
+                n, out = bias.shape
+                h = torch.bmm(x.permute(1, 0, 2), weight.transpose(1, 2))
+                x = (bias.view(n, 1, out) + h).permute(1, 0, 2)
             if i < last:
                 x = act(x)
         return x

@@ -83,8 +83,13 @@ def _violations(node: DictConfig, prefix: str) -> Iterator[str]:
     schema = OmegaConf.get_type(node)
     fields = {f.name: f for f in dataclasses.fields(schema)} if dataclasses.is_dataclass(schema) else {}
     for key in node:
-        name = f"{prefix}{key}"
-        value = node._get_node(key)._value() if OmegaConf.is_missing(node, key) else node[key]
+        name = f"{prefix}{key!s}"
+        if OmegaConf.is_missing(node, key):
+            child = node._get_node(key)
+            assert child is not None  # key comes from iterating node
+            value = child._value()
+        else:
+            value = node[key]
         if isinstance(value, DictConfig):
             yield from _violations(value, f"{name}.")
             continue

@@ -17,7 +17,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import torch
@@ -42,6 +42,9 @@ from scarlib.runtime.config import build_algorithm, build_env, validate_config
 from scarlib.runtime.evaluation import final_metrics, greedy_rollout
 from scarlib.runtime.export import export_policy
 from scarlib.runtime.rundir import RunLock, write_failure
+
+if TYPE_CHECKING:
+    from scarlib.logging.live import LiveView
 
 TIMING_COLUMNS = ["iteration", "wall_s", "collect_s", "train_s", "eval_s", "agent_steps_per_s"]
 EVAL_METRICS = ("nn_dist_mean", "nn_dist_min", "min_pair_distance", "collision_fraction", "reward_mean")
@@ -168,7 +171,7 @@ class Trainer:
         self.final: dict[str, Any] = {}
         self.last_checkpoint: Path | None = None
         self._resume_state: dict[str, Any] | None = None
-        self.live = None  # a LiveView while run() serves evaluations to the Foxglove app (live=true)
+        self.live: LiveView | None = None  # a LiveView while run() serves evaluations to the Foxglove app (live=true)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, overrides: dict[str, Any] | None = None,
@@ -367,7 +370,7 @@ class Trainer:
                  c.task.name, c.algorithm.name, c.mode.name, self.n_agents, start + 1, t.iterations, self.run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         sinks = make_sinks(self.cfg.logger, self.run_dir, self.columns, resume_after=start if state else None,
-                           config=OmegaConf.to_container(self.cfg, resolve=True))
+                           config=cast(dict[str, Any], OmegaConf.to_container(self.cfg, resolve=True)))
         timings = CSVSink(self.run_dir / "timings.csv", TIMING_COLUMNS, resume_after=start if state else None)
         from scarlib.logging.progress import Progress
 
