@@ -106,9 +106,9 @@ class Algorithm(ABC):
 
     #: Modes the algorithm supports; the runtime refuses others before any work starts.
     supported_modes: tuple[str, ...] = ("ctde", "dtde", "federated")
-    #: Column names of :meth:`update`'s result (losses) and :meth:`exploration`'s result.
+    #: Column names of :meth:`update`'s result (losses) and of :meth:`diagnostics`' result.
     loss_keys: tuple[str, ...] = ()
-    exploration_keys: tuple[str, ...] = ()
+    diagnostic_keys: tuple[str, ...] = ()
     #: The optimizer step over the learnable parameters (built by each subclass's ``__init__``).
     gradient_step: GradientStep
     @classmethod
@@ -180,7 +180,9 @@ class Algorithm(ABC):
     def end_iteration(self) -> None:  # noqa: B027 - optional hook, a no-op by default
         """Advance schedules (exploration, ...) after an iteration."""
 
-    def exploration(self) -> dict[str, float]:
+    def diagnostics(self) -> dict[str, float]:
+        """What describes the acting policy after an iteration, keyed by ``diagnostic_keys`` (DQN: its ε; PPO: the
+        behaviour policy's entropy); written to ``metrics.csv`` beside the losses."""
         return {}
 
     # -- checkpoints ----------------------------------------------------------------------------

@@ -47,7 +47,7 @@ class DQN(Algorithm):
     """
 
     loss_keys = ("loss_qvalue",)
-    exploration_keys = ("epsilon",)
+    diagnostic_keys = ("epsilon",)
     @classmethod
     def set_update_work(cls, algorithm_cfg: Any, frames_per_batch: int, minibatch_size: int | None = None,
                         optimizer_steps: int | None = None) -> None:
@@ -63,7 +63,7 @@ class DQN(Algorithm):
         lr: float = 1e-3,
         gamma: float = 0.9,
         optimizer: str = "adam",
-        max_grad_norm: float = 1.0,
+        grad_clip: float = 1.0,
         batch_size: int = 64,
         buffer_size: int = 20_000,
         updates_per_iteration: int = 100,
@@ -97,7 +97,7 @@ class DQN(Algorithm):
             if target_update == "hard" else SoftUpdate(self.loss, tau=tau)
         )
         self.gradient_step = GradientStep(self.loss.parameters(), optimizer=optimizer, lr=lr, clip_mode=clip_mode,
-                                          max_value=max_grad_norm)
+                                          max_value=grad_clip)
         self.optimizer = self.gradient_step.optimizer
         self.buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(buffer_size, device=self.device),
@@ -149,7 +149,7 @@ class DQN(Algorithm):
     def end_iteration(self) -> None:
         self.exploration_module.step()
 
-    def exploration(self) -> dict[str, float]:
+    def diagnostics(self) -> dict[str, float]:
         return {"epsilon": float(self.exploration_module.eps)}
 
     # -- checkpoints ----------------------------------------------------------------------------

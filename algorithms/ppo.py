@@ -55,7 +55,7 @@ class PPO(Algorithm):
     """
 
     loss_keys = ("loss_objective", "loss_critic", "loss_entropy")
-    exploration_keys = ("entropy",)
+    diagnostic_keys = ("entropy",)
     @classmethod
     def set_update_work(cls, algorithm_cfg: Any, frames_per_batch: int, minibatch_size: int | None = None,
                         optimizer_steps: int | None = None) -> None:
@@ -79,7 +79,7 @@ class PPO(Algorithm):
         lr: float = 3e-4,
         gamma: float = 0.99,
         optimizer: str = "adam",
-        max_grad_norm: float = 1.0,
+        grad_clip: float = 1.0,
         lmbda: float = 0.95,
         clip_epsilon: float = 0.2,
         entropy_coef: float = 0.01,
@@ -117,7 +117,7 @@ class PPO(Algorithm):
         )
         self.loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda)
         self.gradient_step = GradientStep(self.loss.parameters(), optimizer=optimizer, lr=lr, clip_mode="norm",
-                                          max_value=max_grad_norm)
+                                          max_value=grad_clip)
         self.optimizer = self.gradient_step.optimizer
         self.buffer: ReplayBuffer | None = None  # sized by the first batch
         self._frames = 0
@@ -178,7 +178,7 @@ class PPO(Algorithm):
         self._fresh = False
         return {k: float(v / steps) for k, v in totals.items()}
 
-    def exploration(self) -> dict[str, float]:
+    def diagnostics(self) -> dict[str, float]:
         """Mean entropy of the behaviour policy over the last collected batch (all agents, all steps)."""
         return {"entropy": self._entropy}
 

@@ -15,4 +15,4 @@ epochs: 4
 minibatch_size: 100
 critic: local
 normalize_advantage: true
-max_grad_norm: 1.0
+grad_clip: 1.0

@@ -18,4 +18,4 @@ eps_init: 0.9
 eps_end: 0.05
 eps_anneal_iterations: 40
 clip_mode: value
-max_grad_norm: 1.0
+grad_clip: 1.0

@@ -38,6 +38,27 @@ def compose_config(overrides: Sequence[str] = (), config_name: str = "config") -
         GlobalHydra.instance().hydra = outer  # initialize_* may have swapped the singleton: look it up again
 
 
+#: Keys renamed since runs were first written: (old, new). A run's own config is upgraded when it is loaded
+#: (resume, evaluation), so older run directories keep working.
+RENAMED_KEYS = (("algorithm.max_grad_norm", "algorithm.grad_clip"),)
+
+
+def upgrade_config(cfg: DictConfig) -> DictConfig:
+    """``cfg`` (a run's saved config) with :data:`RENAMED_KEYS` renamed in place; values are unchanged.
+
+    Example::
+
+        upgrade_config(OmegaConf.create({"algorithm": {"max_grad_norm": 1.0}})).algorithm   # {'grad_clip': 1.0}
+    """
+    for old, new in RENAMED_KEYS:
+        parent, _, leaf = old.rpartition(".")
+        node = OmegaConf.select(cfg, parent) if parent else cfg
+        if isinstance(node, DictConfig) and leaf in node:
+            value = node.pop(leaf)
+            OmegaConf.update(cfg, new, value, force_add=True)
+    return cfg
+
+
 def to_container(node: Any) -> Any:
     return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
 

@@ -46,7 +46,7 @@ import torch
 from omegaconf import OmegaConf
 
 from scarlib.runtime.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
-from scarlib.runtime.config import build_algorithm, build_env
+from scarlib.runtime.config import build_algorithm, build_env, upgrade_config
 from scarlib.runtime.evaluation import greedy_rollout
 
 #: Metrics every task reports (the original's exporter); tasks may add more (``leader_distance_mean``).
@@ -194,7 +194,7 @@ def load_run(run_dir: str | Path, device: str = "cpu"):
             "train it first with scarlib-train, or point run_dir at a run directory"
         ) from err
     state = load_checkpoint(run_dir)
-    cfg = OmegaConf.create(state["config"])
+    cfg = upgrade_config(OmegaConf.create(state["config"]))
     cfg.device = device
     env = build_env(cfg.task, cfg.observation, 1, seed=0, device=device)
     algorithm = build_algorithm(cfg, env)

@@ -206,7 +206,9 @@ class AlgorithmConfig:
     lr: float = positive(5e-4)
     gamma: float = ranged(0.9, 0, 1)
     optimizer: str = one_of("rmsprop", *OPTIMIZER_NAMES)
-    max_grad_norm: float = ranged(1.0, 0)  # 0 turns clipping off
+    # clipping threshold of the gradients: of their global norm (clip_mode=norm), or of each value (clip_mode=value,
+    # the original's); 0 turns clipping off
+    grad_clip: float = ranged(1.0, 0)
     max_updates_per_iteration: int | None = ranged(None, 1)  # caps optimizer steps per iteration (quick checks)
 
 

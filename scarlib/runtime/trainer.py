@@ -38,7 +38,7 @@ from scarlib.runtime.checkpoint import (
     write_atomically,
 )
 from scarlib.runtime.collector_state import pending_observation, restore_pending_observation
-from scarlib.runtime.config import build_algorithm, build_env, validate_config
+from scarlib.runtime.config import build_algorithm, build_env, upgrade_config, validate_config
 from scarlib.runtime.evaluation import final_metrics, greedy_rollout
 from scarlib.runtime.export import export_policy
 from scarlib.runtime.rundir import RunLock, write_failure
@@ -161,7 +161,7 @@ class Trainer:
         eval_keys = list(EVAL_METRICS) + [k for k in self.env.task.metric_names() if k not in EVAL_METRICS]
         self.columns = (["iteration", "frames", "agent_steps", "reward_mean"]
                         + [f"{c}_mean" for c in self.components]
-                        + list(self.algorithm.loss_keys) + list(self.algorithm.exploration_keys)
+                        + list(self.algorithm.loss_keys) + list(self.algorithm.diagnostic_keys)
                         + [c for cb in self.callbacks for c in cb.columns]
                         + [f"eval_{k}" for k in eval_keys])
         self.iteration = 0
@@ -187,7 +187,7 @@ class Trainer:
         """
         run_dir = run_directory_of(path)
         state = load_checkpoint(path)
-        cfg = OmegaConf.create(state["config"])
+        cfg = upgrade_config(OmegaConf.create(state["config"]))
         for key, value in (overrides or {}).items():
             if key not in RESUMABLE_KEYS:
                 raise ValueError(f"{key} cannot change when resuming (the run's own config is used); "
@@ -414,7 +414,7 @@ class Trainer:
                 for c in self.components:
                     row[f"{c}_mean"] = float(nxt.get(("agents", "info", c)).mean())
                 row.update(losses)
-                row.update(self.algorithm.exploration())
+                row.update(self.algorithm.diagnostics())
                 for cb in self.callbacks:
                     cb.on_iteration_end(self, row)
                 eval_s = 0.0

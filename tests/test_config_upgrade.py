@@ -1,0 +1,44 @@
+"""Runs written before a key was renamed still resume and evaluate (scarlib.runtime.config.RENAMED_KEYS)."""
+
+from __future__ import annotations
+
+import csv
+
+import torch
+from omegaconf import OmegaConf
+
+from scarlib.runtime.config import compose_config, upgrade_config
+from scarlib.runtime.eval_run import evaluate_run
+from scarlib.runtime.trainer import Trainer
+
+FAST = ["experiment=tiny", "logger=[csv]", "progress=false", "algorithm.updates_per_iteration=2", "threads=1",
+        "trainer.iterations=2"]
+
+
+def test_upgrade_renames_and_keeps_the_value():
+    cfg = upgrade_config(OmegaConf.create({"algorithm": {"max_grad_norm": 0.5, "lr": 1e-3}}))
+    assert OmegaConf.to_container(cfg) == {"algorithm": {"lr": 1e-3, "grad_clip": 0.5}}
+    same = upgrade_config(OmegaConf.create({"algorithm": {"grad_clip": 0.5}}))
+    assert OmegaConf.to_container(same) == {"algorithm": {"grad_clip": 0.5}}
+
+
+def test_a_run_with_the_old_key_resumes_like_one_with_the_new(tmp_path):
+    """The same run twice: one checkpoint rewritten with the old key name; both extend to identical metrics."""
+    runs = {}
+    for name in ("new", "old"):
+        run = tmp_path / name
+        Trainer(compose_config(FAST), run, command="scarlib-train " + " ".join(FAST)).run()
+        if name == "old":
+            for path in (run / "checkpoints").glob("*.pt"):
+                state = torch.load(path, weights_only=False)
+                if "grad_clip" in state["config"]["algorithm"]:  # last.pt is a hard link: rewritten already
+                    state["config"]["algorithm"]["max_grad_norm"] = state["config"]["algorithm"].pop("grad_clip")
+                    torch.save(state, path)
+        Trainer.from_checkpoint(run, {"trainer.iterations": 3}).run()
+        runs[name] = [r for r in csv.DictReader((run / "metrics.csv").open())]
+        assert len(runs[name]) == 3
+    drop = ("wall_s",)
+    strip = [[{k: v for k, v in r.items() if k not in drop} for r in rows] for rows in runs.values()]
+    assert strip[0] == strip[1]
+    result = evaluate_run(tmp_path / "old", n_agents=[8], seeds=2, steps=3, record=False, baselines=False)
+    assert set(result["summary"]) == {"8"}
