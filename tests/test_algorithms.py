@@ -8,15 +8,15 @@ from pathlib import Path
 
 import pytest
 import torch
+from _cli import tiny_config
 from tensordict import TensorDict
 from torch.nn import functional as F  # noqa: N812
 
 from scarlib.algorithms.base import ACTION, AGENTS, OBS, EnvInfo
-from scarlib.runtime.config import build_algorithm, build_env, compose_config
+from scarlib.runtime.config import build_algorithm, build_env
 from scarlib.runtime.trainer import Trainer
+from scarlib.tasks.flocking import Flocking
 
-# One torch thread: the tests stay fast on a shared 2-core machine (no intra-op oversubscription).
-FAST = ["experiment=tiny", "logger=[csv]", "progress=false", "trainer.record_eval=false", "threads=1"]
 #: Fewer optimizer steps per iteration for the replay-based algorithms (the default 50 is for real runs).
 FEW_UPDATES = {"dqn": ["algorithm.updates_per_iteration=10"], "vdn": ["algorithm.updates_per_iteration=10"]}
 
@@ -33,7 +33,7 @@ COMBOS = [
 
 
 def _cfg(*overrides: str):
-    return compose_config([*FAST, *overrides])
+    return tiny_config(*overrides, record_eval=False)
 
 
 def _rows(run_dir: Path) -> list[dict[str, str]]:
@@ -173,7 +173,9 @@ def test_ppo_minibatches_are_clamped_and_count_optimizer_steps(monkeypatch):
     algo.update()
     assert len(steps) == 3
     assert math.isfinite(algo.exploration()["entropy"])
-    assert EnvInfo.from_env(env).n_actions > 1
+    info = EnvInfo.from_env(env)
+    assert info.n_actions == Flocking.n_actions == 8  # experiment=tiny is flocking: N, S, E, W and diagonals
+    assert info.n_actions == env.full_action_spec[ACTION].space.n
 
 
 @pytest.mark.parametrize("algorithm", ["ppo", "vdn"])

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import functools
 import math
 
 import networkx as nx
 import numpy as np
 import pytest
 import torch
+from _cli import task_config
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
@@ -18,14 +18,9 @@ from scarlib.runtime.config import build_env, compose_config
 K = 5
 
 
-@functools.cache
-def base_cfg(task: str):
-    return compose_config([f"task={task}"])
-
-
 def fast_env(task: str, num_envs: int = 1, seed: int = 0, **task_overrides):
     """Like ``scarlib.make_env`` but composes each task once (composition dominates the run time)."""
-    cfg = base_cfg(task)
+    cfg = task_config(task)
     return build_env(cfg.task, cfg.observation, num_envs=num_envs, seed=seed, **task_overrides)
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from _cli import tiny_config
 
 from scarlib.runtime.config import build_algorithm, build_env, compose_config
 from scarlib.runtime.export import (
@@ -114,8 +115,7 @@ def test_trained_policy_reproduced_with_torch_only(tmp_path, algorithm, mode):
     from scarlib.runtime.trainer import Trainer
 
     run_dir = tmp_path / "run"
-    cfg = compose_config(["experiment=tiny", "logger=[csv]", "progress=false", "threads=1",
-                          f"algorithm={algorithm}", f"mode={mode}"])
+    cfg = tiny_config(f"algorithm={algorithm}", f"mode={mode}")
     trainer = Trainer(cfg, run_dir)
     summary = trainer.run()
     assert summary["status"] == "finished"

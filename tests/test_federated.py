@@ -9,13 +9,11 @@ import networkx as nx
 import numpy as np
 import pytest
 import torch
+from _cli import tiny_config
 
 from scarlib.aggregate import knn
-from scarlib.runtime.config import compose_config
 from scarlib.runtime.federated import consensus_distance, gossip_once
 from scarlib.runtime.trainer import Trainer
-
-FAST = ["experiment=tiny", "logger=[csv]", "progress=false", "threads=1"]
 
 
 def metropolis_matrix(topology, n: int) -> np.ndarray:
@@ -73,16 +71,16 @@ def _rows(path):
 
 
 def test_never_gossiping_is_exactly_dtde(tmp_path):
-    Trainer(compose_config([*FAST, "mode=dtde"]), tmp_path / "dtde").run()
-    Trainer(compose_config([*FAST, "mode=federated", "mode.gossip.every=0"]), tmp_path / "fed").run()
+    Trainer(tiny_config("mode=dtde"), tmp_path / "dtde").run()
+    Trainer(tiny_config("mode=federated", "mode.gossip.every=0"), tmp_path / "fed").run()
     dtde, fed = _rows(tmp_path / "dtde" / "metrics.csv"), _rows(tmp_path / "fed" / "metrics.csv")
     assert [{k: r[k] for k in d} for d, r in zip(dtde, fed, strict=True)] == dtde
     assert all(float(r["gossip_bytes_per_agent_step"]) == 0.0 for r in fed)
 
 
 def test_gossip_shrinks_the_consensus_distance(tmp_path):
-    Trainer(compose_config([*FAST, "mode=federated", "mode.gossip.every=0"]), tmp_path / "never").run()
-    Trainer(compose_config([*FAST, "mode=federated", "mode.gossip.mixing=1.0"]), tmp_path / "every").run()
+    Trainer(tiny_config("mode=federated", "mode.gossip.every=0"), tmp_path / "never").run()
+    Trainer(tiny_config("mode=federated", "mode.gossip.mixing=1.0"), tmp_path / "every").run()
     never, every = _rows(tmp_path / "never" / "metrics.csv"), _rows(tmp_path / "every" / "metrics.csv")
     assert float(every[-1]["consensus_distance"]) < float(never[-1]["consensus_distance"])
     # each agent broadcasts its parameters (MLP 10-64-64-8, float32) and its degree once per iteration
@@ -92,8 +90,8 @@ def test_gossip_shrinks_the_consensus_distance(tmp_path):
 
 
 def test_federated_checkpoints_resume_byte_identically(tmp_path):
-    overrides = [*FAST, "mode=federated", "trainer.iterations=4", "trainer.checkpoint_every=2"]
-    Trainer(compose_config(overrides), tmp_path / "full").run()
+    Trainer(tiny_config("mode=federated", "trainer.iterations=4", "trainer.checkpoint_every=2"),
+            tmp_path / "full").run()
     shutil.copytree(tmp_path / "full", tmp_path / "cut")
     Trainer.from_checkpoint(tmp_path / "cut" / "checkpoints" / "iter_000002.pt").run()
     assert (tmp_path / "cut" / "metrics.csv").read_bytes() == (tmp_path / "full" / "metrics.csv").read_bytes()
@@ -101,4 +99,4 @@ def test_federated_checkpoints_resume_byte_identically(tmp_path):
 
 def test_vdn_refuses_the_federated_mode(tmp_path):
     with pytest.raises(ValueError, match=r"algorithm=vdn does not support mode=federated"):
-        Trainer(compose_config([*FAST, "algorithm=vdn", "mode=federated"]), tmp_path)
+        Trainer(tiny_config("algorithm=vdn", "mode=federated"), tmp_path)

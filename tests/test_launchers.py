@@ -13,15 +13,11 @@ import tempfile
 from pathlib import Path
 
 import pytest
-
-from tests._cli import run_cli
+from _cli import TINY, run_cli
 
 pytestmark = pytest.mark.slow  # subprocess sweeps under every launcher
 
 SEEDS = (0, 1)
-COMMON = ["experiment=tiny", "logger=[csv]", "progress=false", "threads=1"]
-
-
 def _has(module: str) -> bool:
     try:
         return importlib.util.find_spec(module) is not None
@@ -31,7 +27,7 @@ def _has(module: str) -> bool:
 
 def sweep(sweep_dir: Path, *launcher: str, seeds: tuple[int, ...] = SEEDS) -> dict[int, bytes]:
     """Run `scarlib-train -m` with the launcher overrides; returns seed -> metrics.csv bytes of its runs."""
-    proc = run_cli("scarlib-train", "-m", *launcher, f"seed={','.join(map(str, seeds))}", *COMMON,
+    proc = run_cli("scarlib-train", "-m", *launcher, f"seed={','.join(map(str, seeds))}", *TINY,
                    f"hydra.sweep.dir={sweep_dir}", cwd=sweep_dir.parent, timeout=240)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     runs = {}

@@ -5,16 +5,19 @@ Learning quality and speed proper are measured by ``scarlib-bench`` and the expe
 
 from __future__ import annotations
 
+import pytest
+from _cli import QUIET
+
 from scarlib.runtime.config import build_env, compose_config
 from scarlib.runtime.evaluation import greedy_rollout
 from scarlib.runtime.trainer import Trainer
 
 SMALL = ["task.n_agents=10", "task.episode_length=30", "trainer.num_envs=4", "trainer.frames_per_batch=120",
          "trainer.iterations=15", "trainer.eval_every=0", "trainer.checkpoint_every=0",
-         "algorithm.updates_per_iteration=30", "algorithm.eps_anneal_iterations=8",
-         "logger=[csv]", "progress=false", "threads=1"]
+         "algorithm.updates_per_iteration=30", "algorithm.eps_anneal_iterations=8", *QUIET]
 
 
+@pytest.mark.slow  # 15 training iterations: seconds, the longest in-process training of the suite
 def test_dqn_beats_random_policy_on_small_flocking(tmp_path):
     cfg = compose_config(SMALL)
     trainer = Trainer(cfg, tmp_path)

@@ -2,27 +2,21 @@
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import pytest
 import torch
+from _cli import task_config
 from pettingzoo import ParallelEnv
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 import scarlib
 from scarlib.envs.pettingzoo_env import SwarmParallelEnv
-from scarlib.runtime.config import build_env, compose_config
-
-
-@functools.cache
-def base_cfg(task: str):
-    return compose_config([f"task={task}"])
+from scarlib.runtime.config import build_env
 
 
 def fast_penv(task: str, seed: int = 0, **task_overrides):
     """Like ``scarlib.make_pettingzoo_env`` but composes each task once."""
-    cfg = base_cfg(task)
+    cfg = task_config(task)
     return SwarmParallelEnv(build_env(cfg.task, cfg.observation, num_envs=1, seed=seed, **task_overrides))
 
 
@@ -72,7 +66,7 @@ def test_spaces_episode_and_infos(task, n_actions, obs):
 
 def test_matches_torchrl_env():
     penv = scarlib.make_pettingzoo_env("leader", n_agents=6, seed=4)
-    cfg = base_cfg("leader")
+    cfg = task_config("leader")
     env = build_env(cfg.task, cfg.observation, num_envs=1, seed=4, n_agents=6)
     o, _ = penv.reset(seed=9)
     env.set_seed(9)

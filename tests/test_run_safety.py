@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from _cli import run_cli
+from _cli import TINY, assert_clean_error, run_cli, tiny_config
 
 from scarlib.runtime.checkpoint import (
     CheckpointError,
@@ -25,11 +25,8 @@ from scarlib.runtime.checkpoint import (
     run_directory_of,
     save_checkpoint,
 )
-from scarlib.runtime.config import compose_config
 from scarlib.runtime.rundir import RunDirectoryError, RunLock
 from scarlib.runtime.trainer import NumericError, RunFinished, Trainer
-
-FAST = ["logger=[csv]", "progress=false", "threads=1"]
 
 
 def snapshot(root: Path) -> dict[str, bytes | None]:
@@ -44,7 +41,7 @@ def snapshot(root: Path) -> dict[str, bytes | None]:
 def finished_run(tmp_path_factory) -> Path:
     """A finished tiny run (3 iterations, checkpoints at 2 and 3), made through the Python API."""
     run = tmp_path_factory.mktemp("finished") / "run1"
-    cfg = compose_config(["experiment=tiny", *FAST, "trainer.checkpoint_every=2"])
+    cfg = tiny_config("trainer.checkpoint_every=2")
     Trainer(cfg, run, command="scarlib-train experiment=tiny").run()
     return run
 
@@ -65,19 +62,20 @@ def test_config_error_keeps_a_users_directory_and_its_files(tmp_path):
     assert snapshot(tmp_path) == {"D": None, "D/notes.txt": b"x"}
     # an error found only when the task is built (after Hydra made .hydra/ and the log): those go, D stays
     r = run_cli("scarlib-train", "experiment=tiny", f"hydra.run.dir={d}", "task.n_agents=5", cwd=tmp_path)
-    assert r.returncode == 2 and "task.n_agents must be > k=5" in r.stderr
+    assert_clean_error(r, 2, "error: task.n_agents must be > k=5")
     assert snapshot(tmp_path) == {"D": None, "D/notes.txt": b"x"}
     # a directory this invocation created (with its parents) is removed again
     r = run_cli("scarlib-train", "experiment=tiny", f"hydra.run.dir={tmp_path / 'new' / 'run'}", "task.n_agents=5",
                 cwd=tmp_path)
-    assert r.returncode == 2 and snapshot(tmp_path) == {"D": None, "D/notes.txt": b"x"}
+    assert_clean_error(r, 2, "error: task.n_agents must be > k=5")
+    assert snapshot(tmp_path) == {"D": None, "D/notes.txt": b"x"}
 
 
 @pytest.mark.slow
 def test_config_error_with_the_current_directory_as_run_dir_keeps_it(tmp_path):
     (tmp_path / "thesis.tex").write_text("chapter 1")
     r = run_cli("scarlib-train", "experiment=tiny", "hydra.run.dir=.", "task.k=0", cwd=tmp_path)
-    assert r.returncode == 2 and "task.k=0 is not valid" in r.stderr
+    assert_clean_error(r, 2, "error: task.k=0 is not valid")
     assert snapshot(tmp_path) == {"thesis.tex": b"chapter 1"}
 
 
@@ -100,7 +98,7 @@ def test_new_run_into_a_directory_holding_a_run_is_refused(tmp_path, finished_ru
     run1 = copy_run(finished_run, tmp_path / "run1")
     before = snapshot(tmp_path)
     r = run_cli("scarlib-train", "experiment=tiny", f"hydra.run.dir={run1}", cwd=tmp_path)
-    assert r.returncode == 2 and "already holds a run" in r.stderr and f"resume={run1}" in r.stderr
+    assert_clean_error(r, 2, "already holds a run", f"resume={run1}")
     assert snapshot(tmp_path) == before
 
 
@@ -144,7 +142,7 @@ def test_resume_of_a_loose_checkpoint_file_is_refused_and_writes_nothing(tmp_pat
     (loose / "model.pt").write_bytes((finished_run / "checkpoints" / "last.pt").read_bytes())
     before = snapshot(tmp_path)
     r = run_cli("scarlib-train", f"resume={loose / 'model.pt'}", cwd=tmp_path)
-    assert r.returncode == 2 and "is not a checkpoint inside a run directory" in r.stderr
+    assert_clean_error(r, 2, "is not a checkpoint inside a run directory")
     assert snapshot(tmp_path) == before
 
 
@@ -208,7 +206,7 @@ def test_two_resumes_at_once_one_is_refused(tmp_path, finished_run):
     codes = sorted(code for code, _ in results)
     assert codes == [0, 2], results
     refused = next(err for code, err in results if code == 2)
-    assert "is in use by pid" in refused
+    assert "is in use by pid" in refused and "Traceback" not in refused
     for name in ("timings.csv", "metrics.csv"):
         rows = (run / name).read_text().splitlines()
         assert [int(line.split(",")[0]) for line in rows[1:]] == list(range(1, 61)), f"no garbage line in {name}"
@@ -244,9 +242,9 @@ def small_disk(tmp_path):
 @pytest.mark.slow
 def test_disk_full_during_training_then_resume_changes_nothing(tmp_path, small_disk):
     run = small_disk / "run"
-    r = run_cli("scarlib-train", "experiment=tiny", *FAST, "trainer.iterations=6", "trainer.checkpoint_every=1",
+    r = run_cli("scarlib-train", *TINY, "trainer.iterations=6", "trainer.checkpoint_every=1",
                 "trainer.eval_every=0", f"hydra.run.dir={run}", cwd=tmp_path)
-    assert r.returncode == 3, r.stderr
+    assert_clean_error(r, 3)
     [line] = [x for x in r.stderr.splitlines() if x.startswith("error:")]
     assert "No space left on device (ENOSPC)" in line and str(run / "checkpoints") in line
     assert not list(run.rglob("*.tmp")), "temporary files are removed"
@@ -256,7 +254,7 @@ def test_disk_full_during_training_then_resume_changes_nothing(tmp_path, small_d
     assert failure["type"] == "StorageError" and kept[-1] in failure["last_checkpoint"]
     before = snapshot(run)
     r = run_cli("scarlib-train", f"resume={run}", cwd=tmp_path)
-    assert r.returncode == 3 and "No space left on device" in r.stderr and "nothing was changed" in r.stderr
+    assert_clean_error(r, 3, "No space left on device", "nothing was changed")
     after = snapshot(run)
     for status_file in ("failure.json", ".scarlib.lock"):  # the resume's own status: why it stopped, who held it
         assert after.pop(status_file) and before.pop(status_file)
@@ -269,7 +267,7 @@ def test_disk_full_during_training_then_resume_changes_nothing(tmp_path, small_d
     (["algorithm.lr=1e38"], "the optimizer step failed at optimizer step 1"),
 ])
 def test_non_finite_updates_stop_with_a_truthful_message(tmp_path, overrides, message):
-    cfg = compose_config(["experiment=tiny", *FAST, *overrides])
+    cfg = tiny_config(*overrides)
     with pytest.raises(NumericError, match=message) as info:
         Trainer(cfg, tmp_path).run()
     assert str(info.value).endswith("no checkpoint was written yet (nothing to resume from)")
@@ -295,10 +293,9 @@ def test_gradient_step_refuses_a_non_finite_loss_and_keeps_the_parameters():
 @pytest.mark.slow
 def test_one_failed_job_does_not_abort_the_sweep(tmp_path):
     sweep = tmp_path / "sweep"
-    r = run_cli("scarlib-train", "-m", "experiment=tiny", *FAST, "trainer.eval_steps=-1,5",
+    r = run_cli("scarlib-train", "-m", *TINY, "trainer.eval_steps=-1,5",
                 f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=${hydra.job.num}", cwd=tmp_path)
-    assert r.returncode == 1
-    assert "1 job(s) of the sweep failed" in r.stderr and "trainer.eval_steps=-1 is not valid" in r.stderr
+    assert_clean_error(r, 1, "1 job(s) of the sweep failed", "trainer.eval_steps=-1 is not valid")
     assert json.loads((sweep / "0" / "failure.json").read_text())["error"].startswith("trainer.eval_steps=-1")
     assert (sweep / "1" / "summary.json").is_file() and not (sweep / "1" / "failure.json").exists()
 

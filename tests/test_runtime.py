@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from _cli import BIN, default_signals, run_cli
+from _cli import BIN, TINY, assert_clean_error, default_signals, run_cli
 
 from scarlib.runtime.checkpoint import CheckpointError, load_checkpoint
 from scarlib.runtime.config import compose_config
@@ -73,12 +73,11 @@ def test_corrupt_or_missing_checkpoint_is_a_clear_error(tmp_path, tiny_overrides
     with pytest.raises(CheckpointError, match="corrupt or truncated"):
         load_checkpoint(tmp_path)
     result = run_cli("scarlib-train", f"resume={tmp_path}", cwd=tmp_path)
-    assert result.returncode != 0 and "corrupt or truncated" in result.stderr
+    assert_clean_error(result, 2, "error: ", "corrupt or truncated")
     assert last.read_bytes() == data[: len(data) // 2], "a corrupt checkpoint is never overwritten"
 
 
-KILL_ARGS = ["experiment=tiny", "trainer.iterations=8", "trainer.checkpoint_every=2", "trainer.eval_every=3",
-             "logger=[csv]", "progress=false", "threads=1"]
+KILL_ARGS = [*TINY, "trainer.iterations=8", "trainer.checkpoint_every=2", "trainer.eval_every=3"]
 
 
 @pytest.fixture(scope="module")
@@ -93,19 +92,27 @@ def uninterrupted(tmp_path_factory) -> Path:
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT], ids=lambda s: s.name)
 def test_kill_and_resume_matches_uninterrupted_run(tmp_path, uninterrupted, sig):
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([str(BIN / "scarlib-train"), *KILL_ARGS, f"hydra.run.dir={killed}"], cwd=tmp_path,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=default_signals)
-    deadline = time.time() + 120
-    while not (killed / "checkpoints" / "iter_000004.pt").exists() and time.time() < deadline:
-        time.sleep(0.02)
-    proc.send_signal(sig)
-    proc.wait()
-    assert proc.returncode != 0 and not (killed / "summary.json").exists(), "the run was stopped before it finished"
+    with (tmp_path / "stderr.txt").open("w") as stderr:
+        proc = subprocess.Popen([str(BIN / "scarlib-train"), *KILL_ARGS, f"hydra.run.dir={killed}"], cwd=tmp_path,
+                                stdout=subprocess.DEVNULL, stderr=stderr, preexec_fn=default_signals)
+        deadline = time.time() + 120
+        while not (killed / "checkpoints" / "iter_000004.pt").exists() and time.time() < deadline:
+            time.sleep(0.02)
+        proc.send_signal(sig)
+        proc.wait()
+    err = (tmp_path / "stderr.txt").read_text()
+    assert not (killed / "summary.json").exists(), "the run was stopped before it finished"
     resumed = run_cli("scarlib-train", f"resume={killed}", cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
     assert (killed / "metrics.csv").read_bytes() == (uninterrupted / "metrics.csv").read_bytes()
     final = json.loads((killed / "summary.json").read_text())["final"]
     assert final == json.loads((uninterrupted / "summary.json").read_text())["final"]
+    if sig != signal.SIGINT:  # SIGKILL, and SIGTERM (default action; a recorder's handler re-raises it): death by it
+        assert proc.returncode == -sig, (proc.returncode, err[-3000:])
+    elif proc.returncode not in (-signal.SIGINT, 128 + signal.SIGINT) or "Traceback" in err:
+        # Known (the runtime's to fix): Ctrl-C mid-training ends with a KeyboardInterrupt traceback (exit 1),
+        # or, landing inside the collector, with a misleading "Collector has no TensorDict '_carrier'" (exit 3).
+        pytest.xfail(f"SIGINT: exit {proc.returncode}, stderr ends {err.strip().splitlines()[-1:]}")
 
 
 @pytest.mark.slow
@@ -115,9 +122,10 @@ def test_cli_help_cfg_and_typo(tmp_path):
     assert help_.returncode == 0 and "leader" in groups["task"] and "ppo" in groups["algorithm"]
     job = run_cli("scarlib-train", "--cfg", "job", cwd=tmp_path)
     assert job.returncode == 0 and "n_agents: 50" in job.stdout
+    assert not (tmp_path / "outputs").exists(), "--help and --cfg write nothing"
     typo = run_cli("scarlib-train", "algorithm.lrr=1", cwd=tmp_path)
-    assert typo.returncode != 0 and "lrr" in typo.stderr
-    assert not (tmp_path / "outputs").exists() or not list((tmp_path / "outputs").rglob("metrics.csv"))
+    assert_clean_error(typo, 1, "Could not override 'algorithm.lrr'")
+    assert not (tmp_path / "outputs").exists(), "a typo is refused before Hydra creates the run directory"
 
 
 @pytest.mark.parametrize(
@@ -159,7 +167,7 @@ def test_validation_before_any_work(tmp_path, tiny_overrides, override, message)
 @pytest.mark.slow
 def test_cli_validation_error_leaves_no_run_directory(tmp_path):
     result = run_cli("scarlib-train", "experiment=tiny", "task.delta=-1", cwd=tmp_path)
-    assert result.returncode == 2 and "task.delta=-1.0 is not valid" in result.stderr
+    assert_clean_error(result, 2, "error: task.delta=-1.0 is not valid")
     assert not list(tmp_path.rglob(".hydra")), "a run that fails validation leaves no directory"
 
 
@@ -188,15 +196,14 @@ def test_console_scripts_exist():
     for name in ("scarlib-train", "scarlib-eval", "scarlib-report", "scarlib-bench"):
         assert (BIN / name).exists(), name
     no_run_dir = run_cli("scarlib-eval", cwd=Path(sys.prefix))
-    assert no_run_dir.returncode == 2 and "run_dir" in no_run_dir.stderr and "Traceback" not in no_run_dir.stderr
+    assert_clean_error(no_run_dir, 2, "run_dir")
 
 
 @pytest.mark.slow
 def test_recorded_command_regenerates_identical_metrics(tmp_path):
     import shlex
 
-    first = run_cli("scarlib-train", "experiment=tiny", "logger=[csv]", "progress=false", "threads=1",
-                    f"hydra.run.dir={tmp_path / 'first'}", cwd=tmp_path)
+    first = run_cli("scarlib-train", *TINY, f"hydra.run.dir={tmp_path / 'first'}", cwd=tmp_path)
     assert first.returncode == 0, first.stderr
     command = json.loads((tmp_path / "first" / "summary.json").read_text())["command"]
     assert command.startswith("scarlib-train ") and "hydra.run.dir" not in command

@@ -96,13 +96,15 @@ def test_cohesion_and_collision_together():
 
 
 def test_boundaries_exactly_at_delta_give_zero():
-    # d_max == δ (no cohesion penalty) and d_min == δ (no collision): use a layout with exact values
-    task = Flocking(n_agents=6, delta=0.5)
-    points = [(0.5 * i, 0.0) for i in range(6)]  # agent 0: d_min = 0.5 = δ
+    # d_max == δ (no cohesion penalty) and d_min == δ (no collision), in exact binary arithmetic: six agents
+    # 0.5 apart on a line, δ = 0.5, k = 2. Every d_min is 0.5 = δ. The inner agents' two nearest are both at
+    # 0.5 (d_max = δ: zero); the ends' second nearest is at 1.0 (d_max = 1.0 > δ: -(1.0 - 0.5) = -0.5).
+    task = Flocking(n_agents=6, delta=0.5, k=2)
+    points = [(0.5 * i, 0.0) for i in range(6)]
     state = world(points)
     r = task.rewards(state, task.topology(state))
-    assert (r["collision"] == 0).all()
-    assert (r["cohesion"] <= 0).all()
+    assert r["collision"][0].tolist() == [0.0] * 6
+    assert r["cohesion"][0].tolist() == [-0.5, 0.0, 0.0, 0.0, 0.0, -0.5]
 
 
 def test_random_layout_matches_brute_force():
@@ -289,7 +291,8 @@ def test_base_task_has_no_heuristic():
     from scarlib.envs.task import Task
 
     assert Task(n_agents=10).heuristic_actions(torch.zeros(1, 10, 10)) is None
-    assert Flocking(n_agents=10).heuristic_actions(torch.zeros(1, 10, 10)) is not None
+    # no neighbour seen: a zero wanted direction, and flocking has no stay move, so the first move (0, N)
+    assert Flocking(n_agents=10).heuristic_actions(torch.zeros(1, 10, 10)).tolist() == [[0] * 10]
 
 
 def test_leader_heuristic_picks_the_best_matching_move():

@@ -39,18 +39,54 @@ def _same(a, b) -> None:
     assert torch.equal(a.vec, b.vec)
 
 
+def _reference_idx(pos: torch.Tensor, k: int) -> torch.Tensor:
+    """The k nearest other devices ``[B, N, k]`` by a stable full sort (ties by lower index) of squared distances
+    computed here, over every pair: independent of the chunked brute force and of the grid."""
+    diff = pos[:, None, :, :] - pos[:, :, None, :]  # [B, i, j, 2] = pos_j - pos_i
+    d2 = diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]
+    d2.diagonal(dim1=1, dim2=2).fill_(float("inf"))
+    return torch.sort(d2, dim=-1, stable=True).indices[..., :k]
+
+
+def _check_against_reference(pos: torch.Tensor, k: int, symmetric: bool, topo) -> None:
+    """``topo`` (from ``knn``) holds the reference neighbours, nearest first, with their true vectors."""
+    b, n, _ = pos.shape
+    ref = _reference_idx(pos, k)
+    if symmetric:  # the reference edge set closed under reversal, as a dense adjacency
+        want = torch.zeros(b, n, n, dtype=torch.bool).scatter_(2, ref, True)
+        want = want | want.transpose(1, 2)
+        got = torch.zeros(b, n, n, dtype=torch.bool)
+        env, row, _ = torch.nonzero(topo.mask, as_tuple=True)
+        got[env, row, topo.idx[topo.mask]] = True
+        assert torch.equal(got, want)
+        assert topo.idx.shape[-1] == int(want.sum(-1).max()), "K is the maximum degree"
+        assert int(topo.mask.sum()) == int(want.sum()), "no edge twice"
+    else:
+        assert topo.mask.all() and torch.equal(topo.idx, ref)
+    vec = torch.gather(pos, 1, topo.idx.reshape(b, -1, 1).expand(-1, -1, 2)).view(b, n, -1, 2) - pos[:, :, None]
+    assert torch.allclose(topo.vec[topo.mask], vec[topo.mask])
+    assert torch.allclose(topo.dist[topo.mask], vec.norm(dim=-1)[topo.mask])
+    assert (topo.dist.masked_fill(~topo.mask, float("inf")).diff(dim=-1).nan_to_num(0.0) >= 0).all(), "nearest first"
+
+
 @pytest.mark.parametrize("kind", ["uniform", "integer", "duplicates", "clustered", "line"])
-@pytest.mark.parametrize("n", [200, 3000])
+@pytest.mark.parametrize("n", [200, 600, pytest.param(3000, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("symmetric", [False, True])
 def test_grid_equals_bruteforce(kind: str, n: int, symmetric: bool) -> None:
-    b = 3 if n <= 500 else 2
+    """The brute force against an independent full sort (n <= 600), the grid and ``auto`` against the brute
+    force. Below ``GRID_MIN_N`` (n=200) ``auto`` is the brute force and the grid declines every layout, so
+    there the reference is what checks; from n=600 on the grid runs on every layout but the clustered one."""
+    b = 3 if n <= 200 else 2
     pos = _layout(kind, b, n, seed=n + len(kind))
+    grid_ran = T._grid_knn_idx(pos, 5, None) is not None
+    assert grid_ran == (n >= 600 and kind != "clustered"), "the grid itself is compared, not its fallback"
     for k in (1, 5, 8):
         brute = knn(pos, k=k, symmetric=symmetric, method="brute")
-        grid = knn(pos, k=k, symmetric=symmetric, method="grid")
-        auto = knn(pos, k=k, symmetric=symmetric)
-        _same(brute, grid)
-        _same(brute, auto)
+        if n <= 600:
+            _check_against_reference(pos, k, symmetric, brute)
+        _same(brute, knn(pos, k=k, symmetric=symmetric, method="grid"))
+        if k == 5:  # the dispatch: brute below GRID_MIN_N, grid from it on
+            _same(brute, knn(pos, k=k, symmetric=symmetric))
 
 
 def test_grid_uses_its_fast_path_on_spread_layouts(monkeypatch) -> None:

@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _cli import tiny_config
 from torch.nn import functional as F  # noqa: N812
 
 from scarlib.algorithms.base import ACTION, AGENTS, OBS
 from scarlib.algorithms.vdn import NEIGHBOURS, mutual_neighbours, neighbourhood_sum
 from scarlib.runtime.config import build_algorithm, build_env, compose_config, validate_config
-
-FAST = ["experiment=tiny", "logger=[csv]", "progress=false", "trainer.record_eval=false", "threads=1"]
 
 
 def test_mutual_neighbours_by_hand():
@@ -41,10 +40,10 @@ def test_neighbourhood_sum_by_hand():
 
 
 def test_local_loss_is_the_neighbourhood_td_loss():
-    cfg = compose_config([*FAST, "algorithm=vdn_local", "algorithm.loss_function=l2",
-                          "algorithm.batch_size=16"])
+    cfg = tiny_config("algorithm=vdn_local", "algorithm.loss_function=l2", "algorithm.batch_size=16",
+                      record_eval=False)
     assert cfg.algorithm.mixer == "neighbourhood"
-    assert compose_config([*FAST, "algorithm=vdn"]).algorithm.mixer == "team"  # the textbook one stays
+    assert tiny_config("algorithm=vdn", record_eval=False).algorithm.mixer == "team"  # the textbook one stays
     torch.manual_seed(0)
     env = build_env(cfg.task, cfg.observation, cfg.trainer.num_envs, seed=0)
     algo = build_algorithm(cfg, env)
@@ -83,7 +82,7 @@ def test_local_loss_is_the_neighbourhood_td_loss():
 
 def test_unknown_mixer_is_refused():
     with pytest.raises(ValueError, match="algorithm.mixer"):
-        validate_config(compose_config([*FAST, "algorithm=vdn", "algorithm.mixer=qmix"]))
+        validate_config(tiny_config("algorithm=vdn", "algorithm.mixer=qmix", record_eval=False))
 
 
 def test_flocking_preset_uses_the_neighbourhood_mixer():
