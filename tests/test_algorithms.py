@@ -52,7 +52,7 @@ def test_trains_through_the_trainer(tmp_path, task, algorithm, mode, extra):
     rows = _rows(tmp_path)
     assert len(rows) == cfg.trainer.iterations
     assert [int(r["iteration"]) for r in rows] == list(range(1, cfg.trainer.iterations + 1))
-    keys = [*trainer.algorithm.loss_keys, *trainer.algorithm.exploration_keys]
+    keys = [*trainer.algorithm.loss_keys, *trainer.algorithm.diagnostic_keys]
     assert keys and all(k in rows[0] for k in keys)
     for row in rows:
         for k in keys:
@@ -172,7 +172,7 @@ def test_ppo_minibatches_are_clamped_and_count_optimizer_steps(monkeypatch):
     steps.clear()
     algo.update()
     assert len(steps) == 3
-    assert math.isfinite(algo.exploration()["entropy"])
+    assert math.isfinite(algo.diagnostics()["entropy"])
     info = EnvInfo.from_env(env)
     assert info.n_actions == Flocking.n_actions == 8  # experiment=tiny is flocking: N, S, E, W and diagonals
     assert info.n_actions == env.full_action_spec[ACTION].space.n
@@ -296,7 +296,7 @@ def test_update_work_flags_mean_optimizer_steps_for_every_algorithm():
     ppo = _cfg("algorithm=ppo").algorithm
     PPO.set_update_work(ppo, 6000, minibatch_size=400, optimizer_steps=675)
     assert (ppo.minibatch_size, ppo.epochs) == (400, 45)
-    with pytest.raises(ValueError, match=r"--optimizer-steps 100 is not a whole number of PPO epochs of 15"):
+    with pytest.raises(ValueError, match=r"optimizer_steps=100 is not a whole number of PPO epochs of 15"):
         PPO.set_update_work(ppo, 6000, optimizer_steps=100)
     dqn = _cfg("algorithm=dqn").algorithm
     DQN.set_update_work(dqn, 6000, minibatch_size=400, optimizer_steps=675)

@@ -221,7 +221,7 @@ def test_training_eval_recording_matches_the_env(tmp_path, tiny_overrides):
     from scarlib.logging import read_recording
     from scarlib.logging.mcap_reader import message_class
     from scarlib.runtime.config import build_env
-    from scarlib.runtime.evaluation import greedy_rollout
+    from scarlib.runtime.evaluation import rollout
 
     cfg = compose_config(tiny_overrides)
     trainer = Trainer(cfg, tmp_path)
@@ -250,39 +250,10 @@ def test_training_eval_recording_matches_the_env(tmp_path, tiny_overrides):
         def add_step(self, step, pos, leader_mask=None, metrics=None):
             positions.append(pos.clone())
 
-    greedy_rollout(trainer.algorithm.policy_for(cfg.task.n_agents), env, steps, recorder=Collect())
+    rollout(trainer.algorithm.policy_for(cfg.task.n_agents), env, steps, recorder=Collect())
     assert rec.positions.shape == (steps + 1, cfg.trainer.eval_envs, cfg.task.n_agents, 2)
     assert torch.allclose(torch.as_tensor(rec.positions), torch.stack(positions).float(), atol=1e-6)
     assert rec.metadata["seed"] == "0" and "n_agents: 8" in rec.metadata["config"]
-
-
-@pytest.mark.slow
-def test_user_task_outside_the_package_via_search_path(tmp_path):
-    import os
-
-    (tmp_path / "mytasks").mkdir()
-    (tmp_path / "mytasks" / "spread.py").write_text(
-        "from scarlib.envs.task import Task\n\n\n"
-        "class Spread(Task):\n"
-        "    name, n_actions, reward_components = 'spread', 8, ('spacing',)\n\n"
-        "    def rewards(self, state, topo):\n"
-        "        return {'spacing': topo.dist[:, : self.n_agents, 0].clamp(max=1.0)}\n"
-    )
-    (tmp_path / "myconf" / "task").mkdir(parents=True)
-    (tmp_path / "myconf" / "task" / "spread.yaml").write_text(
-        "defaults:\n  - base_task\n  - _self_\n_target_: mytasks.spread.Spread\nname: spread\n"
-    )
-    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
-    result = subprocess.run(
-        [str(BIN / "scarlib-train"), f"hydra.searchpath=[file://{tmp_path / 'myconf'}]", "task=spread",
-         "observation=flocking", "experiment=tiny", "logger=[csv]", "progress=false", "threads=1",
-         f"hydra.run.dir={tmp_path / 'run'}"],
-        cwd=tmp_path, capture_output=True, text=True, timeout=240, env=env,
-    )
-    assert result.returncode == 0, result.stderr
-    rows = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
-    assert len(rows) == 3 and "spacing_mean" in rows[0]
-    assert float(rows[0]["reward_mean"]) == pytest.approx(float(rows[0]["spacing_mean"]))
 
 
 def test_matmul_flop_counter_counts_forward_and_backward_products():

@@ -85,7 +85,8 @@ def test_grid_equals_bruteforce(kind: str, n: int, symmetric: bool) -> None:
         if n <= 600:
             _check_against_reference(pos, k, symmetric, brute)
         _same(brute, knn(pos, k=k, symmetric=symmetric, method="grid"))
-        if k == 5:  # the dispatch: brute below GRID_MIN_N, grid from it on
+        _same(brute, knn(pos, k=k, symmetric=symmetric, method="kdtree"))
+        if k == 5:  # the dispatch: brute below GRID_MIN_N, the kd-tree (scipy is installed here) from it on
             _same(brute, knn(pos, k=k, symmetric=symmetric))
 
 
@@ -117,5 +118,25 @@ def test_small_n_fast_path_with_ties_matches_reference() -> None:
 
 
 def test_knn_rejects_unknown_method() -> None:
-    with pytest.raises(ValueError, match="method"):
-        knn(torch.rand(1, 10, 2), k=3, method="kdtree")
+    with pytest.raises(ValueError, match=r"method='octree' is not valid; allowed values: \['auto', 'brute'"):
+        knn(torch.rand(1, 10, 2), k=3, method="octree")
+
+
+def test_kdtree_uses_its_fast_path_and_falls_back_on_ties(monkeypatch) -> None:
+    """On a spread layout the tree settles almost every row; on an integer lattice (ties everywhere) the rows it
+    cannot prove fall back to the brute force, and both equal the brute force."""
+    from scarlib.aggregate import kdtree
+
+    calls = []
+    real = T._brute_rows
+
+    def spy(positions, rows, k, chunk_elements):
+        calls.append(rows.numel())
+        return real(positions, rows, k, chunk_elements)
+
+    spread, lattice = _layout("uniform", 2, 5000, seed=1), _layout("integer", 2, 1000, seed=2)
+    assert torch.equal(kdtree.kdtree_knn_idx(spread, 5, spy), T._brute_knn_idx(spread, 5, None))
+    assert sum(calls) < 0.01 * 2 * 5000
+    calls.clear()
+    assert torch.equal(kdtree.kdtree_knn_idx(lattice, 5, spy), T._brute_knn_idx(lattice, 5, None))
+    assert sum(calls) > 0.5 * 2 * 1000
