@@ -252,8 +252,8 @@ class Coverage(Task):
         wanted = torch.where(cut_off.unsqueeze(-1), centroid, wanted)
         return self.move_toward(wanted)
 
-    def metric_names(self) -> tuple[str, ...]:
-        return (*super().metric_names(), "connected_fraction", "n_components", "covered_area")
+    def metric_directions(self) -> dict[str, int]:
+        return {**super().metric_directions(), "connected_fraction": 1, "n_components": -1, "covered_area": 1}
 
     def covered_area(self, positions: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
         """Area ``[B]`` of the union of the discs of radius r/2 around the ``keep`` agents (their sensing

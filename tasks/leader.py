@@ -101,8 +101,12 @@ class FollowTheLeader(Task):
     def evaluation_overrides(self) -> dict[str, object]:
         return {"leader_moves": True}  # still while training, moving in evaluation (as the original)
 
-    def metric_names(self) -> tuple[str, ...]:
-        return (*super().metric_names(), "leader_distance_mean")
+    def metric_directions(self) -> dict[str, int]:
+        return {**super().metric_directions(), "leader_distance_mean": -1}
+
+    def markers(self, state: WorldState) -> torch.Tensor:
+        """The scripted leader (drawn apart in recordings and renders)."""
+        return self.sensors(state)["leader"]
 
     def metrics(self, state: WorldState, topo: Topology) -> dict[str, torch.Tensor]:
         out = super().metrics(state, topo)

@@ -252,6 +252,10 @@ class Teams(Task):
         k_nearest = torch.full((b, d), self.k, dtype=torch.long, device=state.positions.device)
         return {"leader": state.extras["leader"], "team": state.extras["team"], "k_nearest": k_nearest}
 
+    def markers(self, state: WorldState) -> torch.Tensor:
+        """The elected leaders (drawn apart in recordings and renders)."""
+        return state.extras["leader"]
+
     # -- structure read-outs --------------------------------------------------------------------
     def own_leader(self, state: WorldState) -> torch.Tensor:
         """Id of each device's leader ``[B, N]``; a device whose leader is not known yet counts as its own."""
@@ -299,8 +303,9 @@ class Teams(Task):
         wanted = torch.where(crowded.unsqueeze(-1), -nearest, wanted)
         return self.move_toward(wanted)
 
-    def metric_names(self) -> tuple[str, ...]:
-        return (*super().metric_names(), "n_teams", "leader_distance_mean", "team_size_std", "leader_churn")
+    def metric_directions(self) -> dict[str, int]:
+        return {**super().metric_directions(), "n_teams": 0, "leader_distance_mean": -1, "team_size_std": 0,
+                "leader_churn": -1}
 
     def metrics(self, state: WorldState, topo: Topology) -> dict[str, torch.Tensor]:
         """Adds: ``n_teams`` (leaders per env), ``leader_distance_mean`` (mean distance to the own leader),

@@ -154,3 +154,23 @@ def test_a_sweep_directory_evaluates_each_of_its_runs(ctde_run, dtde_run, tmp_pa
     (sweep / "1_job" / "run" / "checkpoints" / "last.pt").write_bytes(b"torn")  # one bad run: exit != 0, named
     assert main([f"run_dir={sweep}", "n_agents=[8]", "seeds=2", "steps=2", "record=false"]) == 3
     assert f"1 of 2 runs were not evaluated: {sweep / '1_job' / 'run'}" in capsys.readouterr().err
+
+
+def test_metric_names_and_directions_come_from_the_task(ctde_run, evaluated):
+    from scarlib.tasks.flocking import Flocking
+
+    task = Flocking(n_agents=8)
+    assert evaluated["metrics"] == [*task.metric_names(), "reward_mean", "return"]
+    assert evaluated["metric_directions"] == {**task.metric_directions(), "reward_mean": 1, "return": 1}
+    assert evaluated["metric_directions"]["collision_fraction"] == -1
+    summary = json.loads((ctde_run / "summary.json").read_text())
+    assert summary["metric_directions"] == {**task.metric_directions(), "reward_mean": 1}
+
+
+def test_a_tasks_own_metric_gets_its_own_plot(tmp_path):
+    """The leader task's leader_distance_mean (declared by the task, not known to the plotting code)."""
+    run = _train(tmp_path, ["task=leader"])
+    ev = evaluate_run(run, n_agents=[8], seeds=2, steps=3, record=False, baselines=False)
+    assert ev["metric_directions"]["leader_distance_mean"] == -1
+    assert "eval/leader_distance_mean_n8.png" in ev["plots"]
+    assert (run / "eval" / "leader_distance_mean_n8.png").is_file()

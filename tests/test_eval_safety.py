@@ -96,7 +96,7 @@ def test_bad_arguments_fail_first_and_change_nothing(evaluated, capsys, args, co
 
 def test_failure_midway_keeps_previous_evaluation(evaluated, monkeypatch):
     before = snapshot(evaluated)
-    real = eval_run.greedy_rollout
+    real = eval_run.rollout
     calls = []
 
     def failing(policy, env, steps, recorder=None):
@@ -105,7 +105,7 @@ def test_failure_midway_keeps_previous_evaluation(evaluated, monkeypatch):
             raise RuntimeError("out of memory (simulated)")
         return real(policy, env, steps, recorder)
 
-    monkeypatch.setattr(eval_run, "greedy_rollout", failing)
+    monkeypatch.setattr(eval_run, "rollout", failing)
     with pytest.raises(RuntimeError, match="simulated"):
         evaluate_run(evaluated, n_agents=[8, 12], seeds=3, steps=5, baselines=False)
     assert calls == [8, 12]
@@ -115,7 +115,7 @@ def test_failure_midway_keeps_previous_evaluation(evaluated, monkeypatch):
 
 def test_interrupt_midway_keeps_previous_evaluation(evaluated, monkeypatch):
     before = snapshot(evaluated)
-    real = eval_run.greedy_rollout
+    real = eval_run.rollout
 
     def interrupted(policy, env, steps, recorder=None):
         if recorder is not None and env.task.n_agents == 12:
@@ -124,7 +124,7 @@ def test_interrupt_midway_keeps_previous_evaluation(evaluated, monkeypatch):
             raise KeyboardInterrupt
         return real(policy, env, steps, recorder)
 
-    monkeypatch.setattr(eval_run, "greedy_rollout", interrupted)
+    monkeypatch.setattr(eval_run, "rollout", interrupted)
     assert main([f"run_dir={evaluated}", "n_agents=[8,12]", "seeds=2", "steps=4", "baselines=false"]) == 130
     assert snapshot(evaluated) == before
     assert_consistent(evaluated)

@@ -9,7 +9,7 @@ import pytest
 from _cli import QUIET
 
 from scarlib.runtime.config import build_env, compose_config
-from scarlib.runtime.evaluation import greedy_rollout
+from scarlib.runtime.evaluation import RandomPolicy, rollout
 from scarlib.runtime.trainer import Trainer
 
 SMALL = ["task.n_agents=10", "task.episode_length=30", "trainer.num_envs=4", "trainer.frames_per_batch=120",
@@ -23,8 +23,8 @@ def test_dqn_beats_random_policy_on_small_flocking(tmp_path):
     trainer = Trainer(cfg, tmp_path)
     trainer.run()
     env = build_env(cfg.task, cfg.observation, num_envs=8, seed=777)
-    learned = greedy_rollout(trainer.algorithm.policy_for(10), env, steps=30)["reward_mean"][1:].mean()
+    learned = rollout(trainer.algorithm.policy_for(10), env, steps=30)["reward_mean"][1:].mean()
     env.set_seed(777)
-    random = greedy_rollout(None, env, steps=30)["reward_mean"][1:].mean()
+    random = rollout(RandomPolicy(env), env, steps=30)["reward_mean"][1:].mean()
     print(f"learned {float(learned):.3f} vs random {float(random):.3f}")
     assert learned > random + 0.3, (float(learned), float(random))

@@ -281,7 +281,8 @@ def _fake_run(root: Path, name: str, cfg, seed: int, final: dict[str, float], ev
         w = csv.DictWriter(f, fieldnames=COLUMNS)
         w.writeheader()
         w.writerows(rows)
-    (run / "summary.json").write_text(json.dumps({"seed": seed, "command": f"scarlib-train seed={seed}"}))
+    (run / "summary.json").write_text(json.dumps({"seed": seed, "command": f"scarlib-train seed={seed}",
+                                                  "metric_directions": {"collision_fraction": -1, "reward_mean": 1}}))
     (run / "checkpoints").mkdir()
     (run / "checkpoints" / f"iter_{iterations:06d}.pt").write_bytes(b"")
     if eval_json is not None:

@@ -33,6 +33,10 @@ class WorldState:
     extras: dict[str, torch.Tensor] = field(default_factory=dict)
 
 
+#: The metrics every task reports (the original's exporter, :meth:`Task.metrics`) and their better direction.
+COMMON_METRICS = {"nn_dist_mean": 0, "nn_dist_min": 0, "min_pair_distance": 0, "collision_fraction": -1}
+
+
 class Task:
     """Base class of a swarm task. Subclasses set ``name``, ``n_actions`` and the reward terms.
 
@@ -172,8 +176,18 @@ class Task:
         """Per-agent reward components ``[B, N]``; the reward is their sum."""
         raise NotImplementedError
 
+    def metric_directions(self) -> dict[str, int]:
+        """Every metric :meth:`metrics` reports, in order, and which way is better: +1 higher, -1 lower, 0 neither
+        (a shape measure). The one place a metric is named; evaluation, reports and plots read it from here
+        (through ``eval.json``). A task adding metrics extends the dict of its base."""
+        return dict(COMMON_METRICS)
+
     def metric_names(self) -> tuple[str, ...]:
-        return ("nn_dist_mean", "nn_dist_min", "min_pair_distance", "collision_fraction")
+        return tuple(self.metric_directions())
+
+    def markers(self, state: WorldState) -> torch.Tensor | None:
+        """Devices to draw apart in recordings and renders, ``[B, D]`` bool (e.g. leaders), or None."""
+        return None
 
     def metrics(self, state: WorldState, topo: Topology) -> dict[str, torch.Tensor]:
         """Per-env distance metrics ``[B]`` as the original's exporter defines them."""

@@ -12,15 +12,6 @@ import numpy as np
 
 from scarlib.report.collect import NON_EXPERIMENT_KEYS, Run
 
-EVAL_METRICS = (
-    "nn_dist_mean",
-    "nn_dist_min",
-    "min_pair_distance",
-    "collision_fraction",
-    "leader_distance_mean",
-    "reward_mean",
-    "return",
-)
 # Two-sided 95% Student-t critical values by degrees of freedom (1..30); 1.96 beyond.
 _T95 = [
     12.706,

@@ -43,11 +43,15 @@ def _finish(fig, ax, path: Path, xlabel: str, ylabel: str, title: str, legend: d
 def plot_eval(
     result: Mapping[str, Any], mean_series: Mapping[str, Mapping[str, Any]], out_dir: Path
 ) -> list[Path]:
-    """Per N: min and mean ``d_i`` over time (mean ± std over seeds, δ marked); leader distance if present.
+    """Per N: min and mean ``d_i`` over time (mean ± std over seeds, δ marked), then one figure per metric the
+    task adds to the common ones (``result["metrics"]``, e.g. the leader task's ``leader_distance_mean``).
 
     ``mean_series[N][who][metric] = {"mean": [...], "std": [...]}``
     with ``who`` in policy / random / stand_still / heuristic (the baselines that are there are drawn).
     """
+    from scarlib.envs.task import COMMON_METRICS
+
+    own = [m for m in result.get("metrics", []) if m not in COMMON_METRICS and m not in ("reward_mean", "return")]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     delta = float(result["delta"])
@@ -77,22 +81,16 @@ def plot_eval(
         title = f"{result['task']} — N = {n} (mean ± std over {result.get('seeds', '?')} seeds)"
         written.append(_finish(fig, ax, out_dir / f"nn_dist_n{n}.png", "step",
                                "mean distance to the k nearest neighbours", title, {"fontsize": 7, "ncol": 2}))
-        if "leader_distance_mean" in pol:
+        for metric in (m for m in own if m in pol):
             fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
-            d = pol["leader_distance_mean"]
+            d = pol[metric]
             _band(ax, steps, _arr(d["mean"]), _arr(d["std"]), "policy", color="tab:green")
             for who, style in BASELINE_STYLES:
-                if who in by_who and "leader_distance_mean" in by_who[who]:
-                    ax.plot(
-                        steps,
-                        _arr(by_who[who]["leader_distance_mean"]["mean"]),
-                        linestyle=style,
-                        color="tab:green",
-                        alpha=0.6,
-                        label=who,
-                    )
-            written.append(_finish(fig, ax, out_dir / f"leader_distance_n{n}.png", "step",
-                                   "mean distance to the leader", f"{result['task']} — N = {n}", {"fontsize": 8}))
+                if who in by_who and metric in by_who[who]:
+                    ax.plot(steps, _arr(by_who[who][metric]["mean"]), linestyle=style, color="tab:green", alpha=0.6,
+                            label=who)
+            written.append(_finish(fig, ax, out_dir / f"{metric}_n{n}.png", "step", metric,
+                                   f"{result['task']} — N = {n}", {"fontsize": 8}))
     return written
 
 

@@ -24,7 +24,8 @@ from scarlib.report.plots import (
 
 #: Which way is better, for the metrics that have one (+1: higher, -1: lower); the others (distances whose
 #: target is near δ) get an IQM but no probability of improvement or performance profile.
-DIRECTION = {"return": 1, "reward_mean": 1, "collision_fraction": -1, "leader_distance_mean": -1}
+#: Better directions every evaluation has; each run's eval.json adds its task's (``metric_directions``).
+BASE_DIRECTIONS = {"return": 1, "reward_mean": 1}
 #: The score of the performance profiles: the first of these that every group of a task has.
 PROFILE_METRICS = ("return", "reward_mean")
 
@@ -193,9 +194,7 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> dict[st
             md += ["No evaluation data.", ""]
         for n, metrics in table.items():
             rows = []
-            for k in [*agg.EVAL_METRICS, *sorted(set(metrics) - set(agg.EVAL_METRICS))]:
-                if k not in metrics:
-                    continue
+            for k in metrics:  # the order the evaluation wrote them in: the task's own
                 s = metrics[k]
                 ci = (
                     "—"
@@ -204,10 +203,10 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> dict[st
                 )
                 rows.append([k, f"{fmt(s['mean'])} ± {fmt(s['std'])}", ci, s["n"]])
             md += [f"N = {n}:", ""] + _table(["metric", "mean ± std", "95% CI", "seeds"], rows)
-        base_rows = _baseline_rows(g.runs)
+        base_columns, base_rows = _baseline_rows(g.runs)
         if base_rows:
             md += ["Baselines (eval/eval.json, mean over runs of each run's mean over eval seeds):", ""]
-            md += _table(["baseline", "N", "nn_dist_mean", "nn_dist_min", "collision_fraction"], base_rows)
+            md += _table(["baseline", "N", *base_columns], base_rows)
         first = next((r for r in g.runs if r.eval), None)
         plots = first.eval.get("plots", []) if first and first.eval else []
         for p in plots if isinstance(plots, list) else []:
@@ -305,7 +304,19 @@ def _ci(lo: float, hi: float) -> str:
 
 
 def _metric_order(metrics: Sequence[str]) -> list[str]:
-    return [m for m in agg.EVAL_METRICS if m in metrics] + sorted(set(metrics) - set(agg.EVAL_METRICS))
+    """``metrics`` once each, in the order first seen (the evaluations' own order)."""
+    return list(dict.fromkeys(metrics))
+
+
+def _directions(groups: Sequence[agg.Group]) -> dict[str, int]:
+    """Metric → +1 (higher is better) / -1 (lower), from the runs' eval.json; metrics with no better side left out."""
+    out = dict(BASE_DIRECTIONS)
+    for g in groups:
+        for r in g.runs:
+            for source in (r.summary, r.eval or {}):  # the task's, as the trainer and scarlib-eval wrote them
+                given = source.get("metric_directions") or {}
+                out.update({str(m): int(d) for m, d in given.items() if d in (-1, 1)})
+    return out
 
 
 def _slug(text: str) -> str:
@@ -315,6 +326,7 @@ def _slug(text: str) -> str:
 def _rliable_section(groups: Sequence[agg.Group], data: dict[str, Any], out: Path, fig_dir: Path) -> list[str]:
     """IQM with stratified-bootstrap CIs per group and metric, probability of improvement between the
     groups of a task, performance profiles (rliable); figures under ``fig_dir``; numbers into ``data``."""
+    directions = _directions(groups)
     md = ["## Interquartile mean, probability of improvement, performance profiles", ""]
     ok, why = stats.available()
     data["rliable"] = {"available": ok}
@@ -335,7 +347,7 @@ def _rliable_section(groups: Sequence[agg.Group], data: dict[str, Any], out: Pat
         "(10 for 3 seeds): read these CIs as rough. Probability of improvement P(A better than B) = P(A > B) + "
         "½·P(A = B) over all pairs of their seeds (`metrics.probability_of_improvement`, Mann–Whitney U / "
         "(n_A·n_B)), for the metrics with a better direction ("
-        + ", ".join(f"`{m}` {'higher' if d > 0 else 'lower'}" for m, d in DIRECTION.items())
+        + ", ".join(f"`{m}` {'higher' if d > 0 else 'lower'}" for m, d in directions.items())
         + " is better), its CI from independent stratified resampling of A and B.",
         "",
     ]
@@ -384,7 +396,7 @@ def _rliable_section(groups: Sequence[agg.Group], data: dict[str, Any], out: Pat
         for task, idx in by_task.items():
             for a_pos, ia in enumerate(idx):
                 for ib in idx[a_pos + 1 :]:
-                    for m, sign in DIRECTION.items():
+                    for m, sign in directions.items():
                         va, vb = per_group[ia][n].get(m), per_group[ib][n].get(m)
                         if not va or not vb:
                             continue
@@ -422,28 +434,22 @@ def _rliable_section(groups: Sequence[agg.Group], data: dict[str, Any], out: Pat
     return md
 
 
-def _baseline_rows(runs: Sequence[Run]) -> list[list[Any]]:
+def _baseline_rows(runs: Sequence[Run]) -> tuple[list[str], list[list[Any]]]:
+    """``(columns, rows)``: each baseline's final metrics per N; the columns are the metrics the evaluations list
+    (the task's, in its order)."""
+    columns = _metric_order([str(m) for r in runs for m in (r.eval or {}).get("metrics", []) if m != "return"])
     acc: dict[tuple[str, str], dict[str, list[float]]] = {}
     for r in runs:
         for name, b in ((r.eval or {}).get("baselines") or {}).items():
             for n, s in b.get("summary", {}).items():
-                for k in ("nn_dist_mean", "nn_dist_min", "collision_fraction"):
+                for k in columns:
                     v = s.get(k) if isinstance(s, dict) else None
                     if isinstance(v, dict) and agg._number(v.get("mean")):
                         acc.setdefault((name, n), {}).setdefault(k, []).append(v["mean"])
     rows = []
     for (name, n), m in sorted(acc.items(), key=lambda kv: (kv[0][0], agg._n_key(kv[0][1]))):
-        rows.append(
-            [
-                name,
-                n,
-                *(
-                    fmt(agg.stats(m.get(k, []))["mean"])
-                    for k in ("nn_dist_mean", "nn_dist_min", "collision_fraction")
-                ),
-            ]
-        )
-    return rows
+        rows.append([name, n, *(fmt(agg.stats(m[k])["mean"]) if k in m else "—" for k in columns)])
+    return columns, rows
 
 
 def _clean(obj: Any) -> Any:

@@ -7,7 +7,7 @@ Note that the layouts of one N are drawn for the whole batch at once, so seed ``
 
 Baselines (``baselines=true``):
 
-- ``random``: uniformly random actions (``policy=None`` of :func:`greedy_rollout`).
+- ``random``: uniformly random actions (``RandomPolicy`` of :mod:`scarlib.runtime.evaluation`).
 - ``heuristic``: the task's scripted policy (``Task.heuristic_actions(observation) -> [B, N] long``), when the
   task has one (the method returns None otherwise, and the baseline is left out with a note); its description
   is the first line of the method's docstring.
@@ -47,10 +47,8 @@ from omegaconf import OmegaConf
 
 from scarlib.runtime.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
 from scarlib.runtime.config import build_algorithm, build_env, upgrade_config
-from scarlib.runtime.evaluation import greedy_rollout
+from scarlib.runtime.evaluation import RandomPolicy, rollout
 
-#: Metrics every task reports (the original's exporter); tasks may add more (``leader_distance_mean``).
-CORE_METRICS = ("nn_dist_mean", "nn_dist_min", "min_pair_distance", "collision_fraction")
 DEFAULT_N = (50, 100, 200)
 
 
@@ -468,7 +466,7 @@ def _evaluate(
             recorder = McapRecorder(stage / rel, meta, delta=delta, expected_steps=steps + 1, live=live)
             recordings[str(n)] = str(rel)
         try:
-            series = _series_to_numpy(greedy_rollout(policies[n], env, steps,
+            series = _series_to_numpy(rollout(policies[n], env, steps,
                                                      recorder if recorder is not None else live))
         finally:
             if recorder is not None:
@@ -483,14 +481,15 @@ def _evaluate(
         mean_series[str(n)] = {"policy": _mean_std_series(series)}
 
         if baselines:
-            runs = {"random": _series_to_numpy(greedy_rollout(None, make_env(n), steps))}
+            random_env = make_env(n)
+            runs = {"random": _series_to_numpy(rollout(RandomPolicy(random_env), random_env, steps))}
             if stay is not None:
-                runs["stand_still"] = _series_to_numpy(greedy_rollout(_ConstantPolicy(stay), make_env(n), steps))
+                runs["stand_still"] = _series_to_numpy(rollout(_ConstantPolicy(stay), make_env(n), steps))
             else:
                 runs["stand_still"] = _series_to_numpy(_frozen_rollout(make_env(n), steps))
             if heuristic_description:
                 h_env = make_env(n)
-                runs["heuristic"] = _series_to_numpy(greedy_rollout(_HeuristicPolicy(h_env.task), h_env, steps))
+                runs["heuristic"] = _series_to_numpy(rollout(_HeuristicPolicy(h_env.task), h_env, steps))
             for name, ser in runs.items():
                 entry = base.setdefault(name, {"summary": {}, "mean_series": {}})
                 entry["summary"][str(n)] = summarize(_finals(ser))
@@ -518,6 +517,7 @@ def _evaluate(
     }
     if baselines:
         out["baselines"] = base
+    directions = probe.task.metric_directions()
     out.update(
         {
             "algorithm": str(cfg.algorithm.name),
@@ -528,7 +528,9 @@ def _evaluate(
             "env_seed": env_seed,
             "iteration": int(state["iteration"]),
             "k": int(cfg.task.k),
-            "metrics": sorted(k for k in results[0] if k not in ("n_agents", "seed", "series")),
+            # the task's metrics in its own order, then the episode's reward; each with its better direction
+            "metrics": [k for k in (*directions, "reward_mean", "return") if k in results[0]],
+            "metric_directions": {**directions, "reward_mean": 1, "return": 1},
             "recordings": recordings,
             "notes": notes,
             "command": command,

@@ -1,27 +1,44 @@
-"""Greedy-policy rollouts and the distance metrics of the original's exporter."""
+"""Evaluation rollouts (greedy under :class:`~torchrl.envs.ExplorationType.DETERMINISTIC`) and their metrics."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import step_mdp
 
 
-@torch.no_grad()
-def greedy_rollout(
-    policy: TensorDictModuleBase | None, env, steps: int, recorder: Any = None
-) -> dict[str, torch.Tensor]:
-    """Run ``steps`` steps from a fresh reset; return each metric per step ``[steps + 1, B]``.
-
-    ``policy=None`` draws random actions (a baseline). Row 0 is the spawn layout. ``recorder`` (optional)
-    gets ``add_step(step, positions, leader_mask, metrics)`` every step.
+class RandomPolicy:
+    """Uniformly random actions from the env's action spec (the ``random`` baseline).
 
     Example::
 
-        series = greedy_rollout(algo.policy_for(50), make_env(num_envs=16), steps=100)
+        series = rollout(RandomPolicy(env), env, steps=100)
+    """
+
+    def __init__(self, env) -> None:
+        self.env = env
+
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        return self.env.rand_action(td)
+
+
+@torch.no_grad()
+def rollout(
+    policy: TensorDictModuleBase | Callable[[TensorDictBase], TensorDictBase], env, steps: int,
+    recorder: Any = None,
+) -> dict[str, torch.Tensor]:
+    """Run ``policy`` (its greedy action: deterministic exploration) for ``steps`` steps from a fresh reset; return
+    each metric per step ``[steps + 1, B]``. Row 0 is the spawn layout. ``recorder`` (optional) gets
+    ``add_step(step, positions, leader_mask, metrics)`` every step, the task's markers as the mask.
+
+    Example::
+
+        series = rollout(algo.policy_for(50), make_env(num_envs=16), steps=100)
         series["nn_dist_mean"][-1].mean()
     """
     series: dict[str, list[torch.Tensor]] = {}
@@ -33,15 +50,14 @@ def greedy_rollout(
         for key, value in metrics.items():
             series.setdefault(key, []).append(value.detach().cpu())
         if recorder is not None:
-            leader = env.task.sensors(env.state).get("leader")
-            recorder.add_step(step, env.state.positions, leader_mask=leader,
+            recorder.add_step(step, env.state.positions, leader_mask=env.task.markers(env.state),
                               metrics={k: float(v.mean()) for k, v in metrics.items()})
 
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset()
         observe(0, None)
         for t in range(1, steps + 1):
-            td = policy(td) if policy is not None else env.rand_action(td)
+            td = policy(td)
             td = env.step(td)
             observe(t, td.get(("next", "agents", "reward")))
             td = step_mdp(td)

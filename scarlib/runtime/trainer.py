@@ -39,7 +39,7 @@ from scarlib.runtime.checkpoint import (
 )
 from scarlib.runtime.collector_state import pending_observation, restore_pending_observation
 from scarlib.runtime.config import build_algorithm, build_env, upgrade_config, validate_config
-from scarlib.runtime.evaluation import final_metrics, greedy_rollout
+from scarlib.runtime.evaluation import final_metrics, rollout
 from scarlib.runtime.export import export_policy
 from scarlib.runtime.rundir import RunLock, write_failure
 
@@ -47,7 +47,6 @@ if TYPE_CHECKING:
     from scarlib.logging.live import LiveView
 
 TIMING_COLUMNS = ["iteration", "wall_s", "collect_s", "train_s", "eval_s", "agent_steps_per_s"]
-EVAL_METRICS = ("nn_dist_mean", "nn_dist_min", "min_pair_distance", "collision_fraction", "reward_mean")
 
 
 log = logging.getLogger("scarlib.train")
@@ -158,7 +157,7 @@ class Trainer:
             from hydra.utils import instantiate
 
             self.callbacks.append(instantiate(cfg.mode.gossip))
-        eval_keys = list(EVAL_METRICS) + [k for k in self.env.task.metric_names() if k not in EVAL_METRICS]
+        eval_keys = [*self.env.task.metric_names(), "reward_mean"]
         self.columns = (["iteration", "frames", "agent_steps", "reward_mean"]
                         + [f"{c}_mean" for c in self.components]
                         + list(self.algorithm.loss_keys) + list(self.algorithm.diagnostic_keys)
@@ -229,7 +228,7 @@ class Trainer:
             recorder = McapRecorder(path, metadata=meta, delta=float(self.env.task.delta),
                                     expected_steps=self.eval_steps + 1, live=self.live)
         try:
-            series = greedy_rollout(policy, self.eval_env, self.eval_steps,
+            series = rollout(policy, self.eval_env, self.eval_steps,
                                     recorder=recorder if recorder is not None else self.live)
         finally:
             if recorder is not None:
@@ -460,7 +459,8 @@ class Trainer:
         summary = {
             "status": "finished", "iteration": self.iteration,
             "seed": self.cfg.seed, "frames": self.frames, "agent_steps": self.frames * agent_steps_per_frame,
-            "wall_s": self.wall_s, "final": self.final, "eval": self.last_eval, "versions": versions(),
+            "wall_s": self.wall_s, "final": self.final, "eval": self.last_eval,
+            "metric_directions": {**self.env.task.metric_directions(), "reward_mean": 1}, "versions": versions(),
             "git_commit": git_commit(), "command": self.command, "python_executable": sys.executable,
         }
         write_atomically(self.run_dir / "summary.json", json.dumps(summary, indent=2).encode())
