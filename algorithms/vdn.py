@@ -114,7 +114,7 @@ class VDN(DQN):
 
     supported_modes = ("ctde",)
 
-    def __init__(self, *, double_dqn: bool = False, mixer: str = "team", **kwargs: Any) -> None:
+    def __init__(self, *, double_dqn: bool, mixer: str, **kwargs: Any) -> None:
         self.mixer_kind = choose("algorithm.mixer", mixer, MIXERS)
         super().__init__(double_dqn=double_dqn, **kwargs)
 

@@ -10,7 +10,23 @@ defaults:
   - experiment: default
 
 seed: 0
-device: cpu
+device: cpu               # or cuda, cuda:<index>
+threads: 0                # torch intra-op threads; 0 = one per core
+progress: true
+logger: [csv, tensorboard]   # any of csv, tensorboard, wandb, mlflow
+live: false               # serve the recordings' channels to the Foxglove app while training
+live_port: 8765           # 0: any free port
+trainer:                  # the training budget; experiment presets change it
+  iterations: 60
+  num_envs: 8
+  frames_per_batch: 800   # env frames per iteration (one frame = one step of one env, all agents)
+  eval_every: 20          # iterations between periodic evaluations; 0: none
+  eval_envs: 4
+  eval_seed: 12345
+  eval_steps: null        # null: the task's episode length
+  checkpoint_every: 20    # iterations; 0: only at the end
+  keep_checkpoints: 3
+  record_eval: true       # recordings/eval_iter*.mcap of the periodic evaluations
 
 hydra:
   callbacks:

@@ -94,7 +94,7 @@ class Coverage(Task):
 
     Example::
 
-        task = Coverage(n_agents=50, comm_range=0.6)
+        task = build_task(compose_config(["task=coverage"]).task, comm_range=0.6)
         state = task.spawn(2, torch.Generator().manual_seed(0))
         state.extras["connected_count"]        # [2, 51]: 50.0 on every device while all are linked to the base
     """
@@ -106,12 +106,12 @@ class Coverage(Task):
 
     def __init__(
         self,
-        comm_range: float = 0.6,
-        max_hops: int = 64,
-        structure_rounds: int = 4,
-        spawn_rounds: int = 60,
-        spread_weight: float = 1.0,
-        connectivity_weight: float = 1.0,
+        comm_range: float,
+        max_hops: int,
+        structure_rounds: int,
+        spawn_rounds: int,
+        spread_weight: float,
+        connectivity_weight: float,
         **kwargs,
     ) -> None:
         kwargs.setdefault("spawn_half_side", 1.0)

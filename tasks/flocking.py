@@ -13,7 +13,7 @@ class Flocking(Task):
 
     Example::
 
-        task = Flocking(n_agents=50, delta=0.2)
+        task = build_task(compose_config(["task=flocking"]).task, delta=0.2)
         state = task.spawn(2, torch.Generator().manual_seed(0))
         r = task.rewards(state, task.topology(state))   # {"cohesion": [2, 50], "collision": [2, 50]}
     """
@@ -22,7 +22,7 @@ class Flocking(Task):
     n_actions = 8
     reward_components = ("cohesion", "collision")
 
-    def __init__(self, cohesion_weight: float = 1.0, collision_weight: float = 1.0, **kwargs) -> None:
+    def __init__(self, cohesion_weight: float, collision_weight: float, **kwargs) -> None:
         self.cohesion_weight = cohesion_weight
         self.collision_weight = collision_weight
         super().__init__(**kwargs)

@@ -16,7 +16,7 @@ class FollowTheLeader(Task):
 
     Example::
 
-        task = FollowTheLeader(n_agents=50)
+        task = build_task(compose_config(["task=leader"]).task)
         state = task.spawn(1, torch.Generator().manual_seed(0))
         task.sensors(state)["leader"].sum()      # tensor(1): only the leader device senses it
     """
@@ -28,11 +28,11 @@ class FollowTheLeader(Task):
 
     def __init__(
         self,
-        leader_moves: bool = False,
-        change_every: int = 10,
-        leader_step_size: float | None = None,
-        collision_weight: float = 1.0,
-        leader_distance_weight: float = 1.0,
+        leader_moves: bool,
+        change_every: int,
+        leader_step_size: float | None,
+        collision_weight: float,
+        leader_distance_weight: float,
         **kwargs,
     ) -> None:
         self.leader_moves = leader_moves

@@ -169,7 +169,7 @@ class Teams(Task):
 
     Example::
 
-        task = Teams(n_agents=50, grain=2.0)
+        task = build_task(compose_config(["task=teams"]).task, grain=2.0)
         state = task.spawn(4, torch.Generator().manual_seed(0))
         task.sensors(state)["leader"].sum(-1)      # number of teams in each env
         task.own_leader(state)                     # [4, 50] id of each device's leader
@@ -182,11 +182,11 @@ class Teams(Task):
 
     def __init__(
         self,
-        grain: float = 2.0,
-        structure_rounds: int = 2,
-        spawn_rounds: int = 30,
-        collision_weight: float = 1.0,
-        leader_distance_weight: float = 1.0,
+        grain: float,
+        structure_rounds: int,
+        spawn_rounds: int,
+        collision_weight: float,
+        leader_distance_weight: float,
         **kwargs,
     ) -> None:
         self.grain = grain

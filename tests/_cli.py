@@ -46,6 +46,14 @@ def task_config(task: str):
     return compose_config([f"task={task}"])
 
 
+def make_task(task: str, **overrides):
+    """The task ``task=<task>`` as its YAML configures it, with ``overrides`` (task constructors take every value
+    they need: the config holds them)."""
+    from scarlib.runtime.config import build_task
+
+    return build_task(task_config(task).task, **overrides)
+
+
 def tiny_config(*overrides: str, record_eval: bool = True):
     """The composed config of ``experiment=tiny`` (quiet, one thread) with ``overrides`` on top."""
     from scarlib.runtime.config import compose_config

@@ -139,3 +139,28 @@ def test_make_env_composes_scarlibs_config_inside_a_users_hydra_app(tmp_path):
         env = scarlib.make_env("leader", n_agents=12)
         assert env.task.name == "leader" and env.n_agents == 12
         assert GlobalHydra.instance().hydra is outer, "the user's Hydra state is restored"
+
+
+def test_a_training_value_is_written_once_in_yaml():
+    """Training schemas declare types and domains only (no default values but the class they configure); every
+    group option and preset composes with no key left unset, so each value lives in a YAML file."""
+    import dataclasses
+    from importlib.resources import files
+
+    from omegaconf import MISSING, OmegaConf
+
+    from scarlib.runtime import schema
+
+    structural = {"_target_", "name", "gossip", "trainer", "resume"}
+    commands = {schema.EvalConfig, schema.ReportConfig, schema.BenchConfig}
+    for node in {*schema.SCHEMAS.values(), schema.Config, schema.TrainerConfig} - commands:
+        for f in dataclasses.fields(node):
+            if f.name not in structural:
+                assert f.default is MISSING and f.default_factory is dataclasses.MISSING, f"{node.__name__}.{f.name}"
+    conf = files("scarlib.conf")
+    options = [[]] + [[f"{g.name}={p.name.removesuffix('.yaml')}"] for g in conf.iterdir()
+                      if g.is_dir() and g.name not in ("hydra", "__pycache__")
+                      for p in g.iterdir() if p.name.endswith(".yaml")]
+    assert len(options) > 25
+    for overrides in options:
+        assert OmegaConf.missing_keys(compose_config(overrides)) == set(), overrides

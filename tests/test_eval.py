@@ -14,6 +14,7 @@ from scarlib.runtime.checkpoint import CheckpointError
 from scarlib.runtime.config import compose_config
 from scarlib.runtime.eval_run import EvalError, evaluate_run
 from scarlib.runtime.trainer import Trainer
+from tests._cli import make_task
 
 FAST = ["experiment=tiny", "logger=[csv]", "progress=false", "algorithm.updates_per_iteration=2", "threads=1"]
 METRICS = ("nn_dist_mean", "nn_dist_min", "min_pair_distance", "collision_fraction")
@@ -157,9 +158,8 @@ def test_a_sweep_directory_evaluates_each_of_its_runs(ctde_run, dtde_run, tmp_pa
 
 
 def test_metric_names_and_directions_come_from_the_task(ctde_run, evaluated):
-    from scarlib.tasks.flocking import Flocking
 
-    task = Flocking(n_agents=8)
+    task = make_task("flocking", n_agents=8)
     assert evaluated["metrics"] == [*task.metric_names(), "reward_mean", "return"]
     assert evaluated["metric_directions"] == {**task.metric_directions(), "reward_mean": 1, "return": 1}
     assert evaluated["metric_directions"]["collision_fraction"] == -1

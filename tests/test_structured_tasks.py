@@ -16,8 +16,9 @@ from torchrl.envs.utils import check_env_specs, step_mdp
 import scarlib
 from scarlib.aggregate import AggregateEngine
 from scarlib.envs.task import WorldState
-from scarlib.tasks.coverage import Coverage, coverage_observation
-from scarlib.tasks.teams import Teams, teams_observation
+from scarlib.tasks.coverage import coverage_observation
+from scarlib.tasks.teams import teams_observation
+from tests._cli import make_task
 
 
 # -- references ------------------------------------------------------------------------------------------------
@@ -62,7 +63,7 @@ def points_of(state: WorldState, b: int = 0) -> list[tuple[float, float]]:
 
 
 def converged_teams(n=24, grain=2.0, seed=0, rounds=80):
-    task = Teams(n_agents=n, grain=grain, spawn_rounds=rounds)
+    task = make_task("teams", n_agents=n, grain=grain, spawn_rounds=rounds)
     state = task.spawn(2, torch.Generator().manual_seed(seed))
     return task, state
 
@@ -176,7 +177,7 @@ def test_teams_churn_counts_flips_and_stays_put_when_still():
 
 
 def test_teams_heuristic_by_hand():
-    task = Teams(n_agents=10)
+    task = make_task("teams", n_agents=10)
     k = task.k
     obs = torch.zeros(1, 4, 2 * k + 3)
     obs[0, :, :2] = torch.tensor([1.0, 0.0])  # nearest neighbour 1 away, to the east
@@ -207,7 +208,7 @@ def test_teams_env_specs_partial_reset_and_state_carry():
 
 # -- coverage --------------------------------------------------------------------------------------------------
 def coverage_world(points, n_agents, comm_range=0.6, rounds=60):
-    task = Coverage(n_agents=n_agents, comm_range=comm_range, spawn_rounds=rounds)
+    task = make_task("coverage", n_agents=n_agents, comm_range=comm_range, spawn_rounds=rounds)
     pos = torch.tensor([points], dtype=torch.float32)
     state = WorldState(pos, torch.zeros(1, dtype=torch.long))
     return task, task._update_structure(state, rounds, fresh=True)
@@ -254,7 +255,7 @@ def test_coverage_count_tracks_a_cut_within_max_hops_rounds():
 
 
 def test_coverage_covered_area_by_hand():
-    task = Coverage(n_agents=10, comm_range=0.6)
+    task = make_task("coverage", n_agents=10, comm_range=0.6)
     pos = torch.tensor([[[0.0, 0.0], [5.0, 5.0], [5.05, 5.0]]])
     keep = torch.tensor([[True, True, False]])
     disc = math.pi * 0.3**2
@@ -263,7 +264,7 @@ def test_coverage_covered_area_by_hand():
 
 
 def test_coverage_heuristic_by_hand():
-    task = Coverage(n_agents=10)
+    task = make_task("coverage", n_agents=10)
     k = task.k
     obs = torch.zeros(1, 3, 2 * k + 1)
     obs[0, :, -1] = 1.0

@@ -13,8 +13,8 @@ import torch
 from scarlib.aggregate import knn
 from scarlib.aggregate.lib import distance_to
 from scarlib.envs.task import WorldState
-from scarlib.tasks.flocking import Flocking
-from scarlib.tasks.leader import FollowTheLeader, LinkedFollowTheLeader
+from scarlib.tasks.leader import LinkedFollowTheLeader
+from tests._cli import make_task, task_config
 
 DELTA = 0.2
 K = 5
@@ -47,7 +47,7 @@ def hexagon(radius):
 
 
 def check_flocking(points, task=None):
-    task = task or Flocking(n_agents=len(points))
+    task = task or make_task("flocking", n_agents=len(points))
     state = world(points)
     r = task.rewards(state, task.topology(state))
     assert set(r) == {"cohesion", "collision"}
@@ -99,7 +99,7 @@ def test_boundaries_exactly_at_delta_give_zero():
     # d_max == δ (no cohesion penalty) and d_min == δ (no collision), in exact binary arithmetic: six agents
     # 0.5 apart on a line, δ = 0.5, k = 2. Every d_min is 0.5 = δ. The inner agents' two nearest are both at
     # 0.5 (d_max = δ: zero); the ends' second nearest is at 1.0 (d_max = 1.0 > δ: -(1.0 - 0.5) = -0.5).
-    task = Flocking(n_agents=6, delta=0.5, k=2)
+    task = make_task("flocking", n_agents=6, delta=0.5, k=2)
     points = [(0.5 * i, 0.0) for i in range(6)]
     state = world(points)
     r = task.rewards(state, task.topology(state))
@@ -115,7 +115,7 @@ def test_random_layout_matches_brute_force():
 
 def test_weights_scale_components():
     points = [(0.1 * i, 0.0) for i in range(6)]
-    task = Flocking(n_agents=6, cohesion_weight=2.0, collision_weight=0.5)
+    task = make_task("flocking", n_agents=6, cohesion_weight=2.0, collision_weight=0.5)
     state = world(points)
     r = task.rewards(state, task.topology(state))
     assert r["cohesion"][0, 0].item() == pytest.approx(2.0 * -(0.5 - 0.2), abs=1e-5)
@@ -125,7 +125,7 @@ def test_weights_scale_components():
 @pytest.mark.parametrize("floor", [-10.0, -3.0])
 def test_collision_log_floor_same_spot(floor):
     points = [(0.0, 0.0), (0.0, 0.0), (0.15, 0.0), (0.0, 0.15), (-0.15, 0.0), (0.0, -0.15)]
-    task = Flocking(n_agents=6, collision_floor=floor)
+    task = make_task("flocking", n_agents=6, collision_floor=floor)
     state = world(points)
     r = task.rewards(state, task.topology(state))
     col = r["collision"][0]
@@ -142,7 +142,7 @@ def test_leader_distance_and_collision():
     followers = [(0.1 * i, 0.0) for i in range(6)]
     leader = (3.0, 4.0)  # far from everyone: never among a follower's 5 nearest
     points = [*followers, leader]
-    task = FollowTheLeader(n_agents=6)
+    task = make_task("leader", n_agents=6)
     state = world(points)
     r = task.rewards(state, task.topology(state))
     assert set(r) == {"collision", "distance_to_leader"}
@@ -151,12 +151,12 @@ def test_leader_distance_and_collision():
         assert r["distance_to_leader"][0, i].item() == pytest.approx(-math.dist(p, leader), abs=1e-5)
         assert r["collision"][0, i].item() == pytest.approx(ref_collision(knn_dists(points, i)[0]), abs=1e-5)
     assert r["distance_to_leader"][0, 0].item() == pytest.approx(-5.0, abs=1e-5)  # 3-4-5 triangle
-    weighted = FollowTheLeader(n_agents=6, leader_distance_weight=0.5)
+    weighted = make_task("leader", n_agents=6, leader_distance_weight=0.5)
     assert weighted.rewards(state, task.topology(state))["distance_to_leader"][0, 0].item() == pytest.approx(-2.5)
 
 
 def test_leader_sensor_marks_only_the_leader():
-    task = FollowTheLeader(n_agents=7)
+    task = make_task("leader", n_agents=7)
     state = task.spawn(2, torch.Generator().manual_seed(0))
     assert state.positions.shape == (2, 8, 2)
     s = task.sensors(state)["leader"]
@@ -167,7 +167,7 @@ def test_leader_sensor_marks_only_the_leader():
 # -- spawn ----------------------------------------------------------------------------------------
 @pytest.mark.parametrize("n, half", [(50, 5.0), (100, 5 * math.sqrt(2)), (200, 10.0), (8, 5 * math.sqrt(8 / 50))])
 def test_spawn_square_grows_with_sqrt_n(n, half):
-    task = Flocking(n_agents=n)
+    task = make_task("flocking", n_agents=n)
     assert task.spawn_extent == pytest.approx(half, rel=1e-6)
     pos = task.spawn(20, torch.Generator().manual_seed(1)).positions
     assert pos.shape == (20, n, 2)
@@ -178,7 +178,7 @@ def test_spawn_square_grows_with_sqrt_n(n, half):
 
 
 def test_spawn_seeded():
-    task = FollowTheLeader(n_agents=10)
+    task = make_task("leader", n_agents=10)
     a = task.spawn(3, torch.Generator().manual_seed(5)).positions
     b = task.spawn(3, torch.Generator().manual_seed(5)).positions
     c = task.spawn(3, torch.Generator().manual_seed(6)).positions
@@ -199,9 +199,9 @@ MOVE_NAMES = {  # thesis order: N, S, E, W, NE, NW, SE, SW
 }
 
 
-@pytest.mark.parametrize("task_cls, n_actions", [(Flocking, 8), (FollowTheLeader, 9)])
-def test_each_move_displaces_by_step_per_axis(task_cls, n_actions):
-    task = task_cls(n_agents=n_actions)  # one agent per action
+@pytest.mark.parametrize("task_name, n_actions", [("flocking", 8), ("leader", 9)])
+def test_each_move_displaces_by_step_per_axis(task_name, n_actions):
+    task = make_task(task_name, n_agents=n_actions)  # one agent per action
     assert task.n_actions == n_actions
     state = task.spawn(1, torch.Generator().manual_seed(0))
     actions = torch.arange(n_actions).view(1, -1)
@@ -217,7 +217,7 @@ def test_each_move_displaces_by_step_per_axis(task_cls, n_actions):
 
 
 def test_leader_still_while_training():
-    task = FollowTheLeader(n_agents=6)
+    task = make_task("leader", n_agents=6)
     g = torch.Generator().manual_seed(0)
     state = task.spawn(2, g)
     start = state.positions[:, 6].clone()
@@ -228,7 +228,7 @@ def test_leader_still_while_training():
 
 @pytest.mark.parametrize("h", [1, 3])
 def test_moving_leader_changes_direction_every_h_steps(h):
-    task = FollowTheLeader(n_agents=6, leader_moves=True, change_every=h)
+    task = make_task("leader", n_agents=6, leader_moves=True, change_every=h)
     g = torch.Generator().manual_seed(0)
     state = task.spawn(4, g)
     stay = torch.full((4, 6), 8)
@@ -250,7 +250,7 @@ def test_moving_leader_changes_direction_every_h_steps(h):
 
 
 def test_leader_step_size_override():
-    task = FollowTheLeader(n_agents=6, leader_moves=True, leader_step_size=0.2)
+    task = make_task("leader", n_agents=6, leader_moves=True, leader_step_size=0.2)
     g = torch.Generator().manual_seed(0)
     state = task.spawn(3, g)
     new = task.move(state, torch.full((3, 6), 8), g)
@@ -262,7 +262,7 @@ def test_leader_step_size_override():
 # -- metrics --------------------------------------------------------------------------------------
 def test_metrics_on_fixed_layout():
     points = [(0.1 * i, 0.0) for i in range(6)]
-    task = Flocking(n_agents=6)
+    task = make_task("flocking", n_agents=6)
     state = world(points)
     m = task.metrics(state, task.topology(state))
     means = [sum(knn_dists(points, i)) / 5 for i in range(6)]
@@ -272,7 +272,7 @@ def test_metrics_on_fixed_layout():
     close = world([(0.12 * i, 0.0) for i in range(3)] + [(5.0 + 0.05 * i, 0.0) for i in range(3)])
     # agents 3..5 are 0.05 < δ/2 from their nearest, agents 0..2 are 0.12 away
     assert task.metrics(close, task.topology(close))["collision_fraction"].item() == pytest.approx(0.5)
-    lt = FollowTheLeader(n_agents=6)
+    lt = make_task("leader", n_agents=6)
     ls = world([*points, (3.0, 4.0)])
     assert lt.metrics(ls, lt.topology(ls))["leader_distance_mean"].item() == pytest.approx(
         sum(math.dist(p, (3.0, 4.0)) for p in points) / 6, abs=1e-5
@@ -290,9 +290,10 @@ def leader_obs(directions):
 def test_base_task_has_no_heuristic():
     from scarlib.envs.task import Task
 
-    assert Task(n_agents=10).heuristic_actions(torch.zeros(1, 10, 10)) is None
+    common = {k: v for k, v in task_config("flocking").task.items() if k in Task.__init__.__code__.co_varnames}
+    assert Task(**{**common, "n_agents": 10, "name": None}).heuristic_actions(torch.zeros(1, 10, 10)) is None
     # no neighbour seen: a zero wanted direction, and flocking has no stay move, so the first move (0, N)
-    assert Flocking(n_agents=10).heuristic_actions(torch.zeros(1, 10, 10)).tolist() == [[0] * 10]
+    assert make_task("flocking", n_agents=10).heuristic_actions(torch.zeros(1, 10, 10)).tolist() == [[0] * 10]
 
 
 def test_leader_heuristic_picks_the_best_matching_move():
@@ -300,7 +301,7 @@ def test_leader_heuristic_picks_the_best_matching_move():
     # (1, .1): E (cos .995) beats NE (.774);  (-1, -1.2): SW (cos .996) beats S (.768), W (.640)
     # (0, -3): S;  (.3, .29): NE (cos .99997) beats E (.72);  (0, 0): no direction -> stay
     directions = [(1.0, 0.1), (-1.0, -1.2), (0.0, -3.0), (0.3, 0.29), (0.0, 0.0), (-0.05, 0.5)]
-    actions = FollowTheLeader(n_agents=10).heuristic_actions(leader_obs(directions))
+    actions = make_task("leader", n_agents=10).heuristic_actions(leader_obs(directions))
     assert actions.dtype == torch.long
     assert actions.tolist() == [[2, 7, 1, 4, 8, 0]]
 
@@ -308,7 +309,7 @@ def test_leader_heuristic_picks_the_best_matching_move():
 def test_leader_heuristic_ignores_the_neighbour_vectors():
     obs = leader_obs([(0.0, 1.0)])
     obs[0, 0, :10] = torch.tensor([-0.1, 0.0] * 5)  # a neighbour far too close on the west: still N
-    assert FollowTheLeader(n_agents=10).heuristic_actions(obs).tolist() == [[0]]
+    assert make_task("leader", n_agents=10).heuristic_actions(obs).tolist() == [[0]]
 
 
 def flocking_obs(rows):
@@ -333,13 +334,13 @@ def test_flocking_heuristic_hand_computed():
         # every neighbour exactly at δ: flocking has no stay move, so toward the mean (0.2, 0.05) -> E
         [(0.2, 0.0), (0.0, 0.2), (0.2, 0.0), (0.2, 0.0), (0.2, -0.2 + 1e-9)],
     ]
-    actions = Flocking(n_agents=10).heuristic_actions(flocking_obs(rows))
+    actions = make_task("flocking", n_agents=10).heuristic_actions(flocking_obs(rows))
     assert actions.dtype == torch.long
     assert actions.tolist() == [[3, 4, 1, 4, 2]]
 
 
 def test_heuristics_are_batched_and_documented():
-    for task in (Flocking(n_agents=10), FollowTheLeader(n_agents=10)):
+    for task in (make_task("flocking", n_agents=10), make_task("leader", n_agents=10)):
         obs = torch.randn(3, 10, 2 * K + (2 if task.name == "leader" else 0))
         actions = task.heuristic_actions(obs)
         assert actions.shape == (3, 10) and actions.dtype == torch.long
@@ -375,7 +376,7 @@ def clump_layout():
 
 
 def test_leader_graph_keeps_the_k_nearest_first():
-    task = LinkedFollowTheLeader(n_agents=15)
+    task = make_task("leader_linked", n_agents=15)
     state = world(clump_layout())
     sym, directed = task.topology(state), knn(state.positions, k=K)
     assert sym.idx.shape[-1] > K
@@ -390,7 +391,7 @@ def test_symmetric_links_give_a_clump_its_route_to_the_leader():
     from scarlib.aggregate import run_program, sense
     from scarlib.envs.observation import neighbour_vectors_and_leader
 
-    task = LinkedFollowTheLeader(n_agents=15)
+    task = make_task("leader_linked", n_agents=15)
     state = world(clump_layout())
     sensors = task.sensors(state)
     program = lambda: distance_to(sense("leader"))  # noqa: E731

@@ -31,7 +31,7 @@ class Spread(Task):
     def rewards(self, state, topo):
         return {"spacing": -(topo.dist[:, : self.n_agents, 0] - self.pull).abs()}
 '''
-SPREAD_YAML = ("defaults:\n  - /schema_task@_here_\n  - _self_\n"
+SPREAD_YAML = ("defaults:\n  - /schema_task@_here_\n  - /task_common@_here_\n  - _self_\n"
                "_target_: mytasks.spread.Spread\nname: spread\npull: 0.5\n")
 
 
@@ -118,3 +118,10 @@ def test_train_then_evaluate_without_the_module_says_so(user_task):
     assert "task._target_=mytasks.spread.Spread cannot be imported" in evaluated.stderr
     assert "Traceback" not in evaluated.stderr
     assert not (run / "eval").exists()
+
+
+def test_values_missing_from_the_yaml_are_named(user_task):
+    (user_task / "myconf" / "task" / "spread.yaml").write_text(SPREAD_YAML.replace("  - /task_common@_here_\n", ""))
+    with pytest.raises(ValueError, match=r"^task.collision_floor, task.delta, .*task.step_size: no value set; .*"
+                                         r"/task_common@_here_"):
+        validate_config(_compose(user_task))

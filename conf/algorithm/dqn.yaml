@@ -19,3 +19,5 @@ eps_end: 0.05
 eps_anneal_iterations: 40
 clip_mode: value
 grad_clip: 1.0
+tau: 0.005                 # soft-update rate (target_update: soft)
+max_updates_per_iteration: null   # a cap on optimizer steps per iteration, for quick checks

@@ -16,3 +16,5 @@ minibatch_size: 100
 critic: local
 normalize_advantage: true
 grad_clip: 1.0
+loss_critic_type: smooth_l1
+max_updates_per_iteration: null

@@ -9,8 +9,6 @@ trainer:
   num_envs: 16
   frames_per_batch: 1600
   eval_every: 10
-  eval_envs: 4
-  checkpoint_every: 20
 algorithm:
   minibatch_size: 100
   epochs: 4

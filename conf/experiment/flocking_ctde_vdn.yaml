@@ -10,8 +10,4 @@ defaults:
   - override /mode: ctde
 trainer:
   iterations: 100
-  num_envs: 8
-  frames_per_batch: 800
   eval_every: 10
-  eval_envs: 4
-  checkpoint_every: 20

@@ -16,8 +16,4 @@ algorithm:
   eps_anneal_iterations: 10
 trainer:
   iterations: 40
-  num_envs: 8
-  frames_per_batch: 800
   eval_every: 10
-  eval_envs: 4
-  checkpoint_every: 20

@@ -4,16 +4,10 @@
 # linked to the base, 0 for a cut-off agent). 9 actions.
 defaults:
   - /schema_coverage@_here_
+  - /task_common@_here_
   - _self_
 
-n_agents: 50
-k: 5
-delta: 0.2
-step_size: 0.05
 spawn_half_side: 1.0    # compact spawn (grows with sqrt(N)): the swarm starts as one network
-spawn_reference_n: 50
-episode_length: 100
-collision_floor: -10.0
 comm_range: 0.6         # r: devices within r are linked
 max_hops: 64            # a route to the base longer than this counts as cut off
 structure_rounds: 4     # rounds of the structure program (G, C, G) per env step; its state carries over

@@ -42,7 +42,7 @@ class Task:
 
     Example::
 
-        task = Flocking(n_agents=50)
+        task = build_task(compose_config(["task=flocking"]).task)   # or make_env("flocking")
         state = task.spawn(4, torch.Generator().manual_seed(0))
         topo = task.topology(state)            # 5-NN graph of every env
     """
@@ -57,14 +57,14 @@ class Task:
 
     def __init__(
         self,
-        n_agents: int = 50,
-        k: int = 5,
-        delta: float = 0.2,
-        step_size: float = 0.05,
-        spawn_half_side: float = 5.0,
-        spawn_reference_n: int = 50,
-        episode_length: int = 100,
-        collision_floor: float = -10.0,
+        n_agents: int,
+        k: int,
+        delta: float,
+        step_size: float,
+        spawn_half_side: float,
+        spawn_reference_n: int,
+        episode_length: int,
+        collision_floor: float,
         name: str | None = None,
     ) -> None:
         if name is not None and name != self.name:

@@ -1,5 +1,9 @@
 """Structured-config schemas: every YAML group is backed by a dataclass in Hydra's ConfigStore.
 
+A value is written once: the schema declares each key's type and domain, the YAML files set the values (a
+training schema has no defaults but the class it configures; the commands' schemas hold their own defaults, their
+YAML files only Hydra's settings).
+
 A typo (``algorithm.lrr=1``) or a wrong type fails at load with Hydra's own message naming the key. Each field's
 value domain (range or closed choice) is declared here with :func:`ranged` / :func:`one_of`, and
 :func:`check_domains` enforces them before any work starts, naming the key and what is allowed.
@@ -128,33 +132,33 @@ LOGGER_NAMES = ("csv", "tensorboard", "wandb", "mlflow")
 class TaskConfig:
     _target_: str = MISSING
     name: str = MISSING
-    n_agents: int = ranged(50, 1)
-    k: int = ranged(5, 1)
-    delta: float = positive(0.2)
-    step_size: float = positive(0.05)
-    spawn_half_side: float = positive(5.0)  # half side at spawn_reference_n agents; grows with sqrt(N)
-    spawn_reference_n: int = ranged(50, 1)
-    episode_length: int = ranged(100, 1)
-    collision_floor: float = ranged(-10.0, -INF, 0, high_open=True)  # lower bound of the 2·ln(d/δ) collision term
+    n_agents: int = ranged(MISSING, 1)
+    k: int = ranged(MISSING, 1)
+    delta: float = positive()
+    step_size: float = positive()
+    spawn_half_side: float = positive()  # half side at spawn_reference_n agents; grows with sqrt(N)
+    spawn_reference_n: int = ranged(MISSING, 1)
+    episode_length: int = ranged(MISSING, 1)
+    collision_floor: float = ranged(MISSING, -INF, 0, high_open=True)  # lower bound of the 2·ln(d/δ) collision term
 
 
 @dataclass
 class FlockingConfig(TaskConfig):
     _target_: str = "scarlib.tasks.flocking.Flocking"
     name: str = "flocking"
-    cohesion_weight: float = ranged(1.0, 0)
-    collision_weight: float = ranged(1.0, 0)
+    cohesion_weight: float = ranged(MISSING, 0)
+    collision_weight: float = ranged(MISSING, 0)
 
 
 @dataclass
 class LeaderConfig(TaskConfig):
     _target_: str = "scarlib.tasks.leader.FollowTheLeader"
     name: str = "leader"
-    leader_moves: bool = False
-    change_every: int = ranged(10, 1)  # h: steps between the moving leader's direction changes
-    leader_step_size: float | None = positive(None)
-    collision_weight: float = ranged(1.0, 0)
-    leader_distance_weight: float = ranged(1.0, 0)
+    leader_moves: bool = MISSING
+    change_every: int = ranged(MISSING, 1)  # h: steps between the moving leader's direction changes
+    leader_step_size: float | None = positive()
+    collision_weight: float = ranged(MISSING, 0)
+    leader_distance_weight: float = ranged(MISSING, 0)
 
 
 # -- observation ---------------------------------------------------------------------------------
@@ -163,34 +167,34 @@ class ObservationConfig:
     _target_: str = "scarlib.envs.observation.Observation"
     name: str = MISSING
     program: str = MISSING  # dotted path of the aggregate program
-    rounds_per_step: int = ranged(1, 1)
-    requires: list[str] = field(default_factory=list)  # sensors the program reads
+    rounds_per_step: int = ranged(MISSING, 1)
+    requires: list[str] = MISSING  # sensors the program reads
 
 
 # -- model / mode --------------------------------------------------------------------------------
 @dataclass
 class ModelConfig:
-    hidden: list[int] = ranged(low=1, factory=lambda: [64, 64])  # each layer's width
-    activation: str = one_of("relu", *ACTIVATION_NAMES)
-    input_size: int | None = ranged(None, 1)  # None: taken from the observation spec
+    hidden: list[int] = ranged(MISSING, low=1)  # each layer's width
+    activation: str = one_of(MISSING, *ACTIVATION_NAMES)
+    input_size: int | None = ranged(MISSING, 1)  # None: taken from the observation spec
     # "widening": scarlib.algorithms.layers.Linear (a faster weight gradient for widening layers on some CPUs;
     # same results up to float rounding order); "torch": nn.Linear
-    linear: str = one_of("torch", "torch", "widening")
+    linear: str = one_of(MISSING, "torch", "widening")
 
 
 @dataclass
 class ModeConfig:
     name: str = MISSING
     share_params: bool = MISSING  # one homogeneous policy (ctde) or one parameter set per agent (dtde)
-    gossip: Any = None  # federated modes: the parameter-gossip callback (GossipConfig)
+    gossip: Any = None  # federated modes only: the parameter-gossip callback (GossipConfig)
 
 
 @dataclass
 class GossipConfig:
     _target_: str = "scarlib.runtime.federated.Gossip"
-    every: int = ranged(1, 0)  # training iterations between exchanges; 0 never gossips (= dtde)
-    mixing: float = ranged(0.5, 0, 1, low_open=True)  # step toward the neighbours' Metropolis average
-    k: int | None = ranged(None, 1)  # gossip graph's k (symmetrised k-NN of env 0); None: the task's k
+    every: int = ranged(MISSING, 0)  # training iterations between exchanges; 0 never gossips (= dtde)
+    mixing: float = ranged(MISSING, 0, 1, low_open=True)  # step toward the neighbours' Metropolis average
+    k: int | None = ranged(MISSING, 1)  # gossip graph's k (symmetrised k-NN of env 0); None: the task's k
 
 
 @dataclass
@@ -203,76 +207,71 @@ class FederatedModeConfig(ModeConfig):
 class AlgorithmConfig:
     _target_: str = MISSING
     name: str = MISSING
-    lr: float = positive(5e-4)
-    gamma: float = ranged(0.9, 0, 1)
-    optimizer: str = one_of("rmsprop", *OPTIMIZER_NAMES)
+    lr: float = positive()
+    gamma: float = ranged(MISSING, 0, 1)
+    optimizer: str = one_of(MISSING, *OPTIMIZER_NAMES)
     # clipping threshold of the gradients: of their global norm (clip_mode=norm), or of each value (clip_mode=value,
     # the original's); 0 turns clipping off
-    grad_clip: float = ranged(1.0, 0)
-    max_updates_per_iteration: int | None = ranged(None, 1)  # caps optimizer steps per iteration (quick checks)
+    grad_clip: float = ranged(MISSING, 0)
+    max_updates_per_iteration: int | None = ranged(MISSING, 1)  # caps optimizer steps per iteration (quick checks)
 
 
 @dataclass
 class DQNConfig(AlgorithmConfig):
-    """Modern defaults; ``algorithm=dqn_original`` restores the original's hyper-parameters."""
+    """Values in ``conf/algorithm/dqn.yaml``; ``algorithm=dqn_original`` has the original's hyper-parameters."""
 
     _target_: str = "scarlib.algorithms.dqn.DQN"
     name: str = "dqn"
-    lr: float = positive(1e-3)
-    optimizer: str = one_of("adam", *OPTIMIZER_NAMES)
-    batch_size: int = ranged(64, 1)  # frames per minibatch (each frame holds all N agents' transitions)
-    buffer_size: int = ranged(20_000, 1)  # frames
-    updates_per_iteration: int = ranged(100, 1)
-    loss_function: str = one_of("smooth_l1", "l1", "l2", "smooth_l1")
-    double_dqn: bool = True
-    target_update: str = one_of("hard", "hard", "soft")
-    target_update_interval: int = ranged(100, 1)  # optimizer steps between hard syncs
-    tau: float = ranged(0.005, 0, 1, low_open=True)  # soft-update rate
-    eps_init: float = ranged(0.9, 0, 1)
-    eps_end: float = ranged(0.05, 0, 1)
-    eps_anneal_iterations: int = ranged(40, 0)  # linear decay from eps_init to eps_end over this many iterations
-    clip_mode: str = one_of("value", "value", "norm")
+    batch_size: int = ranged(MISSING, 1)  # frames per minibatch (each frame holds all N agents' transitions)
+    buffer_size: int = ranged(MISSING, 1)  # frames
+    updates_per_iteration: int = ranged(MISSING, 1)
+    loss_function: str = one_of(MISSING, "l1", "l2", "smooth_l1")
+    double_dqn: bool = MISSING
+    target_update: str = one_of(MISSING, "hard", "soft")
+    target_update_interval: int = ranged(MISSING, 1)  # optimizer steps between hard syncs
+    tau: float = ranged(MISSING, 0, 1, low_open=True)  # soft-update rate
+    eps_init: float = ranged(MISSING, 0, 1)
+    eps_end: float = ranged(MISSING, 0, 1)
+    eps_anneal_iterations: int = ranged(MISSING, 0)  # linear decay from eps_init to eps_end over this many iterations
+    clip_mode: str = one_of(MISSING, "value", "norm")
 
 
 @dataclass
 class VDNConfig(DQNConfig):
     _target_: str = "scarlib.algorithms.vdn.VDN"
     name: str = "vdn"
-    double_dqn: bool = False  # QMixerLoss has no double-Q variant
-    mixer: str = one_of("team", "team", "neighbourhood")  # team: textbook Σ over all N; neighbourhood: vdn_local
+    double_dqn: bool = MISSING  # QMixerLoss has no double-Q variant
+    mixer: str = one_of(MISSING, "team", "neighbourhood")  # team: textbook Σ over all N; neighbourhood: vdn_local
 
 
 @dataclass
 class PPOConfig(AlgorithmConfig):
     _target_: str = "scarlib.algorithms.ppo.PPO"
     name: str = "ppo"
-    lr: float = positive(3e-4)
-    gamma: float = ranged(0.99, 0, 1)
-    optimizer: str = one_of("adam", *OPTIMIZER_NAMES)
-    lmbda: float = ranged(0.95, 0, 1)
-    clip_epsilon: float = positive(0.2)
-    entropy_coef: float = ranged(0.01, 0)
-    critic_coef: float = ranged(1.0, 0)
-    epochs: int = ranged(4, 1)
-    minibatch_size: int = ranged(100, 1)  # frames
-    critic: str = one_of("local", "local", "centralized")  # local (IPPO) | centralized (MAPPO)
-    normalize_advantage: bool = True
-    loss_critic_type: str = one_of("smooth_l1", "l1", "l2", "smooth_l1")
+    lmbda: float = ranged(MISSING, 0, 1)
+    clip_epsilon: float = positive()
+    entropy_coef: float = ranged(MISSING, 0)
+    critic_coef: float = ranged(MISSING, 0)
+    epochs: int = ranged(MISSING, 1)
+    minibatch_size: int = ranged(MISSING, 1)  # frames
+    critic: str = one_of(MISSING, "local", "centralized")  # local (IPPO) | centralized (MAPPO)
+    normalize_advantage: bool = MISSING
+    loss_critic_type: str = one_of(MISSING, "l1", "l2", "smooth_l1")
 
 
 # -- trainer budget (set by experiment presets) --------------------------------------------------
 @dataclass
 class TrainerConfig:
-    iterations: int = ranged(60, 1)
-    num_envs: int = ranged(8, 1)
-    frames_per_batch: int = ranged(800, 1)  # env frames per iteration (one frame = one step of one env, all agents)
-    eval_every: int = ranged(20, 0)  # iterations; 0 disables periodic evaluation
-    eval_envs: int = ranged(4, 1)
-    eval_seed: int = ranged(12345, 0, MAX_SEED)
-    eval_steps: int | None = ranged(None, 1)  # None: the task's episode length
-    checkpoint_every: int = ranged(20, 0)  # iterations; 0: only at the end
-    keep_checkpoints: int = ranged(3, 1)
-    record_eval: bool = True
+    iterations: int = ranged(MISSING, 1)
+    num_envs: int = ranged(MISSING, 1)
+    frames_per_batch: int = ranged(MISSING, 1)  # env frames per iteration (one frame = one step of one env, all agents)
+    eval_every: int = ranged(MISSING, 0)  # iterations; 0 disables periodic evaluation
+    eval_envs: int = ranged(MISSING, 1)
+    eval_seed: int = ranged(MISSING, 0, MAX_SEED)
+    eval_steps: int | None = ranged(MISSING, 1)  # None: the task's episode length
+    checkpoint_every: int = ranged(MISSING, 0)  # iterations; 0: only at the end
+    keep_checkpoints: int = ranged(MISSING, 1)
+    record_eval: bool = MISSING
 
 
 @dataclass
@@ -283,14 +282,14 @@ class Config:
     mode: Any = MISSING
     model: Any = MISSING
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
-    seed: int = ranged(0, 0, MAX_SEED)
-    device: str = "cpu"
-    threads: int = ranged(0, 0)  # torch intra-op threads; 0 = one per core
-    progress: bool = True
-    logger: list[str] = one_of(None, *LOGGER_NAMES, factory=lambda: ["csv", "tensorboard"])
-    live: bool = False  # serve the recording channels to the Foxglove app while the run goes on
-    live_port: int = ranged(8765, 0, 65535)  # 0: any free port (logged)
-    resume: str | None = None
+    seed: int = ranged(MISSING, 0, MAX_SEED)
+    device: str = MISSING
+    threads: int = ranged(MISSING, 0)  # torch intra-op threads; 0 = one per core
+    progress: bool = MISSING
+    logger: list[str] = one_of(MISSING, *LOGGER_NAMES)
+    live: bool = MISSING  # serve the recording channels to the Foxglove app while the run goes on
+    live_port: int = ranged(MISSING, 0, 65535)  # 0: any free port (logged)
+    resume: str | None = None  # a run directory or checkpoint to continue (a command-line setting)
 
 
 #: Schema nodes, stored outside every config group so that they are not options (``--help`` does not list them and
@@ -318,11 +317,11 @@ class TeamsConfig(TaskConfig):
 
     _target_: str = "scarlib.tasks.teams.Teams"
     name: str = "teams"
-    grain: float = positive(2.0)  # g: shortest-path distance between leaders is >= g
-    structure_rounds: int = ranged(2, 1)  # structure-program rounds per env step
-    spawn_rounds: int = ranged(30, 1)  # structure-program rounds at spawn
-    collision_weight: float = ranged(1.0, 0)
-    leader_distance_weight: float = ranged(1.0, 0)
+    grain: float = positive()  # g: shortest-path distance between leaders is >= g
+    structure_rounds: int = ranged(MISSING, 1)  # structure-program rounds per env step
+    spawn_rounds: int = ranged(MISSING, 1)  # structure-program rounds at spawn
+    collision_weight: float = ranged(MISSING, 0)
+    leader_distance_weight: float = ranged(MISSING, 0)
 
 
 @dataclass
@@ -331,13 +330,13 @@ class CoverageConfig(TaskConfig):
 
     _target_: str = "scarlib.tasks.coverage.Coverage"
     name: str = "coverage"
-    spawn_half_side: float = positive(1.0)
-    comm_range: float = positive(0.6)  # r: devices within r are linked
-    max_hops: int = ranged(64, 1)  # routes to the base longer than this count as cut off
-    structure_rounds: int = ranged(4, 1)  # structure-program rounds per env step
-    spawn_rounds: int = ranged(60, 1)  # structure-program rounds at spawn
-    spread_weight: float = ranged(1.0, 0)
-    connectivity_weight: float = ranged(1.0, 0)
+    spawn_half_side: float = positive()
+    comm_range: float = positive()  # r: devices within r are linked
+    max_hops: int = ranged(MISSING, 1)  # routes to the base longer than this count as cut off
+    structure_rounds: int = ranged(MISSING, 1)  # structure-program rounds per env step
+    spawn_rounds: int = ranged(MISSING, 1)  # structure-program rounds at spawn
+    spread_weight: float = ranged(MISSING, 0)
+    connectivity_weight: float = ranged(MISSING, 0)
 
 
 # -- commands other than training -----------------------------------------------------------------

@@ -1,0 +1,10 @@
+# The values of the keys every task has (scarlib.runtime.schema.TaskConfig), at the thesis' code scale; each task's
+# YAML extends it after its own schema (`- /task_common@_here_`) and may change any of them.
+n_agents: 50
+k: 5                    # neighbours each agent senses
+delta: 0.2              # δ: the target distance
+step_size: 0.05         # a move per axis per step
+spawn_half_side: 5.0    # half side of the spawn square at spawn_reference_n agents; grows with sqrt(N)
+spawn_reference_n: 50
+episode_length: 100
+collision_floor: -10.0  # lower bound of the 2·ln(d/δ) collision term
