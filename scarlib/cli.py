@@ -142,6 +142,13 @@ def _train(cfg: DictConfig) -> float | None:
     configure_cpu(trainer.cfg.threads)  # process-wide, so set here (a resume: the run's own setting)
     try:
         summary = trainer.run()
+    except KeyboardInterrupt:  # Ctrl-C: the run directory stays as the last checkpoint left it, resumable
+        message = f"interrupted after iteration {trainer.iteration}; {trainer.kept()}; continue with resume={run_dir}"
+        if sweep:
+            print(f"error: job {hc.job.num}: {message}; the sweep stops", file=sys.stderr)
+            raise
+        _fail(message, 130)
+        return None
     except RunFinished as done:
         print(str(done), file=sys.stderr)
         return None

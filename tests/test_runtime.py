@@ -109,10 +109,10 @@ def test_kill_and_resume_matches_uninterrupted_run(tmp_path, uninterrupted, sig)
     assert final == json.loads((uninterrupted / "summary.json").read_text())["final"]
     if sig != signal.SIGINT:  # SIGKILL, and SIGTERM (default action; a recorder's handler re-raises it): death by it
         assert proc.returncode == -sig, (proc.returncode, err[-3000:])
-    elif proc.returncode not in (-signal.SIGINT, 128 + signal.SIGINT) or "Traceback" in err:
-        # Known (the runtime's to fix): Ctrl-C mid-training ends with a KeyboardInterrupt traceback (exit 1),
-        # or, landing inside the collector, with a misleading "Collector has no TensorDict '_carrier'" (exit 3).
-        pytest.xfail(f"SIGINT: exit {proc.returncode}, stderr ends {err.strip().splitlines()[-1:]}")
+    else:  # Ctrl-C: exit 130 with one line saying what is kept and how to continue
+        assert proc.returncode == 128 + signal.SIGINT and "Traceback" not in err, (proc.returncode, err[-3000:])
+        last = err.strip().splitlines()[-1]
+        assert last.startswith("error: interrupted after iteration ") and f"resume={killed}" in last, last
 
 
 @pytest.mark.slow

@@ -63,6 +63,9 @@ def write_atomically(path: Path, data: bytes) -> None:
     except OSError as err:
         tmp.unlink(missing_ok=True)
         raise storage_error(err, path) from err
+    except BaseException:  # Ctrl-C mid-write: the old file stays, the partial one goes
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def save_checkpoint(state: dict[str, Any], directory: Path, iteration: int, keep: int = 3) -> Path:

@@ -37,7 +37,7 @@ from scarlib.runtime.checkpoint import (
     storage_error,
     write_atomically,
 )
-from scarlib.runtime.collector_state import pending_observation, restore_pending_observation
+from scarlib.runtime.collector_state import CollectorStateError, pending_observation, restore_pending_observation
 from scarlib.runtime.config import build_algorithm, build_env, upgrade_config, validate_config
 from scarlib.runtime.evaluation import final_metrics, rollout
 from scarlib.runtime.export import export_policy
@@ -263,7 +263,7 @@ class Trainer:
         if saved:
             raise CheckpointError(f"the checkpoint holds state of callbacks {sorted(saved)} that this run lacks")
 
-    def _kept(self) -> str:
+    def kept(self) -> str:
         """What is left on disk to resume from, said truthfully."""
         if self.last_checkpoint is None:
             return "no checkpoint was written yet (nothing to resume from)"
@@ -274,7 +274,7 @@ class Trainer:
             if isinstance(value, float) and not np.isfinite(value):
                 raise NumericError(
                     f"{key}={value} at iteration {iteration}: a non-finite value reached a loss or metric; "
-                    f"the run stopped and {self._kept()}"
+                    f"the run stopped and {self.kept()}"
                 )
 
     def _batches(self, collector: Collector):
@@ -296,7 +296,10 @@ class Trainer:
         """Turn a failure inside torch into a :class:`NumericError` when the policy's outputs are non-finite."""
         from torchrl.envs.utils import set_exploration_type
 
-        td = pending_observation(collector)
+        try:
+            td = pending_observation(collector)
+        except CollectorStateError:  # the failure left the collector without a pending step: not a numeric one
+            return
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             out = self.algorithm.collection_policy(td)
         leaves = out.values(include_nested=True, leaves_only=True)
@@ -304,7 +307,7 @@ class Trainer:
             return
         raise NumericError(
             f"the policy's outputs are non-finite at iteration {self.iteration} ({stage} failed: "
-            f"{str(err).splitlines()[0]}); the run stopped and {self._kept()}"
+            f"{str(err).splitlines()[0]}); the run stopped and {self.kept()}"
         ) from None
 
     def _check_space(self) -> None:
@@ -317,7 +320,7 @@ class Trainer:
                                f"{need}; nothing was changed", str(self.run_dir))
 
     def _write_failure(self, error: BaseException) -> None:
-        write_failure(self.run_dir, error, self.iteration, self._kept(), self.command)
+        write_failure(self.run_dir, error, self.iteration, self.kept(), self.command)
 
     # -- the loop -------------------------------------------------------------------------------
     def run(self, resume: str | Path | None = None) -> dict[str, Any]:
@@ -394,7 +397,7 @@ class Trainer:
                 try:
                     losses = self.algorithm.update()
                 except NumericError as err:
-                    raise NumericError(f"{err} (iteration {self.iteration}); the run stopped and {self._kept()}"
+                    raise NumericError(f"{err} (iteration {self.iteration}); the run stopped and {self.kept()}"
                                        ) from None
                 except (RuntimeError, ValueError) as err:
                     self._raise_if_non_finite(collector, err, "the update")
