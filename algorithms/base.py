@@ -29,10 +29,19 @@ AGENTS = "agents"
 OBS = (AGENTS, "observation")
 ACTION = (AGENTS, "action")
 
-ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "gelu": nn.GELU,
-                                           "silu": nn.SiLU, "leaky_relu": nn.LeakyReLU}
-OPTIMIZERS: dict[str, type[torch.optim.Optimizer]] = {"adam": torch.optim.Adam, "rmsprop": torch.optim.RMSprop,
-                                                      "sgd": torch.optim.SGD}
+ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "relu": nn.ReLU,
+    "tanh": nn.Tanh,
+    "elu": nn.ELU,
+    "gelu": nn.GELU,
+    "silu": nn.SiLU,
+    "leaky_relu": nn.LeakyReLU,
+}
+OPTIMIZERS: dict[str, type[torch.optim.Optimizer]] = {
+    "adam": torch.optim.Adam,
+    "rmsprop": torch.optim.RMSprop,
+    "sgd": torch.optim.SGD,
+}
 
 
 @dataclass(frozen=True)
@@ -111,15 +120,29 @@ class Algorithm(ABC):
     diagnostic_keys: tuple[str, ...] = ()
     #: The optimizer step over the learnable parameters (built by each subclass's ``__init__``).
     gradient_step: GradientStep
+
     @classmethod
-    def set_update_work(cls, algorithm_cfg: Any, frames_per_batch: int, minibatch_size: int | None = None,
-                        optimizer_steps: int | None = None) -> None:
+    def set_update_work(
+        cls,
+        algorithm_cfg: Any,
+        frames_per_batch: int,
+        minibatch_size: int | None = None,
+        optimizer_steps: int | None = None,
+    ) -> None:
         """Set, in ``algorithm_cfg``, the minibatch size (frames) and the number of optimizer steps per iteration:
         the same quantities for every algorithm (scarlib-bench's ``minibatch_size``/``optimizer_steps``)."""
         raise NotImplementedError(f"{cls.__name__} does not declare how to set its update work")
 
-    def __init__(self, *, env: EnvInfo, mode: Mapping[str, Any], model: Mapping[str, Any], name: str,
-                 device: str = "cpu", max_updates_per_iteration: int | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        env: EnvInfo,
+        mode: Mapping[str, Any],
+        model: Mapping[str, Any],
+        name: str,
+        device: str = "cpu",
+        max_updates_per_iteration: int | None = None,
+    ) -> None:
         if mode["name"] not in self.supported_modes:
             raise ValueError(
                 f"algorithm={name} does not support mode={mode['name']}; allowed modes for {name}: "
@@ -164,8 +187,10 @@ class Algorithm(ABC):
         params = list(self.gradient_step.params)
         wrong = [tuple(p.shape) for p in params if p.dim() == 0 or p.shape[0] != self.env.n_agents]
         if wrong:
-            raise ValueError(f"algorithm={self.name} optimizes parameters that are not per agent {wrong[:3]}; "
-                             "it cannot run in a federated mode")
+            raise ValueError(
+                f"algorithm={self.name} optimizes parameters that are not per agent {wrong[:3]}; "
+                "it cannot run in a federated mode"
+            )
         return params
 
     # -- learning -------------------------------------------------------------------------------
@@ -219,8 +244,10 @@ def load_replay_buffer_state(buffer: ReplayBuffer, state: dict[str, Any]) -> Non
 
 
 #: clip(params, max_value, total_norm): the norm clipper reuses the gradient norm the finiteness check computed
-CLIPPERS = {"value": lambda params, max_value, total_norm: nn.utils.clip_grad_value_(params, max_value),
-            "norm": nn.utils.clip_grads_with_norm_}
+CLIPPERS = {
+    "value": lambda params, max_value, total_norm: nn.utils.clip_grad_value_(params, max_value),
+    "norm": nn.utils.clip_grads_with_norm_,
+}
 
 
 class NumericError(RuntimeError):
@@ -259,15 +286,18 @@ class GradientStep:
         grads = [p.grad for p in self.params if p.grad is not None]
         norm = nn.utils.get_total_norm(grads)
         if not torch.isfinite(norm):
-            raise NumericError(f"the gradient norm is {norm.item()} at optimizer step {self.steps}; "
-                               "no update was applied")
+            raise NumericError(
+                f"the gradient norm is {norm.item()} at optimizer step {self.steps}; no update was applied"
+            )
         if self.max_value > 0:
             self.clip(self.params, self.max_value, norm)
         try:
             self.optimizer.step()
         except RuntimeError as err:  # e.g. Adam's step size overflows float32 for a huge lr
-            raise NumericError(f"the optimizer step failed at optimizer step {self.steps} ({err}; "
-                               f"algorithm.lr={self.lr})") from None
+            raise NumericError(
+                f"the optimizer step failed at optimizer step {self.steps} ({err}; algorithm.lr={self.lr})"
+            ) from None
         if not torch.isfinite(nn.utils.get_total_norm(self.params)):
-            raise NumericError(f"the parameters became non-finite at optimizer step {self.steps} "
-                               f"(algorithm.lr={self.lr} is too large)")
+            raise NumericError(
+                f"the parameters became non-finite at optimizer step {self.steps} (algorithm.lr={self.lr} is too large)"
+            )

@@ -29,8 +29,14 @@ from scarlib.algorithms.base import (
 ACTION_VALUE = (AGENTS, "action_value")
 CHOSEN_VALUE = (AGENTS, "chosen_action_value")
 #: The keys a transition needs; the rest of the collected batch is not stored.
-TRANSITION_KEYS = [OBS, ACTION, ("next", OBS), ("next", AGENTS, "reward"), ("next", AGENTS, "done"),
-                   ("next", AGENTS, "terminated")]
+TRANSITION_KEYS = [
+    OBS,
+    ACTION,
+    ("next", OBS),
+    ("next", AGENTS, "reward"),
+    ("next", AGENTS, "done"),
+    ("next", AGENTS, "terminated"),
+]
 
 
 class DQN(Algorithm):
@@ -48,9 +54,15 @@ class DQN(Algorithm):
 
     loss_keys = ("loss_qvalue",)
     diagnostic_keys = ("epsilon",)
+
     @classmethod
-    def set_update_work(cls, algorithm_cfg: Any, frames_per_batch: int, minibatch_size: int | None = None,
-                        optimizer_steps: int | None = None) -> None:
+    def set_update_work(
+        cls,
+        algorithm_cfg: Any,
+        frames_per_batch: int,
+        minibatch_size: int | None = None,
+        optimizer_steps: int | None = None,
+    ) -> None:
         """One optimizer step per sampled minibatch: ``updates_per_iteration`` steps of ``batch_size`` frames."""
         if minibatch_size:
             algorithm_cfg.batch_size = minibatch_size
@@ -85,8 +97,12 @@ class DQN(Algorithm):
         self.updates_per_iteration = updates_per_iteration
         self.value_net = self._make_value_net(self.env)
         self.exploration_module = EGreedyModule(
-            spec=self.env.action_spec, eps_init=float(eps_init), eps_end=float(eps_end),
-            annealing_num_steps=max(1, eps_anneal_iterations), action_key=ACTION, device=self.device,
+            spec=self.env.action_spec,
+            eps_init=float(eps_init),
+            eps_end=float(eps_end),
+            annealing_num_steps=max(1, eps_anneal_iterations),
+            action_key=ACTION,
+            device=self.device,
         )
         self._policy = TensorDictSequential(self.value_net, self.exploration_module)
         self.loss = self._make_loss(loss_function, double_dqn)
@@ -94,10 +110,12 @@ class DQN(Algorithm):
         choose("algorithm.target_update", target_update, ("hard", "soft"))
         self.target_updater = (
             HardUpdate(self.loss, value_network_update_interval=target_update_interval)
-            if target_update == "hard" else SoftUpdate(self.loss, tau=tau)
+            if target_update == "hard"
+            else SoftUpdate(self.loss, tau=tau)
         )
-        self.gradient_step = GradientStep(self.loss.parameters(), optimizer=optimizer, lr=lr, clip_mode=clip_mode,
-                                          max_value=grad_clip)
+        self.gradient_step = GradientStep(
+            self.loss.parameters(), optimizer=optimizer, lr=lr, clip_mode=clip_mode, max_value=grad_clip
+        )
         self.optimizer = self.gradient_step.optimizer
         self.buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(buffer_size, device=self.device),
@@ -110,16 +128,28 @@ class DQN(Algorithm):
         net = make_mlp(env, env.n_actions, self.model, share_params=self.mode["share_params"]).to(self.device)
         q = TensorDictModule(net, in_keys=[OBS], out_keys=[ACTION_VALUE])
         greedy = QValueModule(
-            action_value_key=ACTION_VALUE, out_keys=[ACTION, ACTION_VALUE, CHOSEN_VALUE],
+            action_value_key=ACTION_VALUE,
+            out_keys=[ACTION, ACTION_VALUE, CHOSEN_VALUE],
             action_space="categorical",
         )
         return TensorDictSequential(q, greedy)
 
     def _make_loss(self, loss_function: str, double_dqn: bool) -> LossModule:
-        loss = DQNLoss(self.value_net, loss_function=loss_function, delay_value=True, double_dqn=double_dqn,
-                       action_space=self.env.action_spec)
-        loss.set_keys(action_value=ACTION_VALUE, action=ACTION, value=CHOSEN_VALUE,
-                      reward=(AGENTS, "reward"), done=(AGENTS, "done"), terminated=(AGENTS, "terminated"))
+        loss = DQNLoss(
+            self.value_net,
+            loss_function=loss_function,
+            delay_value=True,
+            double_dqn=double_dqn,
+            action_space=self.env.action_spec,
+        )
+        loss.set_keys(
+            action_value=ACTION_VALUE,
+            action=ACTION,
+            value=CHOSEN_VALUE,
+            reward=(AGENTS, "reward"),
+            done=(AGENTS, "done"),
+            terminated=(AGENTS, "terminated"),
+        )
         return loss
 
     @property

@@ -56,9 +56,15 @@ class PPO(Algorithm):
 
     loss_keys = ("loss_objective", "loss_critic", "loss_entropy")
     diagnostic_keys = ("entropy",)
+
     @classmethod
-    def set_update_work(cls, algorithm_cfg: Any, frames_per_batch: int, minibatch_size: int | None = None,
-                        optimizer_steps: int | None = None) -> None:
+    def set_update_work(
+        cls,
+        algorithm_cfg: Any,
+        frames_per_batch: int,
+        minibatch_size: int | None = None,
+        optimizer_steps: int | None = None,
+    ) -> None:
         """``epochs`` x (frames_per_batch // minibatch_size) optimizer steps: ``optimizer_steps`` must be a whole
         number of epochs (BenchMARL's MAPPO: 6,000 frames, minibatch 400, 675 steps = 45 epochs)."""
         if minibatch_size:
@@ -99,25 +105,41 @@ class PPO(Algorithm):
         choose("algorithm.loss_critic_type", loss_critic_type, ("l1", "l2", "smooth_l1"))
         self.epochs, self.minibatch_size = epochs, minibatch_size
         self.actor = self._make_actor(self.env)
-        critic_net = make_mlp(self.env, 1, self.model, share_params=self.mode["share_params"],
-                              centralized=self.critic_kind == "centralized").to(self.device)
+        critic_net = make_mlp(
+            self.env,
+            1,
+            self.model,
+            share_params=self.mode["share_params"],
+            centralized=self.critic_kind == "centralized",
+        ).to(self.device)
         self.critic = TensorDictModule(critic_net, in_keys=[OBS], out_keys=[VALUE])
         self.loss = ClipPPOLoss(
-            self.actor, self.critic, clip_epsilon=clip_epsilon, entropy_bonus=True,
-            entropy_coeff=entropy_coef, critic_coeff=critic_coef, loss_critic_type=loss_critic_type,
+            self.actor,
+            self.critic,
+            clip_epsilon=clip_epsilon,
+            entropy_bonus=True,
+            entropy_coeff=entropy_coef,
+            critic_coeff=critic_coef,
+            loss_critic_type=loss_critic_type,
             normalize_advantage=normalize_advantage,
             # Advantages are [frames, N, 1]: ctde standardizes over all agents' experience (only the
             # trailing 1 is excluded), dtde over each agent's own (the agent dim is excluded too).
             normalize_advantage_exclude_dims=(-1,) if self.mode["share_params"] else (-2, -1),
         )
         self.loss.set_keys(
-            reward=(AGENTS, "reward"), done=(AGENTS, "done"), terminated=(AGENTS, "terminated"),
-            action=ACTION, sample_log_prob=LOG_PROB, value=VALUE,
-            advantage=ADVANTAGE, value_target=VALUE_TARGET,
+            reward=(AGENTS, "reward"),
+            done=(AGENTS, "done"),
+            terminated=(AGENTS, "terminated"),
+            action=ACTION,
+            sample_log_prob=LOG_PROB,
+            value=VALUE,
+            advantage=ADVANTAGE,
+            value_target=VALUE_TARGET,
         )
         self.loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda)
-        self.gradient_step = GradientStep(self.loss.parameters(), optimizer=optimizer, lr=lr, clip_mode="norm",
-                                          max_value=grad_clip)
+        self.gradient_step = GradientStep(
+            self.loss.parameters(), optimizer=optimizer, lr=lr, clip_mode="norm", max_value=grad_clip
+        )
         self.optimizer = self.gradient_step.optimizer
         self.buffer: ReplayBuffer | None = None  # sized by the first batch
         self._frames = 0
@@ -129,8 +151,12 @@ class PPO(Algorithm):
         net = make_mlp(env, env.n_actions, self.model, share_params=self.mode["share_params"]).to(self.device)
         return ProbabilisticActor(
             TensorDictModule(net, in_keys=[OBS], out_keys=[LOGITS]),
-            in_keys={"logits": LOGITS}, out_keys=[ACTION], distribution_class=torch.distributions.Categorical,
-            return_log_prob=True, log_prob_key=LOG_PROB, default_interaction_type=ExplorationType.RANDOM,
+            in_keys={"logits": LOGITS},
+            out_keys=[ACTION],
+            distribution_class=torch.distributions.Categorical,
+            return_log_prob=True,
+            log_prob_key=LOG_PROB,
+            default_interaction_type=ExplorationType.RANDOM,
         )
 
     @property
@@ -146,8 +172,9 @@ class PPO(Algorithm):
     def process(self, batch: TensorDictBase) -> None:
         """GAE over the ``[B, T]`` batch with the current critic, then keep its frames for minibatching."""
         with torch.no_grad():
-            self.loss.value_estimator(batch, params=self.loss.critic_network_params,
-                                      target_params=self.loss.target_critic_network_params)
+            self.loss.value_estimator(
+                batch, params=self.loss.critic_network_params, target_params=self.loss.target_critic_network_params
+            )
             self._entropy = float(self.actor.get_dist(batch).entropy().mean())
         frames = batch.select(*MINIBATCH_KEYS).reshape(-1).detach()
         if self.buffer is None or frames.numel() != self._frames:
@@ -184,8 +211,7 @@ class PPO(Algorithm):
 
     # -- checkpoints ----------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "entropy": self._entropy}
+        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(), "entropy": self._entropy}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])

@@ -120,24 +120,35 @@ class VDN(DQN):
 
     def _make_loss(self, loss_function: str, double_dqn: bool) -> LossModule:
         if double_dqn:
-            raise ValueError("algorithm.double_dqn=true is not supported by vdn (QMixerLoss); "
-                             "set algorithm.double_dqn=false")
+            raise ValueError(
+                "algorithm.double_dqn=true is not supported by vdn (QMixerLoss); set algorithm.double_dqn=false"
+            )
         done: str | tuple[str, str]  # a key of the team or of each agent
         terminated: str | tuple[str, str]
         if self.mixer_kind == "team":
             self.mixer = TensorDictModule(
                 VDNMixer(n_agents=self.env.n_agents, device=self.device),
-                in_keys=[CHOSEN_VALUE], out_keys=[GLOBAL_VALUE],
+                in_keys=[CHOSEN_VALUE],
+                out_keys=[GLOBAL_VALUE],
             )
             done, terminated, reward = "done", "terminated", "reward"
         else:
-            self.mixer = TensorDictModule(NeighbourhoodVDNMixer(), in_keys=[CHOSEN_VALUE, NEIGHBOURS],
-                                          out_keys=[GLOBAL_VALUE])
+            self.mixer = TensorDictModule(
+                NeighbourhoodVDNMixer(), in_keys=[CHOSEN_VALUE, NEIGHBOURS], out_keys=[GLOBAL_VALUE]
+            )
             done, terminated, reward = (AGENTS, "done"), (AGENTS, "terminated"), "reward"
-        loss = QMixerLoss(self.value_net, self.mixer, loss_function=loss_function, delay_value=True,
-                          action_space=self.env.action_spec)
-        loss.set_keys(action_value=ACTION_VALUE, local_value=CHOSEN_VALUE, global_value=GLOBAL_VALUE,
-                      action=ACTION, reward=reward, done=done, terminated=terminated)
+        loss = QMixerLoss(
+            self.value_net, self.mixer, loss_function=loss_function, delay_value=True, action_space=self.env.action_spec
+        )
+        loss.set_keys(
+            action_value=ACTION_VALUE,
+            local_value=CHOSEN_VALUE,
+            global_value=GLOBAL_VALUE,
+            action=ACTION,
+            reward=reward,
+            done=done,
+            terminated=terminated,
+        )
         return loss
 
     def process(self, batch: TensorDictBase) -> None:

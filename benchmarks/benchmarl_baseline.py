@@ -55,8 +55,13 @@ def main() -> None:
     task.config["n_agents"] = args.n_agents
     with tempfile.TemporaryDirectory() as tmp:
         experiment.save_folder = tmp
-        run = Experiment(task=task, algorithm_config=ALGORITHMS[args.algorithm].get_from_yaml(),
-                         model_config=MlpConfig.get_from_yaml(), seed=0, config=experiment)
+        run = Experiment(
+            task=task,
+            algorithm_config=ALGORITHMS[args.algorithm].get_from_yaml(),
+            model_config=MlpConfig.get_from_yaml(),
+            seed=0,
+            config=experiment,
+        )
         run.run()
         scalars = next(Path(tmp).rglob("scalars"))
         timer = {}
@@ -65,12 +70,20 @@ def main() -> None:
                 timer[name] = [float(row[1]) for row in csv.reader(f)]
     frames = experiment.collected_frames_per_batch(run.on_policy)
     agent_steps = frames * args.n_agents * len(timer["iteration"])
-    print(json.dumps({
-        "bench": "benchmarl", "algorithm": args.algorithm, "n_agents": args.n_agents,
-        "iterations": len(timer["iteration"]), "frames_per_batch": frames,
-        "agent_steps_per_s": agent_steps / sum(timer["iteration"]),
-        "collect_s": sum(timer["collection"]), "train_s": sum(timer["training"]),
-    }))
+    print(
+        json.dumps(
+            {
+                "bench": "benchmarl",
+                "algorithm": args.algorithm,
+                "n_agents": args.n_agents,
+                "iterations": len(timer["iteration"]),
+                "frames_per_batch": frames,
+                "agent_steps_per_s": agent_steps / sum(timer["iteration"]),
+                "collect_s": sum(timer["collection"]),
+                "train_s": sum(timer["training"]),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

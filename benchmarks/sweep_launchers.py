@@ -71,19 +71,32 @@ class LoopbackRayCluster:
         self.proc: subprocess.Popen | None = None
 
     def start(self, timeout: float = 120.0) -> None:
-        cmd = [str(BIN / "ray"), "start", "--head", "--block", "--node-ip-address=127.0.0.1",
-               f"--port={self.port}", f"--num-cpus={self.num_cpus}", "--num-gpus=0", "--include-dashboard=false",
-               "--disable-usage-stats", "--dashboard-host=127.0.0.1", f"--ray-client-server-port={free_port()}",
-               "--object-store-memory=100000000",
-               f"--temp-dir={self.tmp / 'ray_session'}"]
+        cmd = [
+            str(BIN / "ray"),
+            "start",
+            "--head",
+            "--block",
+            "--node-ip-address=127.0.0.1",
+            f"--port={self.port}",
+            f"--num-cpus={self.num_cpus}",
+            "--num-gpus=0",
+            "--include-dashboard=false",
+            "--disable-usage-stats",
+            "--dashboard-host=127.0.0.1",
+            f"--ray-client-server-port={free_port()}",
+            "--object-store-memory=100000000",
+            f"--temp-dir={self.tmp / 'ray_session'}",
+        ]
         self.log = open(self.tmp / "ray_start.log", "w")
-        self.proc = subprocess.Popen(cmd, env=self.env, stdout=self.log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
+        self.proc = subprocess.Popen(
+            cmd, env=self.env, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True
+        )
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"ray start exited with {self.proc.returncode}: "
-                                   f"{(self.tmp / 'ray_start.log').read_text()[-2000:]}")
+                raise RuntimeError(
+                    f"ray start exited with {self.proc.returncode}: {(self.tmp / 'ray_start.log').read_text()[-2000:]}"
+                )
             if "Ray runtime started" in (self.tmp / "ray_start.log").read_text():
                 return
             time.sleep(0.5)
@@ -119,8 +132,9 @@ def train_command() -> list[str]:
     return [sys.executable, str(Path(__file__).resolve().parent / "train.py")]
 
 
-def run_sweep(name: str, sweep_dir: Path, overrides: list[str], extra: list[str], env: dict[str, str],
-              timeout: float) -> dict:
+def run_sweep(
+    name: str, sweep_dir: Path, overrides: list[str], extra: list[str], env: dict[str, str], timeout: float
+) -> dict:
     cmd = [*train_command(), "-m", *LAUNCHERS[name], *extra, *overrides, f"hydra.sweep.dir={sweep_dir}"]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, cwd=sweep_dir.parent)
@@ -140,10 +154,12 @@ def metrics_by_seed(sweep_dir: Path) -> dict[int, bytes]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--runs", type=int, default=4, help="runs in the sweep (seeds 0..runs-1)")
-    p.add_argument("--iterations", type=int, default=20,
-                   help="trainer.iterations of each run (experiment=tiny)")
-    p.add_argument("--launchers", default="basic,joblib,ray,submitit_local",
-                   help="comma-separated subset of: " + ",".join(LAUNCHERS))
+    p.add_argument("--iterations", type=int, default=20, help="trainer.iterations of each run (experiment=tiny)")
+    p.add_argument(
+        "--launchers",
+        default="basic,joblib,ray,submitit_local",
+        help="comma-separated subset of: " + ",".join(LAUNCHERS),
+    )
     p.add_argument("--frames-per-batch", type=int, default=400, help="trainer.frames_per_batch (tiny: 20)")
     p.add_argument("--workers", type=int, default=2, help="parallel jobs (joblib n_jobs, Ray CPUs)")
     p.add_argument("--timeout", type=float, default=900, help="seconds for each sweep")
@@ -155,10 +171,18 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         p.error(f"unknown launcher(s): {sorted(unknown)}")
     seeds = ",".join(str(s) for s in range(args.runs))
-    overrides = [f"seed={seeds}", "experiment=tiny", f"trainer.iterations={args.iterations}",
-                 f"trainer.frames_per_batch={args.frames_per_batch}", "trainer.num_envs=8",
-                 f"trainer.eval_every={args.iterations}", f"trainer.checkpoint_every={args.iterations}",
-                 "threads=1", "logger=[csv]", "progress=false"]
+    overrides = [
+        f"seed={seeds}",
+        "experiment=tiny",
+        f"trainer.iterations={args.iterations}",
+        f"trainer.frames_per_batch={args.frames_per_batch}",
+        "trainer.num_envs=8",
+        f"trainer.eval_every={args.iterations}",
+        f"trainer.checkpoint_every={args.iterations}",
+        "threads=1",
+        "logger=[csv]",
+        "progress=false",
+    ]
 
     tmp = Path(tempfile.mkdtemp(prefix="scarlib-sweeps-"))
     print(f"working under {tmp}", file=sys.stderr)
@@ -182,9 +206,14 @@ def main(argv: list[str] | None = None) -> int:
             res = run_sweep(name, sweep_dir, overrides, extra, env, args.timeout)
             metrics = metrics_by_seed(sweep_dir)
             workers = {"basic": 1, "submitit_local": args.runs}.get(name, args.workers)
-            row = {"launcher": name, "runs": args.runs, "iterations": args.iterations, "workers": workers,
-                   "wall_s": res["wall_s"],
-                   "ok": res["rc"] == 0 and len(metrics) == args.runs}
+            row = {
+                "launcher": name,
+                "runs": args.runs,
+                "iterations": args.iterations,
+                "workers": workers,
+                "wall_s": res["wall_s"],
+                "ok": res["rc"] == 0 and len(metrics) == args.runs,
+            }
             if name == "ray":
                 row["ray_start_s"] = start_s
                 row["ray_address"] = ray_cluster.address

@@ -26,8 +26,15 @@ def _overrides(task: str, observation: str | None, n_agents: int | None, overrid
     return out
 
 
-def make_env(task: str = "flocking", observation: str | None = None, num_envs: int = 1, n_agents: int | None = None,
-             seed: int = 0, device: str = "cpu", **overrides: Any):
+def make_env(
+    task: str = "flocking",
+    observation: str | None = None,
+    num_envs: int = 1,
+    n_agents: int | None = None,
+    seed: int = 0,
+    device: str = "cpu",
+    **overrides: Any,
+):
     """A batched swarm env (TorchRL ``EnvBase``) from the packaged task/observation configs.
 
     ``overrides`` set task keys (``delta=0.3``, ``episode_length=50``, ...).
@@ -43,8 +50,13 @@ def make_env(task: str = "flocking", observation: str | None = None, num_envs: i
     return build_env(cfg.task, cfg.observation, num_envs=num_envs, seed=seed, device=device)
 
 
-def make_pettingzoo_env(task: str = "flocking", observation: str | None = None, n_agents: int | None = None,
-                        seed: int | None = None, **overrides: Any):
+def make_pettingzoo_env(
+    task: str = "flocking",
+    observation: str | None = None,
+    n_agents: int | None = None,
+    seed: int | None = None,
+    **overrides: Any,
+):
     """The same world as a ``pettingzoo.ParallelEnv`` (one env, agents named ``agent_0`` …).
 
     Example::

@@ -52,8 +52,10 @@ def _resume_overrides(overrides: list[str], config: DictConfig) -> dict[str, Any
         if key == "resume" or key.startswith("hydra."):
             continue
         if key not in RESUMABLE_KEYS:
-            raise ValueError(f"{key} cannot change when resuming (the run's own config is used); "
-                             f"allowed with resume=: {list(RESUMABLE_KEYS)}")
+            raise ValueError(
+                f"{key} cannot change when resuming (the run's own config is used); "
+                f"allowed with resume=: {list(RESUMABLE_KEYS)}"
+            )
         out[key] = OmegaConf.select(config, key)
     return out
 
@@ -92,8 +94,10 @@ class RunDirectoryGuard(Callback):
             _fail("resume= continues one run directory; run it without -m, once per run directory")
         sweep_dir = Path(str(config.hydra.sweep.dir))
         if (sweep_dir / "multirun.yaml").exists():
-            _fail(f"sweep directory {sweep_dir} already holds a sweep (multirun.yaml); nothing was changed. "
-                  "Choose another hydra.sweep.dir")
+            _fail(
+                f"sweep directory {sweep_dir} already holds a sweep (multirun.yaml); nothing was changed. "
+                "Choose another hydra.sweep.dir"
+            )
         self._started = time.time()
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
@@ -102,8 +106,9 @@ class RunDirectoryGuard(Callback):
         failed = sorted(p.parent for p in sweep_dir.glob("*/failure.json") if p.stat().st_mtime >= started - 1)
         if failed:
             listing = "\n".join(f"  {p}: {json.loads((p / 'failure.json').read_text())['error']}" for p in failed)
-            print(f"error: {len(failed)} job(s) of the sweep failed (each has failure.json):\n{listing}",
-                  file=sys.stderr)
+            print(
+                f"error: {len(failed)} job(s) of the sweep failed (each has failure.json):\n{listing}", file=sys.stderr
+            )
             sys.exit(1)
 
 

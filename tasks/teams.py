@@ -304,8 +304,13 @@ class Teams(Task):
         return self.move_toward(wanted)
 
     def metric_directions(self) -> dict[str, int]:
-        return {**super().metric_directions(), "n_teams": 0, "leader_distance_mean": -1, "team_size_std": 0,
-                "leader_churn": -1}
+        return {
+            **super().metric_directions(),
+            "n_teams": 0,
+            "leader_distance_mean": -1,
+            "team_size_std": 0,
+            "leader_churn": -1,
+        }
 
     def metrics(self, state: WorldState, topo: Topology) -> dict[str, torch.Tensor]:
         """Adds: ``n_teams`` (leaders per env), ``leader_distance_mean`` (mean distance to the own leader),

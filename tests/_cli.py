@@ -24,8 +24,7 @@ def default_signals() -> None:
 def run_cli(script: str, *args: str, cwd: Path | None = None, timeout: int = 240) -> subprocess.CompletedProcess:
     """Run a console script of this environment; returns the completed process (never raises on rc)."""
     env = {**os.environ, "HYDRA_FULL_ERROR": "0"}
-    return subprocess.run([str(BIN / script), *args], cwd=cwd, capture_output=True, text=True, timeout=timeout,
-                          env=env)
+    return subprocess.run([str(BIN / script), *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
 
 
 #: Overrides that keep a test run quiet and on one torch thread (CSV logger only, no progress bar): the tests

@@ -102,9 +102,7 @@ def knn_reference(pos: np.ndarray, k: int):
     for e in range(b):
         for i in range(n):
             d2 = [
-                ((pos[e, j, 0] - pos[e, i, 0]) ** 2 + (pos[e, j, 1] - pos[e, i, 1]) ** 2, j)
-                for j in range(n)
-                if j != i
+                ((pos[e, j, 0] - pos[e, i, 0]) ** 2 + (pos[e, j, 1] - pos[e, i, 1]) ** 2, j) for j in range(n) if j != i
             ]
             d2.sort()
             for s, (_, j) in enumerate(d2[:k]):
@@ -118,9 +116,7 @@ def test_knn_matches_bruteforce_reference(kind):
     if kind == "random":
         pos = layouts(1, b=2, n=40)
     else:  # integer grid: many exact distance ties
-        xs = torch.stack(torch.meshgrid(torch.arange(6.0), torch.arange(7.0), indexing="ij"), -1).reshape(
-            -1, 2
-        )
+        xs = torch.stack(torch.meshgrid(torch.arange(6.0), torch.arange(7.0), indexing="ij"), -1).reshape(-1, 2)
         pos = torch.stack([xs, xs[torch.randperm(len(xs), generator=torch.Generator().manual_seed(0))]])
     for k in (1, 5, 8):
         topo = knn(pos, k=k)
@@ -128,18 +124,14 @@ def test_knn_matches_bruteforce_reference(kind):
         assert topo.idx.shape == (pos.shape[0], pos.shape[1], k)
         assert torch.equal(topo.mask, torch.from_numpy(valid))
         assert torch.equal(topo.idx, torch.from_numpy(ref))
-        nb = torch.gather(pos, 1, topo.idx.reshape(pos.shape[0], -1, 1).expand(-1, -1, 2)).view(
-            *topo.idx.shape, 2
-        )
+        nb = torch.gather(pos, 1, topo.idx.reshape(pos.shape[0], -1, 1).expand(-1, -1, 2)).view(*topo.idx.shape, 2)
         assert torch.allclose(topo.vec, nb - pos[:, :, None])
         assert torch.allclose(topo.dist, topo.vec.norm(dim=-1))
         assert (topo.dist[..., 1:] >= topo.dist[..., :-1]).all()
 
 
 def test_knn_chunked_equals_bruteforce_with_ties():
-    xs = torch.stack(torch.meshgrid(torch.arange(9.0), torch.arange(9.0), indexing="ij"), -1).reshape(
-        1, -1, 2
-    )
+    xs = torch.stack(torch.meshgrid(torch.arange(9.0), torch.arange(9.0), indexing="ij"), -1).reshape(1, -1, 2)
     pos = torch.cat([xs, layouts(2, b=1, n=81) * 9])
     for symmetric in (False, True):
         brute = knn(pos, k=6, symmetric=symmetric, chunk_elements=10**9)
@@ -187,16 +179,12 @@ def test_gradient_equals_dijkstra_and_hops_equal_bfs(seed, symmetric):
     g = torch.Generator().manual_seed(seed + 10)
     source = torch.rand(3, 60, generator=g) < 0.05
     source[:, 0] = True
-    out, _ = run(
-        lambda: (distance_to(sense("s")), distance_to(sense("s"), hop_metric)), topo, 70, {"s": source}
-    )
+    out, _ = run(lambda: (distance_to(sense("s")), distance_to(sense("s"), hop_metric)), topo, 70, {"s": source})
     d, hops = out
     for b in range(3):
         graph = digraph(topo, b)
         srcs = source[b].nonzero().flatten().tolist()
-        np.testing.assert_allclose(
-            d[b].double().numpy(), dist_to_sources(graph, srcs, 60), rtol=1e-5, atol=1e-6
-        )
+        np.testing.assert_allclose(d[b].double().numpy(), dist_to_sources(graph, srcs, 60), rtol=1e-5, atol=1e-6)
         np.testing.assert_array_equal(hops[b].numpy(), dist_to_sources(graph, srcs, 60, weight=None))
 
 
@@ -209,9 +197,7 @@ def test_gradient_self_stabilises_after_source_moves():
     s2 = mid_field(2, 40) == 17
     d = eng.step(topo, {"s": s2}, rounds=1500)
     for b in range(2):
-        np.testing.assert_allclose(
-            d[b].double().numpy(), dist_to_sources(digraph(topo, b), [17], 40), rtol=1e-5
-        )
+        np.testing.assert_allclose(d[b].double().numpy(), dist_to_sources(digraph(topo, b), [17], 40), rtol=1e-5)
 
 
 def mid_field(b: int, n: int) -> torch.Tensor:
@@ -235,9 +221,7 @@ def test_branch_isolates_the_two_sides():
     topo = knn(pos, k=6, symmetric=True)
     side = (pos[..., 0] > pos[..., 0].median(dim=1, keepdim=True).values) | (mid_field(2, 60) % 7 == 0)
     src = mid_field(2, 60) % 11 == 0
-    program = lambda: branch(
-        sense("side"), lambda: distance_to(sense("s")), lambda: distance_to(sense("s")) + 100
-    )
+    program = lambda: branch(sense("side"), lambda: distance_to(sense("s")), lambda: distance_to(sense("s")) + 100)
     d, _ = run(program, topo, 80, {"s": src, "side": side})
     for b in range(2):
         full = digraph(topo, b)
@@ -366,9 +350,7 @@ COMMENTS = "\n    # a comment line\n\n    # and another, after a blank line\n"
 def program_module(tmp_path, top="", pad="", extra="", tail="", counter_pad="", counter_body=None):
     """Write the program's source to a module file (always the same module name) and import it afresh."""
     body = counter_body or "rep(0, lambda r: r + step)"
-    text = PROGRAM_SOURCE.format(
-        top=top, pad=pad, extra=extra, tail=tail, counter_pad=counter_pad, counter_body=body
-    )
+    text = PROGRAM_SOURCE.format(top=top, pad=pad, extra=extra, tail=tail, counter_pad=counter_pad, counter_body=body)
     path = tmp_path / "edited_program.py"
     path.write_text(text)
     spec = importlib.util.spec_from_file_location("edited_program", path)
@@ -514,9 +496,7 @@ def test_sorted_neighbour_vectors_and_direction_to_against_bruteforce():
     topo = knn(pos, k=5)
     obs = run_program(sorted_neighbour_vectors, pos, 1)
     ref, _ = knn_reference(pos.double().numpy(), 5)
-    expected = np.stack([pos[b].numpy()[ref[b]] - pos[b].numpy()[:, None] for b in range(2)]).reshape(
-        2, 25, 10
-    )
+    expected = np.stack([pos[b].numpy()[ref[b]] - pos[b].numpy()[:, None] for b in range(2)]).reshape(2, 25, 10)
     np.testing.assert_allclose(obs.numpy(), expected, atol=1e-6)
     src = {"s": mid_field(2, 25) == 0}
     vec = run_program(lambda: direction_to(sense("s")), pos, 40, sensors=src)
@@ -552,9 +532,7 @@ def test_collect_count_equals_component_size(seed):
     src = mid_field(3, 60) == 0
     program = lambda: collect(distance_to(sense("s")), 1)
     count, _ = run(program, topo, 150, {"s": src})
-    sums, _ = run(
-        lambda: collect(distance_to(sense("s")), sense("x")), topo, 150, {"s": src, "x": pos[..., 0]}
-    )
+    sums, _ = run(lambda: collect(distance_to(sense("s")), sense("x")), topo, 150, {"s": src, "x": pos[..., 0]})
     for b in range(3):
         comp = nx.node_connected_component(digraph(topo, b).to_undirected(), 0)
         assert int(count[b, 0]) == len(comp)
@@ -601,9 +579,7 @@ def test_channel_marks_the_band_on_a_grid():
     ids = torch.arange(n)
     src, dst = ids == 2 * side + 3, ids == 6 * side + 8
     for width in (0.0, 1.0, 2.0):
-        out, _ = run(
-            lambda w=width: channel(sense("s"), sense("d"), w), topo, 60, {"s": src[None], "d": dst[None]}
-        )
+        out, _ = run(lambda w=width: channel(sense("s"), sense("d"), w), topo, 60, {"s": src[None], "d": dst[None]})
         g = digraph(topo, 0).to_undirected()
         ds = nx.single_source_dijkstra_path_length(g, int(src.nonzero()))
         dd = nx.single_source_dijkstra_path_length(g, int(dst.nonzero()))

@@ -12,8 +12,10 @@ import torch
 import scarlib.aggregate
 
 #: The package and each of its modules (a new module's examples are run without being listed here).
-MODULES = ["scarlib.aggregate",
-           *(f"scarlib.aggregate.{m.name}" for m in pkgutil.iter_modules(scarlib.aggregate.__path__))]
+MODULES = [
+    "scarlib.aggregate",
+    *(f"scarlib.aggregate.{m.name}" for m in pkgutil.iter_modules(scarlib.aggregate.__path__)),
+]
 
 
 def test_the_package_has_examples():

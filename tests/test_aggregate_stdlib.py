@@ -288,7 +288,11 @@ def test_decay_and_timer_self_stabilise():
     v = torch.tensor([[2.0, 0.2, -1.0, math.inf]])
     seen = [eng.step(topo, {"v": v}) for _ in range(6)]
     assert [s[0][0, :3].tolist() for s in seen[:5]] == [
-        [1.5, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        [1.5, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [0.5, 0.0, 0.0],
+        [0.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0],
     ]
     assert [int(s[1][0, 0]) for s in seen] == [2, 1, 0, 0, 0, 0]
     assert math.isinf(seen[-1][0][0, 3])  # a countdown from +inf never expires

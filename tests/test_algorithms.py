@@ -42,11 +42,13 @@ def _rows(run_dir: Path) -> list[dict[str, str]]:
 
 
 @pytest.mark.parametrize("task", ["flocking", "leader"])
-@pytest.mark.parametrize(("algorithm", "mode", "extra"), COMBOS,
-                         ids=["-".join([a, m, *e]).replace("algorithm.critic=", "") for a, m, e in COMBOS])
+@pytest.mark.parametrize(
+    ("algorithm", "mode", "extra"),
+    COMBOS,
+    ids=["-".join([a, m, *e]).replace("algorithm.critic=", "") for a, m, e in COMBOS],
+)
 def test_trains_through_the_trainer(tmp_path, task, algorithm, mode, extra):
-    cfg = _cfg(f"task={task}", f"algorithm={algorithm}", f"mode={mode}", *extra,
-               *FEW_UPDATES.get(algorithm, []))
+    cfg = _cfg(f"task={task}", f"algorithm={algorithm}", f"mode={mode}", *extra, *FEW_UPDATES.get(algorithm, []))
     trainer = Trainer(cfg, tmp_path)
     summary = trainer.run()
     rows = _rows(tmp_path)
@@ -70,8 +72,11 @@ def test_vdn_refuses_dtde():
 
 def test_ppo_rejects_an_unknown_critic():
     cfg = _cfg("algorithm=ppo", "algorithm.critic=global")
-    with pytest.raises(ValueError, match=r"algorithm.critic='global' is not valid; allowed values: "
-                                         r"\['local', 'centralized'\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"algorithm.critic='global' is not valid; allowed values: "
+        r"\['local', 'centralized'\]",
+    ):
         Trainer(cfg, Path("/nonexistent-never-written"))
 
 
@@ -158,8 +163,9 @@ def test_ppo_policy_runs_at_other_n_and_is_greedy_under_deterministic():
 
 
 def test_ppo_minibatches_are_clamped_and_count_optimizer_steps(monkeypatch):
-    _, env, algo = _built("algorithm=ppo", "algorithm.epochs=3", "algorithm.minibatch_size=7",
-                          "algorithm.max_updates_per_iteration=null")
+    _, env, algo = _built(
+        "algorithm=ppo", "algorithm.epochs=3", "algorithm.minibatch_size=7", "algorithm.max_updates_per_iteration=null"
+    )
     batch = env.rollout(10, algo.collection_policy, break_when_any_done=False)  # [B=2, T=10] = 20 frames
     algo.process(batch)
     steps = []
@@ -180,8 +186,12 @@ def test_ppo_minibatches_are_clamped_and_count_optimizer_steps(monkeypatch):
 
 @pytest.mark.parametrize("algorithm", ["ppo", "vdn"])
 def test_resume_from_a_checkpoint_matches_the_uninterrupted_run(tmp_path, algorithm):
-    common = [f"algorithm={algorithm}", "trainer.eval_every=2", "trainer.checkpoint_every=2",
-              *FEW_UPDATES.get(algorithm, [])]
+    common = [
+        f"algorithm={algorithm}",
+        "trainer.eval_every=2",
+        "trainer.checkpoint_every=2",
+        *FEW_UPDATES.get(algorithm, []),
+    ]
     full = _cfg(*common, "trainer.iterations=4")
     Trainer(full, tmp_path / "full").run()
     Trainer(_cfg(*common, "trainer.iterations=2"), tmp_path / "cut").run()
@@ -236,22 +246,27 @@ def test_mlp_gradients_match_a_plain_torch_mlp(share_params):
     (mlp(x) ** 2).sum().backward()
     flat = mlp.params.flatten_keys(".")  # ctde: one parameter set; dtde: stacked over agents
     for agent in range(1 if share_params else n_agents):
+
         def own(t: torch.Tensor, agent: int = agent) -> torch.Tensor:
             return t if share_params else t[agent]
 
-        reference = torch.nn.Sequential(torch.nn.Linear(obs, 32), torch.nn.ReLU(), torch.nn.Linear(32, 32),
-                                        torch.nn.ReLU(), torch.nn.Linear(32, 8))
+        reference = torch.nn.Sequential(
+            torch.nn.Linear(obs, 32), torch.nn.ReLU(), torch.nn.Linear(32, 32), torch.nn.ReLU(), torch.nn.Linear(32, 8)
+        )
         reference.load_state_dict({k: own(v.detach()) for k, v in flat.items()})
         (reference(x if share_params else x[:, agent]) ** 2).sum().backward()
         for key, ref_param in reference.named_parameters():
             torch.testing.assert_close(own(flat[key].grad), ref_param.grad, msg=key)
 
 
-@pytest.mark.parametrize("clip_mode, max_value, expected", [
-    ("value", 0.5, [-0.5, -0.5]),   # gradients (3, 4) clamped to 0.5 each
-    ("norm", 1.0, [-0.6, -0.8]),    # gradients (3, 4) have norm 5: rescaled to norm 1
-    ("norm", 0.0, [-3.0, -4.0]),    # clipping off
-])
+@pytest.mark.parametrize(
+    "clip_mode, max_value, expected",
+    [
+        ("value", 0.5, [-0.5, -0.5]),  # gradients (3, 4) clamped to 0.5 each
+        ("norm", 1.0, [-0.6, -0.8]),  # gradients (3, 4) have norm 5: rescaled to norm 1
+        ("norm", 0.0, [-3.0, -4.0]),  # clipping off
+    ],
+)
 def test_gradient_step_clips_then_steps(clip_mode, max_value, expected):
     from scarlib.algorithms.base import GradientStep
 

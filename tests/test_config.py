@@ -52,9 +52,7 @@ def test_build_env_rejects_bad_numbers(task, key, value, name):
         build_env(cfg.task, cfg.observation, num_envs=1, seed=0)
 
 
-@pytest.mark.parametrize(
-    "task, key, value, name", [(TASKS[i % 2], *bad) for i, bad in enumerate(BAD_VALUES[::2])]
-)
+@pytest.mark.parametrize("task, key, value, name", [(TASKS[i % 2], *bad) for i, bad in enumerate(BAD_VALUES[::2])])
 def test_make_env_rejects_bad_numbers(task, key, value, name):
     with pytest.raises(ValueError, match=name):
         scarlib.make_env(task, **{key: value})
@@ -87,9 +85,7 @@ def test_rounds_per_step_validated():
         build(["observation.rounds_per_step=0"])
 
 
-@pytest.mark.parametrize(
-    "group, others", [("task", ["flocking", "leader"]), ("observation", ["flocking", "leader"])]
-)
+@pytest.mark.parametrize("group, others", [("task", ["flocking", "leader"]), ("observation", ["flocking", "leader"])])
 def test_unknown_option_lists_available(group, others):
     with pytest.raises(Exception, match=f"{group}/nope") as info:
         compose_config([f"{group}=nope"])
@@ -158,9 +154,13 @@ def test_a_training_value_is_written_once_in_yaml():
             if f.name not in structural:
                 assert f.default is MISSING and f.default_factory is dataclasses.MISSING, f"{node.__name__}.{f.name}"
     conf = files("scarlib.conf")
-    options = [[]] + [[f"{g.name}={p.name.removesuffix('.yaml')}"] for g in conf.iterdir()
-                      if g.is_dir() and g.name not in ("hydra", "__pycache__")
-                      for p in g.iterdir() if p.name.endswith(".yaml")]
+    options = [[]] + [
+        [f"{g.name}={p.name.removesuffix('.yaml')}"]
+        for g in conf.iterdir()
+        if g.is_dir() and g.name not in ("hydra", "__pycache__")
+        for p in g.iterdir()
+        if p.name.endswith(".yaml")
+    ]
     assert len(options) > 25
     for overrides in options:
         assert OmegaConf.missing_keys(compose_config(overrides)) == set(), overrides

@@ -11,8 +11,14 @@ from scarlib.runtime.config import compose_config, upgrade_config
 from scarlib.runtime.eval_run import evaluate_run
 from scarlib.runtime.trainer import Trainer
 
-FAST = ["experiment=tiny", "logger=[csv]", "progress=false", "algorithm.updates_per_iteration=2", "threads=1",
-        "trainer.iterations=2"]
+FAST = [
+    "experiment=tiny",
+    "logger=[csv]",
+    "progress=false",
+    "algorithm.updates_per_iteration=2",
+    "threads=1",
+    "trainer.iterations=2",
+]
 
 
 def test_upgrade_renames_and_keeps_the_value():

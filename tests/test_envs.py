@@ -50,9 +50,7 @@ def stay(env) -> TensorDict:
 
 
 def action_td(env, actions: torch.Tensor) -> TensorDict:
-    return TensorDict(
-        {"agents": TensorDict({"action": actions}, batch_size=actions.shape)}, batch_size=[env.num_envs]
-    )
+    return TensorDict({"agents": TensorDict({"action": actions}, batch_size=actions.shape)}, batch_size=[env.num_envs])
 
 
 # -- specs ----------------------------------------------------------------------------------------
@@ -116,9 +114,7 @@ def test_leader_observation_matches_dijkstra(n):
             if not any(math.isfinite(x) for x in gs):
                 continue  # unreachable from the leader: no defined direction
             best = nbrs[i][int(np.argmin(gs))]
-            np.testing.assert_allclose(
-                obs[b, i, 10:], pos[best] - pos[i], atol=1e-5, err_msg=f"env {b} agent {i}"
-            )
+            np.testing.assert_allclose(obs[b, i, 10:], pos[best] - pos[i], atol=1e-5, err_msg=f"env {b} agent {i}")
             checked += 1
     assert checked > n  # most agents are reached by the gradient
 
@@ -130,9 +126,7 @@ def test_leader_neighbour_of_leader_points_at_it():
     pos = env.state.positions[0].double().numpy()
     for i, js in enumerate(knn_lists(pos)[:10]):
         if 10 in js:  # the leader is a neighbour: the gradient minimum (0) is the leader itself
-            np.testing.assert_allclose(
-                td["agents", "observation"][0, i, 10:].numpy(), pos[10] - pos[i], atol=1e-5
-            )
+            np.testing.assert_allclose(td["agents", "observation"][0, i, 10:].numpy(), pos[10] - pos[i], atol=1e-5)
 
 
 # -- moves, rewards through the env ---------------------------------------------------------------
@@ -143,9 +137,7 @@ def test_env_moves_and_rewards_consistent():
     actions = torch.arange(9).view(1, 9).expand(2, 9).clone()
     out = env.step(action_td(env, actions))["next"]
     after = env.state.positions
-    moves = (
-        torch.tensor([[0, 1], [0, -1], [1, 0], [-1, 0], [1, 1], [-1, 1], [1, -1], [-1, -1], [0, 0]]) * 0.05
-    )
+    moves = torch.tensor([[0, 1], [0, -1], [1, 0], [-1, 0], [1, 1], [-1, 1], [1, -1], [-1, -1], [0, 0]]) * 0.05
     torch.testing.assert_close(after[:, :9] - before[:, :9], moves.expand(2, 9, 2), atol=1e-6, rtol=0)
     torch.testing.assert_close(after[:, 9], before[:, 9])  # the leader is still while training
     comp = out["agents", "info"]
@@ -170,9 +162,9 @@ def run(env, steps=5):
     td = env.reset()
     obs, rew = [td["agents", "observation"].clone()], []
     for _ in range(steps):
-        td = env.step(
-            action_td(env, torch.randint(0, env.task.n_actions, (env.num_envs, env.n_agents), generator=g))
-        )["next"]
+        td = env.step(action_td(env, torch.randint(0, env.task.n_actions, (env.num_envs, env.n_agents), generator=g)))[
+            "next"
+        ]
         obs.append(td["agents", "observation"].clone())
         rew.append(td["agents", "reward"].clone())
     return torch.stack(obs), torch.stack(rew)
@@ -221,9 +213,7 @@ def test_rollout_auto_resets(task):
     assert not td["next", "terminated"].any() and not td["next", "agents", "terminated"].any()
     # after a done the next root obs is a fresh spawn, not the terminal one
     for t in (4, 8):
-        assert not torch.allclose(
-            td[:, t]["agents", "observation"], td[:, t - 1]["next", "agents", "observation"]
-        )
+        assert not torch.allclose(td[:, t]["agents", "observation"], td[:, t - 1]["next", "agents", "observation"])
         assert not td[:, t]["done"].any()
     short = env.rollout(10)  # break_when_any_done=True stops at the first truncation
     assert short.batch_size == (2, 4)

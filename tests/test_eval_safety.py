@@ -64,11 +64,14 @@ def assert_consistent(run: Path) -> None:
 @pytest.mark.parametrize(
     ("args", "code", "message"),
     [
-        (["n_agents=[8,3]"], 2, "n_agents=[8,3]: 3 is not valid for task=flocking with k=5 neighbours per agent "
-                                "(task.n_agents must be > k=5 (got 3)); allowed values: integers > 5"),
+        (
+            ["n_agents=[8,3]"],
+            2,
+            "n_agents=[8,3]: 3 is not valid for task=flocking with k=5 neighbours per agent "
+            "(task.n_agents must be > k=5 (got 3)); allowed values: integers > 5",
+        ),
         (["n_agents=[8,8]"], 2, "n_agents=[8,8] lists 8 more than once; allowed values: distinct positive integers"),
-        (["n_agents=[8,0]"], 2, "n_agents=[8,0] is not valid; allowed values: a positive integer or a non-empty "
-                                "list"),
+        (["n_agents=[8,0]"], 2, "n_agents=[8,0] is not valid; allowed values: a positive integer or a non-empty list"),
         (["n_agents=[]"], 2, "n_agents=[] is not valid; allowed values"),
         (["seeds=0"], 2, "seeds=0 is not valid; allowed range: [1, inf)"),
         (["steps=-1"], 2, "steps=-1 is not valid; allowed range: [1, inf)"),

@@ -63,7 +63,10 @@ def test_export_reproduces_the_policy_in_process(tmp_path, algorithm, mode):
     algo = build_algorithm(cfg, env)
     path = export_policy(algo, env.n_agents, tmp_path)
     assert path == tmp_path / POLICY_FILE and {p.name for p in tmp_path.iterdir()} == {
-        POLICY_FILE, WEIGHTS_FILE, METADATA_FILE}
+        POLICY_FILE,
+        WEIGHTS_FILE,
+        METADATA_FILE,
+    }
     meta = json.loads((tmp_path / METADATA_FILE).read_text())
     assert meta["mode"] == mode and meta["share_params"] == (mode == "ctde") and meta["hidden"] == [64, 64]
     assert meta["greedy"] == ("categorical_mode" if algorithm == "ppo" else "argmax")
@@ -131,7 +134,12 @@ def test_trained_policy_reproduced_with_torch_only(tmp_path, algorithm, mode):
     torch.save(cases, tmp_path / "cases.pt")
 
     script = CHECK.replace("REBUILD", _plain_rebuild_snippet())
-    out = subprocess.run([sys.executable, "-c", script, str(run_dir), str(tmp_path / "cases.pt")],
-                         capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    out = subprocess.run(
+        [sys.executable, "-c", script, str(run_dir), str(tmp_path / "cases.pt")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip() == f"ok {sorted(cases)}"

@@ -44,7 +44,7 @@ def test_repeated_gossip_reaches_each_components_average(layout):
     n = 24
     pos = torch.rand(1, n, 2)
     if layout == "two_islands":
-        pos[0, n // 2:] += 50.0  # no k-NN edge can join the halves (k=5 < 12)
+        pos[0, n // 2 :] += 50.0  # no k-NN edge can join the halves (k=5 < 12)
     topology = knn(pos, k=5, symmetric=True)
     _, graph = metropolis_matrix(topology, n)
     components = list(nx.connected_components(graph))
@@ -55,8 +55,7 @@ def test_repeated_gossip_reaches_each_components_average(layout):
         x = gossip_once(x, topology, 0.5)
     for comp in components:
         c = sorted(comp)
-        np.testing.assert_allclose(x[0, c].numpy(), np.broadcast_to(x0[0, c].numpy().mean(0), (len(c), 3)),
-                                   atol=1e-6)
+        np.testing.assert_allclose(x[0, c].numpy(), np.broadcast_to(x0[0, c].numpy().mean(0), (len(c), 3)), atol=1e-6)
 
 
 def test_consensus_distance_against_numpy():
@@ -90,8 +89,9 @@ def test_gossip_shrinks_the_consensus_distance(tmp_path):
 
 
 def test_federated_checkpoints_resume_byte_identically(tmp_path):
-    Trainer(tiny_config("mode=federated", "trainer.iterations=4", "trainer.checkpoint_every=2"),
-            tmp_path / "full").run()
+    Trainer(
+        tiny_config("mode=federated", "trainer.iterations=4", "trainer.checkpoint_every=2"), tmp_path / "full"
+    ).run()
     shutil.copytree(tmp_path / "full", tmp_path / "cut")
     Trainer.from_checkpoint(tmp_path / "cut" / "checkpoints" / "iter_000002.pt").run()
     assert (tmp_path / "cut" / "metrics.csv").read_bytes() == (tmp_path / "full" / "metrics.csv").read_bytes()

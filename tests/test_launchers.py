@@ -18,6 +18,8 @@ from _cli import TINY, run_cli
 pytestmark = pytest.mark.slow  # subprocess sweeps under every launcher
 
 SEEDS = (0, 1)
+
+
 def _has(module: str) -> bool:
     try:
         return importlib.util.find_spec(module) is not None
@@ -27,8 +29,16 @@ def _has(module: str) -> bool:
 
 def sweep(sweep_dir: Path, *launcher: str, seeds: tuple[int, ...] = SEEDS) -> dict[int, bytes]:
     """Run `scarlib-train -m` with the launcher overrides; returns seed -> metrics.csv bytes of its runs."""
-    proc = run_cli("scarlib-train", "-m", *launcher, f"seed={','.join(map(str, seeds))}", *TINY,
-                   f"hydra.sweep.dir={sweep_dir}", cwd=sweep_dir.parent, timeout=240)
+    proc = run_cli(
+        "scarlib-train",
+        "-m",
+        *launcher,
+        f"seed={','.join(map(str, seeds))}",
+        *TINY,
+        f"hydra.sweep.dir={sweep_dir}",
+        cwd=sweep_dir.parent,
+        timeout=240,
+    )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     runs = {}
     for seed in seeds:
@@ -56,8 +66,9 @@ def test_presets_compose():
         "scarlib_ray_cluster": "RayLauncher",
     }
     for preset, target in targets.items():
-        proc = run_cli("scarlib-train", f"hydra/launcher={preset}", "--cfg", "hydra", "--package", "hydra.launcher",
-                       timeout=60)
+        proc = run_cli(
+            "scarlib-train", f"hydra/launcher={preset}", "--cfg", "hydra", "--package", "hydra.launcher", timeout=60
+        )
         assert proc.returncode == 0, proc.stderr[-2000:]
         assert target in proc.stdout, (preset, proc.stdout)
 
@@ -68,28 +79,37 @@ def test_joblib_two_jobs_match_basic(tmp_path, basic):
     assert runs == basic
 
 
-@pytest.mark.skipif(not _has("hydra_plugins.hydra_submitit_launcher"),
-                    reason="hydra-submitit-launcher not installed")
+@pytest.mark.skipif(not _has("hydra_plugins.hydra_submitit_launcher"), reason="hydra-submitit-launcher not installed")
 def test_submitit_local_matches_basic(tmp_path, basic):
     runs = sweep(tmp_path / "sweep", "hydra/launcher=scarlib_submitit_local", seeds=(1,))
     assert runs == {1: basic[1]}
     assert list((tmp_path / "sweep" / ".submitit").iterdir()), "submitit left no job folders"
 
 
-@pytest.mark.skipif(not (_has("ray") and _has("hydra_plugins.hydra_ray_launcher")),
-                    reason="ray / hydra-ray-launcher not importable (pip install 'scarlib[distributed]')")
+@pytest.mark.skipif(
+    not (_has("ray") and _has("hydra_plugins.hydra_ray_launcher")),
+    reason="ray / hydra-ray-launcher not importable (pip install 'scarlib[distributed]')",
+)
 def test_ray_local_matches_basic(tmp_path, basic, monkeypatch):
     # A private Ray started by the launcher (ray.init), on 127.0.0.1 only, with its own token and temp dir
     # (short: Ray's unix socket paths must stay under ~107 characters).
     ray_tmp = Path(tempfile.mkdtemp(prefix="sr"))
     token = ray_tmp / "token"
     token.write_text(secrets.token_hex(32))
-    for key, value in {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0",
-                       "RAY_AUTH_TOKEN_PATH": str(token), "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0"}.items():
+    for key, value in {
+        "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
+        "RAY_USAGE_STATS_ENABLED": "0",
+        "RAY_AUTH_TOKEN_PATH": str(token),
+        "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0",
+    }.items():
         monkeypatch.setenv(key, value)
     try:
-        runs = sweep(tmp_path / "sweep", "hydra/launcher=scarlib_ray_local", "hydra.launcher.ray.init.num_cpus=2",
-                     f"+hydra.launcher.ray.init._temp_dir={ray_tmp}")
+        runs = sweep(
+            tmp_path / "sweep",
+            "hydra/launcher=scarlib_ray_local",
+            "hydra.launcher.ray.init.num_cpus=2",
+            f"+hydra.launcher.ray.init._temp_dir={ray_tmp}",
+        )
     finally:
         shutil.rmtree(ray_tmp, ignore_errors=True)
     assert runs == basic

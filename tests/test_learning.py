@@ -12,9 +12,18 @@ from scarlib.runtime.config import build_env, compose_config
 from scarlib.runtime.evaluation import RandomPolicy, rollout
 from scarlib.runtime.trainer import Trainer
 
-SMALL = ["task.n_agents=10", "task.episode_length=30", "trainer.num_envs=4", "trainer.frames_per_batch=120",
-         "trainer.iterations=15", "trainer.eval_every=0", "trainer.checkpoint_every=0",
-         "algorithm.updates_per_iteration=30", "algorithm.eps_anneal_iterations=8", *QUIET]
+SMALL = [
+    "task.n_agents=10",
+    "task.episode_length=30",
+    "trainer.num_envs=4",
+    "trainer.frames_per_batch=120",
+    "trainer.iterations=15",
+    "trainer.eval_every=0",
+    "trainer.checkpoint_every=0",
+    "algorithm.updates_per_iteration=30",
+    "algorithm.eps_anneal_iterations=8",
+    *QUIET,
+]
 
 
 @pytest.mark.slow  # 15 training iterations: seconds, the longest in-process training of the suite

@@ -27,9 +27,13 @@ class Client:
     def __init__(self, port: int, timeout: float = 5.0) -> None:
         self.sock = socket.create_connection(("127.0.0.1", port), timeout=timeout)
         key = base64.b64encode(os.urandom(16)).decode()
-        self.sock.sendall((f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
-                           f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
-                           "Sec-WebSocket-Protocol: foxglove.sdk.v1\r\n\r\n").encode())
+        self.sock.sendall(
+            (
+                f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
+                f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+                "Sec-WebSocket-Protocol: foxglove.sdk.v1\r\n\r\n"
+            ).encode()
+        )
         self.buf = b""
         while b"\r\n\r\n" not in self.buf:
             self.buf += self._recv()
@@ -119,8 +123,17 @@ def test_live_view_serves_channels_and_messages() -> None:
             client.close()
     schema = next(c for c in subs.values() if c["topic"] == "/swarm/points")
     cloud = message_class(schema["schemaName"], base64.b64decode(schema["schema"])).FromString(got["/swarm/points"])
-    points = np.frombuffer(cloud.data, np.dtype({"names": ["x", "y", "leader"], "formats": ["<f4", "<f4", "u1"],
-                                                 "offsets": [0, 4, 12], "itemsize": cloud.point_stride}))
+    points = np.frombuffer(
+        cloud.data,
+        np.dtype(
+            {
+                "names": ["x", "y", "leader"],
+                "formats": ["<f4", "<f4", "u1"],
+                "offsets": [0, 4, 12],
+                "itemsize": cloud.point_stride,
+            }
+        ),
+    )
     np.testing.assert_array_equal(np.stack([points["x"], points["y"]], -1), pos.reshape(-1, 2))
     np.testing.assert_array_equal(points["leader"].astype(bool), lead.ravel())
     assert json.loads(got["/metrics"]) == {"step": 3, "reward": 0.5}

@@ -28,8 +28,12 @@ ROWS = [
     {"iteration": 2, "frames": 40, "reward_mean": -0.25, "loss_qvalue": 0.625, "eval_nn_dist_mean": None},
     {"iteration": 3, "frames": 60, "reward_mean": -0.1, "loss_qvalue": 0.1 + 0.2, "eval_nn_dist_mean": 0.33},
 ]
-CONFIG = {"task": {"name": "flocking", "n_agents": 8}, "model": {"hidden": [64, 64], "activation": "relu"},
-          "seed": 3, "resume": None}
+CONFIG = {
+    "task": {"name": "flocking", "n_agents": 8},
+    "model": {"hidden": [64, 64], "activation": "relu"},
+    "seed": 3,
+    "resume": None,
+}
 
 
 def _png(path: Path) -> Path:
@@ -54,8 +58,9 @@ def test_every_schema_logger_has_a_backend():
 @pytest.mark.parametrize("name", ["wandb", "mlflow"])
 def test_missing_backend_is_one_line_naming_the_extra(monkeypatch, name):
     real = sinks_module.importlib.util.find_spec
-    monkeypatch.setattr(sinks_module.importlib.util, "find_spec",
-                        lambda module, *a: None if module == name else real(module, *a))
+    monkeypatch.setattr(
+        sinks_module.importlib.util, "find_spec", lambda module, *a: None if module == name else real(module, *a)
+    )
     with pytest.raises(LoggerUnavailable) as err:
         check_loggers(["csv", name])
     message = str(err.value)
@@ -71,8 +76,14 @@ def test_unknown_logger_names_the_allowed_values():
 
 
 def test_flatten_config():
-    assert flatten_config(CONFIG) == {"task.name": "flocking", "task.n_agents": 8, "model.hidden": "[64, 64]",
-                                      "model.activation": "relu", "seed": 3, "resume": "null"}
+    assert flatten_config(CONFIG) == {
+        "task.name": "flocking",
+        "task.n_agents": 8,
+        "model.hidden": "[64, 64]",
+        "model.activation": "relu",
+        "seed": 3,
+        "resume": "null",
+    }
 
 
 def test_csv_unchanged_by_hparams_and_media(tmp_path):
@@ -84,7 +95,8 @@ def test_csv_unchanged_by_hparams_and_media(tmp_path):
     sinks[0].close()
     assert (tmp_path / "metrics.csv").read_text() == (
         "iteration,frames,reward_mean,loss_qvalue,eval_nn_dist_mean\n"
-        "1,20,-0.5,1.25,\n2,40,-0.25,0.625,\n3,60,-0.1,0.30000000000000004,0.33\n")
+        "1,20,-0.5,1.25,\n2,40,-0.25,0.625,\n3,60,-0.1,0.30000000000000004,0.33\n"
+    )
     assert log_recording(sinks, tmp_path / "none.mcap", 3) == []  # nothing takes media: nothing rendered
 
 
@@ -114,11 +126,15 @@ def test_log_recording_renders_what_the_sinks_take(tmp_path):
     images_only, both = _Taker(images=True, videos=False), _Taker(images=True, videos=True)
     written = log_recording([images_only, both, _Taker(False, False)], path, step=3)
     assert [p.relative_to(tmp_path).as_posix() for p in written] == [
-        "run/media/eval_iter000003.png", "run/media/eval_iter000003.gif"]
+        "run/media/eval_iter000003.png",
+        "run/media/eval_iter000003.gif",
+    ]
     assert all(p.stat().st_size > 0 for p in written)
     assert images_only.calls == [("image", "eval/last_frame", "eval_iter000003.png", 3)]
-    assert both.calls == [("image", "eval/last_frame", "eval_iter000003.png", 3),
-                          ("video", "eval/episode", "eval_iter000003.gif", 3)]
+    assert both.calls == [
+        ("image", "eval/last_frame", "eval_iter000003.png", 3),
+        ("video", "eval/episode", "eval_iter000003.gif", 3),
+    ]
 
 
 # -- wandb, offline -------------------------------------------------------------------------------------------
@@ -134,8 +150,8 @@ def _wandb_records(path: Path):
         if block - pos % block < 7:  # block trailer
             pos += block - pos % block
             continue
-        _, length, kind = struct.unpack("<IHB", data[pos:pos + 7])
-        buf += data[pos + 7:pos + 7 + length]
+        _, length, kind = struct.unpack("<IHB", data[pos : pos + 7])
+        buf += data[pos + 7 : pos + 7 + length]
         pos += 7 + length
         if kind in (1, 4):
             record = pb.Record()
@@ -153,8 +169,9 @@ def _wandb_contents(run_dir: Path) -> tuple[list[dict], dict, dict]:
             if kind == "history":
                 history.append({i.key or "/".join(i.nested_key): json.loads(i.value_json) for i in record.history.item})
             elif kind == "summary":
-                summary.update({i.key or "/".join(i.nested_key): json.loads(i.value_json)
-                                for i in record.summary.update})
+                summary.update(
+                    {i.key or "/".join(i.nested_key): json.loads(i.value_json) for i in record.summary.update}
+                )
             elif kind == "config":
                 config.update({i.key: json.loads(i.value_json) for i in record.config.update})
     return history, summary, config
@@ -225,13 +242,17 @@ def test_mlflow_local_store_holds_the_logged_values(tmp_path, monkeypatch):
     assert "iteration" not in run.data.metrics
     assert run.data.params == {k: str(v) for k, v in flatten_config(CONFIG).items()}
     assert [a.path for a in client.list_artifacts(sink.run_id, "images/eval/last_frame")] == [
-        "images/eval/last_frame/frame.png"]
+        "images/eval/last_frame/frame.png"
+    ]
 
     # A resumed run continues the same MLflow run (parameters are not re-logged: MLflow refuses changes).
-    (resumed,) = make_sinks(["mlflow"], run_dir, COLUMNS, resume_after=3,
-                            config={**CONFIG, "trainer": {"iterations": 5}})
+    (resumed,) = make_sinks(
+        ["mlflow"], run_dir, COLUMNS, resume_after=3, config={**CONFIG, "trainer": {"iterations": 5}}
+    )
     resumed.log({"iteration": 4, "frames": 80, "reward_mean": 0.5, "loss_qvalue": 0.1}, step=4)
     resumed.close()
     assert resumed.run_id == sink.run_id
     assert {m.step: m.value for m in client.get_metric_history(sink.run_id, "reward_mean")} == {
-        **_expected("reward_mean"), 4: 0.5}
+        **_expected("reward_mean"),
+        4: 0.5,
+    }

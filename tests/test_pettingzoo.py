@@ -71,19 +71,13 @@ def test_matches_torchrl_env():
     o, _ = penv.reset(seed=9)
     env.set_seed(9)
     td = env.reset()
-    np.testing.assert_array_equal(
-        np.stack([o[a] for a in penv.agents]), td["agents", "observation"][0].numpy()
-    )
+    np.testing.assert_array_equal(np.stack([o[a] for a in penv.agents]), td["agents", "observation"][0].numpy())
     acts = {a: i % 9 for i, a in enumerate(penv.agents)}
     o, rew, *_ = penv.step(acts)
     td.set(("agents", "action"), torch.tensor([[i % 9 for i in range(6)]]))
     nxt = env.step(td)["next"]
-    np.testing.assert_array_equal(
-        np.stack([o[a] for a in penv.agents]), nxt["agents", "observation"][0].numpy()
-    )
-    np.testing.assert_allclose(
-        [rew[a] for a in penv.agents], nxt["agents", "reward"][0, :, 0].numpy(), atol=1e-6
-    )
+    np.testing.assert_array_equal(np.stack([o[a] for a in penv.agents]), nxt["agents", "observation"][0].numpy())
+    np.testing.assert_allclose([rew[a] for a in penv.agents], nxt["agents", "reward"][0, :, 0].numpy(), atol=1e-6)
 
 
 def test_reset_seed_reproducible_and_distinct():

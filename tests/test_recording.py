@@ -86,8 +86,11 @@ def test_every_message_validates_against_the_official_schema(tmp_path: Path) -> 
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
     assert summary is not None and summary.statistics is not None
     topics = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values()}
-    assert topics == {"/swarm/points": "foxglove.PointCloud", "/swarm": "foxglove.SceneUpdate",
-                      "/metrics": "scarlib.Metrics"}
+    assert topics == {
+        "/swarm/points": "foxglove.PointCloud",
+        "/swarm": "foxglove.SceneUpdate",
+        "/metrics": "scarlib.Metrics",
+    }
     assert set(summary.statistics.channel_message_counts.values()) == {T}
     seen = _messages(path)
     assert [m.log_time for _, m in seen["/swarm/points"]] == [round(t * DT * 1e9) for t in range(T)]
@@ -95,9 +98,17 @@ def test_every_message_validates_against_the_official_schema(tmp_path: Path) -> 
         assert _ns(cloud.timestamp) == message.log_time == message.publish_time and cloud.frame_id == "world"
         assert [(f.name, f.offset) for f in cloud.fields] == [("x", 0), ("y", 4), ("z", 8), ("leader", 12), ("env", 14)]
         assert cloud.point_stride == 16 and len(cloud.data) == 16 * B * N and cloud.pose.orientation.w == 1
-        pts = np.frombuffer(cloud.data, np.dtype({"names": ["x", "y", "z", "leader", "env"],
-                                                  "formats": ["<f4", "<f4", "<f4", "u1", "<u2"],
-                                                  "offsets": [0, 4, 8, 12, 14], "itemsize": 16}))
+        pts = np.frombuffer(
+            cloud.data,
+            np.dtype(
+                {
+                    "names": ["x", "y", "z", "leader", "env"],
+                    "formats": ["<f4", "<f4", "<f4", "u1", "<u2"],
+                    "offsets": [0, 4, 8, 12, 14],
+                    "itemsize": 16,
+                }
+            ),
+        )
         np.testing.assert_array_equal(np.stack([pts["x"], pts["y"]], -1), positions[t].reshape(-1, 2))
         assert (pts["z"] == 0).all() and pts["env"].tolist() == np.repeat(np.arange(B), N).tolist()
         np.testing.assert_array_equal(pts["leader"].astype(bool), leader[t].ravel())
@@ -179,8 +190,9 @@ def test_older_json_recordings_still_read(tmp_path: Path) -> None:
         w.add_metadata("scarlib.recording", {"delta": "0.5", "dt": "1.0"})
         swarm = w.register_channel("/swarm", "json", w.register_schema("foxglove.SceneUpdate", "jsonschema", b"{}"))
         for t in range(2):
-            spheres = [{"pose": {"position": {"x": float(i + t), "y": None if i == 1 else -1.0, "z": 0.0}}}
-                       for i in range(3)]
+            spheres = [
+                {"pose": {"position": {"x": float(i + t), "y": None if i == 1 else -1.0, "z": 0.0}}} for i in range(3)
+            ]
             entity = {"id": "env/0", "spheres": spheres, "metadata": [{"key": "leaders", "value": "[2]"}]}
             data = json.dumps({"entities": [entity]}).encode()
             w.add_message(swarm, log_time=t, publish_time=t, sequence=t, data=data)

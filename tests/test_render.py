@@ -51,9 +51,7 @@ def test_gif_frames_and_size(tmp_path: Path) -> None:
     positions = np.cumsum(rng.normal(size=(T, N, 2)), axis=0).astype(np.float32)
     leader = np.zeros((T, N), dtype=bool)
     leader[:, 0] = True
-    frames = iio.imread(
-        render_gif(positions, tmp_path / "e.gif", delta=0.3, leader=leader, fps=5), index=None
-    )
+    frames = iio.imread(render_gif(positions, tmp_path / "e.gif", delta=0.3, leader=leader, fps=5), index=None)
     assert frames.shape[:3] == (T, 500, 500)
     assert all((frames[t] != frames[t + 1]).any() for t in range(T - 1))  # the agents move
     every2 = iio.imread(render_gif(positions, tmp_path / "e2.gif", leader=leader[0], every=2), index=None)

@@ -162,8 +162,10 @@ def _copy(src: Path, dst: Path) -> Path:
 def damaged(multirun, tmp_path_factory) -> tuple[Path, int, str, float]:
     """Finished runs beside failed, unfinished and unreadable ones, and one with a corrupt metrics.csv."""
     root = tmp_path_factory.mktemp("damaged")
-    good = [_copy(multirun / "0_flocking_dqn_ctde_seed0", root / "a_ok"),
-            _copy(multirun / "1_flocking_dqn_ctde_seed1", root / "b_ok")]
+    good = [
+        _copy(multirun / "0_flocking_dqn_ctde_seed0", root / "a_ok"),
+        _copy(multirun / "1_flocking_dqn_ctde_seed1", root / "b_ok"),
+    ]
     nosummary = _copy(multirun / "0_flocking_dqn_ctde_seed0", root / "c_killed")
     (nosummary / "summary.json").unlink()
     short = _copy(multirun / "1_flocking_dqn_ctde_seed1", root / "d_short")
@@ -216,7 +218,11 @@ def test_damaged_runs_are_reported_not_fatal(damaged):
     assert float(row.split("|")[2]) == pytest.approx(expected, rel=1e-5)
     data = json.loads((root / "report.json").read_text())
     assert {e["run"]: e["status"] for e in data["left_out"]} == {
-        "c_killed": "unfinished", "d_short": "unfinished", "e_failed": "failed", "f_badyaml": "unreadable"}
+        "c_killed": "unfinished",
+        "d_short": "unfinished",
+        "e_failed": "failed",
+        "f_badyaml": "unreadable",
+    }
     assert [e["file"] for e in data["skipped_files"]] == ["f_badyaml/.hydra/config.yaml", "g_badcsv/metrics.csv"]
     marl = json.loads((root / "marl_eval.json").read_text())
     # g_badcsv (seed 0 again) has no readable metrics.csv, so no evaluation step: left out, and said

@@ -223,13 +223,27 @@ def run_marl_eval(data: dict[str, Any], normalize: list[str]) -> dict[str, Any]:
 #: The layout issue 15 reported (training columns on every step, eval_* names only on evaluation steps,
 #: absolute_metrics under other names), cut down.
 OLD_LAYOUT = {
-    "scarlib": {"flocking/flocking": {"dqn_ctde": {
-        "run_0": {
-            "step_0": {"step_count": 800, "reward_mean": [-1.8], "cohesion_mean": [-1.7]},
-            "step_1": {"step_count": 1600, "reward_mean": [-1.6], "cohesion_mean": [-1.5],
-                       "eval_nn_dist_mean": [0.6], "eval_reward_mean": [-0.9]},
-            "absolute_metrics": {"nn_dist_mean": [0.5, 0.7], "reward_mean": [-0.6, -0.5], "return": [-90.0, -88.0]},
-        }}}}
+    "scarlib": {
+        "flocking/flocking": {
+            "dqn_ctde": {
+                "run_0": {
+                    "step_0": {"step_count": 800, "reward_mean": [-1.8], "cohesion_mean": [-1.7]},
+                    "step_1": {
+                        "step_count": 1600,
+                        "reward_mean": [-1.6],
+                        "cohesion_mean": [-1.5],
+                        "eval_nn_dist_mean": [0.6],
+                        "eval_reward_mean": [-0.9],
+                    },
+                    "absolute_metrics": {
+                        "nn_dist_mean": [0.5, 0.7],
+                        "reward_mean": [-0.6, -0.5],
+                        "return": [-90.0, -88.0],
+                    },
+                }
+            }
+        }
+    }
 }
 
 
@@ -253,12 +267,20 @@ SCORES = {
     "dqn": {"reward_mean": [-1.0, -3.0, -2.0, -10.0, -1.5], "collision_fraction": [0.0, 0.1, 0.0, 0.2, 0.0]},
     "ppo": {"reward_mean": [-2.5, -0.5, -1.0, -0.8, -4.0], "collision_fraction": [0.1, 0.1, 0.0, 0.3, 0.2]},
 }
-COLUMNS = ["iteration", "frames", "agent_steps", "reward_mean", "eval_nn_dist_mean", "eval_collision_fraction",
-           "eval_reward_mean"]
+COLUMNS = [
+    "iteration",
+    "frames",
+    "agent_steps",
+    "reward_mean",
+    "eval_nn_dist_mean",
+    "eval_collision_fraction",
+    "eval_reward_mean",
+]
 
 
-def _fake_run(root: Path, name: str, cfg, seed: int, final: dict[str, float], evals: int = 2,
-              eval_json: dict | None = None) -> Path:
+def _fake_run(
+    root: Path, name: str, cfg, seed: int, final: dict[str, float], evals: int = 2, eval_json: dict | None = None
+) -> Path:
     """A finished run directory: config, metrics.csv with ``evals`` evaluations (the last one = ``final``),
     summary.json, a checkpoint name at trainer.iterations (collect reads only the name)."""
     run = root / name
@@ -281,8 +303,15 @@ def _fake_run(root: Path, name: str, cfg, seed: int, final: dict[str, float], ev
         w = csv.DictWriter(f, fieldnames=COLUMNS)
         w.writeheader()
         w.writerows(rows)
-    (run / "summary.json").write_text(json.dumps({"seed": seed, "command": f"scarlib-train seed={seed}",
-                                                  "metric_directions": {"collision_fraction": -1, "reward_mean": 1}}))
+    (run / "summary.json").write_text(
+        json.dumps(
+            {
+                "seed": seed,
+                "command": f"scarlib-train seed={seed}",
+                "metric_directions": {"collision_fraction": -1, "reward_mean": 1},
+            }
+        )
+    )
     (run / "checkpoints").mkdir()
     (run / "checkpoints" / f"iter_{iterations:06d}.pt").write_bytes(b"")
     if eval_json is not None:
@@ -319,7 +348,7 @@ def _row(md: str, *cells: str) -> list[str]:
 @needs_rliable
 def test_report_iqm_table_against_hand_values(known):
     md = (known / "report.md").read_text()
-    section = md[md.index("## Interquartile mean"):md.index("## Wall time")]
+    section = md[md.index("## Interquartile mean") : md.index("## Wall time")]
     dqn, ppo = "flocking/dqn/ctde/flocking", "flocking/ppo/ctde/flocking"
     # 5 seeds: one score cut from each end
     row = _row(section, dqn, "reward_mean")
@@ -345,7 +374,9 @@ def test_report_iqm_table_against_hand_values(known):
     g = data["groups"][0]["stats"]["8"]["reward_mean"]
     assert g["values"] == SCORES["dqn"]["reward_mean"] and g["iqm"] == pytest.approx(-6.5 / 3)
     assert {(c["metric"], round(c["p"], 6)) for c in data["comparisons"]} == {
-        ("reward_mean", 0.3), ("collision_fraction", 0.72)}
+        ("reward_mean", 0.3),
+        ("collision_fraction", 0.72),
+    }
 
 
 def test_known_sweep_marl_eval_layout(known):
@@ -366,8 +397,13 @@ def test_known_sweep_marl_eval_layout(known):
 def test_known_sweep_passes_marl_eval(known):
     data = json.loads((known / "marl_eval.json").read_text())
     out = run_marl_eval(data, ["reward_mean"])
-    assert out["checks"]["scarlib"] == {"valid_algorithms": True, "valid_algorithm_names": True,
-                                        "valid_runs": True, "valid_steps": True, "valid_metrics": True}
+    assert out["checks"]["scarlib"] == {
+        "valid_algorithms": True,
+        "valid_algorithm_names": True,
+        "valid_runs": True,
+        "valid_steps": True,
+        "valid_metrics": True,
+    }
     final, over_steps = out["matrices"]["scarlib"]
     assert final["mean_reward_mean"]["dqn_ctde"].ravel().tolist() == pytest.approx(SCORES["dqn"]["reward_mean"])
     assert over_steps["mean_nn_dist_mean"]["ppo_ctde"].shape == (5, 1, 2)  # runs x tasks x steps
@@ -377,10 +413,19 @@ def test_marl_eval_made_consistent(configs, tmp_path):
     """A run with eval/eval.json (per-episode values, plus `return`, which the periodic evaluations lack)
     and a run with one more evaluation than the others: the file keeps what every step and run has."""
     final = {"reward_mean": -1.0, "collision_fraction": 0.0}
-    episodes = [{"n_agents": 8, "seed": s, "nn_dist_mean": 1.0 + s, "collision_fraction": 0.0,
-                 "reward_mean": -0.5 * s, "return": -10.0 * s, "series": {}} for s in range(3)]
-    ev = {"summary": {"8": {"nn_dist_mean": {"mean": 2.0, "std": 1.0}}}, "results": episodes,
-          "train_n_agents": 8}
+    episodes = [
+        {
+            "n_agents": 8,
+            "seed": s,
+            "nn_dist_mean": 1.0 + s,
+            "collision_fraction": 0.0,
+            "reward_mean": -0.5 * s,
+            "return": -10.0 * s,
+            "series": {},
+        }
+        for s in range(3)
+    ]
+    ev = {"summary": {"8": {"nn_dist_mean": {"mean": 2.0, "std": 1.0}}}, "results": episodes, "train_n_agents": 8}
     _fake_run(tmp_path, "0_dqn_s0", configs["dqn"], 0, final, eval_json=ev)
     _fake_run(tmp_path, "1_dqn_s1", configs["dqn"], 1, final, evals=3)
     _fake_run(tmp_path, "2_ppo_s0", configs["ppo"], 0, final)
@@ -388,8 +433,11 @@ def test_marl_eval_made_consistent(configs, tmp_path):
     data, notes = to_marl_eval(group_runs(collect(tmp_path).finished))
     assert marl_eval_layout_problems(data) == []
     run = data["scarlib"]["flocking"]["dqn_ctde"]["seed_0"]
-    assert run["absolute_metrics"] == {"collision_fraction": [0.0, 0.0, 0.0], "nn_dist_mean": [1.0, 2.0, 3.0],
-                                       "reward_mean": [0.0, -0.5, -1.0]}
+    assert run["absolute_metrics"] == {
+        "collision_fraction": [0.0, 0.0, 0.0],
+        "nn_dist_mean": [1.0, 2.0, 3.0],
+        "reward_mean": [0.0, -0.5, -1.0],
+    }
     assert list(data["scarlib"]["flocking"]["dqn_ctde"]["seed_1"]) == ["step_0", "step_1", "absolute_metrics"]
     assert any("return" in n for n in notes) and any("first 2" in n for n in notes), notes
     out = run_marl_eval(data, [])

@@ -65,8 +65,9 @@ def test_config_error_keeps_a_users_directory_and_its_files(tmp_path):
     assert_clean_error(r, 2, "error: task.n_agents must be > k=5")
     assert snapshot(tmp_path) == {"D": None, "D/notes.txt": b"x"}
     # a directory this invocation created (with its parents) is removed again
-    r = run_cli("scarlib-train", "experiment=tiny", f"hydra.run.dir={tmp_path / 'new' / 'run'}", "task.n_agents=5",
-                cwd=tmp_path)
+    r = run_cli(
+        "scarlib-train", "experiment=tiny", f"hydra.run.dir={tmp_path / 'new' / 'run'}", "task.n_agents=5", cwd=tmp_path
+    )
     assert_clean_error(r, 2, "error: task.n_agents must be > k=5")
     assert snapshot(tmp_path) == {"D": None, "D/notes.txt": b"x"}
 
@@ -153,8 +154,11 @@ def test_corrupt_last_checkpoint_names_the_newest_intact_one(tmp_path, finished_
     data = last.read_bytes()
     last.write_bytes(data[: len(data) // 2])  # truncates iter_000003.pt too (same file)
     intact = run / "checkpoints" / "iter_000002.pt"
-    with pytest.raises(CheckpointError, match=rf"corrupt or truncated.*newest intact checkpoint is {intact} "
-                                              rf"\(iteration 2\): resume from it with resume={intact}"):
+    with pytest.raises(
+        CheckpointError,
+        match=rf"corrupt or truncated.*newest intact checkpoint is {intact} "
+        rf"\(iteration 2\): resume from it with resume={intact}",
+    ):
         load_checkpoint(run)
     assert load_checkpoint(intact)["iteration"] == 2
     summary = Trainer.from_checkpoint(intact).run()  # resumes from iteration 2, rewrites iteration 3
@@ -167,8 +171,11 @@ def test_a_checkpoint_of_another_format_is_refused(tmp_path, finished_run):
     state["format_version"] = 1
     (run / "checkpoints" / "last.pt").unlink()
     torch.save(state, run / "checkpoints" / "last.pt")
-    with pytest.raises(CheckpointError, match=r"format version 1; this scarlib reads version 3 "
-                                              r"\(use the scarlib version that wrote it\)$"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"format version 1; this scarlib reads version 3 "
+        r"\(use the scarlib version that wrote it\)$",
+    ):
         load_checkpoint(run)
 
 
@@ -180,13 +187,16 @@ def test_a_second_writer_is_refused_naming_the_holder(tmp_path, finished_run):
         with pytest.raises(RunDirectoryError, match=rf"in use by pid {os.getpid()} .*scarlib-train resume=elsewhere"):
             Trainer.from_checkpoint(run, {"trainer.iterations": 5}).run()
     after = snapshot(run)
-    assert {k: v for k, v in after.items() if k != ".scarlib.lock"} == \
-        {k: v for k, v in before.items() if k != ".scarlib.lock"}
+    assert {k: v for k, v in after.items() if k != ".scarlib.lock"} == {
+        k: v for k, v in before.items() if k != ".scarlib.lock"
+    }
 
 
 def test_a_killed_holder_does_not_leave_the_lock_stuck(tmp_path):
-    code = ("import sys, time; from pathlib import Path; from scarlib.runtime.rundir import RunLock; "
-            f"RunLock(Path({str(tmp_path)!r}), 'holder').acquire(); print('held', flush=True); time.sleep(60)")
+    code = (
+        "import sys, time; from pathlib import Path; from scarlib.runtime.rundir import RunLock; "
+        f"RunLock(Path({str(tmp_path)!r}), 'holder').acquire(); print('held', flush=True); time.sleep(60)"
+    )
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "held"
     with pytest.raises(RunDirectoryError, match=rf"in use by pid {proc.pid}"):
@@ -232,8 +242,13 @@ def test_checkpoint_on_a_full_disk_names_the_path_and_removes_its_temp_file(tmp_
 def small_disk(tmp_path):
     mount = tmp_path / "M"
     mount.mkdir()
-    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=320k", "tmpfs", str(mount)],
-                                           capture_output=True).returncode != 0:
+    if (
+        os.geteuid() != 0
+        or subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "size=320k", "tmpfs", str(mount)], capture_output=True
+        ).returncode
+        != 0
+    ):
         pytest.skip("needs root to mount a small tmpfs")
     yield mount
     subprocess.run(["umount", "-l", str(mount)], check=False)
@@ -242,8 +257,15 @@ def small_disk(tmp_path):
 @pytest.mark.slow
 def test_disk_full_during_training_then_resume_changes_nothing(tmp_path, small_disk):
     run = small_disk / "run"
-    r = run_cli("scarlib-train", *TINY, "trainer.iterations=6", "trainer.checkpoint_every=1",
-                "trainer.eval_every=0", f"hydra.run.dir={run}", cwd=tmp_path)
+    r = run_cli(
+        "scarlib-train",
+        *TINY,
+        "trainer.iterations=6",
+        "trainer.checkpoint_every=1",
+        "trainer.eval_every=0",
+        f"hydra.run.dir={run}",
+        cwd=tmp_path,
+    )
     assert_clean_error(r, 3)
     [line] = [x for x in r.stderr.splitlines() if x.startswith("error:")]
     assert "No space left on device (ENOSPC)" in line and str(run / "checkpoints") in line
@@ -262,10 +284,13 @@ def test_disk_full_during_training_then_resume_changes_nothing(tmp_path, small_d
 
 
 # -- numeric failures --------------------------------------------------------------------------------
-@pytest.mark.parametrize("overrides, message", [
-    (["algorithm=ppo", "algorithm.lr=1e12"], "the policy's outputs are non-finite at iteration 1"),
-    (["algorithm.lr=1e38"], "the optimizer step failed at optimizer step 1"),
-])
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["algorithm=ppo", "algorithm.lr=1e12"], "the policy's outputs are non-finite at iteration 1"),
+        (["algorithm.lr=1e38"], "the optimizer step failed at optimizer step 1"),
+    ],
+)
 def test_non_finite_updates_stop_with_a_truthful_message(tmp_path, overrides, message):
     cfg = tiny_config(*overrides)
     with pytest.raises(NumericError, match=message) as info:
@@ -293,8 +318,15 @@ def test_gradient_step_refuses_a_non_finite_loss_and_keeps_the_parameters():
 @pytest.mark.slow
 def test_one_failed_job_does_not_abort_the_sweep(tmp_path):
     sweep = tmp_path / "sweep"
-    r = run_cli("scarlib-train", "-m", *TINY, "trainer.eval_steps=-1,5",
-                f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=${hydra.job.num}", cwd=tmp_path)
+    r = run_cli(
+        "scarlib-train",
+        "-m",
+        *TINY,
+        "trainer.eval_steps=-1,5",
+        f"hydra.sweep.dir={sweep}",
+        "hydra.sweep.subdir=${hydra.job.num}",
+        cwd=tmp_path,
+    )
     assert_clean_error(r, 1, "1 job(s) of the sweep failed", "trainer.eval_steps=-1 is not valid")
     assert json.loads((sweep / "0" / "failure.json").read_text())["error"].startswith("trainer.eval_steps=-1")
     assert (sweep / "1" / "summary.json").is_file() and not (sweep / "1" / "failure.json").exists()

@@ -32,8 +32,9 @@ def test_run_directory_contents(tmp_path, tiny_overrides):
     assert int(rows[-1]["frames"]) == 3 * 20 and int(rows[-1]["agent_steps"]) == 3 * 20 * 8
     # reward is the sum of its components, logged separately
     for r in rows:
-        assert float(r["reward_mean"]) == pytest.approx(float(r["cohesion_mean"]) + float(r["collision_mean"]),
-                                                        abs=1e-5)
+        assert float(r["reward_mean"]) == pytest.approx(
+            float(r["cohesion_mean"]) + float(r["collision_mean"]), abs=1e-5
+        )
     assert rows[-1]["eval_nn_dist_mean"] != ""  # the tiny preset still evaluates once
     assert (tmp_path / "checkpoints" / "last.pt").is_file()
     timings = list(csv.DictReader((tmp_path / "timings.csv").open()))
@@ -93,8 +94,13 @@ def uninterrupted(tmp_path_factory) -> Path:
 def test_kill_and_resume_matches_uninterrupted_run(tmp_path, uninterrupted, sig):
     killed = tmp_path / "killed"
     with (tmp_path / "stderr.txt").open("w") as stderr:
-        proc = subprocess.Popen([str(BIN / "scarlib-train"), *KILL_ARGS, f"hydra.run.dir={killed}"], cwd=tmp_path,
-                                stdout=subprocess.DEVNULL, stderr=stderr, preexec_fn=default_signals)
+        proc = subprocess.Popen(
+            [str(BIN / "scarlib-train"), *KILL_ARGS, f"hydra.run.dir={killed}"],
+            cwd=tmp_path,
+            stdout=subprocess.DEVNULL,
+            stderr=stderr,
+            preexec_fn=default_signals,
+        )
         deadline = time.time() + 120
         while not (killed / "checkpoints" / "iter_000004.pt").exists() and time.time() < deadline:
             time.sleep(0.02)
@@ -146,8 +152,10 @@ def test_cli_help_cfg_and_typo(tmp_path):
         ("trainer.eval_steps=-1", "trainer.eval_steps=-1 is not valid; allowed range: [1, inf)"),
         ("threads=-1", "threads=-1 is not valid; allowed range: [0, inf)"),
         (f"seed={2**70}", f"seed={2**70} is not valid; allowed range: [0, {2**63 - 1}]"),
-        ("logger=[csv,foo]",
-         "logger=['csv', 'foo'] is not valid; allowed values: ['csv', 'tensorboard', 'wandb', 'mlflow']"),
+        (
+            "logger=[csv,foo]",
+            "logger=['csv', 'foo'] is not valid; allowed values: ['csv', 'tensorboard', 'wandb', 'mlflow']",
+        ),
         ("algorithm=ppo algorithm.critic=global", "algorithm.critic='global' is not valid; allowed values"),
         ("algorithm.eps_init=1.5", "algorithm.eps_init=1.5 is not valid; allowed range: [0, 1]"),
         ("mode=dtde algorithm=vdn", "does not support mode=dtde"),
@@ -239,8 +247,11 @@ def test_training_eval_recording_matches_the_env(tmp_path, tiny_overrides):
                 scene = message_class(schema.name, schema.data).FromString(message.data)
                 assert len(scene.entities) == cfg.trainer.eval_envs  # one entity per env
     assert counts == {"/swarm/points": steps + 1, "/swarm": steps + 1, "/metrics": steps + 1}  # one per step
-    assert schemas == {"/swarm/points": "foxglove.PointCloud", "/swarm": "foxglove.SceneUpdate",
-                       "/metrics": "scarlib.Metrics"}
+    assert schemas == {
+        "/swarm/points": "foxglove.PointCloud",
+        "/swarm": "foxglove.SceneUpdate",
+        "/metrics": "scarlib.Metrics",
+    }
     rec = read_recording(path)
     # An independent replay: same eval layout, same trained policy, positions must match step by step.
     env = build_env(cfg.task, cfg.observation, cfg.trainer.eval_envs, seed=cfg.trainer.eval_seed)
@@ -281,9 +292,20 @@ def test_bench_train_counts_the_update_flops_of_an_iteration():
     forward = 2 * (10 * 64 + 64 * 64 + 64 * 8)
     backward = forward + 2 * (64 * 64 + 64 * 8)  # every weight gradient; input gradients past the first layer
     steps, frames, n_agents = 3, 16, 10
-    result = bench_train("dqn", n_agents=n_agents, num_envs=4, iterations=2, hidden=[64, 64],
-                         extra=["experiment=tiny", "threads=1", "algorithm.batch_size=16",
-                                f"algorithm.updates_per_iteration={steps}", "algorithm.double_dqn=true"])
+    result = bench_train(
+        "dqn",
+        n_agents=n_agents,
+        num_envs=4,
+        iterations=2,
+        hidden=[64, 64],
+        extra=[
+            "experiment=tiny",
+            "threads=1",
+            "algorithm.batch_size=16",
+            f"algorithm.updates_per_iteration={steps}",
+            "algorithm.double_dqn=true",
+        ],
+    )
     expected = steps * frames * n_agents * (3 * forward + backward)
     assert result["update_gflop_per_iteration"] * 1e9 == pytest.approx(expected)
     assert result["ceiling_agent_steps_per_s"] > result["agent_steps_per_s"] > 0

@@ -31,8 +31,10 @@ class Spread(Task):
     def rewards(self, state, topo):
         return {"spacing": -(topo.dist[:, : self.n_agents, 0] - self.pull).abs()}
 '''
-SPREAD_YAML = ("defaults:\n  - /schema_task@_here_\n  - /task_common@_here_\n  - _self_\n"
-               "_target_: mytasks.spread.Spread\nname: spread\npull: 0.5\n")
+SPREAD_YAML = (
+    "defaults:\n  - /schema_task@_here_\n  - /task_common@_here_\n  - _self_\n"
+    "_target_: mytasks.spread.Spread\nname: spread\npull: 0.5\n"
+)
 
 
 @pytest.fixture
@@ -48,8 +50,15 @@ def user_task(tmp_path, monkeypatch):
 
 
 def _compose(root, *overrides: str):
-    return compose_config([f"hydra.searchpath=[file://{root / 'myconf'}]", "task=spread", "observation=flocking",
-                           "experiment=tiny", *overrides])
+    return compose_config(
+        [
+            f"hydra.searchpath=[file://{root / 'myconf'}]",
+            "task=spread",
+            "observation=flocking",
+            "experiment=tiny",
+            *overrides,
+        ]
+    )
 
 
 def test_own_key_reaches_the_task_and_changes_its_reward(user_task):
@@ -64,11 +73,14 @@ def test_own_key_reaches_the_task_and_changes_its_reward(user_task):
     assert torch.allclose(env.task.rewards(state, topo)["spacing"], -(nearest - 0.3).abs())
 
 
-@pytest.mark.parametrize(("override", "message"), [
-    ("task.n_agents=0", "task.n_agents=0 is not valid; allowed range: [1, inf)"),  # the common schema's domain
-    ("task.pull=far", "task.pull='far' is not valid; allowed values: a float"),  # the constructor's annotation
-    ("+task.pul=0.3", "task.pul is not a key of task=spread (mytasks.spread.Spread); allowed keys:"),
-])
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("task.n_agents=0", "task.n_agents=0 is not valid; allowed range: [1, inf)"),  # the common schema's domain
+        ("task.pull=far", "task.pull='far' is not valid; allowed values: a float"),  # the constructor's annotation
+        ("+task.pul=0.3", "task.pul is not a key of task=spread (mytasks.spread.Spread); allowed keys:"),
+    ],
+)
 def test_bad_values_name_the_key(user_task, override, message):
     with pytest.raises(ValueError) as err:
         validate_config(_compose(user_task, override))
@@ -103,17 +115,36 @@ def test_train_then_evaluate_without_the_module_says_so(user_task):
     env = {**os.environ, "PYTHONPATH": str(user_task)}
     run = user_task / "run"
     result = subprocess.run(
-        [str(BIN / "scarlib-train"), f"hydra.searchpath=[file://{user_task / 'myconf'}]", "task=spread",
-         "task.pull=0.4", "observation=flocking", "experiment=tiny", "logger=[csv]", "progress=false", "threads=1",
-         f"hydra.run.dir={run}"],
-        cwd=user_task, capture_output=True, text=True, timeout=240, env=env,
+        [
+            str(BIN / "scarlib-train"),
+            f"hydra.searchpath=[file://{user_task / 'myconf'}]",
+            "task=spread",
+            "task.pull=0.4",
+            "observation=flocking",
+            "experiment=tiny",
+            "logger=[csv]",
+            "progress=false",
+            "threads=1",
+            f"hydra.run.dir={run}",
+        ],
+        cwd=user_task,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env=env,
     )
     assert result.returncode == 0, result.stderr
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert len(rows) == 3 and float(rows[0]["reward_mean"]) == pytest.approx(float(rows[0]["spacing_mean"]))
     bare = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    evaluated = subprocess.run([str(BIN / "scarlib-eval"), f"run_dir={run}", "n_agents=[10]", "seeds=1", "steps=3"],
-                               cwd=run.parent.parent, capture_output=True, text=True, timeout=240, env=bare)
+    evaluated = subprocess.run(
+        [str(BIN / "scarlib-eval"), f"run_dir={run}", "n_agents=[10]", "seeds=1", "steps=3"],
+        cwd=run.parent.parent,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env=bare,
+    )
     assert evaluated.returncode == 2, evaluated.stderr
     assert "task._target_=mytasks.spread.Spread cannot be imported" in evaluated.stderr
     assert "Traceback" not in evaluated.stderr
@@ -122,6 +153,9 @@ def test_train_then_evaluate_without_the_module_says_so(user_task):
 
 def test_values_missing_from_the_yaml_are_named(user_task):
     (user_task / "myconf" / "task" / "spread.yaml").write_text(SPREAD_YAML.replace("  - /task_common@_here_\n", ""))
-    with pytest.raises(ValueError, match=r"^task.collision_floor, task.delta, .*task.step_size: no value set; .*"
-                                         r"/task_common@_here_"):
+    with pytest.raises(
+        ValueError,
+        match=r"^task.collision_floor, task.delta, .*task.step_size: no value set; .*"
+        r"/task_common@_here_",
+    ):
         validate_config(_compose(user_task))

@@ -182,9 +182,7 @@ class AggregateEngine:
     def step(self, topology: Topology, sensors: dict[str, Tensor] | None = None, rounds: int = 1) -> Any:
         """Run ``rounds`` synchronous rounds on ``topology``; return the last round's value."""
         if topology.idx.shape[:2] != (self.num_envs, self.n):
-            raise ValueError(
-                f"topology is [B={topology.num_envs}, N={topology.n}], engine [{self.num_envs}, {self.n}]"
-            )
+            raise ValueError(f"topology is [B={topology.num_envs}, N={topology.n}], engine [{self.num_envs}, {self.n}]")
         ctx = self._ctx
         ctx.topology = topology
         ctx.sensors = {} if sensors is None else sensors

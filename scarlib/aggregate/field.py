@@ -103,12 +103,8 @@ class NbrField:
         if isinstance(other, NbrField):
             mask = self.mask if other.mask is self.mask else self.mask & other.mask
             if reverse:
-                return NbrField(
-                    op(other.values, self.values), mask, lambda: op(other.self_value, self.self_value)
-                )
-            return NbrField(
-                op(self.values, other.values), mask, lambda: op(self.self_value, other.self_value)
-            )
+                return NbrField(op(other.values, self.values), mask, lambda: op(other.self_value, self.self_value))
+            return NbrField(op(self.values, other.values), mask, lambda: op(self.self_value, other.self_value))
         ov = other.unsqueeze(2) if isinstance(other, Tensor) and other.dim() >= 2 else other
         if reverse:
             return NbrField(op(ov, self.values), self.mask, lambda: op(other, self.self_value))
@@ -181,6 +177,4 @@ class NbrField:
         return self.map(torch.abs)
 
     def __repr__(self) -> str:
-        return (
-            f"NbrField(values={tuple(self.values.shape)}, valid={int(self.mask.sum())}/{self.mask.numel()})"
-        )
+        return f"NbrField(values={tuple(self.values.shape)}, valid={int(self.mask.sum())}/{self.mask.numel()})"

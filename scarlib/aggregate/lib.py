@@ -225,9 +225,7 @@ def _leaders_heard(leader: Tensor, key: Tensor, metric: Metric, bound: float, ca
         for by, descending in ((2, False), (1, True), (0, False)):
             order = (cand_d, cand_k, cand_h)[by].argsort(dim=-1, descending=descending, stable=True)
             cand_d, cand_k, cand_h = cand_d.gather(-1, order), cand_k.gather(-1, order), cand_h.gather(-1, order)
-        best_before = torch.cat(
-            [torch.full_like(cand_k[..., :1], -INF), cand_k.cummax(-1).values[..., :-1]], -1
-        )
+        best_before = torch.cat([torch.full_like(cand_k[..., :1], -INF), cand_k.cummax(-1).values[..., :-1]], -1)
         front = (cand_k > best_before) & (cand_d < INF)
         first = (~front).to(torch.uint8).argsort(dim=-1, stable=True)[..., :capacity]
         kept = front.gather(-1, first)
@@ -322,9 +320,7 @@ def dilate(region: Tensor, width: float, metric: Metric = nbr_range) -> Tensor:
     return distance_to(region, metric) <= width
 
 
-def channel(
-    source: Tensor, destination: Tensor, width: float, metric: Metric = nbr_range, eps: float = 1e-5
-) -> Tensor:
+def channel(source: Tensor, destination: Tensor, width: float, metric: Metric = nbr_range, eps: float = 1e-5) -> Tensor:
     """The channel of thesis listing 2.1: devices within ``width`` of a near-shortest path source ->
     destination.
 

@@ -251,9 +251,7 @@ def share(init: Any, f: Callable[[NbrField], Any]) -> Any:
     if prev is not None:
         (flat,), present = prev
         last = flat.view(b, n, *own.shape[2:])
-        own = (
-            last if present is None else torch.where(present.view(b, n, *([1] * (own.dim() - 2))), last, own)
-        )
+        own = last if present is None else torch.where(present.view(b, n, *([1] * (own.dim() - 2))), last, own)
     values, mask = _gather(ctx, key, own)
     out = ctx.field(f(NbrField(values, mask, own)))
     ctx.cur[key] = ((out.reshape(b * n, *out.shape[2:]),), ctx.domain_flat)
@@ -372,9 +370,7 @@ def _extreme(dtype: torch.dtype, largest: bool) -> Any:
     return info.max if largest else info.min
 
 
-def foldhood(
-    init: Any, op: Callable[[Tensor, Tensor], Tensor], nf: NbrField, include_self: bool = False
-) -> Tensor:
+def foldhood(init: Any, op: Callable[[Tensor, Tensor], Tensor], nf: NbrField, include_self: bool = False) -> Tensor:
     """Fold ``op`` over the valid neighbours' values starting from ``init`` (a loop over the K slots).
 
     Example:

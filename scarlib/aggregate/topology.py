@@ -140,8 +140,7 @@ def _brute_knn_idx(positions: Tensor, k: int, chunk_elements: int | None) -> Ten
     b, n, _ = positions.shape
     rows = _chunk_rows(b, n, chunk_elements)
     parts = [
-        _exact_smallest(_candidate_distances(positions, start, min(n, start + rows)), k)
-        for start in range(0, n, rows)
+        _exact_smallest(_candidate_distances(positions, start, min(n, start + rows)), k) for start in range(0, n, rows)
     ]
     return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
@@ -209,8 +208,12 @@ def _grid_knn_idx(positions: Tensor, k: int, chunk_elements: int | None) -> Tens
     s = side[env]
     # a device outside the 3x3 block is at least r_safe away (less a margin for rounding)
     r_safe = torch.stack(
-        [x - (lo[env, 0] + (cx - 1) * s), (lo[env, 0] + (cx + 2) * s) - x,
-         y - (lo[env, 1] + (cy - 1) * s), (lo[env, 1] + (cy + 2) * s) - y],
+        [
+            x - (lo[env, 0] + (cx - 1) * s),
+            (lo[env, 0] + (cx + 2) * s) - x,
+            y - (lo[env, 1] + (cy - 1) * s),
+            (lo[env, 1] + (cy + 2) * s) - y,
+        ],
         -1,
     ).amin(-1)
     scale = torch.maximum(lo.abs().amax(1), hi.abs().amax(1))[env]
@@ -258,9 +261,7 @@ def _finish(positions: Tensor, idx: Tensor, mask: Tensor) -> Topology:
     return Topology(idx=idx, mask=mask, vec=vec, dist=dist)
 
 
-def _from_edges(
-    positions: Tensor, env: Tensor, src: Tensor, dst: Tensor, d2: Tensor, k: int | None
-) -> Topology:
+def _from_edges(positions: Tensor, env: Tensor, src: Tensor, dst: Tensor, d2: Tensor, k: int | None) -> Topology:
     """Build a padded topology from directed edges ``src -> dst`` (dst heard by src), deduplicated."""
     b, n, _ = positions.shape
     key = (env * n + src) * n + dst
@@ -387,6 +388,4 @@ def radius(
         srcs.append(i + start)
         dsts.append(j)
         d2s.append(d2[e, i, j])
-    return _from_edges(
-        positions, torch.cat(envs), torch.cat(srcs), torch.cat(dsts), torch.cat(d2s), max_neighbors
-    )
+    return _from_edges(positions, torch.cat(envs), torch.cat(srcs), torch.cat(dsts), torch.cat(d2s), max_neighbors)

@@ -7,6 +7,17 @@ from scarlib.logging.render import render_gif, render_png, render_recording
 from scarlib.logging.sinks import CSVSink, MetricSink, TensorboardSink, make_sinks
 
 __all__ = [
-    "CSVSink", "LiveView", "McapRecorder", "MetricSink", "Progress", "Recording", "TensorboardSink", "make_sinks",
-    "read_recording", "recording_summary", "render_gif", "render_png", "render_recording",
+    "CSVSink",
+    "LiveView",
+    "McapRecorder",
+    "MetricSink",
+    "Progress",
+    "Recording",
+    "TensorboardSink",
+    "make_sinks",
+    "read_recording",
+    "recording_summary",
+    "render_gif",
+    "render_png",
+    "render_recording",
 ]

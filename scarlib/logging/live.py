@@ -37,16 +37,25 @@ class LiveView:
             watched; None: no pacing.
     """
 
-    def __init__(self, port: int = 8765, *, host: str = "127.0.0.1", name: str = "scarlib",
-                 delta: float | None = None, links: bool = False, scene_max_agents: int = 200,
-                 fps: float | None = None) -> None:
+    def __init__(
+        self,
+        port: int = 8765,
+        *,
+        host: str = "127.0.0.1",
+        name: str = "scarlib",
+        delta: float | None = None,
+        links: bool = False,
+        scene_max_agents: int = 200,
+        fps: float | None = None,
+    ) -> None:
         self._context = foxglove.Context()  # only the live channels: recordings have their own contexts
         self._channels = {t: open_channel(t, self._context) for t in (POINTS_TOPIC, SWARM_TOPIC, METRICS_TOPIC)}
         try:
             self._server = foxglove.start_server(name=name, host=host, port=int(port), context=self._context)
         except Exception as err:
-            raise RuntimeError(f"live view: cannot listen on {host}:{port} ({err}); "
-                               "choose another port (0 = any free port)") from err
+            raise RuntimeError(
+                f"live view: cannot listen on {host}:{port} ({err}); choose another port (0 = any free port)"
+            ) from err
         self.host, self.port = host, int(self._server.port)
         self.encoder = StepEncoder(delta, links=links, scene_max_agents=scene_max_agents)
         self._period, self._last = (1.0 / fps if fps else 0.0), 0.0
@@ -69,8 +78,14 @@ class LiveView:
         for topic, data in messages:
             self._channels[topic].log(data, log_time=now)
 
-    def add_step(self, step: int, positions: Any, leader_mask: Any = None,
-                 metrics: Mapping[str, float] | None = None, neighbours: tuple[Any, Any] | None = None) -> None:
+    def add_step(
+        self,
+        step: int,
+        positions: Any,
+        leader_mask: Any = None,
+        metrics: Mapping[str, float] | None = None,
+        neighbours: tuple[Any, Any] | None = None,
+    ) -> None:
         """Encode and send one step (the :meth:`McapRecorder.add_step` arguments), with no file."""
         self.publish(self.encoder.encode(step, positions, leader_mask, metrics, neighbours)[1])
 

@@ -88,8 +88,14 @@ def message_class(name: str, data: bytes) -> Any:
 def _decode_points(cloud: Any) -> tuple[np.ndarray, np.ndarray | None]:
     """A ``foxglove.PointCloud`` -> (positions [B, N, 2] float32, leader [B, N] or None), from its fields."""
     fields = {f.name: f for f in cloud.fields}
-    dtype = np.dtype({"names": list(fields), "formats": [_NUMPY_TYPES[f.type] for f in fields.values()],
-                      "offsets": [f.offset for f in fields.values()], "itemsize": cloud.point_stride})
+    dtype = np.dtype(
+        {
+            "names": list(fields),
+            "formats": [_NUMPY_TYPES[f.type] for f in fields.values()],
+            "offsets": [f.offset for f in fields.values()],
+            "itemsize": cloud.point_stride,
+        }
+    )
     points = np.frombuffer(cloud.data, dtype)
     env = points["env"].astype(np.int64) if "env" in fields else np.zeros(len(points), np.int64)
     points, b = points[np.argsort(env, kind="stable")], int(env.max()) + 1 if len(env) else 1
@@ -100,8 +106,10 @@ def _decode_points(cloud: Any) -> tuple[np.ndarray, np.ndarray | None]:
 def _decode_legacy_scene(data: bytes) -> tuple[np.ndarray, np.ndarray | None]:
     """A JSON ``/swarm`` SceneUpdate of the recorder before foxglove-sdk (one sphere per agent)."""
     entities = sorted(json.loads(data)["entities"], key=lambda e: int(e["id"].split("/")[1]))
-    pos = np.array([[(s["pose"]["position"]["x"], s["pose"]["position"]["y"]) for s in e["spheres"]]
-                    for e in entities], dtype=np.float64).reshape(len(entities), -1, 2)  # null -> NaN
+    pos = np.array(
+        [[(s["pose"]["position"]["x"], s["pose"]["position"]["y"]) for s in e["spheres"]] for e in entities],
+        dtype=np.float64,
+    ).reshape(len(entities), -1, 2)  # null -> NaN
     lead, any_leader = np.zeros(pos.shape[:2], bool), False
     for b, e in enumerate(entities):
         for kv in e.get("metadata", []):
@@ -128,8 +136,15 @@ def _scan(path: str | Path, decode: bool) -> dict[str, Any]:
     """Everything :func:`read_recording` and :func:`recording_summary` need, in one sequential pass."""
     schemas: dict[int, Schema] = {}
     channels: dict[int, tuple[str, Schema | None]] = {}
-    out: dict[str, Any] = {"topics": {}, "metadata": {}, "frames": {}, "metrics": {}, "legacy": False,
-                           "footer": False, "times": []}
+    out: dict[str, Any] = {
+        "topics": {},
+        "metadata": {},
+        "frames": {},
+        "metrics": {},
+        "legacy": False,
+        "footer": False,
+        "times": [],
+    }
     with _StrictFile(io.FileIO(path)) as f:
         try:
             for record in StreamReader(f).records:
@@ -137,9 +152,15 @@ def _scan(path: str | Path, decode: bool) -> dict[str, Any]:
                     schemas[record.id] = record
                 elif isinstance(record, Channel):
                     schema = channels.setdefault(record.id, (record.topic, schemas.get(record.schema_id)))[1]
-                    out["topics"].setdefault(record.topic, {
-                        "schema": schema.name if schema else "", "schema_encoding": schema.encoding if schema else "",
-                        "message_encoding": record.message_encoding, "messages": 0})
+                    out["topics"].setdefault(
+                        record.topic,
+                        {
+                            "schema": schema.name if schema else "",
+                            "schema_encoding": schema.encoding if schema else "",
+                            "message_encoding": record.message_encoding,
+                            "messages": 0,
+                        },
+                    )
                 elif isinstance(record, Metadata):
                     out["metadata"][record.name] = dict(record.metadata)
                 elif isinstance(record, Message):
@@ -148,8 +169,9 @@ def _scan(path: str | Path, decode: bool) -> dict[str, Any]:
         except (EndOfFile, RecordLengthLimitExceeded):  # cut short, or a chunk whose length was never written
             pass
     info = out["metadata"].get(RECORDING_INFO_NAME, {})
-    out["complete"], out["status"] = _completeness(out["footer"], info, out["metadata"].get(END_RECORD_NAME),
-                                                   len(out["frames"]))
+    out["complete"], out["status"] = _completeness(
+        out["footer"], info, out["metadata"].get(END_RECORD_NAME), len(out["frames"])
+    )
     return out
 
 
@@ -158,7 +180,8 @@ def _add_message(out: dict[str, Any], record: Message, topic: str, schema: Schem
     out["times"].append(record.log_time)
     if topic == POINTS_TOPIC and schema is not None:
         out["frames"][record.log_time] = (
-            _decode_points(message_class(schema.name, schema.data).FromString(record.data)) if decode else None)
+            _decode_points(message_class(schema.name, schema.data).FromString(record.data)) if decode else None
+        )
     elif topic == SWARM_TOPIC and schema is not None and schema.encoding == "jsonschema":
         out["legacy"] = True  # older files: JSON scene, step in the sequence number
         out["frames"][record.sequence] = _decode_legacy_scene(record.data) if decode else None
@@ -185,11 +208,19 @@ def read_recording(path: str | Path) -> Recording:
     positions = np.stack([frames[s][0] for s in steps]) if len(steps) else np.zeros((0, 0, 0, 2), np.float32)
     leader = None
     if any(frames[s][1] is not None for s in steps):
-        leader = np.stack([frames[s][1] if frames[s][1] is not None else np.zeros(frames[s][0].shape[:2], bool)
-                           for s in steps])
-    return Recording(positions=positions, leader=leader, metrics=[metrics[s] for s in sorted(metrics)],
-                     metadata=scan["metadata"].get(METADATA_NAME, {}), steps=steps, complete=scan["complete"],
-                     info=info, status=scan["status"])
+        leader = np.stack(
+            [frames[s][1] if frames[s][1] is not None else np.zeros(frames[s][0].shape[:2], bool) for s in steps]
+        )
+    return Recording(
+        positions=positions,
+        leader=leader,
+        metrics=[metrics[s] for s in sorted(metrics)],
+        metadata=scan["metadata"].get(METADATA_NAME, {}),
+        steps=steps,
+        complete=scan["complete"],
+        info=info,
+        status=scan["status"],
+    )
 
 
 def recording_summary(path: str | Path) -> dict[str, Any]:
@@ -201,6 +232,13 @@ def recording_summary(path: str | Path) -> dict[str, Any]:
     """
     scan = _scan(path, decode=False)
     times = scan["times"]
-    return {"topics": scan["topics"], "message_count": len(times), "metadata": list(scan["metadata"]),
-            "start_time_ns": min(times, default=None), "end_time_ns": max(times, default=None),
-            "footer": scan["footer"], "complete": scan["complete"], "status": scan["status"]}
+    return {
+        "topics": scan["topics"],
+        "message_count": len(times),
+        "metadata": list(scan["metadata"]),
+        "start_time_ns": min(times, default=None),
+        "end_time_ns": max(times, default=None),
+        "footer": scan["footer"],
+        "complete": scan["complete"],
+        "status": scan["status"],
+    }

@@ -44,23 +44,45 @@ from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from . import mcap_reader as _reader
 from .mcap_reader import METRICS_TOPIC, POINTS_TOPIC, SWARM_TOPIC, Recording, read_recording, recording_summary
 
-__all__ = ["McapRecorder", "Recording", "StepEncoder", "read_recording", "recording_summary", "METRICS_SCHEMA",
-           "SWARM_TOPIC", "POINTS_TOPIC", "METRICS_TOPIC"]
+__all__ = [
+    "McapRecorder",
+    "Recording",
+    "StepEncoder",
+    "read_recording",
+    "recording_summary",
+    "METRICS_SCHEMA",
+    "SWARM_TOPIC",
+    "POINTS_TOPIC",
+    "METRICS_TOPIC",
+]
 
 FRAME_ID = "world"
 METRICS_SCHEMA: dict[str, Any] = {
-    "title": "scarlib.Metrics", "type": "object", "required": ["step"],
+    "title": "scarlib.Metrics",
+    "type": "object",
+    "required": ["step"],
     "description": "Scalar metrics of one environment step (null for non-finite values)",
     "properties": {"step": {"type": "integer", "minimum": 0, "description": "Environment step"}},
     "additionalProperties": {"type": ["number", "null"]},
 }
-_POINT = np.dtype({"names": ["x", "y", "z", "leader", "env"], "formats": ["<f4", "<f4", "<f4", "u1", "<u2"],
-                   "offsets": [0, 4, 8, 12, 14], "itemsize": 16})
+_POINT = np.dtype(
+    {
+        "names": ["x", "y", "z", "leader", "env"],
+        "formats": ["<f4", "<f4", "<f4", "u1", "<u2"],
+        "offsets": [0, 4, 8, 12, 14],
+        "itemsize": 16,
+    }
+)
 _T = fm.PackedElementFieldNumericType
 assert _POINT.fields is not None  # a structured dtype
-_FIELDS = {lead: [fm.PackedElementField(name=n, offset=_POINT.fields[n][1], type=t) for n, t in
-                  (("x", _T.Float32), ("y", _T.Float32), ("z", _T.Float32), ("leader", _T.Uint8), ("env", _T.Uint16))
-                  if lead or n != "leader"] for lead in (True, False)}
+_FIELDS = {
+    lead: [
+        fm.PackedElementField(name=n, offset=_POINT.fields[n][1], type=t)
+        for n, t in (("x", _T.Float32), ("y", _T.Float32), ("z", _T.Float32), ("leader", _T.Uint8), ("env", _T.Uint16))
+        if lead or n != "leader"
+    ]
+    for lead in (True, False)
+}
 _IDENTITY = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
 _ORIGIN = fm.Pose(position=fm.Vector3(x=0.0, y=0.0, z=0.0), orientation=_IDENTITY)
 _AGENT, _LEADER = fm.Color(r=0.12, g=0.47, b=0.71, a=0.9), fm.Color(r=0.89, g=0.10, b=0.11, a=1.0)
@@ -71,8 +93,10 @@ def open_channel(topic: str, context: foxglove.Context) -> foxglove.Channel:
     """A channel of ``topic`` with its schema (the SDK's own for foxglove types), in a file's or server's context."""
     if topic == METRICS_TOPIC:  # a dict schema: JSON encoding, named by its title
         return foxglove.Channel(topic, schema=METRICS_SCHEMA, context=context)
-    kinds: dict[str, type[fm.PointCloud] | type[fm.SceneUpdate]] = {POINTS_TOPIC: fm.PointCloud,
-                                                                    SWARM_TOPIC: fm.SceneUpdate}
+    kinds: dict[str, type[fm.PointCloud] | type[fm.SceneUpdate]] = {
+        POINTS_TOPIC: fm.PointCloud,
+        SWARM_TOPIC: fm.SceneUpdate,
+    }
     schema = kinds[topic].get_schema()
     return foxglove.Channel(topic, schema=schema, message_encoding="protobuf", context=context)
 
@@ -88,12 +112,19 @@ def _finite(value: Any) -> float | None:
 class StepEncoder:
     """One step of all environments -> ``(log_time_ns, [(topic, bytes), ...])``; shared by file and live view."""
 
-    def __init__(self, delta: float | None = None, *, links: bool = False, dt: float = 1.0,
-                 scene_max_agents: int = 200) -> None:
+    def __init__(
+        self, delta: float | None = None, *, links: bool = False, dt: float = 1.0, scene_max_agents: int = 200
+    ) -> None:
         self.size, self.links, self.dt, self.scene_max_agents = delta, links, float(dt), int(scene_max_agents)
 
-    def encode(self, step: int, positions: Any, leader_mask: Any = None, metrics: Mapping[str, Any] | None = None,
-               neighbours: tuple[Any, Any] | None = None) -> tuple[int, list[tuple[str, bytes]]]:
+    def encode(
+        self,
+        step: int,
+        positions: Any,
+        leader_mask: Any = None,
+        metrics: Mapping[str, Any] | None = None,
+        neighbours: tuple[Any, Any] | None = None,
+    ) -> tuple[int, list[tuple[str, bytes]]]:
         pos = _to_numpy(positions).astype(np.float32, copy=False)
         pos = pos[None] if pos.ndim == 2 else pos
         if pos.ndim != 3 or pos.shape[-1] != 2 or pos.shape[0] > 65536:
@@ -109,8 +140,14 @@ class StepEncoder:
         points["x"], points["y"], points["env"] = pos[..., 0].ravel(), pos[..., 1].ravel(), np.repeat(np.arange(b), n)
         if lead is not None:
             points["leader"] = lead.ravel()
-        cloud = fm.PointCloud(timestamp=stamp, frame_id=FRAME_ID, pose=_ORIGIN, point_stride=_POINT.itemsize,
-                              fields=_FIELDS[lead is not None], data=points.tobytes())
+        cloud = fm.PointCloud(
+            timestamp=stamp,
+            frame_id=FRAME_ID,
+            pose=_ORIGIN,
+            point_stride=_POINT.itemsize,
+            fields=_FIELDS[lead is not None],
+            data=points.tobytes(),
+        )
         out = [(POINTS_TOPIC, cloud.encode())]
         envs = min(b, self.scene_max_agents // max(n, 1))
         if envs:
@@ -120,17 +157,23 @@ class StepEncoder:
         out.append((METRICS_TOPIC, json.dumps(values, separators=(",", ":"), allow_nan=False).encode()))
         return ns, out
 
-    def _scene(self, stamp: fm.Timestamp, pos: np.ndarray, lead: np.ndarray | None,
-               nbrs: list[np.ndarray] | None) -> bytes:
+    def _scene(
+        self, stamp: fm.Timestamp, pos: np.ndarray, lead: np.ndarray | None, nbrs: list[np.ndarray] | None
+    ) -> bytes:
         s = float(self.size or 0.1)
         small, big = fm.Vector3(x=s, y=s, z=s), fm.Vector3(x=2 * s, y=2 * s, z=2 * s)
         entities = []
         for b, xy in enumerate(pos):
             is_lead = lead[b] if lead is not None else np.zeros(len(xy), bool)
             ok = np.isfinite(xy).all(-1)  # non-finite agents are left out of the scene (kept in the cloud)
-            spheres = [fm.SpherePrimitive(pose=fm.Pose(position=fm.Vector3(x=x, y=y, z=0.0), orientation=_IDENTITY),
-                                          size=big if ld else small, color=_LEADER if ld else _AGENT)
-                       for (x, y), ld in zip(xy[ok].tolist(), is_lead[ok].tolist(), strict=True)]
+            spheres = [
+                fm.SpherePrimitive(
+                    pose=fm.Pose(position=fm.Vector3(x=x, y=y, z=0.0), orientation=_IDENTITY),
+                    size=big if ld else small,
+                    color=_LEADER if ld else _AGENT,
+                )
+                for (x, y), ld in zip(xy[ok].tolist(), is_lead[ok].tolist(), strict=True)
+            ]
             meta = [fm.KeyValuePair(key="n_agents", value=str(len(xy)))]
             if lead is not None:
                 meta.append(fm.KeyValuePair(key="leaders", value=json.dumps(np.flatnonzero(lead[b]).tolist())))
@@ -140,10 +183,26 @@ class StepEncoder:
                 k = nbrs[0][b][i, j].astype(np.int64)
                 keep = (k >= 0) & (k < len(ok)) & ok[i] & ok[np.clip(k, 0, len(ok) - 1)]  # no link to a NaN agent
                 ends = np.stack([xy[i[keep]], xy[k[keep]]], axis=1).reshape(-1, 2).tolist()
-                lines.append(fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, pose=_ORIGIN, thickness=s / 5,
-                                              points=[fm.Point3(x=x, y=y, z=0.0) for x, y in ends], color=_LINK))
-            entities.append(fm.SceneEntity(timestamp=stamp, frame_id=FRAME_ID, id=f"env/{b}",
-                                           lifetime=fm.Duration(0, 0), metadata=meta, spheres=spheres, lines=lines))
+                lines.append(
+                    fm.LinePrimitive(
+                        type=fm.LinePrimitiveLineType.LineList,
+                        pose=_ORIGIN,
+                        thickness=s / 5,
+                        points=[fm.Point3(x=x, y=y, z=0.0) for x, y in ends],
+                        color=_LINK,
+                    )
+                )
+            entities.append(
+                fm.SceneEntity(
+                    timestamp=stamp,
+                    frame_id=FRAME_ID,
+                    id=f"env/{b}",
+                    lifetime=fm.Duration(0, 0),
+                    metadata=meta,
+                    spheres=spheres,
+                    lines=lines,
+                )
+            )
         return fm.SceneUpdate(entities=entities).encode()
 
 
@@ -216,9 +275,20 @@ class McapRecorder:
     (no signal or exit handler, no exception propagating, not ``complete=False``) with ``expected_steps`` reached.
     """
 
-    def __init__(self, path: str | Path, metadata: Mapping[str, Any] | None = None, *, delta: float | None = None,
-                 links: bool = False, chunk_size: int = 64 * 1024, dt: float = 1.0, compression: str = "zstd",
-                 expected_steps: int | None = None, scene_max_agents: int = 200, live: Any = None) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: Mapping[str, Any] | None = None,
+        *,
+        delta: float | None = None,
+        links: bool = False,
+        chunk_size: int = 64 * 1024,
+        dt: float = 1.0,
+        compression: str = "zstd",
+        expected_steps: int | None = None,
+        scene_max_agents: int = 200,
+        live: Any = None,
+    ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.delta = None if delta is None else float(delta)
@@ -232,13 +302,20 @@ class McapRecorder:
         self._file = open(self.path, "wb")  # ours, to fsync it at close
         options = MCAPWriteOptions(
             compression={"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}[compression],
-            compression_level=1, compression_threads=0,  # fast zstd, in this thread
-            chunk_size=None, profile="",  # chunks are closed by us, at step boundaries
-            disable_seeking=True)  # a chunk goes out whole: no placeholder header on disk
+            compression_level=1,
+            compression_threads=0,  # fast zstd, in this thread
+            chunk_size=None,
+            profile="",  # chunks are closed by us, at step boundaries
+            disable_seeking=True,
+        )  # a chunk goes out whole: no placeholder header on disk
         self._writer = foxglove.open_mcap(self._file, context=self._context, writer_options=options)
         self._writer.write_metadata(_reader.METADATA_NAME, {str(k): str(v) for k, v in (metadata or {}).items()})
-        info = {"delta": "" if delta is None else repr(self.delta), "dt": repr(float(dt)), "links": str(links),
-                "expected_steps": "" if expected_steps is None else str(self.expected_steps)}
+        info = {
+            "delta": "" if delta is None else repr(self.delta),
+            "dt": repr(float(dt)),
+            "links": str(links),
+            "expected_steps": "" if expected_steps is None else str(self.expected_steps),
+        }
         self._writer.write_metadata(_reader.RECORDING_INFO_NAME, {**info, _reader.END_RECORD_KEY: "true"})
         self._writer.flush()  # header + metadata on disk (schemas and channels go with the first chunk)
         _OPEN.add(self)
@@ -262,8 +339,14 @@ class McapRecorder:
         while not busy and _PENDING and not any(rec._busy for rec in list(_OPEN)):
             _on_signal(_PENDING.pop(0), None)
 
-    def add_step(self, step: int, positions: Any, leader_mask: Any = None, metrics: Mapping[str, float] | None = None,
-                 neighbours: tuple[Any, Any] | None = None) -> None:
+    def add_step(
+        self,
+        step: int,
+        positions: Any,
+        leader_mask: Any = None,
+        metrics: Mapping[str, float] | None = None,
+        neighbours: tuple[Any, Any] | None = None,
+    ) -> None:
         """Record one step of all environments: ``positions [B, N, 2]`` (or ``[N, 2]``), torch or numpy;
         ``leader_mask [B, N]`` bool or None; ``metrics`` scalars; ``neighbours = (idx, mask) [B, N, K]``."""
         if self.closed:

@@ -74,14 +74,19 @@ def _draw(
         k = idx.reshape(len(pos), -1)[i, j]
         ok = (k >= 0) & (k < len(pos))
         segments = np.stack([pos[i[ok]], pos[k[ok]]], axis=1)
-        ax.add_collection(LineCollection(segments,  # type: ignore[arg-type]  # stubs reject (M, 2, 2) arrays
-                                         colors="0.6", linewidths=0.6, alpha=0.7, zorder=1))
+        ax.add_collection(
+            LineCollection(
+                segments,  # type: ignore[arg-type]  # stubs reject (M, 2, 2) arrays
+                colors="0.6",
+                linewidths=0.6,
+                alpha=0.7,
+                zorder=1,
+            )
+        )
     if delta:
         finite = pos[np.isfinite(pos).all(-1)]
         circles = [Circle((float(x), float(y)), radius=delta / 2) for x, y in finite]
-        ax.add_collection(
-            PatchCollection(circles, facecolor=AGENT_COLOR, edgecolor=AGENT_COLOR, alpha=0.15, zorder=2)
-        )
+        ax.add_collection(PatchCollection(circles, facecolor=AGENT_COLOR, edgecolor=AGENT_COLOR, alpha=0.15, zorder=2))
     ax.scatter(pos[~lead, 0], pos[~lead, 1], s=12, c=AGENT_COLOR, zorder=3, label="agent")
     if lead.any():
         ax.scatter(pos[lead, 0], pos[lead, 1], s=160, c=LEADER_COLOR, marker="*", zorder=4, label="leader")
@@ -168,9 +173,7 @@ def render_gif(
     return path
 
 
-def render_recording(
-    mcap_path: str | Path, out_dir: str | Path, env: int = 0, every: int = 1
-) -> dict[str, Path]:
+def render_recording(mcap_path: str | Path, out_dir: str | Path, env: int = 0, every: int = 1) -> dict[str, Path]:
     """Render environment ``env`` of an MCAP recording: ``{"gif", "first", "last"}`` paths in ``out_dir``.
 
     Works on truncated recordings (whatever steps are complete). The collision radius comes from the

@@ -77,8 +77,11 @@ def flatten_config(config: Mapping[str, Any], prefix: str = "") -> dict[str, str
 
 def _scalars(row: Mapping[str, float | int | None]) -> dict[str, float]:
     """The row's numbers as floats, without ``iteration`` (the step) and without missing values."""
-    return {k: float(v) for k, v in row.items()
-            if k != "iteration" and v is not None and not (isinstance(v, float) and math.isnan(v))}
+    return {
+        k: float(v)
+        for k, v in row.items()
+        if k != "iteration" and v is not None and not (isinstance(v, float) and math.isnan(v))
+    }
 
 
 def _logger_ids(run_dir: Path) -> dict[str, str]:
@@ -223,8 +226,12 @@ class TensorboardSink(MetricSink):
         import imageio.v3 as iio
 
         image = iio.imread(png_path)
-        self.logger.experiment.add_image(name, image[..., :3] if image.ndim == 3 else image, global_step=step,
-                                         dataformats="HWC" if image.ndim == 3 else "HW")
+        self.logger.experiment.add_image(
+            name,
+            image[..., :3] if image.ndim == 3 else image,
+            global_step=step,
+            dataformats="HWC" if image.ndim == 3 else "HW",
+        )
 
     def close(self) -> None:
         self.logger.experiment.close()
@@ -249,7 +256,10 @@ class WandbSink(MetricSink):
         run_id = run_id or secrets.token_hex(4)  # 8 lowercase hex digits, a valid W&B run id
         offline = os.environ.get("WANDB_MODE", "offline") not in ("online", "run")
         self.logger = WandbLogger(
-            exp_name=run_dir.name, offline=offline, save_dir=str(run_dir), id=run_id,
+            exp_name=run_dir.name,
+            offline=offline,
+            save_dir=str(run_dir),
+            id=run_id,
             project=os.environ.get("WANDB_PROJECT", "scarlib"),
             settings=wandb.Settings(console="off", silent=True),
         )
@@ -286,8 +296,9 @@ def _mlflow_logger_class():
     from torchrl.record.loggers import MLFlowLogger
 
     class ScarlibMLFlowLogger(MLFlowLogger):
-        def __init__(self, exp_name: str, tracking_uri: str, *, run_name: str, run_id: str | None = None,
-                     **kwargs: Any) -> None:
+        def __init__(
+            self, exp_name: str, tracking_uri: str, *, run_name: str, run_id: str | None = None, **kwargs: Any
+        ) -> None:
             self._run_name, self._run_id = run_name, run_id
             super().__init__(exp_name=exp_name, tracking_uri=tracking_uri, **kwargs)
 
@@ -328,8 +339,10 @@ class MLflowSink(MetricSink):
         self.resumed = resume_after is not None
         run_id = _logger_ids(run_dir).get("mlflow") if self.resumed else None
         self.logger = _mlflow_logger_class()(
-            exp_name=os.environ.get("MLFLOW_EXPERIMENT_NAME", "scarlib"), tracking_uri=self.tracking_uri,
-            run_name=run_dir.name, run_id=run_id,
+            exp_name=os.environ.get("MLFLOW_EXPERIMENT_NAME", "scarlib"),
+            tracking_uri=self.tracking_uri,
+            run_name=run_dir.name,
+            run_id=run_id,
         )
         self.run_id = self.logger.experiment.info.run_id
         _save_logger_id(run_dir, "mlflow", self.run_id)
@@ -365,8 +378,13 @@ class MLflowSink(MetricSink):
 SINKS = LOGGER_NAMES  # the schema owns the allowed names; BACKENDS says what each needs
 
 
-def make_sinks(names: Sequence[str], run_dir: Path, columns: Sequence[str],
-               resume_after: int | None = None, config: Mapping[str, Any] | None = None) -> list[MetricSink]:
+def make_sinks(
+    names: Sequence[str],
+    run_dir: Path,
+    columns: Sequence[str],
+    resume_after: int | None = None,
+    config: Mapping[str, Any] | None = None,
+) -> list[MetricSink]:
     """Build the sinks named in ``logger`` (csv, tensorboard, wandb, mlflow; any subset).
 
     ``resume_after``: the iteration a resumed run continues from (the CSV keeps its rows up to it; wandb and
@@ -394,8 +412,9 @@ def make_sinks(names: Sequence[str], run_dir: Path, columns: Sequence[str],
     return sinks
 
 
-def log_recording(sinks: Sequence[MetricSink], recording: str | Path, step: int,
-                  out_dir: str | Path | None = None) -> list[Path]:
+def log_recording(
+    sinks: Sequence[MetricSink], recording: str | Path, step: int, out_dir: str | Path | None = None
+) -> list[Path]:
     """Render an evaluation recording (its first environment) and hand it to the sinks that take media.
 
     Writes ``<stem>.png`` (the last frame; for sinks that take images: tensorboard, wandb, mlflow) and
@@ -422,8 +441,13 @@ def log_recording(sinks: Sequence[MetricSink], recording: str | Path, step: int,
     out = Path(out_dir) if out_dir is not None else recording.parent.parent / "media"
     written = []
     if images:
-        png = render_png(positions[-1], out / f"{recording.stem}.png", delta=delta,
-                         leader=None if leader is None else leader[-1], title=f"iteration {step}")
+        png = render_png(
+            positions[-1],
+            out / f"{recording.stem}.png",
+            delta=delta,
+            leader=None if leader is None else leader[-1],
+            title=f"iteration {step}",
+        )
         written.append(png)
         for sink in images:
             sink.log_image("eval/last_frame", png, step)

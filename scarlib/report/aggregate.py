@@ -162,9 +162,7 @@ def run_eval_values(run: Run) -> tuple[str, dict[str, dict[str, float]]]:
     if run.eval and run.eval.get("summary"):
         out = {}
         for n, s in run.eval["summary"].items():
-            out[str(n)] = {
-                k: v["mean"] for k, v in s.items() if isinstance(v, dict) and _number(v.get("mean"))
-            }
+            out[str(n)] = {k: v["mean"] for k, v in s.items() if isinstance(v, dict) and _number(v.get("mean"))}
         return "eval/eval.json", out
     last = run.metrics[-1] if run.metrics else {}
     n = run.flat.get("task.n_agents", "?")

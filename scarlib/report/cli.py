@@ -29,8 +29,10 @@ def run(cfg: DictConfig) -> int:
     for note in data.get("marl_eval_notes", []):
         print(f"note: marl_eval.json: {note}", file=sys.stderr)
     if not data.get("rliable", {}).get("available", True):
-        print(f"warning: no IQM/bootstrap statistics: rliable does not import ({data['rliable']['reason']})",
-              file=sys.stderr)
+        print(
+            f"warning: no IQM/bootstrap statistics: rliable does not import ({data['rliable']['reason']})",
+            file=sys.stderr,
+        )
     out = args.get("out") or args["path"]
     print(f"wrote {out}/report.md, {out}/report.json, {out}/marl_eval.json")
     return 0

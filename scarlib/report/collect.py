@@ -202,10 +202,7 @@ def _check_eval(ev: Any) -> dict[str, Any]:
         raise FileProblem("'summary' is not an object of {n_agents: {metric: {mean, std}}}")
     results = ev.get("results", [])
     if not isinstance(results, list) or not all(
-        isinstance(r, dict)
-        and isinstance(r.get("n_agents"), int)
-        and isinstance(r.get("seed"), int)
-        for r in results
+        isinstance(r, dict) and isinstance(r.get("n_agents"), int) and isinstance(r.get("seed"), int) for r in results
     ):
         raise FileProblem("'results' is not a list of objects with integer 'n_agents' and 'seed'")
     baselines = ev.get("baselines", {})

@@ -160,8 +160,7 @@ def to_marl_eval(groups: Sequence[Group], env_name: str = ENV_NAME) -> tuple[dic
     dropped = sorted(set.union(*per_block) - common) if per_block else []
     if dropped:
         notes.append(
-            "metrics not in every evaluation step and absolute_metrics of every run, left out: "
-            + ", ".join(dropped)
+            "metrics not in every evaluation step and absolute_metrics of every run, left out: " + ", ".join(dropped)
         )
     for _, _, _, e in entries:
         for block in e.values():

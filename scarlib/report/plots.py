@@ -40,9 +40,7 @@ def _finish(fig, ax, path: Path, xlabel: str, ylabel: str, title: str, legend: d
     return path
 
 
-def plot_eval(
-    result: Mapping[str, Any], mean_series: Mapping[str, Mapping[str, Any]], out_dir: Path
-) -> list[Path]:
+def plot_eval(result: Mapping[str, Any], mean_series: Mapping[str, Mapping[str, Any]], out_dir: Path) -> list[Path]:
     """Per N: min and mean ``d_i`` over time (mean ± std over seeds, δ marked), then one figure per metric the
     task adds to the common ones (``result["metrics"]``, e.g. the leader task's ``leader_distance_mean``).
 
@@ -79,18 +77,42 @@ def plot_eval(
         ax.axhline(delta, color="k", linestyle="-.", linewidth=1, label=f"δ = {delta:g}")
         ax.axhline(2 * delta, color="grey", linestyle="-.", linewidth=0.8, label="2δ")
         title = f"{result['task']} — N = {n} (mean ± std over {result.get('seeds', '?')} seeds)"
-        written.append(_finish(fig, ax, out_dir / f"nn_dist_n{n}.png", "step",
-                               "mean distance to the k nearest neighbours", title, {"fontsize": 7, "ncol": 2}))
+        written.append(
+            _finish(
+                fig,
+                ax,
+                out_dir / f"nn_dist_n{n}.png",
+                "step",
+                "mean distance to the k nearest neighbours",
+                title,
+                {"fontsize": 7, "ncol": 2},
+            )
+        )
         for metric in (m for m in own if m in pol):
             fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
             d = pol[metric]
             _band(ax, steps, _arr(d["mean"]), _arr(d["std"]), "policy", color="tab:green")
             for who, style in BASELINE_STYLES:
                 if who in by_who and metric in by_who[who]:
-                    ax.plot(steps, _arr(by_who[who][metric]["mean"]), linestyle=style, color="tab:green", alpha=0.6,
-                            label=who)
-            written.append(_finish(fig, ax, out_dir / f"{metric}_n{n}.png", "step", metric,
-                                   f"{result['task']} — N = {n}", {"fontsize": 8}))
+                    ax.plot(
+                        steps,
+                        _arr(by_who[who][metric]["mean"]),
+                        linestyle=style,
+                        color="tab:green",
+                        alpha=0.6,
+                        label=who,
+                    )
+            written.append(
+                _finish(
+                    fig,
+                    ax,
+                    out_dir / f"{metric}_n{n}.png",
+                    "step",
+                    metric,
+                    f"{result['task']} — N = {n}",
+                    {"fontsize": 8},
+                )
+            )
     return written
 
 
@@ -104,9 +126,7 @@ def plot_learning_curve(
     return _finish(fig, ax, path, "iteration", column, f"{column} (mean ± std over seeds)", {"fontsize": 7})
 
 
-def plot_interval_estimates(
-    estimates: Mapping[str, Mapping[str, Mapping[str, float]]], path: Path, title: str
-) -> Path:
+def plot_interval_estimates(estimates: Mapping[str, Mapping[str, Mapping[str, float]]], path: Path, title: str) -> Path:
     """One panel per metric, one row per group: the IQM (dot) and its 95% bootstrap CI (bar).
 
     ``estimates[metric][label] = {"iqm", "iqm_lo", "iqm_hi", ...}`` (:func:`scarlib.report.stats.interval_estimates`).
@@ -115,16 +135,18 @@ def plot_interval_estimates(
     labels = sorted({label for m in metrics for label in estimates[m]})
     cols = min(3, max(1, len(metrics)))
     rows = (len(metrics) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 0.5 + (0.45 * len(labels) + 0.9) * rows),
-                             dpi=100, squeeze=False)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(4.2 * cols, 0.5 + (0.45 * len(labels) + 0.9) * rows), dpi=100, squeeze=False
+    )
     colors = {label: f"C{i}" for i, label in enumerate(labels)}
     for ax, metric in zip(axes.flat, metrics, strict=False):
         for y, label in enumerate(labels):
             e = estimates[metric].get(label)
             if e is None:
                 continue
-            ax.plot([e["iqm_lo"], e["iqm_hi"]], [y, y], color=colors[label], linewidth=6, alpha=0.45,
-                    solid_capstyle="butt")
+            ax.plot(
+                [e["iqm_lo"], e["iqm_hi"]], [y, y], color=colors[label], linewidth=6, alpha=0.45, solid_capstyle="butt"
+            )
             ax.plot([e["iqm"]], [y], "o", color=colors[label], markersize=5)
         ax.set_yticks(range(len(labels)))
         ax.set_yticklabels(labels if ax in axes[:, 0] else [""] * len(labels), fontsize=7)
@@ -132,7 +154,7 @@ def plot_interval_estimates(
         ax.set_title(metric, fontsize=9)
         ax.tick_params(axis="x", labelsize=7)
         ax.grid(alpha=0.3, axis="x")
-    for ax in list(axes.flat)[len(metrics):]:
+    for ax in list(axes.flat)[len(metrics) :]:
         ax.axis("off")
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
@@ -179,7 +201,6 @@ def plot_performance_profile(
     x = np.asarray(taus, dtype=float)
     for label, p in profiles.items():
         line = ax.plot(x, _arr(p["profile"]), label=label, drawstyle="steps-post")[0]
-        ax.fill_between(x, _arr(p["lo"]), _arr(p["hi"]), alpha=0.2, color=line.get_color(), linewidth=0,
-                        step="post")
+        ax.fill_between(x, _arr(p["lo"]), _arr(p["hi"]), alpha=0.2, color=line.get_color(), linewidth=0, step="post")
     ax.set_ylim(-0.02, 1.02)
     return _finish(fig, ax, path, f"τ ({metric})", f"fraction of runs with {metric} > τ", title, {"fontsize": 7})

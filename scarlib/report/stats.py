@@ -186,9 +186,7 @@ def performance_profile(
     mats = {k: _matrix(v) for k, v in score_dict.items()}
     taus = np.asarray(taus, dtype=float)
     with _seeded(seed):
-        profiles, cis = library.create_performance_profile(
-            mats, taus, reps=reps, confidence_interval_size=confidence
-        )
+        profiles, cis = library.create_performance_profile(mats, taus, reps=reps, confidence_interval_size=confidence)
     return {
         k: {
             "profile": [float(v) for v in profiles[k]],

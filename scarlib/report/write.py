@@ -66,10 +66,7 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
 
 def left_out(found: Collection) -> list[dict[str, str]]:
     """The runs not aggregated (failed, unfinished, unreadable): ``[{"run", "status", "reason"}]``."""
-    out = [
-        {"run": _rel(r.path, found.root), "status": r.status, "reason": r.status_reason}
-        for r in found.not_finished
-    ]
+    out = [{"run": _rel(r.path, found.root), "status": r.status, "reason": r.status_reason} for r in found.not_finished]
     out += [
         {"run": _rel(p, found.root), "status": "unreadable", "reason": f"{reason} (its configuration is unknown)"}
         for p, reason in found.unreadable
@@ -161,9 +158,7 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> dict[st
             continue
         png = plot_learning_curve(curves, col, fig_dir / f"curve_{col}.png")
         md += [f"![{col}]({_rel(png, out)})", ""]
-        rows = [
-            [label, fmt(float(c[1][-1])), fmt(float(c[2][-1])), int(c[0][-1])] for label, c in curves.items()
-        ]
+        rows = [[label, fmt(float(c[1][-1])), fmt(float(c[2][-1])), int(c[0][-1])] for label, c in curves.items()]
         md += [f"Final `{col}`:", ""] + _table(["group", "mean", "std", "iteration"], rows)
 
     md += ["## Evaluation", ""]
@@ -196,11 +191,7 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> dict[st
             rows = []
             for k in metrics:  # the order the evaluation wrote them in: the task's own
                 s = metrics[k]
-                ci = (
-                    "—"
-                    if math.isnan(s["ci95"])
-                    else f"[{fmt(s['mean'] - s['ci95'])}, {fmt(s['mean'] + s['ci95'])}]"
-                )
+                ci = "—" if math.isnan(s["ci95"]) else f"[{fmt(s['mean'] - s['ci95'])}, {fmt(s['mean'] + s['ci95'])}]"
                 rows.append([k, f"{fmt(s['mean'])} ± {fmt(s['std'])}", ci, s["n"]])
             md += [f"N = {n}:", ""] + _table(["metric", "mean ± std", "95% CI", "seeds"], rows)
         base_columns, base_rows = _baseline_rows(g.runs)
@@ -263,8 +254,8 @@ def build_report(path: str | Path, out_dir: str | Path | None = None) -> dict[st
         "## Files",
         "",
         "`report.json` (the numbers above); `marl_eval.json`: marl-eval's raw-data layout (as BenchMARL writes "
-        "it): `{\"scarlib\": {task: {algorithm: {\"seed_<s>\": {\"step_<i>\": {\"step_count\", metric: [...]}, "
-        "\"absolute_metrics\": {metric: [...]}}}}}}`; each step is one periodic evaluation (its mean over the "
+        'it): `{"scarlib": {task: {algorithm: {"seed_<s>": {"step_<i>": {"step_count", metric: [...]}, '
+        '"absolute_metrics": {metric: [...]}}}}}}`; each step is one periodic evaluation (its mean over the '
         "evaluation episodes), `absolute_metrics` the final policy's per-episode values (eval/eval.json at the "
         "training N, else the last periodic evaluation), every step under the same metric names.",
         "",
@@ -375,10 +366,20 @@ def _rliable_section(groups: Sequence[agg.Group], data: dict[str, Any], out: Pat
                 e = est[m]
                 s = agg.stats(keyed[m])
                 estimates.setdefault(m, {})[g.label] = e
-                rows.append([g.label, m, fmt(e["iqm"]), _ci(e["iqm_lo"], e["iqm_hi"]),
-                             f"{fmt(s['mean'])} ± {fmt(s['std'])}", _ci(e["mean_lo"], e["mean_hi"]), e["n"]])
-        md += _table(["group", "metric", "IQM", "IQM 95% CI (bootstrap)", "mean ± std", "mean 95% CI (bootstrap)",
-                      "seeds"], rows)
+                rows.append(
+                    [
+                        g.label,
+                        m,
+                        fmt(e["iqm"]),
+                        _ci(e["iqm_lo"], e["iqm_hi"]),
+                        f"{fmt(s['mean'])} ± {fmt(s['std'])}",
+                        _ci(e["mean_lo"], e["mean_hi"]),
+                        e["n"],
+                    ]
+                )
+        md += _table(
+            ["group", "metric", "IQM", "IQM 95% CI (bootstrap)", "mean ± std", "mean 95% CI (bootstrap)", "seeds"], rows
+        )
         if estimates:
             png = plot_interval_estimates(
                 {m: estimates[m] for m in _metric_order(list(estimates))},
@@ -401,19 +402,38 @@ def _rliable_section(groups: Sequence[agg.Group], data: dict[str, Any], out: Pat
                         if not va or not vb:
                             continue
                         p = stats.probability_of_improvement([sign * x for x in va], [sign * x for x in vb])
-                        row = {"task": task, "n_agents": n, "metric": m, "better": "higher" if sign > 0 else "lower",
-                               "a": groups[ia].label, "b": groups[ib].label, "n_a": len(va), "n_b": len(vb), **p}
+                        row = {
+                            "task": task,
+                            "n_agents": n,
+                            "metric": m,
+                            "better": "higher" if sign > 0 else "lower",
+                            "a": groups[ia].label,
+                            "b": groups[ib].label,
+                            "n_a": len(va),
+                            "n_b": len(vb),
+                            **p,
+                        }
                         comparisons.append(row)
                         poi_rows.append(row)
         if poi_rows:
             md += ["Probability of improvement:", ""]
-            md += _table(["metric (better)", "A", "B", "P(A better than B)", "95% CI", "seeds A, B"], [
-                [f"{r['metric']} ({r['better']})", r["a"], r["b"], fmt(r["p"]), _ci(r["lo"], r["hi"]),
-                 f"{r['n_a']}, {r['n_b']}"]
-                for r in poi_rows
-            ])
-            png = plot_probability_of_improvement(poi_rows, fig_dir / f"poi_n{_slug(n)}.png",
-                                                  f"Probability of improvement, N = {n}")
+            md += _table(
+                ["metric (better)", "A", "B", "P(A better than B)", "95% CI", "seeds A, B"],
+                [
+                    [
+                        f"{r['metric']} ({r['better']})",
+                        r["a"],
+                        r["b"],
+                        fmt(r["p"]),
+                        _ci(r["lo"], r["hi"]),
+                        f"{r['n_a']}, {r['n_b']}",
+                    ]
+                    for r in poi_rows
+                ],
+            )
+            png = plot_probability_of_improvement(
+                poi_rows, fig_dir / f"poi_n{_slug(n)}.png", f"Probability of improvement, N = {n}"
+            )
             md += [f"![probability of improvement, N = {n}]({_rel(png, out)})", ""]
         for task, idx in by_task.items():
             metric = next((m for m in PROFILE_METRICS if all(per_group[i][n].get(m) for i in idx)), None)
@@ -424,11 +444,18 @@ def _rliable_section(groups: Sequence[agg.Group], data: dict[str, Any], out: Pat
             prof = stats.performance_profile(scores, taus)
             profiles_out.setdefault(n, {})[task] = {"metric": metric, "taus": taus.tolist(), "profiles": prof}
             png = plot_performance_profile(
-                taus, prof, metric, fig_dir / f"profile_{_slug(task)}_{metric}_n{_slug(n)}.png",
+                taus,
+                prof,
+                metric,
+                fig_dir / f"profile_{_slug(task)}_{metric}_n{_slug(n)}.png",
                 f"{task}: performance profile of {metric}, N = {n} (95% bootstrap bands)",
             )
-            md += [f"Performance profile of `{metric}` ({task}): the fraction of runs with a score above τ.", "",
-                   f"![performance profile, {task}, N = {n}]({_rel(png, out)})", ""]
+            md += [
+                f"Performance profile of `{metric}` ({task}): the fraction of runs with a score above τ.",
+                "",
+                f"![performance profile, {task}, N = {n}]({_rel(png, out)})",
+                "",
+            ]
     data["comparisons"] = comparisons
     data["profiles"] = profiles_out
     return md

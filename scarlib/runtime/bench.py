@@ -55,8 +55,9 @@ def _config_error(err: BaseException) -> str:
     return f"{', '.join(options)}: {text}" if options else text
 
 
-def bench_gradient(n: int = 1000, num_envs: int = 64, rounds: int = 100, k: int = 5,
-                   warmup: int = 10) -> dict[str, Any]:
+def bench_gradient(
+    n: int = 1000, num_envs: int = 64, rounds: int = 100, k: int = 5, warmup: int = 10
+) -> dict[str, Any]:
     """Time ``rounds`` gradient rounds of the aggregate engine (kNN topology built once, random positions, fixed
     seed); sets nothing global.
 
@@ -78,12 +79,20 @@ def bench_gradient(n: int = 1000, num_envs: int = 64, rounds: int = 100, k: int 
     start = time.perf_counter()
     engine.step(topo, sensors, rounds=rounds)
     elapsed = time.perf_counter() - start
-    return {"bench": "aggregate", "n_agents": n, "num_envs": num_envs, "rounds": rounds, "k": k,
-            "device_rounds_per_s": num_envs * n * rounds / elapsed, "round_ms": 1000.0 * elapsed / rounds}
+    return {
+        "bench": "aggregate",
+        "n_agents": n,
+        "num_envs": num_envs,
+        "rounds": rounds,
+        "k": k,
+        "device_rounds_per_s": num_envs * n * rounds / elapsed,
+        "round_ms": 1000.0 * elapsed / rounds,
+    }
 
 
-def bench_env(task: str = "flocking", n_agents: int = 50, num_envs: int = 64, steps: int = 200,
-              warmup: int = 10, seed: int = 0) -> dict[str, Any]:
+def bench_env(
+    task: str = "flocking", n_agents: int = 50, num_envs: int = 64, steps: int = 200, warmup: int = 10, seed: int = 0
+) -> dict[str, Any]:
     """Random-action agent-steps/s of ``SwarmEnv.step`` (world + knn + observation program + reward)."""
     from torchrl.envs.utils import step_mdp
 
@@ -104,22 +113,47 @@ def bench_env(task: str = "flocking", n_agents: int = 50, num_envs: int = 64, st
         if bool(td.get("done").any()):
             td = env.reset()
     elapsed = time.perf_counter() - start
-    return {"bench": "env", "task": task, "n_agents": n_agents, "num_envs": num_envs, "steps": steps,
-            "agent_steps_per_s": steps * num_envs * n_agents / elapsed, "step_ms": 1e3 * elapsed / steps,
-            "peak_rss_mb": peak_rss_mb()}
+    return {
+        "bench": "env",
+        "task": task,
+        "n_agents": n_agents,
+        "num_envs": num_envs,
+        "steps": steps,
+        "agent_steps_per_s": steps * num_envs * n_agents / elapsed,
+        "step_ms": 1e3 * elapsed / steps,
+        "peak_rss_mb": peak_rss_mb(),
+    }
 
 
-def bench_train(algorithm: str = "dqn", mode: str = "ctde", task: str = "flocking", n_agents: int = 50,
-                num_envs: int = 8, frames_per_batch: int | None = None, minibatch_size: int | None = None,
-                optimizer_steps: int | None = None, hidden: Sequence[int] | None = None,
-                iterations: int = 5, extra: Sequence[str] = ()) -> dict[str, Any]:
+def bench_train(
+    algorithm: str = "dqn",
+    mode: str = "ctde",
+    task: str = "flocking",
+    n_agents: int = 50,
+    num_envs: int = 8,
+    frames_per_batch: int | None = None,
+    minibatch_size: int | None = None,
+    optimizer_steps: int | None = None,
+    hidden: Sequence[int] | None = None,
+    iterations: int = 5,
+    extra: Sequence[str] = (),
+) -> dict[str, Any]:
     """End-to-end training agent-steps/s with the collect/train split (no evaluation, no logging)."""
     from scarlib.runtime.config import compose_config
     from scarlib.runtime.trainer import Trainer
 
-    overrides = [f"algorithm={algorithm}", f"mode={mode}", f"task={task}", f"task.n_agents={n_agents}",
-                 f"trainer.num_envs={num_envs}", f"trainer.iterations={iterations}", "trainer.eval_every=0",
-                 "trainer.checkpoint_every=0", "logger=[csv]", "progress=false"]
+    overrides = [
+        f"algorithm={algorithm}",
+        f"mode={mode}",
+        f"task={task}",
+        f"task.n_agents={n_agents}",
+        f"trainer.num_envs={num_envs}",
+        f"trainer.iterations={iterations}",
+        "trainer.eval_every=0",
+        "trainer.checkpoint_every=0",
+        "logger=[csv]",
+        "progress=false",
+    ]
     if frames_per_batch:
         overrides.append(f"trainer.frames_per_batch={frames_per_batch}")
     if hidden:
@@ -148,17 +182,31 @@ def bench_train(algorithm: str = "dqn", mode: str = "ctde", task: str = "flockin
     flop_counter = probe.counter if iterations > 1 else None
     fpb = cfg.trainer.frames_per_batch
     agent_steps = len(body) * fpb * n_agents
-    result = {"bench": "train", "algorithm": algorithm, "mode": mode, "task": task, "n_agents": n_agents,
-            "num_envs": num_envs, "frames_per_batch": fpb, "iterations": iterations,
-            "hidden": list(cfg.model.hidden), "agent_steps_per_s": agent_steps / (collect_s + train_s),
-            "collect_agent_steps_per_s": agent_steps / collect_s, "collect_s": collect_s, "train_s": train_s}
+    result = {
+        "bench": "train",
+        "algorithm": algorithm,
+        "mode": mode,
+        "task": task,
+        "n_agents": n_agents,
+        "num_envs": num_envs,
+        "frames_per_batch": fpb,
+        "iterations": iterations,
+        "hidden": list(cfg.model.hidden),
+        "agent_steps_per_s": agent_steps / (collect_s + train_s),
+        "collect_agent_steps_per_s": agent_steps / collect_s,
+        "collect_s": collect_s,
+        "train_s": train_s,
+    }
     if flop_counter is not None:
         peak = matmul_gflops()
         # Roofline: even at the machine's peak matmul rate the updates take flop / peak seconds.
         ceiling_s = len(body) * flop_counter.flop / (peak * 1e9) + collect_s
-        result.update(update_gflop_per_iteration=flop_counter.flop / 1e9,
-                      update_gflops=len(body) * flop_counter.flop / 1e9 / train_s, peak_matmul_gflops=peak,
-                      ceiling_agent_steps_per_s=agent_steps / ceiling_s)
+        result.update(
+            update_gflop_per_iteration=flop_counter.flop / 1e9,
+            update_gflops=len(body) * flop_counter.flop / 1e9 / train_s,
+            peak_matmul_gflops=peak,
+            ceiling_agent_steps_per_s=agent_steps / ceiling_s,
+        )
     result["peak_rss_mb"] = peak_rss_mb()
     return result
 
@@ -247,9 +295,22 @@ def run(cfg: Any) -> int:
             for n in ns:
                 _print(bench_env(cfg.task, n, cfg.num_envs, cfg.steps), cfg.json)
         else:
-            _print(bench_train(cfg.algorithm, cfg.mode, cfg.task, cfg.n_agents, cfg.num_envs, cfg.frames_per_batch,
-                               cfg.minibatch_size, cfg.optimizer_steps, cfg.hidden, cfg.iterations,
-                               list(cfg.overrides)), cfg.json)
+            _print(
+                bench_train(
+                    cfg.algorithm,
+                    cfg.mode,
+                    cfg.task,
+                    cfg.n_agents,
+                    cfg.num_envs,
+                    cfg.frames_per_batch,
+                    cfg.minibatch_size,
+                    cfg.optimizer_steps,
+                    cfg.hidden,
+                    cfg.iterations,
+                    list(cfg.overrides),
+                ),
+                cfg.json,
+            )
     except BenchArgumentError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -81,8 +81,14 @@ def build_task(task_cfg: DictConfig, **overrides: Any):
     return _instantiate(task_cfg, **overrides)
 
 
-def build_env(task_cfg: DictConfig, observation_cfg: DictConfig, num_envs: int, seed: int,
-              device: str = "cpu", **task_overrides: Any):
+def build_env(
+    task_cfg: DictConfig,
+    observation_cfg: DictConfig,
+    num_envs: int,
+    seed: int,
+    device: str = "cpu",
+    **task_overrides: Any,
+):
     """A :class:`~scarlib.envs.SwarmEnv` from the task and observation config nodes."""
     from scarlib.envs.swarm_env import SwarmEnv
 
@@ -123,8 +129,9 @@ def import_target(node: DictConfig, key: str) -> Any:
 
 def _constructor_parameters(target: Any) -> dict[str, inspect.Parameter] | None:
     """Named parameters of ``target``'s constructor, following ``**kwargs`` up the bases (None: anything goes)."""
-    inits = [vars(k)["__init__"] for k in target.__mro__ if "__init__" in vars(k)] if inspect.isclass(target) \
-        else [target]
+    inits = (
+        [vars(k)["__init__"] for k in target.__mro__ if "__init__" in vars(k)] if inspect.isclass(target) else [target]
+    )
     params: dict[str, inspect.Parameter] = {}
     for init in inits:
         if init is object.__init__:
@@ -161,12 +168,16 @@ def check_constructor_keys(node: DictConfig, key: str) -> None:
         if str(name).startswith("_"):
             continue
         if name not in params:
-            raise ValueError(f"{key}.{name!s} is not a key of {key}={node.get('name', '?')} ({node._target_}); "
-                             f"allowed keys: {', '.join(sorted(params))}")
+            raise ValueError(
+                f"{key}.{name!s} is not a key of {key}={node.get('name', '?')} ({node._target_}); "
+                f"allowed keys: {', '.join(sorted(params))}"
+            )
         expected, value = params[str(name)].annotation, node[name]
-        if expected in _SIMPLE_TYPES and value is not None and (
-                not isinstance(value, _SIMPLE_TYPES[expected])
-                or (expected is not bool and isinstance(value, bool))):
+        if (
+            expected in _SIMPLE_TYPES
+            and value is not None
+            and (not isinstance(value, _SIMPLE_TYPES[expected]) or (expected is not bool and isinstance(value, bool)))
+        ):
             raise ValueError(f"{key}.{name}={value!r} is not valid; allowed values: a {expected.__name__}")
 
 
@@ -174,8 +185,10 @@ def validate_config(cfg: DictConfig) -> None:
     """Every value against its schema's domain, then checks that span groups, before any work starts."""
     missing = sorted(OmegaConf.missing_keys(cfg))
     if missing:
-        raise ValueError(f"{', '.join(missing)}: no value set; set it in its group's YAML or on the command line "
-                         "(a task of your own: extend /task_common@_here_ for the common task keys)")
+        raise ValueError(
+            f"{', '.join(missing)}: no value set; set it in its group's YAML or on the command line "
+            "(a task of your own: extend /task_common@_here_ for the common task keys)"
+        )
     check_domains(cfg)
     for key in ("task", "observation"):  # open schemas: keys of a user's own are checked by the constructor
         check_constructor_keys(cfg[key], key)

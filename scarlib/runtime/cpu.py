@@ -32,8 +32,9 @@ def configure_cpu(threads: int = 0) -> int:
     """
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     if threads > cores:
-        warnings.warn(f"threads={threads} is more than the {cores} cores available; torch will oversubscribe them",
-                      stacklevel=2)
+        warnings.warn(
+            f"threads={threads} is more than the {cores} cores available; torch will oversubscribe them", stacklevel=2
+        )
     n = threads or cores
     torch.set_num_threads(n)
     _keep_freed_memory()

@@ -35,8 +35,11 @@ def _one(args: dict[str, Any]) -> int:
     from scarlib.runtime.rundir import RunDirectoryError
 
     for name in stale_stages(args["run_dir"]):
-        print(f"note: {args['run_dir']}/{name} is another scarlib-eval's temporary directory (running, or killed "
-              "before it finished); it is left alone: remove it if no evaluation is running", file=sys.stderr)
+        print(
+            f"note: {args['run_dir']}/{name} is another scarlib-eval's temporary directory (running, or killed "
+            "before it finished); it is left alone: remove it if no evaluation is running",
+            file=sys.stderr,
+        )
     try:
         out = evaluate_run(**args)
     except KeyboardInterrupt:

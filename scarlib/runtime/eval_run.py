@@ -349,8 +349,18 @@ def evaluate_run(
     """
     if isinstance(n_agents, int) and not isinstance(n_agents, bool):
         n_agents = [n_agents]
-    validate_args(n_agents, device, seeds=seeds, steps=steps, render=render, record=record, baselines=baselines,
-                  env_seed=env_seed, live=live, live_port=live_port)
+    validate_args(
+        n_agents,
+        device,
+        seeds=seeds,
+        steps=steps,
+        render=render,
+        record=record,
+        baselines=baselines,
+        env_seed=env_seed,
+        live=live,
+        live_port=live_port,
+    )
     run_dir = Path(run_dir).resolve()
     cfg, algorithm, state = load_run(run_dir, device)
     own_n = int(cfg.task.n_agents)
@@ -359,9 +369,7 @@ def evaluate_run(
     if n_agents is None:
         n_agents = list(DEFAULT_N) if shared else [own_n]
         if not shared:
-            notes.append(
-                f"mode={cfg.mode.name} (one parameter set per agent): evaluated at its own n_agents={own_n}"
-            )
+            notes.append(f"mode={cfg.mode.name} (one parameter set per agent): evaluated at its own n_agents={own_n}")
     n_agents = [int(n) for n in n_agents]
     policies = check_n_agents(cfg, algorithm, n_agents, device)
 
@@ -387,16 +395,52 @@ def evaluate_run(
             print(f"live view: in the Foxglove app, Open connection -> {view.url}", file=sys.stderr)
         if not write:
             return _evaluate(
-                run_dir, None, cfg, state, policies, n_agents, seeds, steps, render, record, baselines, env_seed,
-                device, overrides, stay, heuristic_description, notes, command, probe, live=view,
+                run_dir,
+                None,
+                cfg,
+                state,
+                policies,
+                n_agents,
+                seeds,
+                steps,
+                render,
+                record,
+                baselines,
+                env_seed,
+                device,
+                overrides,
+                stay,
+                heuristic_description,
+                notes,
+                command,
+                probe,
+                live=view,
             )
         with _run_lock(run_dir, command):
             stage = Path(tempfile.mkdtemp(prefix=f".eval-tmp-{os.getpid()}-", dir=run_dir))
             keep = False
             try:
                 out = _evaluate(
-                    run_dir, stage, cfg, state, policies, n_agents, seeds, steps, render, record, baselines,
-                    env_seed, device, overrides, stay, heuristic_description, notes, command, probe, live=view,
+                    run_dir,
+                    stage,
+                    cfg,
+                    state,
+                    policies,
+                    n_agents,
+                    seeds,
+                    steps,
+                    render,
+                    record,
+                    baselines,
+                    env_seed,
+                    device,
+                    overrides,
+                    stay,
+                    heuristic_description,
+                    notes,
+                    command,
+                    probe,
+                    live=view,
                 )
                 try:
                     _commit(stage, run_dir, [Path(p).name for p in out["recordings"].values()])
@@ -441,9 +485,7 @@ def _evaluate(
     renders: dict[str, dict[str, str]] = {}
 
     def make_env(n: int):
-        return build_env(
-            cfg.task, cfg.observation, seeds, seed=env_seed, device=device, n_agents=n, **overrides
-        )
+        return build_env(cfg.task, cfg.observation, seeds, seed=env_seed, device=device, n_agents=n, **overrides)
 
     for n in n_agents:
         env = make_env(n)
@@ -466,8 +508,7 @@ def _evaluate(
             recorder = McapRecorder(stage / rel, meta, delta=delta, expected_steps=steps + 1, live=live)
             recordings[str(n)] = str(rel)
         try:
-            series = _series_to_numpy(rollout(policies[n], env, steps,
-                                                     recorder if recorder is not None else live))
+            series = _series_to_numpy(rollout(policies[n], env, steps, recorder if recorder is not None else live))
         finally:
             if recorder is not None:
                 recorder.close()  # marked incomplete when the rollout raised
@@ -550,9 +591,7 @@ def _evaluate(
                 renders[n_key] = {k: str(Path(p).relative_to(stage)) for k, p in paths.items()}
             out["renders"] = renders
         elif render:
-            out["notes"].append(
-                "render=true needs record=true (renders are made from the recordings); skipped"
-            )
+            out["notes"].append("render=true needs record=true (renders are made from the recordings); skipped")
         (eval_dir / "eval.json").write_text(json.dumps(out, indent=1, allow_nan=False))
     return out
 

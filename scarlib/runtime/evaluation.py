@@ -29,7 +29,9 @@ class RandomPolicy:
 
 @torch.no_grad()
 def rollout(
-    policy: TensorDictModuleBase | Callable[[TensorDictBase], TensorDictBase], env, steps: int,
+    policy: TensorDictModuleBase | Callable[[TensorDictBase], TensorDictBase],
+    env,
+    steps: int,
     recorder: Any = None,
 ) -> dict[str, torch.Tensor]:
     """Run ``policy`` (its greedy action: deterministic exploration) for ``steps`` steps from a fresh reset; return
@@ -45,13 +47,18 @@ def rollout(
 
     def observe(step: int, reward: torch.Tensor | None) -> None:
         metrics = env.world_metrics()
-        metrics["reward_mean"] = reward.mean(dim=(1, 2)) if reward is not None else torch.full_like(
-            metrics["nn_dist_mean"], float("nan"))
+        metrics["reward_mean"] = (
+            reward.mean(dim=(1, 2)) if reward is not None else torch.full_like(metrics["nn_dist_mean"], float("nan"))
+        )
         for key, value in metrics.items():
             series.setdefault(key, []).append(value.detach().cpu())
         if recorder is not None:
-            recorder.add_step(step, env.state.positions, leader_mask=env.task.markers(env.state),
-                              metrics={k: float(v.mean()) for k, v in metrics.items()})
+            recorder.add_step(
+                step,
+                env.state.positions,
+                leader_mask=env.task.markers(env.state),
+                metrics={k: float(v.mean()) for k, v in metrics.items()},
+            )
 
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset()

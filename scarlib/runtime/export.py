@@ -77,8 +77,13 @@ class GreedyPolicy(nn.Module):
         policy(torch.randn(2, 50, 10)).shape        # torch.Size([2, 50])
     """
 
-    def __init__(self, weights: Sequence[torch.Tensor], biases: Sequence[torch.Tensor], activation: str = "relu",
-                 greedy: str = "argmax") -> None:
+    def __init__(
+        self,
+        weights: Sequence[torch.Tensor],
+        biases: Sequence[torch.Tensor],
+        activation: str = "relu",
+        greedy: str = "argmax",
+    ) -> None:
         super().__init__()
         if activation not in ACTIVATION_FUNCTIONS:
             raise ValueError(f"activation={activation!r} is not valid; allowed values: {sorted(ACTIVATION_FUNCTIONS)}")
@@ -191,8 +196,9 @@ def _reference_actions(algorithm: Any, n_agents: int, obs: torch.Tensor) -> torc
 
     policy = algorithm.policy_for(n_agents)
     b, n, _ = obs.shape
-    td = TensorDict({"agents": TensorDict({"observation": obs.to(_policy_device(policy))}, batch_size=[b, n])},
-                    batch_size=[b])
+    td = TensorDict(
+        {"agents": TensorDict({"observation": obs.to(_policy_device(policy))}, batch_size=[b, n])}, batch_size=[b]
+    )
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         return policy(td).get(("agents", "action")).cpu()
 

@@ -103,7 +103,7 @@ class Gossip(TrainerCallback):
                 start = 0
                 for p in params:
                     size = p[0].numel()
-                    p.copy_(mixed[:, start:start + size].reshape(p.shape))
+                    p.copy_(mixed[:, start : start + size].reshape(p.shape))
                     start += size
             self.exchanges += 1
         steps_per_iteration = trainer.cfg.trainer.frames_per_batch // trainer.cfg.trainer.num_envs

@@ -18,8 +18,21 @@ from pathlib import Path
 
 LOCK_NAME = ".scarlib.lock"
 #: Entries that mean a directory already holds a run (a new run there would overwrite them).
-RUN_MARKERS = (".hydra", "metrics.csv", "timings.csv", "checkpoints", "summary.json", "tensorboard", "recordings",
-               "failure.json", "policy.pt2", "loggers.json", "mlruns", "wandb", "media")
+RUN_MARKERS = (
+    ".hydra",
+    "metrics.csv",
+    "timings.csv",
+    "checkpoints",
+    "summary.json",
+    "tensorboard",
+    "recordings",
+    "failure.json",
+    "policy.pt2",
+    "loggers.json",
+    "mlruns",
+    "wandb",
+    "media",
+)
 
 
 class RunDirectoryError(RuntimeError):
@@ -41,8 +54,14 @@ def write_failure(run_dir: Path, error: BaseException, iteration: int, kept: str
     """
     from scarlib.runtime.checkpoint import write_atomically
 
-    record = {"status": "failed", "error": str(error), "type": type(error).__name__, "iteration": iteration,
-              "last_checkpoint": kept, "command": command}
+    record = {
+        "status": "failed",
+        "error": str(error),
+        "type": type(error).__name__,
+        "iteration": iteration,
+        "last_checkpoint": kept,
+        "command": command,
+    }
     try:
         write_atomically(Path(run_dir) / "failure.json", json.dumps(record, indent=2).encode())
     except OSError:
@@ -81,8 +100,12 @@ class RunLock:
             raise RunDirectoryError(
                 f"run directory {self.path.parent} is in use by {who}; wait for it to finish or stop it"
             ) from None
-        info = {"pid": os.getpid(), "host": socket.gethostname(), "command": self.command,
-                "since": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        info = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "command": self.command,
+            "since": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }
         os.ftruncate(fd, 0)
         os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
         self._fd = fd

@@ -61,8 +61,15 @@ def _num(x: float) -> str:
     return str(int(x)) if float(x).is_integer() and abs(x) < 1e15 else repr(x)
 
 
-def ranged(default: Any = MISSING, low: float = -INF, high: float = INF, *, low_open: bool = False,
-           high_open: bool = False, factory: Any = None) -> Any:
+def ranged(
+    default: Any = MISSING,
+    low: float = -INF,
+    high: float = INF,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+    factory: Any = None,
+) -> Any:
     """A dataclass field with a numeric domain, e.g. ``gamma: float = ranged(0.9, 0, 1)``."""
     meta = {"domain": Domain(low, high, low_open, high_open)}
     if factory is not None:
@@ -387,20 +394,22 @@ class BenchConfig:
     threads: int = ranged(0, 0)  # torch intra-op threads; 0 = one per core
 
 
-SCHEMAS.update({
-    "schema_eval": EvalConfig,
-    "schema_bench": BenchConfig,
-    "schema_report": ReportConfig,
-    "schema_task": TaskConfig,  # for users' own tasks (open: they may add keys of their own)
-    "schema_flocking": FlockingConfig,
-    "schema_leader": LeaderConfig,
-    "schema_teams": TeamsConfig,
-    "schema_coverage": CoverageConfig,
-    "schema_observation": ObservationConfig,  # for built-in and users' own observations (open too)
-    "schema_model": ModelConfig,
-    "schema_mode": ModeConfig,
-    "schema_federated": FederatedModeConfig,
-    "schema_dqn": DQNConfig,
-    "schema_vdn": VDNConfig,
-    "schema_ppo": PPOConfig,
-})
+SCHEMAS.update(
+    {
+        "schema_eval": EvalConfig,
+        "schema_bench": BenchConfig,
+        "schema_report": ReportConfig,
+        "schema_task": TaskConfig,  # for users' own tasks (open: they may add keys of their own)
+        "schema_flocking": FlockingConfig,
+        "schema_leader": LeaderConfig,
+        "schema_teams": TeamsConfig,
+        "schema_coverage": CoverageConfig,
+        "schema_observation": ObservationConfig,  # for built-in and users' own observations (open too)
+        "schema_model": ModelConfig,
+        "schema_mode": ModeConfig,
+        "schema_federated": FederatedModeConfig,
+        "schema_dqn": DQNConfig,
+        "schema_vdn": VDNConfig,
+        "schema_ppo": PPOConfig,
+    }
+)

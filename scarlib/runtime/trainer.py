@@ -115,8 +115,14 @@ def versions() -> dict[str, str]:
 
     from scarlib import __version__
 
-    return {"python": platform.python_version(), "torch": torch.__version__, "torchrl": torchrl.__version__,
-            "tensordict": tensordict.__version__, "hydra": hydra.__version__, "scarlib": __version__}
+    return {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__,
+        "hydra": hydra.__version__,
+        "scarlib": __version__,
+    }
 
 
 def git_commit() -> str:
@@ -137,8 +143,13 @@ class Trainer:
         summary = Trainer(cfg, Path("outputs/demo"), command="scarlib-train experiment=tiny").run()
     """
 
-    def __init__(self, cfg: DictConfig, run_dir: Path, command: str = "scarlib-train",
-                 callbacks: list[TrainerCallback] | None = None) -> None:
+    def __init__(
+        self,
+        cfg: DictConfig,
+        run_dir: Path,
+        command: str = "scarlib-train",
+        callbacks: list[TrainerCallback] | None = None,
+    ) -> None:
         validate_config(cfg)
         self.cfg = cfg
         self.run_dir = Path(run_dir)
@@ -147,8 +158,14 @@ class Trainer:
         t = cfg.trainer
         self.env = build_env(cfg.task, cfg.observation, t.num_envs, seed=cfg.seed, device=cfg.device)
         self.algorithm = build_algorithm(cfg, self.env)
-        self.eval_env = build_env(cfg.task, cfg.observation, t.eval_envs, seed=t.eval_seed, device=cfg.device,
-                                  **self.env.task.evaluation_overrides())
+        self.eval_env = build_env(
+            cfg.task,
+            cfg.observation,
+            t.eval_envs,
+            seed=t.eval_seed,
+            device=cfg.device,
+            **self.env.task.evaluation_overrides(),
+        )
         self.eval_steps = t.eval_steps or self.env.task.episode_length
         self.n_agents = self.env.n_agents
         self.components = list(self.env.task.reward_components)
@@ -158,11 +175,14 @@ class Trainer:
 
             self.callbacks.append(instantiate(cfg.mode.gossip))
         eval_keys = [*self.env.task.metric_names(), "reward_mean"]
-        self.columns = (["iteration", "frames", "agent_steps", "reward_mean"]
-                        + [f"{c}_mean" for c in self.components]
-                        + list(self.algorithm.loss_keys) + list(self.algorithm.diagnostic_keys)
-                        + [c for cb in self.callbacks for c in cb.columns]
-                        + [f"eval_{k}" for k in eval_keys])
+        self.columns = (
+            ["iteration", "frames", "agent_steps", "reward_mean"]
+            + [f"{c}_mean" for c in self.components]
+            + list(self.algorithm.loss_keys)
+            + list(self.algorithm.diagnostic_keys)
+            + [c for cb in self.callbacks for c in cb.columns]
+            + [f"eval_{k}" for k in eval_keys]
+        )
         self.iteration = 0
         self.frames = 0
         self.wall_s = 0.0
@@ -173,8 +193,9 @@ class Trainer:
         self.live: LiveView | None = None  # a LiveView while run() serves evaluations to the Foxglove app (live=true)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, overrides: dict[str, Any] | None = None,
-                        command: str | None = None) -> Trainer:
+    def from_checkpoint(
+        cls, path: str | Path, overrides: dict[str, Any] | None = None, command: str | None = None
+    ) -> Trainer:
         """The trainer of the run that ``path`` (a run directory or a checkpoint in it) belongs to, set to resume.
 
         The checkpoint is loaded once. ``overrides`` may change only :data:`RESUMABLE_KEYS`, e.g.
@@ -189,14 +210,17 @@ class Trainer:
         cfg = upgrade_config(OmegaConf.create(state["config"]))
         for key, value in (overrides or {}).items():
             if key not in RESUMABLE_KEYS:
-                raise ValueError(f"{key} cannot change when resuming (the run's own config is used); "
-                                 f"allowed: {list(RESUMABLE_KEYS)}")
+                raise ValueError(
+                    f"{key} cannot change when resuming (the run's own config is used); allowed: {list(RESUMABLE_KEYS)}"
+                )
             OmegaConf.update(cfg, key, value)
         cfg.resume = None
         done, wanted = int(state["iteration"]), int(cfg.trainer.iterations)
         if wanted < done:
-            raise ValueError(f"trainer.iterations={wanted} is below the checkpoint's iteration {done}; "
-                             f"allowed: trainer.iterations >= {done}")
+            raise ValueError(
+                f"trainer.iterations={wanted} is below the checkpoint's iteration {done}; "
+                f"allowed: trainer.iterations >= {done}"
+            )
         command = command or state.get("command", "scarlib-train")
         if "trainer.iterations" in (overrides or {}) and wanted != done:  # the command now regenerates M iterations
             command = f"{command} trainer.iterations={wanted}"
@@ -208,10 +232,16 @@ class Trainer:
     # -- pieces ---------------------------------------------------------------------------------
     def _collector(self, remaining_iterations: int) -> Collector:
         fpb = self.cfg.trainer.frames_per_batch
-        return Collector(self.env, self.algorithm.collection_policy, frames_per_batch=fpb,
-                         total_frames=fpb * remaining_iterations, device=self.cfg.device,
-                         exploration_type=ExplorationType.RANDOM, trust_policy=True,
-                         auto_register_policy_transforms=False)  # feed-forward policies need no InitTracker
+        return Collector(
+            self.env,
+            self.algorithm.collection_policy,
+            frames_per_batch=fpb,
+            total_frames=fpb * remaining_iterations,
+            device=self.cfg.device,
+            exploration_type=ExplorationType.RANDOM,
+            trust_policy=True,
+            auto_register_policy_transforms=False,
+        )  # feed-forward policies need no InitTracker
 
     def evaluate(self) -> dict[str, float]:
         """Greedy policy on the fixed evaluation layouts (the eval env is re-seeded every time)."""
@@ -223,13 +253,23 @@ class Trainer:
 
             path = self.run_dir / "recordings" / f"eval_iter{self.iteration:06d}.mcap"
             path.parent.mkdir(parents=True, exist_ok=True)
-            meta = {"config": OmegaConf.to_yaml(self.cfg), "seed": str(self.cfg.seed),
-                    "eval_seed": str(self.cfg.trainer.eval_seed), "iteration": str(self.iteration)}
-            recorder = McapRecorder(path, metadata=meta, delta=float(self.env.task.delta),
-                                    expected_steps=self.eval_steps + 1, live=self.live)
+            meta = {
+                "config": OmegaConf.to_yaml(self.cfg),
+                "seed": str(self.cfg.seed),
+                "eval_seed": str(self.cfg.trainer.eval_seed),
+                "iteration": str(self.iteration),
+            }
+            recorder = McapRecorder(
+                path,
+                metadata=meta,
+                delta=float(self.env.task.delta),
+                expected_steps=self.eval_steps + 1,
+                live=self.live,
+            )
         try:
-            series = rollout(policy, self.eval_env, self.eval_steps,
-                                    recorder=recorder if recorder is not None else self.live)
+            series = rollout(
+                policy, self.eval_env, self.eval_steps, recorder=recorder if recorder is not None else self.live
+            )
         finally:
             if recorder is not None:
                 recorder.close()
@@ -237,13 +277,16 @@ class Trainer:
 
     def state_dict(self, collector: Collector) -> dict[str, Any]:
         return {
-            "iteration": self.iteration, "frames": self.frames, "wall_s": self.wall_s,
+            "iteration": self.iteration,
+            "frames": self.frames,
+            "wall_s": self.wall_s,
             "config": OmegaConf.to_container(self.cfg, resolve=True),
             "algorithm": self.algorithm.state_dict(),
             "env": self.env.state_dict(),
             "carrier": pending_observation(collector),
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
-            "last_eval": self.last_eval, "command": self.command,
+            "last_eval": self.last_eval,
+            "command": self.command,
             "callbacks": {type(cb).__name__: st for cb in self.callbacks if (st := cb.state_dict())},
         }
 
@@ -316,8 +359,11 @@ class Trainer:
         need = int(1.5 * self.last_checkpoint.stat().st_size) + 2**20 if self.last_checkpoint is not None else 0
         free = shutil.disk_usage(self.run_dir).free
         if free < need:
-            raise StorageError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)}: {free} bytes free, a checkpoint needs "
-                               f"{need}; nothing was changed", str(self.run_dir))
+            raise StorageError(
+                errno.ENOSPC,
+                f"{os.strerror(errno.ENOSPC)}: {free} bytes free, a checkpoint needs {need}; nothing was changed",
+                str(self.run_dir),
+            )
 
     def _write_failure(self, error: BaseException) -> None:
         write_failure(self.run_dir, error, self.iteration, self.kept(), self.command)
@@ -364,15 +410,31 @@ class Trainer:
             except CheckpointError:
                 raise
             except (KeyError, ValueError, TypeError, RuntimeError) as err:
-                raise CheckpointError(f"checkpoint {self.last_checkpoint} does not fit this run "
-                                      f"({type(err).__name__}: {err}); nothing was changed") from None
+                raise CheckpointError(
+                    f"checkpoint {self.last_checkpoint} does not fit this run "
+                    f"({type(err).__name__}: {err}); nothing was changed"
+                ) from None
             self._check_space()
         c = self.cfg
-        log.info("%s %s/%s/%s, %d agents, iterations %d..%d, in %s", "resuming" if state else "training",
-                 c.task.name, c.algorithm.name, c.mode.name, self.n_agents, start + 1, t.iterations, self.run_dir)
+        log.info(
+            "%s %s/%s/%s, %d agents, iterations %d..%d, in %s",
+            "resuming" if state else "training",
+            c.task.name,
+            c.algorithm.name,
+            c.mode.name,
+            self.n_agents,
+            start + 1,
+            t.iterations,
+            self.run_dir,
+        )
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        sinks = make_sinks(self.cfg.logger, self.run_dir, self.columns, resume_after=start if state else None,
-                           config=cast(dict[str, Any], OmegaConf.to_container(self.cfg, resolve=True)))
+        sinks = make_sinks(
+            self.cfg.logger,
+            self.run_dir,
+            self.columns,
+            resume_after=start if state else None,
+            config=cast(dict[str, Any], OmegaConf.to_container(self.cfg, resolve=True)),
+        )
         timings = CSVSink(self.run_dir / "timings.csv", TIMING_COLUMNS, resume_after=start if state else None)
         from scarlib.logging.progress import Progress
 
@@ -397,8 +459,9 @@ class Trainer:
                 try:
                     losses = self.algorithm.update()
                 except NumericError as err:
-                    raise NumericError(f"{err} (iteration {self.iteration}); the run stopped and {self.kept()}"
-                                       ) from None
+                    raise NumericError(
+                        f"{err} (iteration {self.iteration}); the run stopped and {self.kept()}"
+                    ) from None
                 except (RuntimeError, ValueError) as err:
                     self._raise_if_non_finite(collector, err, "the update")
                     raise
@@ -409,7 +472,8 @@ class Trainer:
                 collector.update_policy_weights_()
                 nxt = batch.get("next")
                 row: dict[str, Any] = {
-                    "iteration": self.iteration, "frames": self.frames,
+                    "iteration": self.iteration,
+                    "frames": self.frames,
                     "agent_steps": self.frames * agent_steps_per_frame,
                     "reward_mean": float(nxt.get(("agents", "reward")).mean()),
                 }
@@ -424,13 +488,15 @@ class Trainer:
                     t1 = time.perf_counter()
                     self.last_eval = self.evaluate()
                     if t.record_eval:
-                        log_recording(sinks, self.run_dir / "recordings" / f"eval_iter{self.iteration:06d}.mcap",
-                                      self.iteration)
+                        log_recording(
+                            sinks, self.run_dir / "recordings" / f"eval_iter{self.iteration:06d}.mcap", self.iteration
+                        )
                     row.update(self.last_eval)
                     for cb in self.callbacks:
                         cb.on_evaluation(self, self.last_eval)
-                    log.info("iteration %d: %s", self.iteration,
-                             " ".join(f"{k}={v:.4g}" for k, v in self.last_eval.items()))
+                    log.info(
+                        "iteration %d: %s", self.iteration, " ".join(f"{k}={v:.4g}" for k, v in self.last_eval.items())
+                    )
                     eval_s = time.perf_counter() - t1
                 self._check_finite(row, self.iteration)
                 wall = collect_s + train_s + eval_s
@@ -438,17 +504,30 @@ class Trainer:
                 for sink in sinks:
                     sink.log(row, step=self.iteration)
                 agent_steps = batch.numel() * agent_steps_per_frame
-                timing = {"iteration": self.iteration, "wall_s": wall, "collect_s": collect_s, "train_s": train_s,
-                          "eval_s": eval_s, "agent_steps_per_s": agent_steps / max(1e-9, collect_s + train_s)}
+                timing = {
+                    "iteration": self.iteration,
+                    "wall_s": wall,
+                    "collect_s": collect_s,
+                    "train_s": train_s,
+                    "eval_s": eval_s,
+                    "agent_steps_per_s": agent_steps / max(1e-9, collect_s + train_s),
+                }
                 timings.log(timing, step=self.iteration)
                 for cb in self.callbacks:
                     cb.on_iteration_logged(self, row, timing)
                 self.final = row
-                progress.update(1, reward=f"{row['reward_mean']:.3f}",
-                                fps=f"{batch.numel() * agent_steps_per_frame / max(1e-9, wall):.0f}")
+                progress.update(
+                    1,
+                    reward=f"{row['reward_mean']:.3f}",
+                    fps=f"{batch.numel() * agent_steps_per_frame / max(1e-9, wall):.0f}",
+                )
                 if (t.checkpoint_every and self.iteration % t.checkpoint_every == 0) or self.iteration == t.iterations:
-                    self.last_checkpoint = save_checkpoint(self.state_dict(collector), self.run_dir / "checkpoints",
-                                                           self.iteration, keep=t.keep_checkpoints)
+                    self.last_checkpoint = save_checkpoint(
+                        self.state_dict(collector),
+                        self.run_dir / "checkpoints",
+                        self.iteration,
+                        keep=t.keep_checkpoints,
+                    )
                 tick = time.perf_counter()
         finally:
             progress.close()
@@ -460,11 +539,19 @@ class Trainer:
                 sink.close()
         export_policy(self.algorithm, self.n_agents, self.run_dir)  # policy.pt2: usable without scarlib
         summary = {
-            "status": "finished", "iteration": self.iteration,
-            "seed": self.cfg.seed, "frames": self.frames, "agent_steps": self.frames * agent_steps_per_frame,
-            "wall_s": self.wall_s, "final": self.final, "eval": self.last_eval,
-            "metric_directions": {**self.env.task.metric_directions(), "reward_mean": 1}, "versions": versions(),
-            "git_commit": git_commit(), "command": self.command, "python_executable": sys.executable,
+            "status": "finished",
+            "iteration": self.iteration,
+            "seed": self.cfg.seed,
+            "frames": self.frames,
+            "agent_steps": self.frames * agent_steps_per_frame,
+            "wall_s": self.wall_s,
+            "final": self.final,
+            "eval": self.last_eval,
+            "metric_directions": {**self.env.task.metric_directions(), "reward_mean": 1},
+            "versions": versions(),
+            "git_commit": git_commit(),
+            "command": self.command,
+            "python_executable": sys.executable,
         }
         write_atomically(self.run_dir / "summary.json", json.dumps(summary, indent=2).encode())
         log.info("finished at iteration %d (%.1f s of training); summary.json written", self.iteration, self.wall_s)
