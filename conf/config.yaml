@@ -27,6 +27,7 @@ trainer:                  # the training budget; experiment presets change it
   checkpoint_every: 20    # iterations; 0: only at the end
   keep_checkpoints: 3
   record_eval: true       # recordings/eval_iter*.mcap of the periodic evaluations
+  collector_workers: 1    # collection processes (TorchRL MultiSyncCollector); 1: in this process
 
 hydra:
   callbacks:

@@ -201,6 +201,11 @@ def validate_config(cfg: DictConfig) -> None:
     if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device={cfg.device} was asked for but CUDA is not available; use device=cpu")
     t = cfg.trainer
+    if t.num_envs % t.collector_workers:
+        raise ValueError(
+            f"trainer.num_envs={t.num_envs} must be a multiple of trainer.collector_workers={t.collector_workers} "
+            "(each worker steps the same number of environments)"
+        )
     if t.frames_per_batch % t.num_envs:
         raise ValueError(
             f"trainer.frames_per_batch={t.frames_per_batch} must be a multiple of trainer.num_envs={t.num_envs}"

@@ -279,6 +279,10 @@ class TrainerConfig:
     checkpoint_every: int = ranged(MISSING, 0)  # iterations; 0: only at the end
     keep_checkpoints: int = ranged(MISSING, 1)
     record_eval: bool = MISSING
+    # processes that collect (TorchRL's MultiSyncCollector; each steps num_envs / collector_workers envs); 1: in
+    # this process. With more, runs stay reproducible run to run but differ from a one-worker run, and a resume
+    # restarts the workers' episodes (see the README).
+    collector_workers: int = ranged(MISSING, 1)
 
 
 @dataclass

@@ -6,6 +6,7 @@ It knows the :class:`~scarlib.algorithms.Algorithm` interface only and never bra
 from __future__ import annotations
 
 import errno
+import functools
 import json
 import logging
 import os
@@ -22,7 +23,7 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
-from torchrl.collectors import Collector
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import ExplorationType
 
 from scarlib.algorithms.base import NumericError
@@ -106,6 +107,13 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
+
+
+def _worker_env(task_cfg: Any, observation_cfg: Any, num_envs: int, seed: int, device: str) -> Any:
+    """A collector worker's environments, built in the worker process, whose random generators (the policy's
+    exploration draws from them) are seeded here: collection is reproducible run to run."""
+    seed_everything(seed)
+    return build_env(task_cfg, observation_cfg, num_envs, seed=seed, device=device)
 
 
 def versions() -> dict[str, str]:
@@ -230,18 +238,34 @@ class Trainer:
         return trainer
 
     # -- pieces ---------------------------------------------------------------------------------
-    def _collector(self, remaining_iterations: int) -> Collector:
-        fpb = self.cfg.trainer.frames_per_batch
-        return Collector(
-            self.env,
-            self.algorithm.collection_policy,
-            frames_per_batch=fpb,
-            total_frames=fpb * remaining_iterations,
+    def _collector(self, remaining_iterations: int) -> Collector | MultiSyncCollector:
+        """The collector: in this process, or ``trainer.collector_workers`` processes (TorchRL's
+        ``MultiSyncCollector``) each stepping its own ``num_envs / workers`` environments, seeded ``seed*1000+w``;
+        their batches are concatenated along the environment dimension in worker order."""
+        t = self.cfg.trainer
+        common = dict(
+            frames_per_batch=t.frames_per_batch,
+            total_frames=t.frames_per_batch * remaining_iterations,
             device=self.cfg.device,
             exploration_type=ExplorationType.RANDOM,
             trust_policy=True,
-            auto_register_policy_transforms=False,
-        )  # feed-forward policies need no InitTracker
+            auto_register_policy_transforms=False,  # feed-forward policies need no InitTracker
+        )
+        workers = int(t.collector_workers)
+        if workers == 1:
+            return Collector(self.env, self.algorithm.collection_policy, **common)
+        make = [
+            functools.partial(
+                _worker_env,
+                self.cfg.task,
+                self.cfg.observation,
+                t.num_envs // workers,
+                int(self.cfg.seed) * 1000 + w,
+                self.cfg.device,
+            )
+            for w in range(workers)
+        ]
+        return MultiSyncCollector(make, self.algorithm.collection_policy, cat_results=0, num_threads=1, **common)
 
     def evaluate(self) -> dict[str, float]:
         """Greedy policy on the fixed evaluation layouts (the eval env is re-seeded every time)."""
@@ -283,7 +307,7 @@ class Trainer:
             "config": OmegaConf.to_container(self.cfg, resolve=True),
             "algorithm": self.algorithm.state_dict(),
             "env": self.env.state_dict(),
-            "carrier": pending_observation(collector),
+            "carrier": pending_observation(collector) if isinstance(collector, Collector) else None,
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
             "last_eval": self.last_eval,
             "command": self.command,
@@ -294,7 +318,14 @@ class Trainer:
         self.iteration, self.frames, self.wall_s = state["iteration"], state["frames"], state["wall_s"]
         self.algorithm.load_state_dict(state["algorithm"])
         self.env.load_state_dict(state["env"])
-        restore_pending_observation(collector, state["carrier"])
+        if state["carrier"] is not None and isinstance(collector, Collector):
+            restore_pending_observation(collector, state["carrier"])
+        elif isinstance(collector, MultiSyncCollector):
+            log.warning(
+                "resuming with %d collector workers: their episodes restart (the metrics after the resume "
+                "are not those of an uninterrupted run)",
+                self.cfg.trainer.collector_workers,
+            )
         torch.set_rng_state(state["rng"]["torch"])
         np.random.set_state(state["rng"]["numpy"])
         random.setstate(state["rng"]["python"])
