@@ -33,9 +33,13 @@ class FollowTheLeader(Task):
         leader_step_size: float | None = None,
         collision_weight: float = 1.0,
         leader_distance_weight: float = 1.0,
+        train_spawn_scale: float = 1.0,
+        train_leader_scale: float = 1.0,
         **kwargs,
     ) -> None:
         self.leader_moves = leader_moves
+        self.train_spawn_scale = train_spawn_scale
+        self.train_leader_scale = train_leader_scale
         self.change_every = change_every
         self.leader_step_size = leader_step_size
         self.collision_weight = collision_weight
@@ -48,6 +52,10 @@ class FollowTheLeader(Task):
             raise ValueError(f"task.change_every must be > 0 (got {self.change_every})")
         if self.leader_step_size is not None and self.leader_step_size <= 0:
             raise ValueError(f"task.leader_step_size must be > 0 or null (got {self.leader_step_size})")
+        if self.train_spawn_scale < 1:
+            raise ValueError(f"task.train_spawn_scale must be >= 1 (got {self.train_spawn_scale})")
+        if self.train_leader_scale < 1:
+            raise ValueError(f"task.train_leader_scale must be >= 1 (got {self.train_leader_scale})")
 
     @property
     def n_devices(self) -> int:
@@ -55,6 +63,13 @@ class FollowTheLeader(Task):
 
     def spawn(self, num_envs: int, generator: torch.Generator, device: str | torch.device = "cpu") -> WorldState:
         state = super().spawn(num_envs, generator, device)
+        if self.train_spawn_scale > 1:  # each world's square scaled by a factor uniform in [1, train_spawn_scale]
+            f = 1 + torch.rand(num_envs, 1, 1, generator=generator) * (self.train_spawn_scale - 1)
+            state.positions = state.positions * f.to(state.positions.device)
+        if self.train_leader_scale > 1:  # half the worlds: the leader's position scaled by [1, train_leader_scale]
+            u = torch.rand(num_envs, 1, generator=generator)
+            f = 1 + (2 * u - 1).clamp_min(0) * (self.train_leader_scale - 1)
+            state.positions[:, self.n_agents] = state.positions[:, self.n_agents] * f.to(state.positions.device)
         state.extras["heading"] = torch.zeros(num_envs, dtype=torch.long, device=device)
         return state
 
@@ -99,7 +114,8 @@ class FollowTheLeader(Task):
         return self.move_toward(observation[..., -2:])
 
     def evaluation_overrides(self) -> dict[str, object]:
-        return {"leader_moves": True}  # still while training, moving in evaluation (as the original)
+        # still while training, moving in evaluation (as the original); evaluation spawns in the plain square
+        return {"leader_moves": True, "train_spawn_scale": 1.0, "train_leader_scale": 1.0}
 
     def metric_names(self) -> tuple[str, ...]:
         return (*super().metric_names(), "leader_distance_mean")
@@ -120,3 +136,16 @@ class LinkedFollowTheLeader(FollowTheLeader):
     """
 
     symmetric_links = True
+
+
+class SpreadLinkedFollowTheLeader(LinkedFollowTheLeader):
+    """``task=leader_linked_spread``: :class:`LinkedFollowTheLeader` with wider training worlds (the preset's task).
+
+    In training each world's spawn square is scaled by a factor uniform in [1, ``train_spawn_scale``] (2), and in
+    half the worlds the leader's position by one uniform in [1, ``train_leader_scale``] (3), so the replay holds
+    followers as far from the leader as evaluation at N = 200 puts them (up to ~20 away, in a swarm as dense as at
+    spawn). Evaluation resets both to 1: the plain square of :class:`Task`, the moving leader.
+    """
+
+    def __init__(self, train_spawn_scale: float = 2.0, train_leader_scale: float = 3.0, **kwargs) -> None:
+        super().__init__(train_spawn_scale=train_spawn_scale, train_leader_scale=train_leader_scale, **kwargs)
