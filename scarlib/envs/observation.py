@@ -70,6 +70,25 @@ def scaled_neighbour_vectors_and_leader() -> torch.Tensor:
     return torch.cat([k_nearest_vectors() / delta, leader], dim=-1)
 
 
+def scaled_neighbour_vectors_crowding_and_leader() -> torch.Tensor:
+    """:func:`scaled_neighbour_vectors_and_leader` with a crowding vector inserted before the leader vector.
+
+    Crowding = the sum over the k nearest of the unit vector *away* from each neighbour times
+    ``clamp(ln(δ/d), 0, 5)`` (d: its distance): zero when no neighbour is closer than δ, large when one nearly
+    overlaps, i.e. the direction in which the collision term 2·ln(d/δ) rises. Neighbour vectors / δ shrink toward
+    zero (the padding value) exactly when a collision gets worse; this one grows. The leader vector stays the
+    last two numbers (the heuristic reads them). 2k + 4 numbers.
+    """
+    delta = sense("delta").unsqueeze(-1)
+    vec = k_nearest_vectors()
+    pairs = vec.unflatten(-1, (-1, 2))  # [B, D, k, 2]
+    dist = pairs.norm(dim=-1, keepdim=True)
+    weight = torch.where(dist > 0, torch.log(delta.unsqueeze(-1) / dist.clamp_min(1e-12)).clamp(0, 5), 0.0)
+    crowding = -(pairs / dist.clamp_min(1e-12) * weight).sum(-2)
+    scaled = scaled_neighbour_vectors_and_leader()
+    return torch.cat([scaled[..., :-2], crowding, scaled[..., -2:]], dim=-1)
+
+
 class Observation:
     """An observation module: an aggregate program plus how many rounds it runs per env step.
 
