@@ -91,7 +91,7 @@ def test_cohesion_and_collision_together():
     points = [(0.1 * i, 0.0) for i in range(6)]
     r = check_flocking(points)
     assert r["cohesion"][0, 0].item() == pytest.approx(-(0.5 - 0.2), abs=1e-5)
-    assert r["collision"][0, 0].item() == pytest.approx(2 * math.log(0.5), abs=1e-5)
+    assert r["collision"][0, 0].item() == pytest.approx(cfg.task.collision_weight * 2 * math.log(0.5), abs=1e-5)
     assert r["cohesion"][0, 2].item() == pytest.approx(-(0.3 - 0.2), abs=1e-5)
 
 
@@ -257,6 +257,34 @@ def test_leader_step_size_override():
     assert (((per_axis - 0.2).abs() < 1e-5) | (per_axis < 1e-6)).all()
 
 
+def test_leader_training_spawn_scales_stay_in_their_squares_and_evaluation_resets_them():
+    from scarlib.tasks.leader import SpreadLinkedFollowTheLeader
+
+    plain = FollowTheLeader(n_agents=50)
+    wide = FollowTheLeader(n_agents=50, train_spawn_scale=2.0, train_leader_scale=3.0)
+    assert plain.spawn_extent == pytest.approx(5.0)
+    p = plain.spawn(256, torch.Generator().manual_seed(0)).positions
+    w = wide.spawn(256, torch.Generator().manual_seed(0)).positions
+    s = 5.0
+    assert p.abs().max() <= s
+    followers, leader = w[:, :50], w[:, 50]
+    assert followers.abs().max() <= 2 * s and followers.abs().max() > 1.5 * s  # each world scaled by U[1, 2]
+    assert leader.abs().max() <= 2 * 3 * s and leader.abs().max() > 2 * s    # the leader by U[1, 3] on top
+    scale = followers.abs().amax(dim=(1, 2)) / s  # ~ each world's spawn factor (its farthest follower)
+    assert (scale <= 2 + 1e-5).all() and (scale > 1.2).float().mean() > 0.5
+    # half the worlds keep the leader inside the (scaled) square of its followers
+    inside = (leader.abs().amax(-1) <= followers.abs().amax(dim=(1, 2)) + 1e-5).float().mean()
+    assert 0.4 < inside < 0.8
+    overrides = SpreadLinkedFollowTheLeader(n_agents=50).evaluation_overrides()
+    assert overrides == {"leader_moves": True, "train_spawn_scale": 1.0, "train_leader_scale": 1.0}
+    evaluated = SpreadLinkedFollowTheLeader(n_agents=50, **overrides)
+    e = evaluated.spawn(64, torch.Generator().manual_seed(0)).positions
+    assert e.abs().max() <= s and evaluated.leader_moves
+    for key in ("train_spawn_scale", "train_leader_scale"):
+        with pytest.raises(ValueError, match=f"task.{key}"):
+            FollowTheLeader(n_agents=50, **{key: 0.5})
+
+
 # -- metrics --------------------------------------------------------------------------------------
 def test_metrics_on_fixed_layout():
     points = [(0.1 * i, 0.0) for i in range(6)]
@@ -410,21 +438,44 @@ def test_symmetric_links_give_a_clump_its_route_to_the_leader():
     assert torch.allclose(obs[0, :15, : 2 * K], knn(state.positions, k=K).vec[0, :15].flatten(1))
 
 
+def test_crowding_observation_points_away_from_neighbours_closer_than_delta():
+    from scarlib.aggregate import run_program
+    from scarlib.envs.observation import scaled_neighbour_vectors_and_leader as scaled
+    from scarlib.envs.observation import scaled_neighbour_vectors_crowding_and_leader as crowding
+
+    # follower 0 at the origin, follower 1 0.05 to its east (δ/4), the rest >= 1 away; leader last
+    points = [(0.0, 0.0), (0.05, 0.0), *[(1.0 + 0.5 * i, 1.0) for i in range(6)], (-2.0, 0.0)]
+    task = LinkedFollowTheLeader(n_agents=8)
+    state = world(points)
+    args = (state.positions, 60, task.sensors(state))
+    hood = {"neighbourhood": lambda p: task.topology(world(p[0].tolist()))}
+    obs, plain = run_program(crowding, *args, **hood), run_program(scaled, *args, **hood)
+    assert obs.shape == (1, 9, 2 * K + 4)
+    assert torch.allclose(obs[..., : 2 * K], plain[..., : 2 * K]) and torch.allclose(obs[..., -2:], plain[..., -2:])
+    push = math.log(DELTA / 0.05)  # ln(δ/d) = ln 4; the other neighbours are farther than δ: no push
+    assert obs[0, 0, 2 * K : 2 * K + 2].tolist() == pytest.approx([-push, 0.0], abs=1e-4)  # away: west
+    assert obs[0, 1, 2 * K : 2 * K + 2].tolist() == pytest.approx([push, 0.0], abs=1e-4)   # away: east
+    assert obs[0, 2:8, 2 * K : 2 * K + 2].abs().max().item() == 0.0  # nobody closer than δ
+
+
 @pytest.mark.parametrize("preset", ["leader_ctde_dqn", "leader_ctde_ppo"])
 def test_leader_presets_weight_the_distance_so_collisions_dominate(preset):
     from scarlib.runtime.config import build_env, compose_config
 
     cfg = compose_config([f"experiment={preset}"])
     assert cfg.algorithm.name == preset.split("_")[-1]
-    assert cfg.observation.name == "leader_scaled" and cfg.task.leader_distance_weight == pytest.approx(0.1)
+    want_obs = {"leader_ctde_dqn": "leader_crowding", "leader_ctde_ppo": "leader_scaled"}[preset]
+    assert cfg.observation.name == want_obs and cfg.task.leader_distance_weight == pytest.approx(0.1)
     env = build_env(cfg.task, cfg.observation, 1, seed=0, n_agents=10)
     assert isinstance(env.task, LinkedFollowTheLeader)
+    evaluated = build_env(cfg.task, cfg.observation, 1, seed=0, n_agents=10, **env.task.evaluation_overrides())
+    assert evaluated.task.train_spawn_scale == evaluated.task.train_leader_scale == 1.0  # evaluation: plain square
     # a follower 0.1 (δ/2) from a neighbour, 5 from the leader: moving 0.05 away from the neighbour
     # gains more collision reward than the 0.05 of leader distance it may cost
     task = env.task
-    near = task.collision(torch.tensor(0.1)) - task.collision(torch.tensor(0.15))
+    near = task.collision_weight * (task.collision(torch.tensor(0.1)) - task.collision(torch.tensor(0.15)))
     assert -near > task.leader_distance_weight * 0.05 * 10  # even over a 1/(1-γ) = 10-step horizon
     state = world([(0.0, 0.0), (0.1, 0.0), *[(1.0 + i, 2.0) for i in range(8)], (3.0, 4.0)])
     r = task.rewards(state, task.topology(state))
     assert r["distance_to_leader"][0, 0].item() == pytest.approx(-0.5, abs=1e-5)  # 0.1 x the 3-4-5 distance
-    assert r["collision"][0, 0].item() == pytest.approx(2 * math.log(0.5), abs=1e-5)
+    assert r["collision"][0, 0].item() == pytest.approx(cfg.task.collision_weight * 2 * math.log(0.5), abs=1e-5)
