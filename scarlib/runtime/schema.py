@@ -164,6 +164,8 @@ class LeaderConfig(TaskConfig):
     leader_moves: bool = MISSING
     change_every: int = ranged(MISSING, 1)  # h: steps between the moving leader's direction changes
     leader_step_size: float | None = positive()
+    train_spawn_scale: float = ranged(MISSING, 1)  # training worlds: spawn square scaled by U[1, this]
+    train_leader_scale: float = ranged(MISSING, 1)  # training worlds: the leader's position scaled by U[1, this]
     collision_weight: float = ranged(MISSING, 0)
     leader_distance_weight: float = ranged(MISSING, 0)
 
