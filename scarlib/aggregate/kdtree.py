@@ -40,7 +40,7 @@ def kdtree_knn_idx(positions: Tensor, k: int, brute_rows, chunk_elements: int | 
 
     b, n, _ = positions.shape
     kk = min(k + 1, n - 1)  # one more than asked: the exactness check needs the next distance
-    pts = positions.detach().cpu().double().numpy()
+    pts = positions.detach().cpu().numpy().astype(np.float64)  # numpy, not torch: no OpenMP pool woken here
     cand = np.empty((b, n, kk + 1), dtype=np.int64)
     workers = max(1, torch.get_num_threads())
     for e in range(b):  # one tree per environment (a loop over environments, not agents)
