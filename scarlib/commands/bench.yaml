@@ -27,7 +27,7 @@ hydra:
         minibatch_size    train: frames per minibatch        optimizer_steps  train: optimizer steps per iteration
                           (the same quantities for every algorithm)
         hidden            train: layer widths, e.g. [256,256]
-        overrides         train: more scarlib-train overrides, e.g. [algorithm.critic=centralized]
+        overrides         train: more scarlib-train overrides, quoted, e.g. ['algorithm.critic=centralized']
         json              one JSON object per line          threads    torch threads (0: one per core)
       Example: scarlib-bench train algorithm=ppo optimizer_steps=675 minibatch_size=400 json=true
       --cfg job prints the resolved options; Hydra's own flags: --hydra-help.
