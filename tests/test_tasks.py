@@ -482,3 +482,13 @@ def test_leader_presets_weight_the_distance_so_collisions_dominate(preset):
     r = task.rewards(state, task.topology(state))
     assert r["distance_to_leader"][0, 0].item() == pytest.approx(-0.5, abs=1e-5)  # 0.1 x the 3-4-5 distance
     assert r["collision"][0, 0].item() == pytest.approx(cfg.task.collision_weight * 2 * math.log(0.5), abs=1e-5)
+
+
+def test_stay_action_is_the_move_that_does_not_move():
+    """Flocking has 8 moves and no stay; the leader task's 9th action (index 8) stays put."""
+    assert make_task("flocking").stay_action() is None
+    leader = make_task("leader", n_agents=9)
+    assert leader.stay_action() == 8
+    state = leader.spawn(1, torch.Generator().manual_seed(0))
+    moved = leader.move(state, torch.full((1, 9), 8), torch.Generator().manual_seed(0))
+    assert torch.equal(moved.positions[:, :9], state.positions[:, :9])

@@ -145,6 +145,14 @@ class Task:
         """
         return None
 
+    def stay_action(self) -> int | None:
+        """The action that does not move (its move vector is (0, 0)), or None when the task has none (flocking).
+
+        The stand-still baseline of ``scarlib-eval`` takes it; a task without one gets standing still emulated.
+        """
+        zero = (MOVES[: self.n_actions].abs().sum(-1) == 0).nonzero().flatten()
+        return int(zero[0]) if len(zero) else None
+
     def move_toward(self, direction: torch.Tensor, stay_when_zero: bool = True) -> torch.Tensor:
         """The action among this task's moves whose direction best matches ``direction`` ``[..., 2]``.
 
@@ -156,10 +164,9 @@ class Task:
         unit = moves / norms.clamp_min(1e-12).unsqueeze(-1)
         score = direction @ unit.T  # [..., A]; the stay move scores 0
         best = score.argmax(-1)
-        stay = (norms == 0).nonzero().flatten()
-        if stay_when_zero and len(stay):
-            zero = (direction == 0).all(-1)
-            best = torch.where(zero, stay[0], best)
+        stay = self.stay_action()
+        if stay_when_zero and stay is not None:
+            best = torch.where((direction == 0).all(-1), stay, best)
         return best
 
     # -- rewards and metrics --------------------------------------------------------------------

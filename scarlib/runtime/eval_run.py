@@ -95,16 +95,6 @@ def _listify(values: np.ndarray) -> list[float | None]:
     return [_json_float(v) for v in values.tolist()]
 
 
-def stay_action(task) -> int | None:
-    """The task's zero-move action (its move vector is (0, 0)), or None if it has none."""
-    from scarlib.envs.task import MOVES
-
-    for a in range(min(task.n_actions, len(MOVES))):
-        if float(MOVES[a].abs().sum()) == 0.0:
-            return a
-    return None
-
-
 class _HeuristicPolicy:
     """The task's scripted policy: ``actions = task.heuristic_actions(observation)`` (the heuristic baseline)."""
 
@@ -375,7 +365,7 @@ def evaluate_run(
 
     probe = build_env(cfg.task, cfg.observation, 1, seed=0, device=device)
     overrides = dict(probe.task.evaluation_overrides())
-    stay = stay_action(probe.task)
+    stay = probe.task.stay_action()
     heuristic_description = ""  # empty: no heuristic baseline
     if baselines:
         heuristic, why = heuristic_of(probe)
