@@ -42,8 +42,8 @@ TRANSITION_KEYS = [
 class DQN(Algorithm):
     """Deep Q-learning with ε-greedy exploration, a replay buffer of frames and a target network.
 
-    A stored frame holds all N agents' transitions of one env step, so one minibatch of ``batch_size``
-    frames trains on ``batch_size × N`` transitions (ctde: one shared net; dtde: each agent's net on its
+    A stored frame holds all N agents' transitions of one env step, so one minibatch of ``minibatch_size``
+    frames trains on ``minibatch_size × N`` transitions (ctde: one shared net; dtde: each agent's net on its
     own). Bootstrapping is masked by ``terminated`` only, so time-limit truncation still bootstraps.
 
     Example::
@@ -63,9 +63,9 @@ class DQN(Algorithm):
         minibatch_size: int | None = None,
         optimizer_steps: int | None = None,
     ) -> None:
-        """One optimizer step per sampled minibatch: ``updates_per_iteration`` steps of ``batch_size`` frames."""
+        """One optimizer step per sampled minibatch: ``updates_per_iteration`` steps of ``minibatch_size`` frames."""
         if minibatch_size:
-            algorithm_cfg.batch_size = minibatch_size
+            algorithm_cfg.minibatch_size = minibatch_size
         if optimizer_steps:
             algorithm_cfg.updates_per_iteration = optimizer_steps
 
@@ -76,7 +76,7 @@ class DQN(Algorithm):
         gamma: float,
         optimizer: str,
         grad_clip: float,
-        batch_size: int,
+        minibatch_size: int,
         buffer_size: int,
         updates_per_iteration: int,
         loss_function: str,
@@ -91,7 +91,7 @@ class DQN(Algorithm):
         **base: Any,
     ) -> None:
         super().__init__(**base)
-        require_positive(batch_size=batch_size, buffer_size=buffer_size, lr=lr)
+        require_positive(minibatch_size=minibatch_size, buffer_size=buffer_size, lr=lr)
         choose("algorithm.loss_function", loss_function, ("l1", "l2", "smooth_l1"))
         self.gamma = gamma
         self.updates_per_iteration = updates_per_iteration
@@ -120,7 +120,7 @@ class DQN(Algorithm):
         self.buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(buffer_size, device=self.device),
             sampler=RandomSampler(),
-            batch_size=batch_size,
+            batch_size=minibatch_size,
         )
 
     # -- modules --------------------------------------------------------------------------------

@@ -102,12 +102,12 @@ def test_vdn_loss_is_the_mixed_team_td_loss():
     algo.process(batch)
     sample = algo.buffer.sample()
     n = env.n_agents
-    assert sample.get(("next", "reward")).shape == (cfg.algorithm.batch_size, 1)
+    assert sample.get(("next", "reward")).shape == (cfg.algorithm.minibatch_size, 1)
 
     # The mixer's output is the sum of the chosen per-agent Q values.
     td = algo.loss.global_value_network(sample.clone())
     chosen = td.get((AGENTS, "chosen_action_value"))
-    assert chosen.shape == (cfg.algorithm.batch_size, n, 1)
+    assert chosen.shape == (cfg.algorithm.minibatch_size, n, 1)
     torch.testing.assert_close(td.get("chosen_action_value"), chosen.sum(-2))
 
     # The loss is smooth-L1 between Σ_i Q(o_i, a_i) and r_team + γ (1 - term) Σ_i max_a Q_target(o'_i, a).
@@ -315,4 +315,4 @@ def test_update_work_flags_mean_optimizer_steps_for_every_algorithm():
         PPO.set_update_work(ppo, 6000, optimizer_steps=100)
     dqn = _cfg("algorithm=dqn").algorithm
     DQN.set_update_work(dqn, 6000, minibatch_size=400, optimizer_steps=675)
-    assert (dqn.batch_size, dqn.updates_per_iteration) == (400, 675)
+    assert (dqn.minibatch_size, dqn.updates_per_iteration) == (400, 675)

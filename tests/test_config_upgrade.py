@@ -22,8 +22,8 @@ FAST = [
 
 
 def test_upgrade_renames_and_keeps_the_value():
-    cfg = upgrade_config(OmegaConf.create({"algorithm": {"max_grad_norm": 0.5, "lr": 1e-3}}))
-    assert OmegaConf.to_container(cfg) == {"algorithm": {"lr": 1e-3, "grad_clip": 0.5}}
+    cfg = upgrade_config(OmegaConf.create({"algorithm": {"max_grad_norm": 0.5, "lr": 1e-3, "batch_size": 32}}))
+    assert OmegaConf.to_container(cfg) == {"algorithm": {"lr": 1e-3, "grad_clip": 0.5, "minibatch_size": 32}}
     same = upgrade_config(OmegaConf.create({"algorithm": {"grad_clip": 0.5}}))
     assert OmegaConf.to_container(same) == {"algorithm": {"grad_clip": 0.5}}
 
@@ -37,8 +37,10 @@ def test_a_run_with_the_old_key_resumes_like_one_with_the_new(tmp_path):
         if name == "old":
             for path in (run / "checkpoints").glob("*.pt"):
                 state = torch.load(path, weights_only=False)
-                if "grad_clip" in state["config"]["algorithm"]:  # last.pt is a hard link: rewritten already
-                    state["config"]["algorithm"]["max_grad_norm"] = state["config"]["algorithm"].pop("grad_clip")
+                algorithm = state["config"]["algorithm"]
+                if "grad_clip" in algorithm:  # last.pt is a hard link: rewritten already
+                    algorithm["max_grad_norm"] = algorithm.pop("grad_clip")
+                    algorithm["batch_size"] = algorithm.pop("minibatch_size")
                     torch.save(state, path)
         Trainer.from_checkpoint(run, {"trainer.iterations": 3}).run()
         runs[name] = [r for r in csv.DictReader((run / "metrics.csv").open())]

@@ -301,7 +301,7 @@ def test_bench_train_counts_the_update_flops_of_an_iteration():
         extra=[
             "experiment=tiny",
             "threads=1",
-            "algorithm.batch_size=16",
+            "algorithm.minibatch_size=16",
             f"algorithm.updates_per_iteration={steps}",
             "algorithm.double_dqn=true",
         ],

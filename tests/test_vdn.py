@@ -40,7 +40,9 @@ def test_neighbourhood_sum_by_hand():
 
 
 def test_local_loss_is_the_neighbourhood_td_loss():
-    cfg = tiny_config("algorithm=vdn_local", "algorithm.loss_function=l2", "algorithm.batch_size=16", record_eval=False)
+    cfg = tiny_config(
+        "algorithm=vdn_local", "algorithm.loss_function=l2", "algorithm.minibatch_size=16", record_eval=False
+    )
     assert cfg.algorithm.mixer == "neighbourhood"
     assert tiny_config("algorithm=vdn", record_eval=False).algorithm.mixer == "team"  # the textbook one stays
     torch.manual_seed(0)
@@ -56,7 +58,7 @@ def test_local_loss_is_the_neighbourhood_td_loss():
     assert found.float().mean() > 0.5 and (last == true)[found].all()
 
     sample = algo.buffer.sample()
-    b = cfg.algorithm.batch_size
+    b = cfg.algorithm.minibatch_size
     nb = sample.get(NEIGHBOURS)
     torch.testing.assert_close(sample.get(("next", *NEIGHBOURS)), nb)
     with torch.no_grad():

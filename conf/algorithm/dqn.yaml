@@ -7,7 +7,7 @@ defaults:
 lr: 1.0e-3
 gamma: 0.9
 optimizer: adam
-batch_size: 64             # frames (each holds all N agents' transitions)
+minibatch_size: 64         # frames (each holds all N agents' transitions)
 buffer_size: 20000         # frames
 updates_per_iteration: 100
 loss_function: smooth_l1

@@ -8,7 +8,7 @@ defaults:
 lr: 5.0e-4
 gamma: 0.9
 optimizer: rmsprop
-batch_size: 32
+minibatch_size: 32
 buffer_size: 10000
 updates_per_iteration: 50
 loss_function: smooth_l1

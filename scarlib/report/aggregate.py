@@ -98,7 +98,7 @@ class Group:
 def group_runs(runs: Sequence[Run]) -> list[Group]:
     """Group by (task, algorithm, mode, observation) + any other config key that varies among runs of the same
     (task, algorithm, mode, observation) — not the seed, and not keys that differ only because the algorithm does
-    (e.g. DQN's ``batch_size`` against PPO's ``minibatch_size``)."""
+    (e.g. DQN's ``updates_per_iteration`` against PPO's ``epochs``)."""
     varying, _ = config_table(runs)
     by_identity: dict[tuple, list[int]] = {}
     for i, run in enumerate(runs):

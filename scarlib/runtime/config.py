@@ -40,7 +40,10 @@ def compose_config(overrides: Sequence[str] = (), config_name: str = "config") -
 
 #: Keys renamed since runs were first written: (old, new). A run's own config is upgraded when it is loaded
 #: (resume, evaluation), so older run directories keep working.
-RENAMED_KEYS = (("algorithm.max_grad_norm", "algorithm.grad_clip"),)
+RENAMED_KEYS = (
+    ("algorithm.max_grad_norm", "algorithm.grad_clip"),
+    ("algorithm.batch_size", "algorithm.minibatch_size"),  # DQN, VDN: one name with PPO's
+)
 
 
 def upgrade_config(cfg: DictConfig) -> DictConfig:

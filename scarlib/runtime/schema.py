@@ -221,6 +221,8 @@ class AlgorithmConfig:
     optimizer: str = one_of(MISSING, *OPTIMIZER_NAMES)
     # clipping threshold of the gradients: of their global norm (clip_mode=norm), or of each value (clip_mode=value,
     # the original's); 0 turns clipping off
+    # frames per minibatch (a frame holds all N agents' transitions of one env step), for every algorithm
+    minibatch_size: int = ranged(MISSING, 1)
     grad_clip: float = ranged(MISSING, 0)
     max_updates_per_iteration: int | None = ranged(MISSING, 1)  # caps optimizer steps per iteration (quick checks)
 
@@ -231,7 +233,6 @@ class DQNConfig(AlgorithmConfig):
 
     _target_: str = "scarlib.algorithms.dqn.DQN"
     name: str = "dqn"
-    batch_size: int = ranged(MISSING, 1)  # frames per minibatch (each frame holds all N agents' transitions)
     buffer_size: int = ranged(MISSING, 1)  # frames
     updates_per_iteration: int = ranged(MISSING, 1)
     loss_function: str = one_of(MISSING, "l1", "l2", "smooth_l1")
@@ -262,7 +263,6 @@ class PPOConfig(AlgorithmConfig):
     entropy_coef: float = ranged(MISSING, 0)
     critic_coef: float = ranged(MISSING, 0)
     epochs: int = ranged(MISSING, 1)
-    minibatch_size: int = ranged(MISSING, 1)  # frames
     critic: str = one_of(MISSING, "local", "centralized")  # local (IPPO) | centralized (MAPPO)
     normalize_advantage: bool = MISSING
     loss_critic_type: str = one_of(MISSING, "l1", "l2", "smooth_l1")
