@@ -383,10 +383,11 @@ def evaluate_run(
 
             view = stack.enter_context(LiveView(live_port, delta=float(cfg.task.delta)))
             print(f"live view: in the Foxglove app, Open connection -> {view.url}", file=sys.stderr)
-        if not write:
+
+        def run(stage: Path | None) -> dict[str, Any]:
             return _evaluate(
                 run_dir,
-                None,
+                stage,
                 cfg,
                 state,
                 policies,
@@ -406,32 +407,14 @@ def evaluate_run(
                 probe,
                 live=view,
             )
+
+        if not write:
+            return run(None)
         with _run_lock(run_dir, command):
             stage = Path(tempfile.mkdtemp(prefix=f".eval-tmp-{os.getpid()}-", dir=run_dir))
             keep = False
             try:
-                out = _evaluate(
-                    run_dir,
-                    stage,
-                    cfg,
-                    state,
-                    policies,
-                    n_agents,
-                    seeds,
-                    steps,
-                    render,
-                    record,
-                    baselines,
-                    env_seed,
-                    device,
-                    overrides,
-                    stay,
-                    heuristic_description,
-                    notes,
-                    command,
-                    probe,
-                    live=view,
-                )
+                out = run(stage)
                 try:
                     _commit(stage, run_dir, [Path(p).name for p in out["recordings"].values()])
                 except EvalCommitError:
