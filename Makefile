@@ -32,7 +32,7 @@ test: $(DEV)
 	$(VENV)/bin/python -m pytest -q
 
 test-fast: $(DEV)
-	$(VENV)/bin/python -m pytest -q -m "not slow"
+	$(VENV)/bin/python -m pytest -q -m "not slow" -n auto
 
 lint: $(DEV)
 	$(VENV)/bin/ruff check .

@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import pytest
+import torch
 from _cli import TINY
+
+# The tests' tensors are small: one intra-op thread is faster than two that synchronise on every op (the fast tier
+# took 106 s on 2 idle cores with the default, against ~80 s on one). Subprocess tests pass threads=1 themselves.
+torch.set_num_threads(1)
 
 
 @pytest.fixture
