@@ -97,8 +97,7 @@ def make_mlp(
         depth=len(model["hidden"]),
         num_cells=list(model["hidden"]),
         activation_class=choose("model.activation", model["activation"], ACTIVATIONS),
-        # runs configured before model.linear existed trained with the widening layer: they resume with it
-        layer_class=choose("model.linear", model.get("linear", "widening"), LINEAR_LAYERS),
+        layer_class=choose("model.linear", model["linear"], LINEAR_LAYERS),
     )
 
 

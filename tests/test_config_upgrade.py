@@ -28,6 +28,23 @@ def test_upgrade_renames_and_keeps_the_value():
     assert OmegaConf.to_container(same) == {"algorithm": {"grad_clip": 0.5}}
 
 
+def test_added_keys_get_the_value_older_runs_had_and_only_where_the_task_takes_them():
+    def saved(task: str):  # as a checkpoint holds it: a plain container
+        return OmegaConf.create(OmegaConf.to_container(compose_config([f"task={task}"]), resolve=True))
+
+    flocking, leader = saved("flocking"), saved("leader")
+    for cfg in (flocking, leader):
+        del cfg.model["linear"], cfg.trainer["collector_workers"]
+    for key in ("train_spawn_scale", "train_leader_scale"):
+        del leader.task[key]
+    upgrade_config(flocking)
+    upgrade_config(leader)
+    assert flocking.model.linear == leader.model.linear == "widening"  # what every MLP used before the option
+    assert flocking.trainer.collector_workers == leader.trainer.collector_workers == 1
+    assert "train_spawn_scale" not in flocking.task  # Flocking does not take it
+    assert (leader.task.train_spawn_scale, leader.task.train_leader_scale) == (1.0, 1.0)
+
+
 def test_a_run_with_the_old_key_resumes_like_one_with_the_new(tmp_path):
     """The same run twice: one checkpoint rewritten with the old key name; both extend to identical metrics."""
     runs = {}
@@ -41,6 +58,7 @@ def test_a_run_with_the_old_key_resumes_like_one_with_the_new(tmp_path):
                 if "grad_clip" in algorithm:  # last.pt is a hard link: rewritten already
                     algorithm["max_grad_norm"] = algorithm.pop("grad_clip")
                     algorithm["batch_size"] = algorithm.pop("minibatch_size")
+                    del state["config"]["trainer"]["collector_workers"]  # a key added since
                     torch.save(state, path)
         Trainer.from_checkpoint(run, {"trainer.iterations": 3}).run()
         runs[name] = [r for r in csv.DictReader((run / "metrics.csv").open())]

@@ -46,8 +46,19 @@ RENAMED_KEYS = (
 )
 
 
+#: Keys added since runs were first written, with the value that reproduces how those runs behaved; a task key is
+#: added only where the run's task constructor takes it.
+ADDED_KEYS = (
+    ("model.linear", "widening"),  # the layer every MLP used before the option
+    ("trainer.collector_workers", 1),  # collection in the trainer's process
+    ("task.train_spawn_scale", 1.0),  # leader tasks: the plain spawn square
+    ("task.train_leader_scale", 1.0),
+)
+
+
 def upgrade_config(cfg: DictConfig) -> DictConfig:
-    """``cfg`` (a run's saved config) with :data:`RENAMED_KEYS` renamed in place; values are unchanged.
+    """``cfg`` (a run's saved config) brought up to today's keys in place: :data:`RENAMED_KEYS` renamed (values
+    unchanged), :data:`ADDED_KEYS` added where absent with the value the run had in effect.
 
     Example::
 
@@ -59,6 +70,16 @@ def upgrade_config(cfg: DictConfig) -> DictConfig:
         if isinstance(node, DictConfig) and leaf in node:
             value = node.pop(leaf)
             OmegaConf.update(cfg, new, value, force_add=True)
+    for key, value in ADDED_KEYS:
+        parent, _, leaf = key.rpartition(".")
+        node = OmegaConf.select(cfg, parent)
+        if not isinstance(node, DictConfig) or leaf in node:
+            continue
+        if parent == "task":
+            params = _constructor_parameters(import_target(node, "task"))
+            if params is not None and leaf not in params:
+                continue
+        OmegaConf.update(cfg, key, value, force_add=True)
     return cfg
 
 
