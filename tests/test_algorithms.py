@@ -231,8 +231,9 @@ def test_linear_layer_matches_torch_linear_values_and_gradients(in_features, out
         assert p.grad.is_contiguous()
 
 
+@pytest.mark.parametrize("linear", ["torch", "widening"])
 @pytest.mark.parametrize("share_params", [True, False])
-def test_mlp_gradients_match_a_plain_torch_mlp(share_params):
+def test_mlp_gradients_match_a_plain_torch_mlp(share_params, linear):
     """make_mlp's nets (ctde: one net; dtde: vmapped per-agent nets) against nn.Sequential references."""
     from torchrl.data import Categorical
 
@@ -241,7 +242,7 @@ def test_mlp_gradients_match_a_plain_torch_mlp(share_params):
     n_agents, obs = 3, 10
     info = EnvInfo(n_agents, obs, 8, Categorical(8, shape=(n_agents,)))
     torch.manual_seed(0)
-    mlp = make_mlp(info, 8, {"hidden": [32, 32], "activation": "relu"}, share_params=share_params)
+    mlp = make_mlp(info, 8, {"hidden": [32, 32], "activation": "relu", "linear": linear}, share_params=share_params)
     x = torch.randn(6, n_agents, obs)
     (mlp(x) ** 2).sum().backward()
     flat = mlp.params.flatten_keys(".")  # ctde: one parameter set; dtde: stacked over agents
