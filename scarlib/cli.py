@@ -8,11 +8,13 @@ only what it created itself.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
 import time
 import traceback
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -186,13 +188,14 @@ def train() -> None:
     _train()
 
 
-def _command(config_name: str, run: Any) -> int:
+def _command(config_name: str, run: Any, setup: Any = None) -> int:
     """Run ``run(cfg)`` as the Hydra app ``config_name`` (``scarlib/commands/<name>.yaml``) on ``sys.argv``.
 
     Returns the exit code: ``run``'s, 2 for a value outside its schema's domain (one line naming the key and what
-    is allowed), Hydra's own for a malformed override or an unknown key.
+    is allowed), Hydra's own for a malformed override or an unknown key. ``setup(cfg)`` (an entry point's
+    process-wide settings) runs once the options are checked, before ``run``.
     """
-    from scarlib.runtime.schema import check_domains
+    from scarlib.runtime.schema import check_domains, check_required
 
     code = 0
 
@@ -200,14 +203,14 @@ def _command(config_name: str, run: Any) -> int:
     def app(cfg: DictConfig) -> None:
         nonlocal code
         try:
-            missing = sorted(OmegaConf.missing_keys(cfg))
-            if missing:
-                raise ValueError(f"{', '.join(f'{k}=' for k in missing)} is required (--help lists the options)")
+            check_required(cfg, "--help lists the options")
             check_domains(cfg)
         except ValueError as err:
             print(f"error: {err}", file=sys.stderr)
             code = 2
             return
+        if setup is not None:
+            setup(cfg)
         code = run(cfg)
 
     try:
@@ -217,20 +220,15 @@ def _command(config_name: str, run: Any) -> int:
     return code
 
 
-def _argv(argv: list[str] | None, prog: str) -> Any:
+@contextlib.contextmanager
+def _argv(argv: list[str] | None, prog: str) -> Iterator[None]:
     """``sys.argv`` set to ``[prog, *argv]`` for the call (in-process use, e.g. the tests)."""
-    import contextlib
-
-    @contextlib.contextmanager
-    def swapped():
-        saved = sys.argv
-        sys.argv = [prog, *(saved[1:] if argv is None else argv)]
-        try:
-            yield
-        finally:
-            sys.argv = saved
-
-    return swapped()
+    saved = sys.argv
+    sys.argv = [prog, *(saved[1:] if argv is None else argv)]
+    try:
+        yield
+    finally:
+        sys.argv = saved
 
 
 def evaluate_main(argv: list[str] | None = None) -> int:
@@ -263,21 +261,19 @@ def report() -> None:
     sys.exit(report_main())
 
 
-def bench_main(argv: list[str] | None = None) -> int:
-    """``scarlib-bench [aggregate|env|train] [key=value ...]``; returns the exit code."""
+def bench_main(argv: list[str] | None = None, setup: Any = None) -> int:
+    """``scarlib-bench [aggregate|env|train] [key=value ...]``; returns the exit code (``setup``: see _command)."""
     from scarlib.runtime.bench import run
 
     args = list(sys.argv[1:] if argv is None else argv)
     if args and args[0] in ("aggregate", "env", "train"):  # the benchmark as a first word, like a subcommand
         args[0] = f"what={args[0]}"
     with _argv(args, "scarlib-bench"):
-        return _command("bench", run)
+        return _command("bench", run, setup)
 
 
 def bench() -> None:
     """Console entry point of ``scarlib-bench``; the thread count is process-wide, so it is set here."""
     from scarlib.runtime.cpu import configure_cpu
 
-    threads = [a.split("=", 1)[1] for a in sys.argv[1:] if a.startswith("threads=")]
-    configure_cpu(int(threads[-1]) if threads and threads[-1].isdigit() else 0)
-    sys.exit(bench_main())
+    sys.exit(bench_main(setup=lambda cfg: configure_cpu(cfg.threads)))

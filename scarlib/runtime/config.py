@@ -11,7 +11,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from scarlib.runtime.schema import check_domains, register_configs
+from scarlib.runtime.schema import check_domains, check_required, register_configs
 
 CONFIG_MODULE = "scarlib.conf"
 
@@ -207,12 +207,11 @@ def check_constructor_keys(node: DictConfig, key: str) -> None:
 
 def validate_config(cfg: DictConfig) -> None:
     """Every value against its schema's domain, then checks that span groups, before any work starts."""
-    missing = sorted(OmegaConf.missing_keys(cfg))
-    if missing:
-        raise ValueError(
-            f"{', '.join(missing)}: no value set; set it in its group's YAML or on the command line "
-            "(a task of your own: extend /task_common@_here_ for the common task keys)"
-        )
+    check_required(
+        cfg,
+        "set it in its group's YAML or on the command line (a task of your own: extend "
+        "/task_common@_here_ for the common task keys)",
+    )
     check_domains(cfg)
     for key in ("task", "observation"):  # open schemas: keys of a user's own are checked by the constructor
         check_constructor_keys(cfg[key], key)

@@ -116,6 +116,13 @@ def _violations(node: DictConfig, prefix: str) -> Iterator[str]:
                 break
 
 
+def check_required(cfg: DictConfig, hint: str) -> None:
+    """Raise ``ValueError`` naming every key of ``cfg`` left without a value (``???``), then ``hint``."""
+    missing = sorted(OmegaConf.missing_keys(cfg))
+    if missing:
+        raise ValueError(f"{', '.join(missing)}: no value set; {hint}")
+
+
 def check_domains(cfg: DictConfig) -> None:
     """Raise ``ValueError`` naming the first key whose value lies outside its schema's domain.
 
