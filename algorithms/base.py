@@ -201,8 +201,9 @@ class Algorithm(ABC):
     def update(self) -> dict[str, float]:
         """Run this iteration's optimizer steps; return mean losses keyed by ``loss_keys``."""
 
-    def end_iteration(self) -> None:  # noqa: B027 - optional hook, a no-op by default
-        """Advance schedules (exploration, ...) after an iteration."""
+    def end_iteration(self) -> None:
+        """Advance schedules (the learning rate; in subclasses exploration, ...) after an iteration."""
+        self.gradient_step.end_iteration()
 
     def diagnostics(self) -> dict[str, float]:
         """What describes the acting policy after an iteration, keyed by ``diagnostic_keys`` (DQN: its ε; PPO: the
@@ -258,23 +259,64 @@ class GradientStep:
 
     Built in the algorithm's ``__init__``, so a bad ``optimizer`` or ``clip_mode`` fails before any work starts.
     ``clip_mode="value"`` (the original) clamps each gradient to ±``max_value``; ``"norm"`` rescales their global
-    norm; ``max_value <= 0`` turns clipping off. A non-finite loss or gradient raises :class:`NumericError`
-    before the optimizer steps (the parameters stay as they were); parameters that the step itself drives to
-    inf/NaN (a huge ``lr``) raise it too, so a broken model never reaches collection or a checkpoint.
+    norm; ``max_value <= 0`` turns clipping off. With ``lr_anneal_iterations > 0`` the learning rate falls linearly
+    from ``lr`` to ``lr_end`` over that many iterations (:meth:`end_iteration`), then stays at ``lr_end``. A
+    non-finite loss or gradient raises :class:`NumericError` before the optimizer steps (the parameters stay as
+    they were); parameters that the step itself drives to inf/NaN (a huge ``lr``) raise it too, so a broken model
+    never reaches collection or a checkpoint.
 
     Example::
 
         step = GradientStep(loss_module.parameters(), optimizer="adam", lr=1e-3, clip_mode="norm", max_value=1.0)
         step(loss_module(batch)["loss"])
+        step.end_iteration()                       # advances the learning-rate schedule, if any
     """
 
-    def __init__(self, params, *, optimizer: str, lr: float, clip_mode: str, max_value: float) -> None:
+    def __init__(
+        self,
+        params,
+        *,
+        optimizer: str,
+        lr: float,
+        clip_mode: str,
+        max_value: float,
+        lr_end: float | None = None,
+        lr_anneal_iterations: int = 0,
+    ) -> None:
         self.params = list(params)
         self.optimizer = choose("algorithm.optimizer", optimizer, OPTIMIZERS)(self.params, lr=lr)
         self.clip = choose("algorithm.clip_mode", clip_mode, CLIPPERS)
         self.max_value = max_value
         self.lr = lr
         self.steps = 0
+        self.schedule = None
+        if lr_anneal_iterations > 0:
+            end = lr if lr_end is None else lr_end
+            if not 0 <= end <= lr:
+                raise ValueError(f"algorithm.lr_end must be in [0, algorithm.lr={lr}] (got {end})")
+            self.schedule = torch.optim.lr_scheduler.LinearLR(
+                self.optimizer, start_factor=1.0, end_factor=end / lr, total_iters=lr_anneal_iterations
+            )
+
+    def end_iteration(self) -> None:
+        """One iteration of the learning-rate schedule."""
+        if self.schedule is not None:
+            self.schedule.step()
+
+    def state_dict(self) -> dict[str, Any]:
+        """The optimizer's and the schedule's state."""
+        return {
+            "optimizer": self.optimizer.state_dict(),
+            "lr_schedule": None if self.schedule is None else self.schedule.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`'s result, or a bare optimizer state (checkpoints written before schedules)."""
+        if "lr_schedule" not in state:
+            state = {"optimizer": state, "lr_schedule": None}
+        self.optimizer.load_state_dict(state["optimizer"])
+        if self.schedule is not None and state.get("lr_schedule") is not None:
+            self.schedule.load_state_dict(state["lr_schedule"])
 
     def __call__(self, loss: torch.Tensor) -> None:
         self.steps += 1

@@ -6,7 +6,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 from torchrl.modules import EGreedyModule, QValueModule
@@ -46,6 +46,12 @@ class DQN(Algorithm):
     frames trains on ``minibatch_size × N`` transitions (ctde: one shared net; dtde: each agent's net on its
     own). Bootstrapping is masked by ``terminated`` only, so time-limit truncation still bootstraps.
 
+    With ``average_from_iteration`` set, the greedy policy (evaluation, export, :meth:`policy_for`) is the uniform
+    average of the online network's weights at the end of every iteration from that one on (stochastic weight
+    averaging; Nikishin et al., 2018, "Improving stability in deep reinforcement learning with weight averaging"):
+    late in training the greedy policy of the online network swings from one iteration to the next, its average
+    does not. Collection keeps the online network.
+
     Example::
 
         algo = DQN(env=EnvInfo.from_env(env), mode={"name": "ctde", "share_params": True},
@@ -73,6 +79,8 @@ class DQN(Algorithm):
         self,
         *,
         lr: float,
+        lr_end: float,
+        lr_anneal_iterations: int,
         gamma: float,
         optimizer: str,
         grad_clip: float,
@@ -88,9 +96,12 @@ class DQN(Algorithm):
         eps_end: float,
         eps_anneal_iterations: int,
         clip_mode: str,
+        average_from_iteration: int | None,
         **base: Any,
     ) -> None:
         super().__init__(**base)
+        if average_from_iteration is not None:
+            require_positive(average_from_iteration=average_from_iteration)
         require_positive(minibatch_size=minibatch_size, buffer_size=buffer_size, lr=lr)
         choose("algorithm.loss_function", loss_function, ("l1", "l2", "smooth_l1"))
         self.gamma = gamma
@@ -114,7 +125,13 @@ class DQN(Algorithm):
             else SoftUpdate(self.loss, tau=tau)
         )
         self.gradient_step = GradientStep(
-            self.loss.parameters(), optimizer=optimizer, lr=lr, clip_mode=clip_mode, max_value=grad_clip
+            self.loss.parameters(),
+            optimizer=optimizer,
+            lr=lr,
+            clip_mode=clip_mode,
+            max_value=grad_clip,
+            lr_end=lr_end,
+            lr_anneal_iterations=lr_anneal_iterations,
         )
         self.optimizer = self.gradient_step.optimizer
         self.buffer = TensorDictReplayBuffer(
@@ -122,6 +139,10 @@ class DQN(Algorithm):
             sampler=RandomSampler(),
             batch_size=minibatch_size,
         )
+        self.average_from = average_from_iteration
+        self.iterations = 0  # iterations ended
+        self.averaged = 0  # iterations in the weight average
+        self.average_net = self._make_value_net(self.env) if average_from_iteration is not None else None
 
     # -- modules --------------------------------------------------------------------------------
     def _make_value_net(self, env: EnvInfo) -> TensorDictSequential:
@@ -158,8 +179,16 @@ class DQN(Algorithm):
 
     def _policy_at(self, n_agents: int) -> TensorDictSequential:
         net = self._make_value_net(self.env.with_agents(n_agents))
-        net.load_state_dict(self.value_net.state_dict())
+        net.load_state_dict(self._greedy_net().state_dict())
         return net
+
+    def _greedy_net(self) -> TensorDictSequential:
+        return self.average_net if self.average_net is not None and self.averaged else self.value_net
+
+    def policy_for(self, n_agents: int) -> TensorDictModuleBase:
+        if n_agents == self.env.n_agents and self._greedy_net() is not self.value_net:
+            return self._greedy_net()
+        return super().policy_for(n_agents)
 
     # -- learning -------------------------------------------------------------------------------
     def process(self, batch: TensorDictBase) -> None:
@@ -177,7 +206,14 @@ class DQN(Algorithm):
         return {"loss_qvalue": float(total / steps)}
 
     def end_iteration(self) -> None:
+        super().end_iteration()
         self.exploration_module.step()
+        self.iterations += 1
+        if self.average_net is not None and self.average_from is not None and self.iterations >= self.average_from:
+            self.averaged += 1
+            with torch.no_grad():  # running mean: avg += (w - avg) / count
+                for avg, online in zip(self.average_net.parameters(), self.value_net.parameters(), strict=True):
+                    avg.lerp_(online, 1.0 / self.averaged)
 
     def diagnostics(self) -> dict[str, float]:
         return {"epsilon": float(self.exploration_module.eps)}
@@ -186,15 +222,25 @@ class DQN(Algorithm):
     def state_dict(self) -> dict[str, Any]:
         return {
             "loss": self.loss.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
+            "optimizer": self.gradient_step.state_dict(),
             "exploration": self.exploration_module.state_dict(),
             "buffer": replay_buffer_state(self.buffer),
             "target_updater": self.target_updater.state_dict(),
+            "average": {
+                "iterations": self.iterations,
+                "averaged": self.averaged,
+                "weights": None if self.average_net is None else self.average_net.state_dict(),
+            },
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        self.gradient_step.load_state_dict(state["optimizer"])
         self.exploration_module.load_state_dict(state["exploration"])
         load_replay_buffer_state(self.buffer, state["buffer"])
         self.target_updater.load_state_dict(state["target_updater"])
+        average = state.get("average")  # absent in checkpoints written before weight averaging: none yet
+        if average is not None:
+            self.iterations, self.averaged = average["iterations"], average["averaged"]
+            if self.average_net is not None and average["weights"] is not None:
+                self.average_net.load_state_dict(average["weights"])

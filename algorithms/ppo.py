@@ -83,6 +83,8 @@ class PPO(Algorithm):
         self,
         *,
         lr: float,
+        lr_end: float,
+        lr_anneal_iterations: int,
         gamma: float,
         optimizer: str,
         grad_clip: float,
@@ -138,7 +140,13 @@ class PPO(Algorithm):
         )
         self.loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda)
         self.gradient_step = GradientStep(
-            self.loss.parameters(), optimizer=optimizer, lr=lr, clip_mode="norm", max_value=grad_clip
+            self.loss.parameters(),
+            optimizer=optimizer,
+            lr=lr,
+            clip_mode="norm",
+            max_value=grad_clip,
+            lr_end=lr_end,
+            lr_anneal_iterations=lr_anneal_iterations,
         )
         self.optimizer = self.gradient_step.optimizer
         self.buffer: ReplayBuffer | None = None  # sized by the first batch
@@ -211,9 +219,9 @@ class PPO(Algorithm):
 
     # -- checkpoints ----------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(), "entropy": self._entropy}
+        return {"loss": self.loss.state_dict(), "optimizer": self.gradient_step.state_dict(), "entropy": self._entropy}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        self.gradient_step.load_state_dict(state["optimizer"])
         self._entropy = state["entropy"]

@@ -1,5 +1,9 @@
 """Console entry points (thin): each parses its arguments and calls into ``scarlib.runtime``.
 
+The entry points, and only they, apply the process-wide settings of :mod:`scarlib.runtime.process`: torch threads
+and the allocator policy, and SIGTERM handled like Ctrl-C (an interrupted command ends with one line and exit
+code 130 for SIGINT, 143 for SIGTERM; a training run stays resumable from its last checkpoint).
+
 ``scarlib-train`` guards run directories through a Hydra callback (:class:`RunDirectoryGuard`), which runs
 before Hydra writes anything: it validates the configuration, refuses a directory that already holds a run,
 sends a resume to the checkpoint's own directory, and records what existed so that a failed command removes
@@ -36,6 +40,27 @@ def _fail(message: str, code: int = 2) -> None:
     if os.environ.get("SCARLIB_TRACEBACK"):
         traceback.print_exc()
     print(f"error: {message}", file=sys.stderr)
+    sys.exit(code)
+
+
+def _interruption(err: KeyboardInterrupt) -> str:
+    return str(err) or "interrupted"
+
+
+def _exit_code(err: KeyboardInterrupt) -> int:
+    return int(getattr(err, "exit_code", 130))  # 128 + SIGINT unless the signal policy says otherwise
+
+
+def _interruptible(main: Any) -> None:
+    """Exit with ``main()``'s code after applying the signal policy; an interruption ends with one line."""
+    from scarlib.runtime.process import terminate_as_interrupt
+
+    terminate_as_interrupt()
+    try:
+        code = main()
+    except KeyboardInterrupt as err:
+        print(f"error: {_interruption(err)}", file=sys.stderr)
+        code = _exit_code(err)
     sys.exit(code)
 
 
@@ -136,7 +161,7 @@ def _train(cfg: DictConfig) -> float | None:
             _OWNERSHIP.remove_created([".hydra", f"{hc.job.name}.log", LOCK_NAME])
         _fail(str(err), code)
 
-    from scarlib.runtime.cpu import configure_cpu
+    from scarlib.runtime.process import configure_cpu
 
     try:
         if cfg.resume:
@@ -149,12 +174,13 @@ def _train(cfg: DictConfig) -> float | None:
     configure_cpu(trainer.cfg.threads)  # process-wide, so set here (a resume: the run's own setting)
     try:
         summary = trainer.run()
-    except KeyboardInterrupt:  # Ctrl-C: the run directory stays as the last checkpoint left it, resumable
-        message = f"interrupted after iteration {trainer.iteration}; {trainer.kept()}; continue with resume={run_dir}"
+    except KeyboardInterrupt as err:  # Ctrl-C or SIGTERM: the run directory stays as the last checkpoint left it
+        message = f"{_interruption(err)} after iteration {trainer.iteration}; {trainer.kept()}; "
+        message += f"continue with resume={run_dir}"
         if sweep:
             print(f"error: job {hc.job.num}: {message}; the sweep stops", file=sys.stderr)
             raise
-        _fail(message, 130)
+        _fail(message, _exit_code(err))
         return None
     except RunFinished as done:
         print(str(done), file=sys.stderr)
@@ -185,7 +211,12 @@ def _plain_logging() -> None:
 def train() -> None:
     """``scarlib-train [overrides]``: train one experiment (or a sweep with ``-m``)."""
     _plain_logging()
-    _train()
+    _interruptible(_train_main)
+
+
+def _train_main() -> int:
+    _train()  # exits through sys.exit itself on a refusal or failure
+    return 0
 
 
 def _command(config_name: str, run: Any, setup: Any = None) -> int:
@@ -249,16 +280,16 @@ def report_main(argv: list[str] | None = None) -> int:
 
 def evaluate() -> None:
     """Console entry point of ``scarlib-eval``."""
-    from scarlib.runtime.cpu import configure_cpu
+    from scarlib.runtime.process import configure_cpu
 
     _plain_logging()
     configure_cpu()  # process-wide, so here: one torch thread per core, freed activation memory reused
-    sys.exit(evaluate_main())
+    _interruptible(evaluate_main)
 
 
 def report() -> None:
     """Console entry point of ``scarlib-report``."""
-    sys.exit(report_main())
+    _interruptible(report_main)
 
 
 def bench_main(argv: list[str] | None = None, setup: Any = None) -> int:
@@ -274,6 +305,6 @@ def bench_main(argv: list[str] | None = None, setup: Any = None) -> int:
 
 def bench() -> None:
     """Console entry point of ``scarlib-bench``; the thread count is process-wide, so it is set here."""
-    from scarlib.runtime.cpu import configure_cpu
+    from scarlib.runtime.process import configure_cpu
 
-    sys.exit(bench_main(setup=lambda cfg: configure_cpu(cfg.threads)))
+    _interruptible(lambda: bench_main(setup=lambda cfg: configure_cpu(cfg.threads)))

@@ -184,10 +184,13 @@ def test_ppo_minibatches_are_clamped_and_count_optimizer_steps(monkeypatch):
     assert info.n_actions == env.full_action_spec[ACTION].space.n
 
 
-@pytest.mark.parametrize("algorithm", ["ppo", "vdn"])
+@pytest.mark.parametrize("algorithm", ["ppo", "vdn", "dqn"])
 def test_resume_from_a_checkpoint_matches_the_uninterrupted_run(tmp_path, algorithm):
     common = [
         f"algorithm={algorithm}",
+        *(["algorithm.average_from_iteration=2"] if algorithm != "ppo" else []),  # the average is checkpointed
+        "algorithm.lr_anneal_iterations=3",  # the schedule's position is part of the checkpoint
+        "algorithm.lr_end=1e-4",
         "trainer.eval_every=2",
         "trainer.checkpoint_every=2",
         *FEW_UPDATES.get(algorithm, []),
@@ -275,6 +278,52 @@ def test_gradient_step_clips_then_steps(clip_mode, max_value, expected):
     step = GradientStep([p], optimizer="sgd", lr=1.0, clip_mode=clip_mode, max_value=max_value)
     step((p * torch.tensor([3.0, 4.0])).sum())
     torch.testing.assert_close(p.detach(), torch.tensor(expected))
+
+
+def test_learning_rate_falls_linearly_over_the_anneal_iterations_then_stays():
+    from scarlib.algorithms.base import GradientStep
+
+    p = torch.nn.Parameter(torch.zeros(1))
+    step = GradientStep(
+        [p], optimizer="sgd", lr=1.0, clip_mode="value", max_value=0.0, lr_end=0.2, lr_anneal_iterations=4
+    )
+    seen = []
+    for _ in range(6):
+        seen.append(step.optimizer.param_groups[0]["lr"])
+        step((p * 0).sum())
+        step.end_iteration()
+    assert seen == pytest.approx([1.0, 0.8, 0.6, 0.4, 0.2, 0.2])  # 1 - 0.8·k/4, then lr_end
+    resumed = GradientStep(
+        [p], optimizer="sgd", lr=1.0, clip_mode="value", max_value=0.0, lr_end=0.2, lr_anneal_iterations=4
+    )
+    resumed.load_state_dict(step.state_dict())
+    assert resumed.optimizer.param_groups[0]["lr"] == pytest.approx(0.2)
+    with pytest.raises(ValueError, match=r"algorithm\.lr_end must be in \[0, algorithm\.lr=1\.0\]"):
+        GradientStep([p], optimizer="sgd", lr=1.0, clip_mode="value", max_value=0.0, lr_end=2.0, lr_anneal_iterations=4)
+
+
+def test_greedy_policy_is_the_mean_of_the_online_weights_from_the_averaging_iteration():
+    _, env, algo = _built("algorithm.updates_per_iteration=3", "algorithm.average_from_iteration=2")
+    snapshots = []
+    for _ in range(4):
+        algo.process(env.rollout(10, algo.collection_policy, break_when_any_done=False))
+        algo.update()
+        algo.end_iteration()
+        snapshots.append([w.detach().clone() for w in algo.value_net.parameters()])
+    expected = [torch.stack(ws).mean(0) for ws in zip(*snapshots[1:], strict=True)]  # iterations 2, 3 and 4
+    for got, want in zip(algo.average_net.parameters(), expected, strict=True):
+        torch.testing.assert_close(got, want)
+    assert not torch.equal(expected[0], snapshots[-1][0])  # the average is not the last online network
+    obs = env.reset()
+    greedy = algo.policy_for(env.n_agents)(obs.clone())[ACTION]
+    online = algo.value_net(obs.clone())[ACTION]
+    assert greedy.shape == online.shape
+    with torch.no_grad():  # the greedy action is the argmax of the averaged network's Q-values
+        q = algo.average_net(obs.clone())[(AGENTS, "action_value")]
+    torch.testing.assert_close(greedy, q.argmax(-1))
+    wider = algo.policy_for(env.n_agents + 4)  # a shared policy at another N carries the average too
+    for got, want in zip(wider.parameters(), expected, strict=True):
+        torch.testing.assert_close(got, want)
 
 
 def test_replay_buffer_state_holds_only_the_filled_frames_and_restores_sampling():

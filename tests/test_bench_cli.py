@@ -15,7 +15,7 @@ def no_work(monkeypatch) -> list[str]:
     calls: list[str] = []
     monkeypatch.setattr(bench, "bench_gradient", lambda **kw: calls.append("aggregate") or {})
     monkeypatch.setattr(bench, "bench_env", lambda *a, **kw: calls.append("env") or {})
-    import scarlib.runtime.cpu as cpu
+    import scarlib.runtime.process as cpu
 
     monkeypatch.setattr(cpu, "configure_cpu", lambda *a: None)  # leave this process's threads alone
     return calls

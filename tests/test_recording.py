@@ -1,5 +1,5 @@
 """MCAP recorder: official schemas (decoded with the schema each file carries), round trip, large swarms,
-truncation, SIGKILL / SIGTERM / SIGINT, older JSON files."""
+truncation, SIGKILL / SIGTERM / SIGINT (with and without the entry points' signal policy), older JSON files."""
 
 from __future__ import annotations
 
@@ -228,6 +228,10 @@ CHILD = textwrap.dedent(
     from scarlib.logging.mcap_recorder import McapRecorder
 
     path, chunk_size = sys.argv[1], int(sys.argv[2])
+    if sys.argv[5] == "policy":  # as the console entry points do
+        from scarlib.runtime.process import terminate_as_interrupt
+
+        terminate_as_interrupt()
     rng = np.random.default_rng(0)
     rec = McapRecorder(path, {"seed": "0"}, chunk_size=chunk_size)
     for t in range(1000):
@@ -248,14 +252,14 @@ def _child_positions(k: int) -> np.ndarray:
 
 
 def _run_child(
-    tmp_path: Path, chunk_size: int, stop_at: int, sig: int, mode: str = "exact"
+    tmp_path: Path, chunk_size: int, stop_at: int, sig: int, mode: str = "exact", policy: bool = False
 ) -> tuple[Path, list[str], int]:
     script = tmp_path / "child.py"
     script.write_text(CHILD)
     path = tmp_path / "child.mcap"
     env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
     proc = subprocess.Popen(
-        [sys.executable, str(script), str(path), str(chunk_size), str(stop_at), mode],
+        [sys.executable, str(script), str(path), str(chunk_size), str(stop_at), mode, "policy" if policy else "-"],
         stdout=subprocess.PIPE,
         text=True,
         env=env,
@@ -287,20 +291,30 @@ def test_sigkill_mid_episode_readable_up_to_last_chunk(tmp_path: Path) -> None:
     assert [m["t"] for m in rec.metrics] == list(range(k))
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_signal_closes_file(tmp_path: Path, sig: int) -> None:
-    path, _, rc = _run_child(tmp_path, chunk_size=64 * 1024, stop_at=9, sig=sig)
-    assert rc != 0  # the previous handler still runs: default SIGTERM kills, SIGINT raises KeyboardInterrupt
-    if sig == signal.SIGTERM:
-        assert rc == -signal.SIGTERM
+@pytest.mark.parametrize(
+    "sig, policy", [(signal.SIGTERM, True), (signal.SIGINT, False)], ids=["SIGTERM-entry-point-policy", "SIGINT"]
+)
+def test_interruption_closes_file(tmp_path: Path, sig: int, policy: bool) -> None:
+    path, _, rc = _run_child(tmp_path, chunk_size=64 * 1024, stop_at=9, sig=sig, policy=policy)
+    assert rc == (1 if policy else -signal.SIGINT)  # uncaught: Terminated exits 1, KeyboardInterrupt by SIGINT
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()  # seeking reader: needs the footer and summary section
     assert summary is not None and summary.statistics.message_count == 3 * 10  # points, scene, metrics
     rec = read_recording(path)
     # a valid file with every step written so far, but the episode was cut short: never "complete"
-    assert not rec.complete and rec.status == f"incomplete: interrupted by {signal.Signals(sig).name}"
+    assert not rec.complete and rec.status == "incomplete: the process exited before close()"
     assert not recording_summary(path)["complete"] and recording_summary(path)["footer"]
     np.testing.assert_array_equal(rec.positions, _child_positions(10))
+
+
+def test_sigterm_without_the_policy_kills_and_the_file_reads_to_its_last_chunk(tmp_path: Path) -> None:
+    """Library code installs no handler: a plain script dies of SIGTERM, and the file still reads back."""
+    path, lines, rc = _run_child(tmp_path, chunk_size=5000, stop_at=8, sig=signal.SIGTERM, mode="pending")
+    assert rc == -signal.SIGTERM
+    flushed = [int(t) for t, f in (line.split() for line in lines if line != "ready") if f == "1"]
+    rec = read_recording(path)
+    assert not rec.complete and rec.status.startswith("truncated: no footer")
+    np.testing.assert_array_equal(rec.steps, np.arange(flushed[-1] + 1))
 
 
 IGNORING_CHILD = textwrap.dedent(
@@ -352,7 +366,7 @@ def test_ignored_sigint_stays_ignored(tmp_path: Path) -> None:
     np.testing.assert_array_equal(rec.positions, _child_positions(steps))
 
 
-def test_import_installs_nothing_and_close_restores_handlers(tmp_path: Path) -> None:
+def test_recorders_install_no_signal_handler_and_one_exit_hook_while_open(tmp_path: Path) -> None:
     code = textwrap.dedent(
         """
         import atexit, signal
@@ -367,19 +381,17 @@ def test_import_installs_nothing_and_close_restores_handlers(tmp_path: Path) -> 
                 hooks.remove(f)
             return unregister(f)
         atexit.register, atexit.unregister = spy_register, spy_unregister
-        before = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
+        handlers = lambda: (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
+        before = handlers()
         import scarlib.logging.mcap_recorder as m
-        after = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
-        assert after == before and hooks == [], (before, after, hooks)
-        mine = lambda s, f: None
-        signal.signal(signal.SIGTERM, mine)
+        assert handlers() == before and hooks == [], (before, handlers(), hooks)
         a, b = m.McapRecorder(r"{0}/a.mcap"), m.McapRecorder(r"{0}/b.mcap")
-        assert signal.getsignal(signal.SIGTERM) is m._on_signal and len(hooks) == 1
+        a.add_step(0, [[0.0, 0.0]])
+        assert handlers() == before and len(hooks) == 1
         a.close()
-        assert signal.getsignal(signal.SIGTERM) is m._on_signal and len(hooks) == 1  # b is still open
+        assert len(hooks) == 1  # b is still open
         b.close()
-        assert signal.getsignal(signal.SIGTERM) is mine and signal.getsignal(signal.SIGINT) is before[0]
-        assert hooks == []
+        assert handlers() == before and hooks == []
         print("ok")
         """
     ).replace("{0}", str(tmp_path))
@@ -417,22 +429,28 @@ def test_incomplete_episodes_never_read_complete(tmp_path: Path) -> None:
     assert recording_summary(tmp_path / "whole.mcap")["complete"]
 
 
-def test_in_process_signal_chains_to_previous_handler(tmp_path: Path) -> None:
-    calls = []
-    original = signal.getsignal(signal.SIGTERM)
-    signal.signal(signal.SIGTERM, lambda s, f: calls.append(s))
-    try:
-        rec = McapRecorder(tmp_path / "a.mcap")
-        rec.add_step(0, np.zeros((1, 3, 2)))
-        os.kill(os.getpid(), signal.SIGTERM)
-        assert calls == [signal.SIGTERM]
-        assert rec.closed
-        rec.add_step(1, np.zeros((1, 3, 2)))  # closed by the signal: ignored, not an error
-        got = read_recording(tmp_path / "a.mcap")
-        assert not got.complete and got.status == "incomplete: interrupted by SIGTERM"
-        assert len(got.steps) == 1  # the step after the signal was not written
-    finally:
-        signal.signal(signal.SIGTERM, original)
+def test_an_interruption_inside_add_step_leaves_no_partial_step(tmp_path: Path, monkeypatch) -> None:
+    frame = np.zeros((1, 3, 2))
+    with pytest.raises(KeyboardInterrupt):
+        with McapRecorder(tmp_path / "a.mcap") as rec:
+            rec.add_step(0, frame, metrics={"t": 0})
+            rec.add_step(1, frame + 1, metrics={"t": 1})
+            real = type(rec._channels["/metrics"]).log
+            calls = []
+
+            def interrupted_log(channel, data, **kwargs):  # Ctrl-C after the step's first messages
+                calls.append(1)
+                if len(calls) == 2:
+                    raise KeyboardInterrupt
+                return real(channel, data, **kwargs)
+
+            monkeypatch.setattr(type(rec._channels["/metrics"]), "log", interrupted_log)
+            rec.add_step(2, frame + 2, metrics={"t": 2})
+    got = read_recording(tmp_path / "a.mcap")
+    assert not got.complete and got.status == "incomplete: the with block raised KeyboardInterrupt"
+    np.testing.assert_array_equal(got.steps, [0, 1])  # step 2 had its scene or metrics written, not its points
+    np.testing.assert_array_equal(got.positions, np.stack([frame, frame + 1]))
+    assert [m["t"] for m in got.metrics] == [0, 1]
     rec2 = McapRecorder(tmp_path / "b.mcap")
     rec2.close()
     rec2.close()  # idempotent

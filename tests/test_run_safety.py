@@ -344,7 +344,7 @@ def test_collector_adapter_fails_loudly_when_torchrl_moves_its_state():
 
 
 def test_threads_above_the_cores_warns():
-    from scarlib.runtime.cpu import configure_cpu
+    from scarlib.runtime.process import configure_cpu
 
     n = torch.get_num_threads()
     try:

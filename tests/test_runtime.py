@@ -113,12 +113,13 @@ def test_kill_and_resume_matches_uninterrupted_run(tmp_path, uninterrupted, sig)
     assert (killed / "metrics.csv").read_bytes() == (uninterrupted / "metrics.csv").read_bytes()
     final = json.loads((killed / "summary.json").read_text())["final"]
     assert final == json.loads((uninterrupted / "summary.json").read_text())["final"]
-    if sig != signal.SIGINT:  # SIGKILL, and SIGTERM (default action; a recorder's handler re-raises it): death by it
+    if sig == signal.SIGKILL:
         assert proc.returncode == -sig, (proc.returncode, err[-3000:])
-    else:  # Ctrl-C: exit 130 with one line saying what is kept and how to continue
-        assert proc.returncode == 128 + signal.SIGINT and "Traceback" not in err, (proc.returncode, err[-3000:])
+    else:  # Ctrl-C, and SIGTERM under the entry point's signal policy: 128 + signal, one line saying how to continue
+        assert proc.returncode == 128 + sig and "Traceback" not in err, (proc.returncode, err[-3000:])
         last = err.strip().splitlines()[-1]
-        assert last.startswith("error: interrupted after iteration ") and f"resume={killed}" in last, last
+        said = "interrupted" if sig == signal.SIGINT else "terminated by SIGTERM"
+        assert last.startswith(f"error: {said} after iteration ") and f"resume={killed}" in last, last
 
 
 @pytest.mark.slow

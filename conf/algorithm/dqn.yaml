@@ -5,6 +5,8 @@ defaults:
   - _self_
 
 lr: 1.0e-3
+lr_anneal_iterations: 0     # > 0: lr falls linearly to lr_end over this many iterations
+lr_end: null               # null: lr
 gamma: 0.9
 optimizer: adam
 minibatch_size: 64         # frames (each holds all N agents' transitions)
@@ -21,3 +23,4 @@ clip_mode: value
 grad_clip: 1.0
 tau: 0.005                 # soft-update rate (target_update: soft)
 max_updates_per_iteration: null   # a cap on optimizer steps per iteration, for quick checks
+average_from_iteration: null   # from this iteration on, evaluate and export the average of the weights

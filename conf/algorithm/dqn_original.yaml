@@ -6,6 +6,8 @@ defaults:
   - _self_
 
 lr: 5.0e-4
+lr_anneal_iterations: 0
+lr_end: null
 gamma: 0.9
 optimizer: rmsprop
 minibatch_size: 32
@@ -22,3 +24,4 @@ clip_mode: value
 grad_clip: 1.0
 tau: 0.005                 # soft-update rate (target_update: soft)
 max_updates_per_iteration: null   # a cap on optimizer steps per iteration, for quick checks
+average_from_iteration: null   # from this iteration on, evaluate and export the average of the weights

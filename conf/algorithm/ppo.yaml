@@ -5,6 +5,8 @@ defaults:
   - _self_
 
 lr: 3.0e-4
+lr_anneal_iterations: 0     # > 0: lr falls linearly to lr_end over this many iterations
+lr_end: null               # null: lr
 gamma: 0.99
 optimizer: adam
 lmbda: 0.95

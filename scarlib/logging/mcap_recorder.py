@@ -9,9 +9,12 @@
 Metadata ``"scarlib"`` (run config, seed, ...), ``"scarlib.recording"`` (delta, dt, expected steps) and, from
 ``close()``, ``"scarlib.end"`` (complete or not, and why). ``log_time = publish_time = stamp = step * dt``.
 
-Crash safety: chunks close at step boundaries and go to the OS at once: a SIGKILLed run's file reads back to
-its last chunk. The first open recorder (not the import) installs an atexit hook and SIGINT / SIGTERM handlers
-(an ignored signal stays ignored) that close open recorders (as incomplete) and chain to the previous handler.
+Crash safety: chunks close at step boundaries and go to the OS at once: a killed run's file reads back to its
+last chunk. A step's point cloud is written last, so an exception that interrupts ``add_step`` (Ctrl-C; SIGTERM
+under the command-line entry points' signal policy, :func:`scarlib.runtime.process.terminate_as_interrupt`) leaves
+no partial step: the reader keys steps on it. ``with`` and ``close()`` in a ``finally`` then end the file as
+incomplete; recorders still open at interpreter exit are closed so by an atexit hook, registered while any is
+open. The recorder installs no signal handlers (a process-wide policy belongs to the entry points).
 
 Example::
 
@@ -24,15 +27,13 @@ Example::
 from __future__ import annotations
 
 import atexit
-import contextlib
 import json
 import math
 import os
-import signal
 import sys
 import threading
 import weakref
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -148,13 +149,14 @@ class StepEncoder:
             fields=_FIELDS[lead is not None],
             data=points.tobytes(),
         )
-        out = [(POINTS_TOPIC, cloud.encode())]
+        out = []
         envs = min(b, self.scene_max_agents // max(n, 1))
         if envs:
             nbrs = [_to_numpy(a).reshape(b, n, -1) for a in neighbours] if neighbours and self.links else None
             out.append((SWARM_TOPIC, self._scene(stamp, pos[:envs], lead, nbrs)))
         values = {"step": int(step), **{str(k): _finite(v) for k, v in (metrics or {}).items()}}
         out.append((METRICS_TOPIC, json.dumps(values, separators=(",", ":"), allow_nan=False).encode()))
+        out.append((POINTS_TOPIC, cloud.encode()))  # last: a step exists for the reader once its points are written
         return ns, out
 
     def _scene(
@@ -206,54 +208,15 @@ class StepEncoder:
         return fm.SceneUpdate(entities=entities).encode()
 
 
-# -- crash safety: exit hook and signal handlers from the first recorder opened to the last closed -----------
+# -- crash safety: an exit hook from the first recorder opened to the last closed ------------------------------
 
 _OPEN: weakref.WeakSet[McapRecorder] = weakref.WeakSet()
-_PREVIOUS: dict[int, Any] = {}  # signal -> the handler ours replaced
-_PENDING: list[int] = []  # signals that came while a step was written (the writer is not re-entrant)
 _LOCK = threading.RLock()
 
 
-def _close_all(reason: str = "the process exited before close()") -> None:
+def _close_all() -> None:
     for rec in list(_OPEN):
-        rec._close(interrupted=True, reason=reason)
-
-
-def _on_signal(signum: int, frame: Any) -> None:
-    """Close every open recorder, then act as the handler installed before ours (later, if mid-step)."""
-    if any(rec._busy for rec in list(_OPEN)):
-        _PENDING.append(signum)
-        return
-    previous = _PREVIOUS.get(signum, signal.SIG_DFL)
-    _close_all(f"interrupted by {signal.Signals(signum).name}")  # the last close puts the previous handlers back
-    if callable(previous):
-        previous(signum, frame)
-    elif previous != signal.SIG_IGN:  # SIG_DFL: die of the same signal, as without us
-        signal.signal(signum, signal.SIG_DFL)
-        os.kill(os.getpid(), signum)
-
-
-def _install_handlers() -> None:
-    atexit.unregister(_close_all)  # registered once
-    atexit.register(_close_all)
-    if threading.current_thread() is not threading.main_thread():
-        return  # signal handlers can only be installed from the main thread; atexit still applies
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        current = signal.getsignal(signum)
-        if current not in (_on_signal, signal.SIG_IGN, None):  # not ours, ignored on purpose, or set outside Python
-            with contextlib.suppress(ValueError, OSError):  # exotic embedders
-                signal.signal(signum, _on_signal)
-                _PREVIOUS[signum] = current
-
-
-def _restore_handlers() -> None:
-    atexit.unregister(_close_all)
-    if threading.current_thread() is not threading.main_thread():
-        return  # ours stays; with no recorder open it only passes signals on to the previous handler
-    while _PREVIOUS:
-        signum, previous = _PREVIOUS.popitem()
-        if signal.getsignal(signum) is _on_signal:
-            signal.signal(signum, previous)
+        rec._close(complete=False, reason="the process exited before close()")
 
 
 class McapRecorder:
@@ -272,7 +235,7 @@ class McapRecorder:
         live: a :class:`~scarlib.logging.live.LiveView` that gets the same messages.
 
     A file reads back complete only with its footer and an end record saying so: from a normal ``close()``
-    (no signal or exit handler, no exception propagating, not ``complete=False``) with ``expected_steps`` reached.
+    (no exit hook, no exception propagating, not ``complete=False``) with ``expected_steps`` reached.
     """
 
     def __init__(
@@ -296,7 +259,7 @@ class McapRecorder:
         self.chunk_size, self.live = int(chunk_size), live
         self.encoder = StepEncoder(self.delta, links=links, dt=dt, scene_max_agents=scene_max_agents)
         self.steps_written = self._pending_bytes = 0
-        self._busy = self.closed = self._interrupted = False
+        self.closed = False
         self._channels: dict[str, foxglove.Channel] = {}
         self._context = foxglove.Context()  # this file's channels only
         self._file = open(self.path, "wb")  # ours, to fsync it at close
@@ -318,8 +281,10 @@ class McapRecorder:
         }
         self._writer.write_metadata(_reader.RECORDING_INFO_NAME, {**info, _reader.END_RECORD_KEY: "true"})
         self._writer.flush()  # header + metadata on disk (schemas and channels go with the first chunk)
-        _OPEN.add(self)
-        _install_handlers()
+        with _LOCK:
+            _OPEN.add(self)
+            atexit.unregister(_close_all)  # registered once
+            atexit.register(_close_all)
 
     def __enter__(self) -> McapRecorder:
         return self
@@ -327,17 +292,6 @@ class McapRecorder:
     def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
         reason = "" if exc_type is None else f"the with block raised {exc_type.__name__}"
         self.close(None if exc_type is None else False, reason)
-
-    @contextlib.contextmanager
-    def _writing(self) -> Iterator[None]:
-        """Signals that come meanwhile are handled afterwards (the writer is not re-entrant)."""
-        busy, self._busy = self._busy, True
-        try:
-            yield
-        finally:
-            self._busy = busy
-        while not busy and _PENDING and not any(rec._busy for rec in list(_OPEN)):
-            _on_signal(_PENDING.pop(0), None)
 
     def add_step(
         self,
@@ -350,28 +304,24 @@ class McapRecorder:
         """Record one step of all environments: ``positions [B, N, 2]`` (or ``[N, 2]``), torch or numpy;
         ``leader_mask [B, N]`` bool or None; ``metrics`` scalars; ``neighbours = (idx, mask) [B, N, K]``."""
         if self.closed:
-            if self._interrupted:
-                return  # closed by a signal / exit handler while the caller was still running
             raise RuntimeError(f"McapRecorder({self.path}) is closed")
         ns, messages = self.encoder.encode(step, positions, leader_mask, metrics, neighbours)
-        with self._writing():
-            for topic, data in messages:
-                if topic not in self._channels:  # opened on first use: no /swarm channel for large swarms
-                    self._channels[topic] = open_channel(topic, self._context)
-                self._channels[topic].log(data, log_time=ns)
-                self._pending_bytes += len(data)
-            self.steps_written += 1
-            if self._pending_bytes >= self.chunk_size:
-                self.flush()
+        for topic, data in messages:
+            if topic not in self._channels:  # opened on first use: no /swarm channel for large swarms
+                self._channels[topic] = open_channel(topic, self._context)
+            self._channels[topic].log(data, log_time=ns)
+            self._pending_bytes += len(data)
+        self.steps_written += 1
+        if self._pending_bytes >= self.chunk_size:
+            self.flush()
         if self.live is not None:
             self.live.publish(messages)
 
     def flush(self) -> None:
         """Close the current chunk (if it holds messages) and push everything to the OS."""
         if not self.closed:
-            with self._writing():
-                self._writer.flush()
-                self._pending_bytes = 0
+            self._writer.flush()
+            self._pending_bytes = 0
 
     def close(self, complete: bool | None = None, reason: str = "") -> None:
         """Write the end record (``complete=None``: complete unless an exception is propagating, as in a failed
@@ -383,20 +333,19 @@ class McapRecorder:
             reason = reason or "closed as incomplete by the writer"
         if complete and self.expected_steps is not None and self.steps_written != self.expected_steps:
             complete, reason = False, f"{self.steps_written} of {self.expected_steps} steps written"
-        self._close(interrupted=False, complete=complete, reason=reason)
+        self._close(complete=complete, reason=reason)
 
-    def _close(self, interrupted: bool, complete: bool = False, reason: str = "") -> None:
+    def _close(self, complete: bool, reason: str = "") -> None:
         with _LOCK:
             if self.closed:
                 return
-            self.closed, self._interrupted = True, interrupted
+            self.closed = True
             _OPEN.discard(self)
             last = not _OPEN
         try:
-            if not self._busy:  # never from inside add_step (the writer is not re-entrant)
-                self._writer.flush()  # the pending chunk goes before the end record
-                end = {"complete": str(bool(complete)).lower(), "steps": str(self.steps_written)}
-                self._writer.write_metadata(_reader.END_RECORD_NAME, end if complete else {**end, "reason": reason})
+            self._writer.flush()  # the pending chunk goes before the end record
+            end = {"complete": str(bool(complete)).lower(), "steps": str(self.steps_written)}
+            self._writer.write_metadata(_reader.END_RECORD_NAME, end if complete else {**end, "reason": reason})
             self._writer.close()
             for channel in self._channels.values():
                 channel.close()
@@ -405,11 +354,11 @@ class McapRecorder:
         finally:
             self._file.close()
             if last:
-                _restore_handlers()
+                atexit.unregister(_close_all)
 
     def __del__(self) -> None:  # best effort if the user forgot close()
         try:
             if not self.closed:
-                self._close(interrupted=True, reason="never closed (garbage-collected)")
+                self._close(complete=False, reason="never closed (garbage-collected)")
         except Exception:  # never raise from a finalizer
             pass

@@ -51,6 +51,9 @@ RENAMED_KEYS = (
 ADDED_KEYS = (
     ("model.linear", "widening"),  # the layer every MLP used before the option
     ("trainer.collector_workers", 1),  # collection in the trainer's process
+    ("algorithm.lr_anneal_iterations", 0),  # a constant learning rate
+    ("algorithm.lr_end", None),
+    ("algorithm.average_from_iteration", None),  # DQN and VDN: the online network's weights
     ("task.train_spawn_scale", 1.0),  # leader tasks: the plain spawn square
     ("task.train_leader_scale", 1.0),
 )
@@ -75,8 +78,8 @@ def upgrade_config(cfg: DictConfig) -> DictConfig:
         node = OmegaConf.select(cfg, parent)
         if not isinstance(node, DictConfig) or leaf in node:
             continue
-        if parent == "task":
-            params = _constructor_parameters(import_target(node, "task"))
+        if parent in ("task", "algorithm"):  # only where the constructor takes the key
+            params = _constructor_parameters(import_target(node, parent))
             if params is not None and leaf not in params:
                 continue
         OmegaConf.update(cfg, key, value, force_add=True)

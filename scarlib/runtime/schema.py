@@ -224,6 +224,9 @@ class AlgorithmConfig:
     _target_: str = MISSING
     name: str = MISSING
     lr: float = positive()
+    # linear decay of the learning rate from lr to lr_end over this many iterations (0: constant; null lr_end: lr)
+    lr_anneal_iterations: int = ranged(MISSING, 0)
+    lr_end: float | None = ranged(MISSING, 0)
     gamma: float = ranged(MISSING, 0, 1)
     optimizer: str = one_of(MISSING, *OPTIMIZER_NAMES)
     # clipping threshold of the gradients: of their global norm (clip_mode=norm), or of each value (clip_mode=value,
@@ -251,6 +254,8 @@ class DQNConfig(AlgorithmConfig):
     eps_end: float = ranged(MISSING, 0, 1)
     eps_anneal_iterations: int = ranged(MISSING, 0)  # linear decay from eps_init to eps_end over this many iterations
     clip_mode: str = one_of(MISSING, "value", "norm")
+    # the greedy policy averages the online network's weights from this iteration on (null: the online network)
+    average_from_iteration: int | None = ranged(MISSING, 1)
 
 
 @dataclass

@@ -1,11 +1,15 @@
-"""Process-wide CPU settings for training and benchmarks: torch threads and the C allocator's reuse policy."""
+"""Process-wide settings, applied only by the command-line entry points (never by library code): torch threads,
+the C allocator's reuse policy (:func:`configure_cpu`) and the signal policy (:func:`terminate_as_interrupt`)."""
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
 import os
+import signal
+import threading
 import warnings
+from typing import Any
 
 import torch
 
@@ -51,3 +55,30 @@ def _keep_freed_memory() -> None:
         return
     mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)
     mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD)
+
+
+class Terminated(KeyboardInterrupt):
+    """Raised in the main thread by SIGTERM under :func:`terminate_as_interrupt` (a KeyboardInterrupt, so the
+    code that ends an interrupted run cleanly handles both)."""
+
+    exit_code = 128 + signal.SIGTERM
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise Terminated("terminated by SIGTERM")
+
+
+def terminate_as_interrupt() -> None:
+    """Make SIGTERM (a scheduler's preemption, ``kill``) end the program as Ctrl-C does: an exception in the main
+    thread, so ``finally`` blocks, context managers and the atexit hooks run (a training run keeps its last
+    checkpoint and reports how to resume; open recordings end as incomplete with their footer) instead of the
+    process dying at once. A SIGTERM that is ignored stays ignored; SIGINT keeps Python's own handling.
+
+    Example::
+
+        terminate_as_interrupt()   # in a console entry point, before the command runs
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return  # handlers can be installed only from the main thread
+    if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, _raise_terminated)
