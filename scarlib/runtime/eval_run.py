@@ -29,7 +29,6 @@ Example::
 
 from __future__ import annotations
 
-import inspect
 import json
 import math
 import os
@@ -37,7 +36,7 @@ import shlex
 import shutil
 import sys
 import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -47,13 +46,9 @@ from omegaconf import OmegaConf
 
 from scarlib.runtime.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
 from scarlib.runtime.config import build_algorithm, build_env, upgrade_config
-from scarlib.runtime.evaluation import RandomPolicy, rollout
+from scarlib.runtime.evaluation import EvalError, baseline_rollouts, heuristic_of, recorded, rollout
 
 DEFAULT_N = (50, 100, 200)
-
-
-class EvalError(ValueError):
-    """An evaluation request that cannot be honoured (bad argument, N not supported by the policy, ...)."""
 
 
 class EvalCommitError(OSError):
@@ -93,80 +88,6 @@ def _json_float(x: float) -> float | None:
 
 def _listify(values: np.ndarray) -> list[float | None]:
     return [_json_float(v) for v in values.tolist()]
-
-
-class _HeuristicPolicy:
-    """The task's scripted policy: ``actions = task.heuristic_actions(observation)`` (the heuristic baseline)."""
-
-    def __init__(self, task) -> None:
-        self.task = task
-
-    def __call__(self, td):
-        td = td.clone(False)
-        obs = td.get(("agents", "observation"))
-        actions = _checked_heuristic(self.task, self.task.heuristic_actions(obs), obs)
-        td.set(("agents", "action"), actions)
-        return td
-
-
-def _checked_heuristic(task, actions: Any, obs: torch.Tensor) -> torch.Tensor:
-    """``actions`` as long ``[B, N]`` in ``0..n_actions-1``, or :class:`EvalError` naming what is wrong."""
-    where = f"task={task.name}: heuristic_actions"
-    if not isinstance(actions, torch.Tensor):
-        raise EvalError(f"{where} returned {type(actions).__name__}; expected a long tensor [B, N]")
-    if tuple(actions.shape) != tuple(obs.shape[:2]):
-        raise EvalError(f"{where} returned shape {tuple(actions.shape)}; expected [B, N] = {tuple(obs.shape[:2])}")
-    if actions.is_floating_point() or actions.is_complex() or actions.dtype == torch.bool:
-        raise EvalError(f"{where} returned dtype {actions.dtype}; expected integer actions")
-    if actions.numel() and (int(actions.min()) < 0 or int(actions.max()) >= task.n_actions):
-        raise EvalError(f"{where} returned actions outside 0..{task.n_actions - 1}")
-    return actions.to(torch.long)
-
-
-def heuristic_of(env) -> tuple[Callable | None, str]:
-    """``(heuristic_actions, description)`` of the env's task, or ``(None, why not)``.
-
-    The task has a heuristic when it defines ``heuristic_actions`` and that returns actions (not None) on the
-    env's first observation; the description is the first line of the method's docstring.
-    """
-    task = env.task
-    fn = getattr(task, "heuristic_actions", None)
-    if not callable(fn):
-        return None, f"task={task.name} defines no heuristic_actions"
-    obs = env.reset().get(("agents", "observation"))
-    actions = fn(obs)
-    if actions is None:
-        return None, f"task={task.name} has no scripted heuristic (heuristic_actions returns None)"
-    _checked_heuristic(task, actions, obs)
-    doc = inspect.getdoc(fn) or ""
-    first = doc.strip().splitlines()[0].strip() if doc.strip() else ""
-    return fn, first or f"the scripted heuristic of task={task.name} ({type(task).__name__}.heuristic_actions)"
-
-
-class _ConstantPolicy:
-    """Every agent takes the same action (the stand-still baseline)."""
-
-    def __init__(self, action: int) -> None:
-        self.action = action
-
-    def __call__(self, td):
-        td = td.clone(False)
-        n = td.get(("agents", "observation")).shape[:2]
-        td.set(("agents", "action"), torch.full(n, self.action, dtype=torch.long, device=td.device))
-        return td
-
-
-@torch.no_grad()
-def _frozen_rollout(env, steps: int) -> dict[str, torch.Tensor]:
-    """The spawn layout unchanged for ``steps`` steps: metrics (and rewards) of a world that never moves."""
-    env.reset()
-    metrics = env.world_metrics()
-    rewards = sum(env.task.rewards(env.state, env.topology).values())
-    out = {k: v.detach().cpu()[None].expand(steps + 1, -1).clone() for k, v in metrics.items()}
-    reward = rewards.mean(-1).detach().cpu()[None].expand(steps + 1, -1).clone()
-    reward[0] = float("nan")
-    out["reward_mean"] = reward
-    return out
 
 
 def load_run(run_dir: str | Path, device: str = "cpu"):
@@ -364,15 +285,15 @@ def evaluate_run(
     policies = check_n_agents(cfg, algorithm, n_agents, device)
 
     probe = build_env(cfg.task, cfg.observation, 1, seed=0, device=device)
-    overrides = dict(probe.task.evaluation_overrides())
-    stay = probe.task.stay_action()
-    heuristic_description = ""  # empty: no heuristic baseline
+    heuristic = None  # the heuristic baseline's description; None: no heuristic baseline
     if baselines:
-        heuristic, why = heuristic_of(probe)
-        if heuristic is None:
+        fn, why = heuristic_of(probe)  # checked on a first observation, before any work starts
+        if fn is None:
             notes.append(f"no heuristic baseline: {why}")
         else:
-            heuristic_description = why
+            heuristic = why
+    options = {"n_agents": n_agents, "seeds": seeds, "steps": steps, "render": render, "record": record}
+    options.update({"baselines": baselines, "env_seed": env_seed, "device": device})
     command = eval_command(run_dir, n_agents, seeds, steps, render, record, baselines, env_seed)
     from contextlib import ExitStack
 
@@ -385,28 +306,7 @@ def evaluate_run(
             print(f"live view: in the Foxglove app, Open connection -> {view.url}", file=sys.stderr)
 
         def run(stage: Path | None) -> dict[str, Any]:
-            return _evaluate(
-                run_dir,
-                stage,
-                cfg,
-                state,
-                policies,
-                n_agents,
-                seeds,
-                steps,
-                render,
-                record,
-                baselines,
-                env_seed,
-                device,
-                overrides,
-                stay,
-                heuristic_description,
-                notes,
-                command,
-                probe,
-                live=view,
-            )
+            return _evaluate(run_dir, stage, cfg, state, policies, options, heuristic, notes, command, probe, view)
 
         if not write:
             return run(None)
@@ -432,59 +332,39 @@ def _evaluate(
     cfg,
     state: dict[str, Any],
     policies: dict[int, Any],
-    n_agents: list[int],
-    seeds: int,
-    steps: int,
-    render: bool,
-    record: bool,
-    baselines: bool,
-    env_seed: int,
-    device: str,
-    overrides: dict[str, Any],
-    stay: int | None,
-    heuristic_description: str,
+    options: dict[str, Any],
+    heuristic: str | None,
     notes: list[str],
     command: str,
     probe,
     live=None,
 ) -> dict[str, Any]:
-    """The evaluation itself; files go under ``stage`` (laid out as the run directory), none if it is None."""
+    """Per N: the policy's rollout (recorded under ``stage``, none if it is None) and the task's baselines; then
+    the document of ``eval.json`` and, under ``stage``, its writers (JSON, plots, renders)."""
+    seeds, steps, env_seed = options["seeds"], options["steps"], options["env_seed"]
     task_name, delta = str(cfg.task.name), float(cfg.task.delta)
+    overrides = dict(probe.task.evaluation_overrides())
     results: list[dict[str, Any]] = []
     summary: dict[str, Any] = {}
     base: dict[str, Any] = {}
     mean_series: dict[str, dict[str, Any]] = {}
     recordings: dict[str, str] = {}
-    renders: dict[str, dict[str, str]] = {}
 
-    def make_env(n: int):
-        return build_env(cfg.task, cfg.observation, seeds, seed=env_seed, device=device, n_agents=n, **overrides)
+    for n in options["n_agents"]:
 
-    for n in n_agents:
-        env = make_env(n)
-        recorder = None
-        if record and stage is not None:
-            from scarlib.logging.mcap_recorder import McapRecorder
+        def make_env(n: int = n):
+            return build_env(
+                cfg.task, cfg.observation, seeds, seed=env_seed, device=options["device"], n_agents=n, **overrides
+            )
 
-            rel = Path("recordings") / f"eval_n{n}.mcap"
-            meta = {
-                "task": task_name,
-                "n_agents": n,
-                "seeds": seeds,
-                "env_seed": env_seed,
-                "steps": steps,
-                "run_dir": str(run_dir),
-                "iteration": state["iteration"],
-                "kind": "scarlib-eval",
-                "command": command,
-            }
-            recorder = McapRecorder(stage / rel, meta, delta=delta, expected_steps=steps + 1, live=live)
+        rel = Path("recordings") / f"eval_n{n}.mcap"
+        path = stage / rel if options["record"] and stage is not None else None
+        meta = {"task": task_name, "n_agents": n, "seeds": seeds, "env_seed": env_seed, "steps": steps}
+        meta.update({"run_dir": str(run_dir), "iteration": state["iteration"], "kind": "scarlib-eval"})
+        with recorded(path, {**meta, "command": command}, delta=delta, steps=steps, live=live) as sink:
+            series = _series_to_numpy(rollout(policies[n], make_env(), steps, sink))
+        if path is not None:
             recordings[str(n)] = str(rel)
-        try:
-            series = _series_to_numpy(rollout(policies[n], env, steps, recorder if recorder is not None else live))
-        finally:
-            if recorder is not None:
-                recorder.close()  # marked incomplete when the rollout raised
         finals = _finals(series)
         for s in range(seeds):
             entry: dict[str, Any] = {"n_agents": n, "seed": s}
@@ -493,43 +373,17 @@ def _evaluate(
             results.append(entry)
         summary[str(n)] = summarize(finals)
         mean_series[str(n)] = {"policy": _mean_std_series(series)}
-
-        if baselines:
-            random_env = make_env(n)
-            runs = {"random": _series_to_numpy(rollout(RandomPolicy(random_env), random_env, steps))}
-            if stay is not None:
-                runs["stand_still"] = _series_to_numpy(rollout(_ConstantPolicy(stay), make_env(n), steps))
-            else:
-                runs["stand_still"] = _series_to_numpy(_frozen_rollout(make_env(n), steps))
-            if heuristic_description:
-                h_env = make_env(n)
-                runs["heuristic"] = _series_to_numpy(rollout(_HeuristicPolicy(h_env.task), h_env, steps))
-            for name, ser in runs.items():
-                entry = base.setdefault(name, {"summary": {}, "mean_series": {}})
+        if options["baselines"]:
+            for name, run in baseline_rollouts(make_env, steps, heuristic).items():
+                ser = _series_to_numpy(run.series)
+                entry = base.setdefault(name, {"summary": {}, "mean_series": {}, "description": run.description})
+                if run.note:
+                    entry["note"] = run.note
                 entry["summary"][str(n)] = summarize(_finals(ser))
-                entry["mean_series"][str(n)] = _mean_std_series(ser)
-                mean_series[str(n)][name] = entry["mean_series"][str(n)]
-    if baselines:
-        base["random"]["description"] = "uniformly random actions (same layouts as the policy: same env_seed)"
-        if stay is not None:
-            base["stand_still"]["description"] = f"every agent takes the task's zero-move action {stay}"
-        else:
-            base["stand_still"]["description"] = "spawn layout kept unchanged for all steps (emulated)"
-            base["stand_still"]["note"] = (
-                f"task={task_name} has no stay action ({probe.task.n_actions} moves): standing still is "
-                "emulated by evaluating the metrics of the unchanged spawn layout at every step"
-            )
-        if "heuristic" in base:
-            base["heuristic"]["description"] = heuristic_description
+                entry["mean_series"][str(n)] = mean_series[str(n)][name] = _mean_std_series(ser)
 
-    out: dict[str, Any] = {
-        "task": task_name,
-        "delta": delta,
-        "steps": steps,
-        "results": results,
-        "summary": summary,
-    }
-    if baselines:
+    out: dict[str, Any] = {"task": task_name, "delta": delta, "steps": steps, "results": results, "summary": summary}
+    if options["baselines"]:
         out["baselines"] = base
     directions = probe.task.metric_directions()
     out.update(
@@ -551,22 +405,27 @@ def _evaluate(
         }
     )
     if stage is not None:
-        eval_dir = stage / "eval"
-        eval_dir.mkdir(parents=True, exist_ok=True)
-        from scarlib.report.plots import plot_eval
-
-        out["plots"] = [str(p.relative_to(stage)) for p in plot_eval(out, mean_series, eval_dir)]
-        if render and record:
-            from scarlib.logging.render import render_recording
-
-            for n_key, rec in recordings.items():
-                paths = render_recording(stage / rec, eval_dir, env=0)
-                renders[n_key] = {k: str(Path(p).relative_to(stage)) for k, p in paths.items()}
-            out["renders"] = renders
-        elif render:
-            out["notes"].append("render=true needs record=true (renders are made from the recordings); skipped")
-        (eval_dir / "eval.json").write_text(json.dumps(out, indent=1, allow_nan=False))
+        _write(stage, out, mean_series, render=options["render"], record=options["record"])
     return out
+
+
+def _write(stage: Path, out: dict[str, Any], mean_series: dict[str, Any], render: bool, record: bool) -> None:
+    """The writers of an evaluation, under ``stage``: per-N plots, renders of the recordings, ``eval.json``."""
+    from scarlib.report.plots import plot_eval
+
+    eval_dir = stage / "eval"
+    eval_dir.mkdir(parents=True, exist_ok=True)
+    out["plots"] = [str(p.relative_to(stage)) for p in plot_eval(out, mean_series, eval_dir)]
+    if render and record:
+        from scarlib.logging.render import render_recording
+
+        out["renders"] = {}
+        for n_key, rec in out["recordings"].items():
+            paths = render_recording(stage / rec, eval_dir, env=0)
+            out["renders"][n_key] = {k: str(Path(p).relative_to(stage)) for k, p in paths.items()}
+    elif render:
+        out["notes"].append("render=true needs record=true (renders are made from the recordings); skipped")
+    (eval_dir / "eval.json").write_text(json.dumps(out, indent=1, allow_nan=False))
 
 
 def _commit(stage: Path, run_dir: Path, recording_names: Sequence[str]) -> None:

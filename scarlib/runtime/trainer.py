@@ -40,7 +40,7 @@ from scarlib.runtime.checkpoint import (
 )
 from scarlib.runtime.collector_state import CollectorStateError, pending_observation, restore_pending_observation
 from scarlib.runtime.config import build_algorithm, build_env, upgrade_config, validate_config
-from scarlib.runtime.evaluation import final_metrics, rollout
+from scarlib.runtime.evaluation import final_metrics, recorded, rollout
 from scarlib.runtime.export import export_policy
 from scarlib.runtime.rundir import RunLock, write_failure
 
@@ -271,32 +271,17 @@ class Trainer:
         """Greedy policy on the fixed evaluation layouts (the eval env is re-seeded every time)."""
         policy = self.algorithm.policy_for(self.n_agents)
         self.eval_env.set_seed(self.cfg.trainer.eval_seed)
-        recorder = None
+        path = None
         if self.cfg.trainer.record_eval:
-            from scarlib.logging.mcap_recorder import McapRecorder
-
             path = self.run_dir / "recordings" / f"eval_iter{self.iteration:06d}.mcap"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            meta = {
-                "config": OmegaConf.to_yaml(self.cfg),
-                "seed": str(self.cfg.seed),
-                "eval_seed": str(self.cfg.trainer.eval_seed),
-                "iteration": str(self.iteration),
-            }
-            recorder = McapRecorder(
-                path,
-                metadata=meta,
-                delta=float(self.env.task.delta),
-                expected_steps=self.eval_steps + 1,
-                live=self.live,
-            )
-        try:
-            series = rollout(
-                policy, self.eval_env, self.eval_steps, recorder=recorder if recorder is not None else self.live
-            )
-        finally:
-            if recorder is not None:
-                recorder.close()
+        meta = {
+            "config": OmegaConf.to_yaml(self.cfg),
+            "seed": str(self.cfg.seed),
+            "eval_seed": str(self.cfg.trainer.eval_seed),
+            "iteration": str(self.iteration),
+        }
+        with recorded(path, meta, delta=float(self.env.task.delta), steps=self.eval_steps, live=self.live) as sink:
+            series = rollout(policy, self.eval_env, self.eval_steps, recorder=sink)
         return final_metrics(series)
 
     def state_dict(self, collector: Collector) -> dict[str, Any]:
