@@ -1,17 +1,16 @@
 """The peer baseline: BenchMARL's MAPPO/IPPO/IQL on VMAS flocking, timed the way ``scarlib-bench train`` times.
 
-BenchMARL 1.5.2 pins torchrl < 0.12, which needs an older torch; it runs on scarlib's pinned torchrl 0.14.1 once
-``SyncDataCollector`` (renamed ``Collector`` there) is aliased, which this script does before importing it. Use a
-separate environment so scarlib's own stays untouched::
+It runs on BenchMARL's own supported stack (BenchMARL 1.5.2 requires torchrl < 0.12), in an environment of its
+own so scarlib's stays untouched::
 
     python -m venv .benchmarl
-    .benchmarl/bin/pip install torch==2.14.1 torchrl==0.14.1 tensordict==0.14.3 vmas==1.5.2 hydra-core==1.3.2 tqdm
-    .benchmarl/bin/pip install --no-deps benchmarl==1.5.2
+    .benchmarl/bin/pip install torch==2.10.0 torchrl==0.11.1 tensordict==0.11.0 vmas==1.5.2 benchmarl==1.5.2 \
+        hydra-core==1.3.2 tqdm
     .benchmarl/bin/python benchmarks/benchmarl_baseline.py --algorithm mappo --n-agents 50 --iterations 1
 
 It runs BenchMARL's own defaults (6,000 frames a batch from 10 envs, 45 passes of 400-frame minibatches for
-on-policy, MLP 256×256), no evaluation, CSV logging only, and prints one JSON line with agent-steps/s end to end
-and the collection/training split from BenchMARL's own timers.
+on-policy, MLP 256×256), no evaluation, CSV logging only, and prints one JSON line with agent-steps/s end to end,
+the collection/training split from BenchMARL's own timers, and the versions it ran on.
 """
 
 from __future__ import annotations
@@ -23,10 +22,14 @@ import tempfile
 from pathlib import Path
 
 import torch
-import torchrl.collectors
+import torchrl
 
-if not hasattr(torchrl.collectors, "SyncDataCollector"):
-    torchrl.collectors.SyncDataCollector = torchrl.collectors.Collector
+SUPPORTED_TORCHRL = (0, 12)  # BenchMARL 1.5.2's requirement: torchrl < 0.12
+if tuple(int(x) for x in torchrl.__version__.split(".")[:2]) >= SUPPORTED_TORCHRL:
+    raise SystemExit(
+        f"error: BenchMARL 1.5.2 needs torchrl < 0.12, this environment has {torchrl.__version__}; "
+        "install its own stack (see this script's docstring)"
+    )
 
 from benchmarl.algorithms import IppoConfig, IqlConfig, MappoConfig  # noqa: E402
 from benchmarl.environments import VmasTask  # noqa: E402
@@ -81,9 +84,17 @@ def main() -> None:
                 "agent_steps_per_s": agent_steps / sum(timer["iteration"]),
                 "collect_s": sum(timer["collection"]),
                 "train_s": sum(timer["training"]),
+                "threads": args.threads,
+                "versions": {"torch": torch.__version__, "torchrl": torchrl.__version__, "benchmarl": _version()},
             }
         )
     )
+
+
+def _version() -> str:
+    from importlib.metadata import version
+
+    return version("benchmarl")
 
 
 if __name__ == "__main__":
