@@ -7,6 +7,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 from torchrl.modules import EGreedyModule, QValueModule
@@ -25,6 +26,7 @@ from scarlib.algorithms.base import (
     replay_buffer_state,
     require_positive,
 )
+from scarlib.algorithms.layers import DuelingHead
 
 ACTION_VALUE = (AGENTS, "action_value")
 CHOSEN_VALUE = (AGENTS, "chosen_action_value")
@@ -45,6 +47,9 @@ class DQN(Algorithm):
     A stored frame holds all N agents' transitions of one env step, so one minibatch of ``minibatch_size``
     frames trains on ``minibatch_size × N`` transitions (ctde: one shared net; dtde: each agent's net on its
     own). Bootstrapping is masked by ``terminated`` only, so time-limit truncation still bootstraps.
+
+    ``dueling=True``: the Q-network's last layer gives a value and one advantage per action, ``Q = V + A - mean(A)``
+    (:class:`~scarlib.algorithms.layers.DuelingHead`).
 
     With ``average_from_iteration`` set, the greedy policy (evaluation, export, :meth:`policy_for`) is the uniform
     average of the online network's weights at the end of every iteration from that one on (stochastic weight
@@ -97,9 +102,11 @@ class DQN(Algorithm):
         eps_anneal_iterations: int,
         clip_mode: str,
         average_from_iteration: int | None,
+        dueling: bool,
         **base: Any,
     ) -> None:
         super().__init__(**base)
+        self.dueling = bool(dueling)
         if average_from_iteration is not None:
             require_positive(average_from_iteration=average_from_iteration)
         require_positive(minibatch_size=minibatch_size, buffer_size=buffer_size, lr=lr)
@@ -146,8 +153,10 @@ class DQN(Algorithm):
 
     # -- modules --------------------------------------------------------------------------------
     def _make_value_net(self, env: EnvInfo) -> TensorDictSequential:
-        net = make_mlp(env, env.n_actions, self.model, share_params=self.mode["share_params"]).to(self.device)
-        q = TensorDictModule(net, in_keys=[OBS], out_keys=[ACTION_VALUE])
+        outputs = env.n_actions + 1 if self.dueling else env.n_actions  # dueling: one advantage per action + V
+        net = make_mlp(env, outputs, self.model, share_params=self.mode["share_params"]).to(self.device)
+        body = nn.Sequential(net, DuelingHead()) if self.dueling else net
+        q = TensorDictModule(body, in_keys=[OBS], out_keys=[ACTION_VALUE])
         greedy = QValueModule(
             action_value_key=ACTION_VALUE,
             out_keys=[ACTION, ACTION_VALUE, CHOSEN_VALUE],

@@ -1,4 +1,5 @@
-"""Layers for the MLPs: an ``nn.Linear`` whose weight gradient is computed in the faster GEMM layout.
+"""Layers for the MLPs: an ``nn.Linear`` whose weight gradient is computed in the faster GEMM layout, and the
+dueling head of a Q-network (:class:`DuelingHead`).
 
 Why: for ``out = x @ W.T`` autograd computes ``dW = grad.T @ x`` so that ``dW`` has ``W``'s memory layout. When
 the layer widens (``in_features < out_features``, e.g. a 10-dim observation into 256 units) and the batch is
@@ -57,3 +58,24 @@ class Linear(nn.Linear):
             out = _WideningAffine.apply(x.reshape(-1, self.in_features), self.weight, self.bias)
             return out.view(*x.shape[:-1], self.out_features)
         return F.linear(x, self.weight, self.bias)
+
+
+def dueling_q_values(out: torch.Tensor) -> torch.Tensor:
+    """Q-values from ``out = [advantages..., value]`` (last dim ``n_actions + 1``): ``V + A - mean(A)``."""
+    advantages, value = out[..., :-1], out[..., -1:]
+    return value + (advantages - advantages.mean(dim=-1, keepdim=True))
+
+
+class DuelingHead(nn.Module):
+    """The dueling architecture's aggregation (Wang et al., 2016): the network's last layer gives a state value and
+    one advantage per action, and ``Q = V + A - mean(A)``. Where the value of a state varies far more than the
+    actions' differences (a distance reward summed over the horizon against a one-step move), the advantages get
+    a stream of their own instead of every output fitting the large value to the same relative precision.
+
+    Example::
+
+        q = DuelingHead()(torch.randn(4, 50, 9 + 1))   # [4, 50, 9] Q-values
+    """
+
+    def forward(self, out: torch.Tensor) -> torch.Tensor:
+        return dueling_q_values(out)

@@ -326,6 +326,20 @@ def test_greedy_policy_is_the_mean_of_the_online_weights_from_the_averaging_iter
         torch.testing.assert_close(got, want)
 
 
+def test_dueling_q_values_are_value_plus_centred_advantages():
+    from scarlib.algorithms.layers import DuelingHead
+
+    out = torch.tensor([[1.0, 2.0, 6.0, 10.0]])  # advantages 1, 2, 6 (mean 3), value 10
+    torch.testing.assert_close(DuelingHead()(out), torch.tensor([[8.0, 9.0, 13.0]]))
+    _, env, algo = _built("algorithm.dueling=true")
+    td = algo.value_net(env.reset())
+    raw = algo.value_net[0].module[0](td[OBS])  # the MultiAgentMLP: n_actions + 1 outputs
+    assert raw.shape[-1] == env.task.n_actions + 1
+    a, v = raw[..., :-1], raw[..., -1:]
+    torch.testing.assert_close(td[(AGENTS, "action_value")], v + a - a.mean(-1, keepdim=True))
+    torch.testing.assert_close(td[ACTION], td[(AGENTS, "action_value")].argmax(-1))
+
+
 def test_replay_buffer_state_holds_only_the_filled_frames_and_restores_sampling():
     from tensordict import TensorDict
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer

@@ -56,9 +56,11 @@ def test_greedy_policy_checks_its_arguments():
     assert GreedyPolicy([torch.zeros(3, 8, 10)], [torch.zeros(3, 8)]).n_agents == 3
 
 
-@pytest.mark.parametrize(("algorithm", "mode"), [("ppo", "ctde"), ("dqn", "dtde")])
+@pytest.mark.parametrize(("algorithm", "mode"), [("ppo", "ctde"), ("dqn", "dtde"), ("dqn-dueling", "ctde")])
 def test_export_reproduces_the_policy_in_process(tmp_path, algorithm, mode):
-    cfg = compose_config(["experiment=tiny", f"algorithm={algorithm}", f"mode={mode}"])
+    algorithm, dueling = algorithm.removesuffix("-dueling"), algorithm.endswith("-dueling")
+    extra = ["algorithm.dueling=true"] if dueling else []
+    cfg = compose_config(["experiment=tiny", f"algorithm={algorithm}", f"mode={mode}", *extra])
     env = build_env(cfg.task, cfg.observation, 1, seed=0)
     algo = build_algorithm(cfg, env)
     path = export_policy(algo, env.n_agents, tmp_path)
@@ -69,7 +71,8 @@ def test_export_reproduces_the_policy_in_process(tmp_path, algorithm, mode):
     }
     meta = json.loads((tmp_path / METADATA_FILE).read_text())
     assert meta["mode"] == mode and meta["share_params"] == (mode == "ctde") and meta["hidden"] == [64, 64]
-    assert meta["greedy"] == ("categorical_mode" if algorithm == "ppo" else "argmax")
+    assert meta["greedy"] == ("categorical_mode" if algorithm == "ppo" else "dueling_argmax" if dueling else "argmax")
+    assert meta["n_actions"] == 8
     program = torch.export.load(path)
     obs = _observations(env.n_agents, meta["obs_size"], seed=1)
     assert torch.equal(program.module()(obs), _reference_actions(algo, env.n_agents, obs))
@@ -113,12 +116,15 @@ print("ok", sorted(cases))
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("algorithm", "mode"), [("dqn", "ctde"), ("dqn", "dtde"), ("ppo", "ctde")])
+@pytest.mark.parametrize(
+    ("algorithm", "mode"), [("dqn", "ctde"), ("dqn", "dtde"), ("ppo", "ctde"), ("dqn-dueling", "ctde")]
+)
 def test_trained_policy_reproduced_with_torch_only(tmp_path, algorithm, mode):
     from scarlib.runtime.trainer import Trainer
 
     run_dir = tmp_path / "run"
-    cfg = tiny_config(f"algorithm={algorithm}", f"mode={mode}")
+    algorithm, dueling = algorithm.removesuffix("-dueling"), algorithm.endswith("-dueling")
+    cfg = tiny_config(f"algorithm={algorithm}", f"mode={mode}", *(["algorithm.dueling=true"] if dueling else []))
     trainer = Trainer(cfg, run_dir)
     summary = trainer.run()
     assert summary["status"] == "finished"

@@ -54,6 +54,7 @@ ADDED_KEYS = (
     ("algorithm.lr_anneal_iterations", 0),  # a constant learning rate
     ("algorithm.lr_end", None),
     ("algorithm.average_from_iteration", None),  # DQN and VDN: the online network's weights
+    ("algorithm.dueling", False),  # DQN and VDN: one Q-value per output
     ("task.train_spawn_scale", 1.0),  # leader tasks: the plain spawn square
     ("task.train_leader_scale", 1.0),
 )

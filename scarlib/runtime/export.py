@@ -54,10 +54,13 @@ FORMAT_VERSION = 1
 #: Activation names of ``model.activation`` and the plain-torch function each stands for.
 ACTIVATION_FUNCTIONS = {name: getattr(F, name) for name in ("relu", "tanh", "elu", "gelu", "silu", "leaky_relu")}
 #: How the greedy action is read from the network's output.
-GREEDY_HEADS = ("argmax", "categorical_mode")
+GREEDY_HEADS = ("argmax", "categorical_mode", "dueling_argmax")
 
 
 def _greedy(out: torch.Tensor, head: str) -> torch.Tensor:
+    if head == "dueling_argmax":  # scarlib.algorithms.layers.DuelingHead, op for op
+        advantages, value = out[..., :-1], out[..., -1:]
+        return torch.argmax(value + (advantages - advantages.mean(dim=-1, keepdim=True)), dim=-1)
     if head == "categorical_mode":  # torch.distributions.Categorical(logits=out).mode, op for op
         logits = out - out.logsumexp(dim=-1, keepdim=True)
         return F.softmax(logits, dim=-1).argmax(dim=-1)
@@ -107,7 +110,7 @@ class GreedyPolicy(nn.Module):
         return None if self.shared else int(cast(torch.Tensor, self.layers[0].weight).shape[0])
 
     def q_values(self, observation: torch.Tensor) -> torch.Tensor:
-        """The network's output ``[B, N, n_actions]`` (Q-values or logits)."""
+        """The network's output ``[B, N, n_actions]`` (Q-values or logits; dueling: advantages, then the value)."""
         act = ACTIVATION_FUNCTIONS[self.activation]
         x = observation
         last = len(self.layers) - 1
@@ -144,6 +147,10 @@ def _multi_agent_mlp(policy: nn.Module):
 def _greedy_head(policy: nn.Module) -> str:
     from tensordict.nn import ProbabilisticTensorDictModule
 
+    from scarlib.algorithms.layers import DuelingHead
+
+    if any(isinstance(m, DuelingHead) for m in policy.modules()):
+        return "dueling_argmax"
     stochastic = [m for m in policy.modules() if isinstance(m, ProbabilisticTensorDictModule)]
     if not stochastic:
         return "argmax"
@@ -171,7 +178,7 @@ def policy_network(algorithm: Any, n_agents: int) -> tuple[GreedyPolicy, dict[st
     meta = {
         "format": FORMAT_VERSION,
         "obs_size": int(weights[0].shape[-1]),
-        "n_actions": int(weights[-1].shape[-2]),
+        "n_actions": int(weights[-1].shape[-2]) - (head == "dueling_argmax"),  # dueling: + the value output
         "hidden": [int(w.shape[-2]) for w in weights[:-1]],
         "activation": module.activation,
         "greedy": head,

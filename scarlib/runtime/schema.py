@@ -256,6 +256,7 @@ class DQNConfig(AlgorithmConfig):
     clip_mode: str = one_of(MISSING, "value", "norm")
     # the greedy policy averages the online network's weights from this iteration on (null: the online network)
     average_from_iteration: int | None = ranged(MISSING, 1)
+    dueling: bool = MISSING  # Q = V + A - mean(A) from a value and one advantage per action
 
 
 @dataclass
