@@ -23,12 +23,10 @@ FAST = [
 
 def test_upgrade_renames_and_keeps_the_value():
     cfg = upgrade_config(OmegaConf.create({"algorithm": {"max_grad_norm": 0.5, "lr": 1e-3, "batch_size": 32}}))
-    constant_lr = {"lr_anneal_iterations": 0, "lr_end": None}  # added: the constant rate of older runs
-    assert OmegaConf.to_container(cfg) == {
-        "algorithm": {"lr": 1e-3, "grad_clip": 0.5, "minibatch_size": 32, **constant_lr}
-    }
-    same = upgrade_config(OmegaConf.create({"algorithm": {"grad_clip": 0.5, **constant_lr}}))
-    assert OmegaConf.to_container(same) == {"algorithm": {"grad_clip": 0.5, **constant_lr}}
+    # (no _target_: nothing is added, the constructor that would take the added keys is unknown)
+    assert OmegaConf.to_container(cfg) == {"algorithm": {"lr": 1e-3, "grad_clip": 0.5, "minibatch_size": 32}}
+    same = upgrade_config(OmegaConf.create({"algorithm": {"grad_clip": 0.5}}))
+    assert OmegaConf.to_container(same) == {"algorithm": {"grad_clip": 0.5}}
 
 
 def test_added_keys_get_the_value_older_runs_had_and_only_where_the_task_takes_them():
@@ -38,7 +36,7 @@ def test_added_keys_get_the_value_older_runs_had_and_only_where_the_task_takes_t
     flocking, leader = saved("flocking"), saved("leader")
     for cfg in (flocking, leader):
         del cfg.model["linear"], cfg.trainer["collector_workers"]
-        del cfg.algorithm["lr_anneal_iterations"], cfg.algorithm["lr_end"]
+        del cfg.algorithm["lr_anneal_iterations"], cfg.algorithm["lr_end"], cfg.algorithm["dueling"]
     for key in ("train_spawn_scale", "train_leader_scale"):
         del leader.task[key]
     upgrade_config(flocking)
@@ -46,6 +44,12 @@ def test_added_keys_get_the_value_older_runs_had_and_only_where_the_task_takes_t
     assert flocking.model.linear == leader.model.linear == "widening"  # what every MLP used before the option
     assert flocking.trainer.collector_workers == leader.trainer.collector_workers == 1
     assert (flocking.algorithm.lr_anneal_iterations, flocking.algorithm.lr_end) == (0, None)
+    assert flocking.algorithm.dueling is False  # DQN's one Q-value per output
+    ppo = saved("flocking")
+    ppo.algorithm = OmegaConf.create(OmegaConf.to_container(compose_config(["algorithm=ppo"]).algorithm, resolve=True))
+    del ppo.algorithm["lr_end"]
+    upgrade_config(ppo)
+    assert ppo.algorithm.lr_end is None and "dueling" not in ppo.algorithm  # PPO's constructor takes no dueling
     assert "train_spawn_scale" not in flocking.task  # Flocking does not take it
     assert (leader.task.train_spawn_scale, leader.task.train_leader_scale) == (1.0, 1.0)
 

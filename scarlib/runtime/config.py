@@ -79,7 +79,9 @@ def upgrade_config(cfg: DictConfig) -> DictConfig:
         node = OmegaConf.select(cfg, parent)
         if not isinstance(node, DictConfig) or leaf in node:
             continue
-        if parent in ("task", "algorithm"):  # only where the constructor takes the key
+        if parent in ("task", "algorithm"):  # only where the node's constructor takes the key
+            if "_target_" not in node:
+                continue
             params = _constructor_parameters(import_target(node, parent))
             if params is not None and leaf not in params:
                 continue
