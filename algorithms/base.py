@@ -24,6 +24,7 @@ from torchrl.data import ReplayBuffer, TensorSpec
 from torchrl.modules import MultiAgentMLP
 
 from scarlib.algorithms.layers import Linear
+from scarlib.runtime.process import stop_point
 
 AGENTS = "agents"
 OBS = (AGENTS, "observation")
@@ -319,6 +320,7 @@ class GradientStep:
             self.schedule.load_state_dict(state["lr_schedule"])
 
     def __call__(self, loss: torch.Tensor) -> None:
+        stop_point()  # a pending SIGTERM / Ctrl-C stops here, between optimizer steps
         self.steps += 1
         if not torch.isfinite(loss.detach()).all():
             raise NumericError(f"the loss is {loss.item()} at optimizer step {self.steps}; no update was applied")

@@ -1,8 +1,9 @@
 """Console entry points (thin): each parses its arguments and calls into ``scarlib.runtime``.
 
 The entry points, and only they, apply the process-wide settings of :mod:`scarlib.runtime.process`: torch threads
-and the allocator policy, and SIGTERM handled like Ctrl-C (an interrupted command ends with one line and exit
-code 130 for SIGINT, 143 for SIGTERM; a training run stays resumable from its last checkpoint).
+and the allocator policy, and (``scarlib-train``, ``scarlib-eval``) the signal policy: SIGTERM and Ctrl-C stop the
+command at its next stop point with one line and exit code 143 or 130; a training run stays resumable from its
+last checkpoint, an evaluation leaves the previous one as it was.
 
 ``scarlib-train`` guards run directories through a Hydra callback (:class:`RunDirectoryGuard`), which runs
 before Hydra writes anything: it validates the configuration, refuses a directory that already holds a run,
@@ -51,11 +52,13 @@ def _exit_code(err: KeyboardInterrupt) -> int:
     return int(getattr(err, "exit_code", 130))  # 128 + SIGINT unless the signal policy says otherwise
 
 
-def _interruptible(main: Any) -> None:
-    """Exit with ``main()``'s code after applying the signal policy; an interruption ends with one line."""
+def _interruptible(main: Any, signal_policy: bool = True) -> None:
+    """Exit with ``main()``'s code (after applying the signal policy of commands that have stop points: training
+    and evaluation); an interruption ends with one line."""
     from scarlib.runtime.process import terminate_as_interrupt
 
-    terminate_as_interrupt()
+    if signal_policy:
+        terminate_as_interrupt()
     try:
         code = main()
     except KeyboardInterrupt as err:
@@ -289,7 +292,7 @@ def evaluate() -> None:
 
 def report() -> None:
     """Console entry point of ``scarlib-report``."""
-    _interruptible(report_main)
+    _interruptible(report_main, signal_policy=False)  # no stop points: SIGTERM keeps its default action
 
 
 def bench_main(argv: list[str] | None = None, setup: Any = None) -> int:
@@ -307,4 +310,5 @@ def bench() -> None:
     """Console entry point of ``scarlib-bench``; the thread count is process-wide, so it is set here."""
     from scarlib.runtime.process import configure_cpu
 
-    _interruptible(lambda: bench_main(setup=lambda cfg: configure_cpu(cfg.threads)))
+    # the aggregate and env benchmarks have no stop points: SIGTERM keeps its default action
+    _interruptible(lambda: bench_main(setup=lambda cfg: configure_cpu(cfg.threads)), signal_policy=False)

@@ -228,9 +228,9 @@ CHILD = textwrap.dedent(
     from scarlib.logging.mcap_recorder import McapRecorder
 
     path, chunk_size = sys.argv[1], int(sys.argv[2])
-    if sys.argv[5] == "policy":  # as the console entry points do
-        from scarlib.runtime.process import terminate_as_interrupt
+    from scarlib.runtime.process import stop_point, terminate_as_interrupt
 
+    if sys.argv[5] == "policy":  # as the console entry points do
         terminate_as_interrupt()
     rng = np.random.default_rng(0)
     rec = McapRecorder(path, {"seed": "0"}, chunk_size=chunk_size)
@@ -240,8 +240,9 @@ CHILD = textwrap.dedent(
         # stop at step argv[3], or (pending mode) at the first step after it that is not flushed yet
         if t >= int(sys.argv[3]) and (sys.argv[4] == "exact" or rec._pending_bytes > 0):
             print("ready", flush=True)
-            while True:
+            while True:  # as a rollout waits between its steps
                 time.sleep(0.05)
+                stop_point()
     """
 )
 

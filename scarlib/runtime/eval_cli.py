@@ -42,9 +42,10 @@ def _one(args: dict[str, Any]) -> int:
         )
     try:
         out = evaluate_run(**args)
-    except KeyboardInterrupt:
-        print("interrupted: nothing was changed (the previous evaluation, if any, is as it was)", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as err:  # Ctrl-C, or SIGTERM under the entry point's signal policy (Terminated)
+        why = str(err) or "interrupted"
+        print(f"{why}: nothing was changed (the previous evaluation, if any, is as it was)", file=sys.stderr)
+        return int(getattr(err, "exit_code", 130))
     except RunDirectoryError as err:  # another process writes this run directory
         print(f"error: {err}", file=sys.stderr)
         return 2

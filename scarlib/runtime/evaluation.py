@@ -23,6 +23,8 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import step_mdp
 
+from scarlib.runtime.process import stop_point
+
 
 class EvalError(ValueError):
     """An evaluation request that cannot be honoured (bad argument, N not supported by the policy, a task's
@@ -81,6 +83,7 @@ def rollout(
         td = env.reset()
         observe(0, None)
         for t in range(1, steps + 1):
+            stop_point()
             td = policy(td)
             td = env.step(td)
             observe(t, td.get(("next", "agents", "reward")))

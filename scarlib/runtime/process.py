@@ -58,21 +58,39 @@ def _keep_freed_memory() -> None:
 
 
 class Terminated(KeyboardInterrupt):
-    """Raised in the main thread by SIGTERM under :func:`terminate_as_interrupt` (a KeyboardInterrupt, so the
-    code that ends an interrupted run cleanly handles both)."""
+    """Raised by :func:`stop_point` after SIGTERM under :func:`terminate_as_interrupt` (a KeyboardInterrupt, so
+    the code that ends an interrupted run cleanly handles both)."""
 
     exit_code = 128 + signal.SIGTERM
 
 
-def _raise_terminated(signum: int, frame: Any) -> None:
-    raise Terminated("terminated by SIGTERM")
+_REQUESTED: list[int] = []  # signals received and not yet acted on
+
+
+def _request_stop(signum: int, frame: Any) -> None:
+    if signum == signal.SIGINT and _REQUESTED:  # a second Ctrl-C: at once, wherever the program is
+        _REQUESTED.clear()
+        raise KeyboardInterrupt
+    _REQUESTED.append(signum)
+
+
+def stop_point() -> None:
+    """Raise :class:`Terminated` (SIGTERM) or ``KeyboardInterrupt`` (SIGINT) if one came since the last call; a
+    no-op otherwise. Called at points where stopping leaves every object consistent: between the steps of a
+    rollout, between optimizer steps, between training iterations."""
+    if _REQUESTED:
+        signum = _REQUESTED.pop(0)
+        _REQUESTED.clear()
+        raise Terminated("terminated by SIGTERM") if signum == signal.SIGTERM else KeyboardInterrupt()
 
 
 def terminate_as_interrupt() -> None:
-    """Make SIGTERM (a scheduler's preemption, ``kill``) end the program as Ctrl-C does: an exception in the main
-    thread, so ``finally`` blocks, context managers and the atexit hooks run (a training run keeps its last
-    checkpoint and reports how to resume; open recordings end as incomplete with their footer) instead of the
-    process dying at once. A SIGTERM that is ignored stays ignored; SIGINT keeps Python's own handling.
+    """Make SIGTERM (a scheduler's preemption, ``kill``) and Ctrl-C end training and evaluation at the next
+    :func:`stop_point` with an exception in the main thread, so ``finally`` blocks, context managers and the atexit
+    hooks run (a training run keeps its last checkpoint and reports how to resume; an evaluation leaves the previous
+    one as it was; open recordings end as incomplete with their footer) instead of the process dying at once, or an
+    exception landing in the middle of a library call (Python's own Ctrl-C), which can leave torch or tensordict
+    objects half-updated. A second Ctrl-C interrupts at once. A signal that is ignored stays ignored.
 
     Example::
 
@@ -80,5 +98,6 @@ def terminate_as_interrupt() -> None:
     """
     if threading.current_thread() is not threading.main_thread():
         return  # handlers can be installed only from the main thread
-    if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
-        signal.signal(signal.SIGTERM, _raise_terminated)
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        if signal.getsignal(signum) in (signal.SIG_DFL, signal.default_int_handler):
+            signal.signal(signum, _request_stop)

@@ -42,6 +42,7 @@ from scarlib.runtime.collector_state import CollectorStateError, pending_observa
 from scarlib.runtime.config import build_algorithm, build_env, upgrade_config, validate_config
 from scarlib.runtime.evaluation import final_metrics, recorded, rollout
 from scarlib.runtime.export import export_policy
+from scarlib.runtime.process import stop_point
 from scarlib.runtime.rundir import RunLock, write_failure
 
 if TYPE_CHECKING:
@@ -465,6 +466,7 @@ class Trainer:
         try:
             tick = time.perf_counter()
             for batch in self._batches(collector):
+                stop_point()  # a pending SIGTERM / Ctrl-C: the iteration is not counted, the last checkpoint stays
                 collect_s = time.perf_counter() - tick
                 self.iteration += 1
                 self.frames += batch.numel()
