@@ -140,6 +140,10 @@ class Algorithm(ABC):
         mode: Mapping[str, Any],
         model: Mapping[str, Any],
         name: str,
+        optimizer: str,
+        lr: float,
+        lr_end: float | None,
+        lr_anneal_iterations: int,
         device: str = "cpu",
         max_updates_per_iteration: int | None = None,
     ) -> None:
@@ -154,6 +158,18 @@ class Algorithm(ABC):
         self.name = name
         self.device = torch.device(device)
         self.max_updates = max_updates_per_iteration
+        require_positive(lr=lr)
+        # the shared optimizer knobs (AlgorithmConfig), read once here for every algorithm's GradientStep
+        self._optimization = {
+            "optimizer": optimizer,
+            "lr": lr,
+            "lr_end": lr_end,
+            "lr_anneal_iterations": lr_anneal_iterations,
+        }
+
+    def make_gradient_step(self, params, *, clip_mode: str, max_value: float) -> GradientStep:
+        """The :class:`GradientStep` over ``params`` with the shared optimizer settings (optimizer, lr, schedule)."""
+        return GradientStep(params, clip_mode=clip_mode, max_value=max_value, **self._optimization)
 
     def capped(self, steps: int) -> int:
         """Optimizer steps this iteration: ``steps``, capped by ``max_updates_per_iteration`` if set."""

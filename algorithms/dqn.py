@@ -19,7 +19,6 @@ from scarlib.algorithms.base import (
     OBS,
     Algorithm,
     EnvInfo,
-    GradientStep,
     choose,
     load_replay_buffer_state,
     make_mlp,
@@ -83,11 +82,7 @@ class DQN(Algorithm):
     def __init__(
         self,
         *,
-        lr: float,
-        lr_end: float,
-        lr_anneal_iterations: int,
         gamma: float,
-        optimizer: str,
         grad_clip: float,
         minibatch_size: int,
         buffer_size: int,
@@ -109,7 +104,7 @@ class DQN(Algorithm):
         self.dueling = bool(dueling)
         if average_from_iteration is not None:
             require_positive(average_from_iteration=average_from_iteration)
-        require_positive(minibatch_size=minibatch_size, buffer_size=buffer_size, lr=lr)
+        require_positive(minibatch_size=minibatch_size, buffer_size=buffer_size)
         choose("algorithm.loss_function", loss_function, ("l1", "l2", "smooth_l1"))
         self.gamma = gamma
         self.updates_per_iteration = updates_per_iteration
@@ -131,15 +126,7 @@ class DQN(Algorithm):
             if target_update == "hard"
             else SoftUpdate(self.loss, tau=tau)
         )
-        self.gradient_step = GradientStep(
-            self.loss.parameters(),
-            optimizer=optimizer,
-            lr=lr,
-            clip_mode=clip_mode,
-            max_value=grad_clip,
-            lr_end=lr_end,
-            lr_anneal_iterations=lr_anneal_iterations,
-        )
+        self.gradient_step = self.make_gradient_step(self.loss.parameters(), clip_mode=clip_mode, max_value=grad_clip)
         self.optimizer = self.gradient_step.optimizer
         self.buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(buffer_size, device=self.device),
@@ -148,7 +135,7 @@ class DQN(Algorithm):
         )
         self.average_from = average_from_iteration
         self.iterations = 0  # iterations ended
-        self.averaged = 0  # iterations in the weight average
+        self.averaged = 0  # iterations in the weight average (none: the greedy policy is the online network)
         self.average_net = self._make_value_net(self.env) if average_from_iteration is not None else None
 
     # -- modules --------------------------------------------------------------------------------
@@ -192,11 +179,11 @@ class DQN(Algorithm):
         return net
 
     def _greedy_net(self) -> TensorDictSequential:
-        return self.average_net if self.average_net is not None and self.averaged else self.value_net
+        return self.average_net if self.averaged else self.value_net  # averaged > 0 only with an average_net
 
     def policy_for(self, n_agents: int) -> TensorDictModuleBase:
-        if n_agents == self.env.n_agents and self._greedy_net() is not self.value_net:
-            return self._greedy_net()
+        if self.averaged and n_agents == self.env.n_agents:
+            return self.average_net
         return super().policy_for(n_agents)
 
     # -- learning -------------------------------------------------------------------------------
@@ -218,7 +205,7 @@ class DQN(Algorithm):
         super().end_iteration()
         self.exploration_module.step()
         self.iterations += 1
-        if self.average_net is not None and self.average_from is not None and self.iterations >= self.average_from:
+        if self.average_from is not None and self.iterations >= self.average_from:
             self.averaged += 1
             with torch.no_grad():  # running mean: avg += (w - avg) / count
                 for avg, online in zip(self.average_net.parameters(), self.value_net.parameters(), strict=True):
@@ -251,5 +238,5 @@ class DQN(Algorithm):
         average = state.get("average")  # absent in checkpoints written before weight averaging: none yet
         if average is not None:
             self.iterations, self.averaged = average["iterations"], average["averaged"]
-            if self.average_net is not None and average["weights"] is not None:
+            if average["weights"] is not None:
                 self.average_net.load_state_dict(average["weights"])

@@ -23,7 +23,6 @@ from scarlib.algorithms.base import (
     OBS,
     Algorithm,
     EnvInfo,
-    GradientStep,
     choose,
     make_mlp,
     require_positive,
@@ -82,11 +81,7 @@ class PPO(Algorithm):
     def __init__(
         self,
         *,
-        lr: float,
-        lr_end: float,
-        lr_anneal_iterations: int,
         gamma: float,
-        optimizer: str,
         grad_clip: float,
         lmbda: float,
         clip_epsilon: float,
@@ -100,7 +95,7 @@ class PPO(Algorithm):
         **base: Any,
     ) -> None:
         super().__init__(**base)
-        require_positive(lr=lr, epochs=epochs, minibatch_size=minibatch_size, clip_epsilon=clip_epsilon)
+        require_positive(epochs=epochs, minibatch_size=minibatch_size, clip_epsilon=clip_epsilon)
         if not 0.0 <= lmbda <= 1.0 or not 0.0 <= gamma <= 1.0:
             raise ValueError(f"algorithm.gamma and algorithm.lmbda must be in [0, 1] (got {gamma}, {lmbda})")
         self.critic_kind = choose("algorithm.critic", critic, CRITICS)
@@ -139,15 +134,7 @@ class PPO(Algorithm):
             value_target=VALUE_TARGET,
         )
         self.loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda)
-        self.gradient_step = GradientStep(
-            self.loss.parameters(),
-            optimizer=optimizer,
-            lr=lr,
-            clip_mode="norm",
-            max_value=grad_clip,
-            lr_end=lr_end,
-            lr_anneal_iterations=lr_anneal_iterations,
-        )
+        self.gradient_step = self.make_gradient_step(self.loss.parameters(), clip_mode="norm", max_value=grad_clip)
         self.optimizer = self.gradient_step.optimizer
         self.buffer: ReplayBuffer | None = None  # sized by the first batch
         self._frames = 0

@@ -18,8 +18,8 @@ import numpy as np
 import torch
 
 from scarlib.runtime.config import build_env
-from scarlib.runtime.eval_run import heuristic_of, load_run
-from scarlib.runtime.evaluation import baseline_rollouts, rollout
+from scarlib.runtime.eval_run import load_run
+from scarlib.runtime.evaluation import baseline_rollouts, finals, heuristic_of, rollout, series_to_numpy
 
 METRICS = ("n_teams", "leader_distance_mean", "team_size_std", "leader_churn")
 
@@ -46,14 +46,16 @@ def main() -> None:
         def make_env(overrides=overrides):
             return build_env(cfg.task, cfg.observation, args.seeds, seed=0, n_agents=args.n_agents, **overrides)
 
-        _, heuristic = heuristic_of(probe)
+        fn, description = heuristic_of(probe)
+        if fn is None:
+            raise SystemExit(f"error: {description}")
         runs = {"learned": rollout(policy, make_env(), args.steps)}
-        base = baseline_rollouts(make_env, args.steps, heuristic)
+        base = baseline_rollouts(make_env, args.steps, description)
         runs.update({"heuristic": base["heuristic"].series, "random": base["random"].series})
         for name, series in runs.items():
+            last = finals(series_to_numpy(series))  # eval.json's definitions: last step, return over the episode
             row = {"policy": name, "grain": grain, "n_agents": args.n_agents, "seeds": args.seeds}
-            row.update({k: float(series[k][-1].double().mean()) for k in METRICS})
-            row["return"] = float(series["reward_mean"][1:].double().sum(0).mean())
+            row.update({k: float(last[k].mean()) for k in (*METRICS, "return")})
             rows.append(row)
             print(json.dumps(row))
     _plot(rows, args.out)

@@ -44,26 +44,18 @@ def _fail(message: str, code: int = 2) -> None:
     sys.exit(code)
 
 
-def _interruption(err: KeyboardInterrupt) -> str:
-    return str(err) or "interrupted"
-
-
-def _exit_code(err: KeyboardInterrupt) -> int:
-    return int(getattr(err, "exit_code", 130))  # 128 + SIGINT unless the signal policy says otherwise
-
-
 def _interruptible(main: Any, signal_policy: bool = True) -> None:
     """Exit with ``main()``'s code (after applying the signal policy of commands that have stop points: training
     and evaluation); an interruption ends with one line."""
-    from scarlib.runtime.process import terminate_as_interrupt
+    from scarlib.runtime.process import interruption, terminate_as_interrupt
 
     if signal_policy:
         terminate_as_interrupt()
     try:
         code = main()
     except KeyboardInterrupt as err:
-        print(f"error: {_interruption(err)}", file=sys.stderr)
-        code = _exit_code(err)
+        why, code = interruption(err)
+        print(f"error: {why}", file=sys.stderr)
     sys.exit(code)
 
 
@@ -164,7 +156,7 @@ def _train(cfg: DictConfig) -> float | None:
             _OWNERSHIP.remove_created([".hydra", f"{hc.job.name}.log", LOCK_NAME])
         _fail(str(err), code)
 
-    from scarlib.runtime.process import configure_cpu
+    from scarlib.runtime.process import configure_cpu, interruption
 
     try:
         if cfg.resume:
@@ -178,12 +170,12 @@ def _train(cfg: DictConfig) -> float | None:
     try:
         summary = trainer.run()
     except KeyboardInterrupt as err:  # Ctrl-C or SIGTERM: the run directory stays as the last checkpoint left it
-        message = f"{_interruption(err)} after iteration {trainer.iteration}; {trainer.kept()}; "
-        message += f"continue with resume={run_dir}"
+        why, code = interruption(err)
+        message = f"{why} after iteration {trainer.iteration}; {trainer.kept()}; continue with resume={run_dir}"
         if sweep:
             print(f"error: job {hc.job.num}: {message}; the sweep stops", file=sys.stderr)
             raise
-        _fail(message, _exit_code(err))
+        _fail(message, code)
         return None
     except RunFinished as done:
         print(str(done), file=sys.stderr)

@@ -23,9 +23,8 @@ def policy():
 
 
 def test_sigterm_waits_for_the_next_stop_point(policy):
-    os.kill(os.getpid(), signal.SIGTERM)
-    total = sum(range(1000))  # a library call in progress is not interrupted
-    assert total == 499500
+    os.kill(os.getpid(), signal.SIGTERM)  # delivered here: the handler only records it
+    assert process._REQUESTED == [signal.SIGTERM]
     with pytest.raises(process.Terminated, match="terminated by SIGTERM") as err:
         process.stop_point()
     assert err.value.exit_code == 143 and isinstance(err.value, KeyboardInterrupt)

@@ -11,6 +11,8 @@ from typing import Any, cast
 
 from omegaconf import DictConfig, OmegaConf
 
+from scarlib.runtime.process import interruption
+
 
 def stale_stages(run_dir: str | Path) -> list[str]:
     """Temporary directories of other (running, or killed) evaluations in ``run_dir``: left alone."""
@@ -43,9 +45,9 @@ def _one(args: dict[str, Any]) -> int:
     try:
         out = evaluate_run(**args)
     except KeyboardInterrupt as err:  # Ctrl-C, or SIGTERM under the entry point's signal policy (Terminated)
-        why = str(err) or "interrupted"
+        why, code = interruption(err)
         print(f"{why}: nothing was changed (the previous evaluation, if any, is as it was)", file=sys.stderr)
-        return int(getattr(err, "exit_code", 130))
+        return code
     except RunDirectoryError as err:  # another process writes this run directory
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -46,7 +46,15 @@ from omegaconf import OmegaConf
 
 from scarlib.runtime.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
 from scarlib.runtime.config import build_algorithm, build_env, upgrade_config
-from scarlib.runtime.evaluation import EvalError, baseline_rollouts, heuristic_of, recorded, rollout
+from scarlib.runtime.evaluation import (
+    EvalError,
+    baseline_rollouts,
+    finals,
+    heuristic_of,
+    recorded,
+    rollout,
+    series_to_numpy,
+)
 
 DEFAULT_N = (50, 100, 200)
 
@@ -61,24 +69,12 @@ def _std(values: np.ndarray) -> float:
     return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
 
 
-def summarize(finals: dict[str, np.ndarray]) -> dict[str, Any]:
+def summarize(last: dict[str, np.ndarray]) -> dict[str, Any]:
     """``{metric: {"mean", "std"}}`` over seeds of each final metric (+ ``n_seeds``)."""
     out: dict[str, Any] = {}
-    for key, values in finals.items():
+    for key, values in last.items():
         out[key] = {"mean": float(np.mean(values)), "std": _std(values)}
-    out["n_seeds"] = int(len(next(iter(finals.values())))) if finals else 0
-    return out
-
-
-def _series_to_numpy(series: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-    return {k: v.double().numpy() for k, v in series.items()}
-
-
-def _finals(series: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Final value of each metric per seed, plus ``return`` (sum over steps of the agents' mean reward)."""
-    out = {k: v[-1] for k, v in series.items()}
-    if "reward_mean" in series:
-        out["return"] = np.nansum(series["reward_mean"][1:], axis=0)
+    out["n_seeds"] = int(len(next(iter(last.values())))) if last else 0
     return out
 
 
@@ -362,24 +358,24 @@ def _evaluate(
         meta = {"task": task_name, "n_agents": n, "seeds": seeds, "env_seed": env_seed, "steps": steps}
         meta.update({"run_dir": str(run_dir), "iteration": state["iteration"], "kind": "scarlib-eval"})
         with recorded(path, {**meta, "command": command}, delta=delta, steps=steps, live=live) as sink:
-            series = _series_to_numpy(rollout(policies[n], make_env(), steps, sink))
+            series = series_to_numpy(rollout(policies[n], make_env(), steps, sink))
         if path is not None:
             recordings[str(n)] = str(rel)
-        finals = _finals(series)
+        last = finals(series)
         for s in range(seeds):
             entry: dict[str, Any] = {"n_agents": n, "seed": s}
-            entry.update({k: _json_float(v[s]) for k, v in finals.items()})
+            entry.update({k: _json_float(v[s]) for k, v in last.items()})
             entry["series"] = {k: _listify(v[:, s]) for k, v in series.items()}
             results.append(entry)
-        summary[str(n)] = summarize(finals)
+        summary[str(n)] = summarize(last)
         mean_series[str(n)] = {"policy": _mean_std_series(series)}
         if options["baselines"]:
             for name, run in baseline_rollouts(make_env, steps, heuristic).items():
-                ser = _series_to_numpy(run.series)
+                ser = series_to_numpy(run.series)
                 entry = base.setdefault(name, {"summary": {}, "mean_series": {}, "description": run.description})
                 if run.note:
                     entry["note"] = run.note
-                entry["summary"][str(n)] = summarize(_finals(ser))
+                entry["summary"][str(n)] = summarize(finals(ser))
                 entry["mean_series"][str(n)] = mean_series[str(n)][name] = _mean_std_series(ser)
 
     out: dict[str, Any] = {"task": task_name, "delta": delta, "steps": steps, "results": results, "summary": summary}

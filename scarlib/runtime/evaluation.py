@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -89,6 +90,19 @@ def rollout(
             observe(t, td.get(("next", "agents", "reward")))
             td = step_mdp(td)
     return {k: torch.stack(v) for k, v in series.items()}
+
+
+def series_to_numpy(series: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    """:func:`rollout`'s series as float64 numpy arrays ``[steps + 1, B]``."""
+    return {k: v.double().numpy() for k, v in series.items()}
+
+
+def finals(series: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Final value of each metric per env (seed), plus ``return`` (sum over steps of the agents' mean reward)."""
+    out = {k: v[-1] for k, v in series.items()}
+    if "reward_mean" in series:
+        out["return"] = np.nansum(series["reward_mean"][1:], axis=0)
+    return out
 
 
 def final_metrics(series: dict[str, torch.Tensor], prefix: str = "eval_") -> dict[str, float]:

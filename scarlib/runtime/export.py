@@ -58,9 +58,10 @@ GREEDY_HEADS = ("argmax", "categorical_mode", "dueling_argmax")
 
 
 def _greedy(out: torch.Tensor, head: str) -> torch.Tensor:
-    if head == "dueling_argmax":  # scarlib.algorithms.layers.DuelingHead, op for op
-        advantages, value = out[..., :-1], out[..., -1:]
-        return torch.argmax(value + (advantages - advantages.mean(dim=-1, keepdim=True)), dim=-1)
+    if head == "dueling_argmax":  # the DuelingHead's own aggregation, then the argmax
+        from scarlib.algorithms.layers import dueling_q_values
+
+        return torch.argmax(dueling_q_values(out), dim=-1)
     if head == "categorical_mode":  # torch.distributions.Categorical(logits=out).mode, op for op
         logits = out - out.logsumexp(dim=-1, keepdim=True)
         return F.softmax(logits, dim=-1).argmax(dim=-1)

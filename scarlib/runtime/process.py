@@ -64,6 +64,12 @@ class Terminated(KeyboardInterrupt):
     exit_code = 128 + signal.SIGTERM
 
 
+def interruption(err: KeyboardInterrupt) -> tuple[str, int]:
+    """What an interrupted command prints and its exit code: ``("terminated by SIGTERM", 143)`` for
+    :class:`Terminated`, ``("interrupted", 130)`` for Ctrl-C."""
+    return str(err) or "interrupted", int(getattr(err, "exit_code", 128 + signal.SIGINT))
+
+
 _REQUESTED: list[int] = []  # signals received and not yet acted on
 
 
@@ -79,7 +85,7 @@ def stop_point() -> None:
     no-op otherwise. Called at points where stopping leaves every object consistent: between the steps of a
     rollout, between optimizer steps, between training iterations."""
     if _REQUESTED:
-        signum = _REQUESTED.pop(0)
+        signum = _REQUESTED[0]
         _REQUESTED.clear()
         raise Terminated("terminated by SIGTERM") if signum == signal.SIGTERM else KeyboardInterrupt()
 

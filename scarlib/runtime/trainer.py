@@ -272,15 +272,15 @@ class Trainer:
         """Greedy policy on the fixed evaluation layouts (the eval env is re-seeded every time)."""
         policy = self.algorithm.policy_for(self.n_agents)
         self.eval_env.set_seed(self.cfg.trainer.eval_seed)
-        path = None
-        if self.cfg.trainer.record_eval:
+        path, meta = None, {}
+        if self.cfg.trainer.record_eval:  # the metadata (the whole config as YAML) only for a recording
             path = self.run_dir / "recordings" / f"eval_iter{self.iteration:06d}.mcap"
-        meta = {
-            "config": OmegaConf.to_yaml(self.cfg),
-            "seed": str(self.cfg.seed),
-            "eval_seed": str(self.cfg.trainer.eval_seed),
-            "iteration": str(self.iteration),
-        }
+            meta = {
+                "config": OmegaConf.to_yaml(self.cfg),
+                "seed": str(self.cfg.seed),
+                "eval_seed": str(self.cfg.trainer.eval_seed),
+                "iteration": str(self.iteration),
+            }
         with recorded(path, meta, delta=float(self.env.task.delta), steps=self.eval_steps, live=self.live) as sink:
             series = rollout(policy, self.eval_env, self.eval_steps, recorder=sink)
         return final_metrics(series)
