@@ -11,6 +11,7 @@ and then only calls the methods below, once per training iteration::
 
 from __future__ import annotations
 
+import functools
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -160,16 +161,13 @@ class Algorithm(ABC):
         self.max_updates = max_updates_per_iteration
         require_positive(lr=lr)
         # the shared optimizer knobs (AlgorithmConfig), read once here for every algorithm's GradientStep
-        self._optimization = {
-            "optimizer": optimizer,
-            "lr": lr,
-            "lr_end": lr_end,
-            "lr_anneal_iterations": lr_anneal_iterations,
-        }
+        self._gradient_step = functools.partial(
+            GradientStep, optimizer=optimizer, lr=lr, lr_end=lr_end, lr_anneal_iterations=lr_anneal_iterations
+        )
 
     def make_gradient_step(self, params, *, clip_mode: str, max_value: float) -> GradientStep:
         """The :class:`GradientStep` over ``params`` with the shared optimizer settings (optimizer, lr, schedule)."""
-        return GradientStep(params, clip_mode=clip_mode, max_value=max_value, **self._optimization)
+        return self._gradient_step(params, clip_mode=clip_mode, max_value=max_value)
 
     def capped(self, steps: int) -> int:
         """Optimizer steps this iteration: ``steps``, capped by ``max_updates_per_iteration`` if set."""

@@ -133,7 +133,7 @@ class DQN(Algorithm):
             sampler=RandomSampler(),
             batch_size=minibatch_size,
         )
-        self.average_from = average_from_iteration
+        self.average_from = average_from_iteration or 0  # used only with an average_net
         self.iterations = 0  # iterations ended
         self.averaged = 0  # iterations in the weight average (none: the greedy policy is the online network)
         self.average_net = self._make_value_net(self.env) if average_from_iteration is not None else None
@@ -179,12 +179,13 @@ class DQN(Algorithm):
         return net
 
     def _greedy_net(self) -> TensorDictSequential:
-        return self.average_net if self.averaged else self.value_net  # averaged > 0 only with an average_net
+        return self.average_net if self.average_net is not None and self.averaged else self.value_net
 
     def policy_for(self, n_agents: int) -> TensorDictModuleBase:
-        if self.averaged and n_agents == self.env.n_agents:
-            return self.average_net
-        return super().policy_for(n_agents)
+        greedy = self._greedy_net()
+        return (
+            greedy if greedy is not self.value_net and n_agents == self.env.n_agents else super().policy_for(n_agents)
+        )
 
     # -- learning -------------------------------------------------------------------------------
     def process(self, batch: TensorDictBase) -> None:
@@ -205,7 +206,7 @@ class DQN(Algorithm):
         super().end_iteration()
         self.exploration_module.step()
         self.iterations += 1
-        if self.average_from is not None and self.iterations >= self.average_from:
+        if self.average_net is not None and self.iterations >= self.average_from:
             self.averaged += 1
             with torch.no_grad():  # running mean: avg += (w - avg) / count
                 for avg, online in zip(self.average_net.parameters(), self.value_net.parameters(), strict=True):
@@ -238,5 +239,5 @@ class DQN(Algorithm):
         average = state.get("average")  # absent in checkpoints written before weight averaging: none yet
         if average is not None:
             self.iterations, self.averaged = average["iterations"], average["averaged"]
-            if average["weights"] is not None:
+            if self.average_net is not None and average["weights"] is not None:
                 self.average_net.load_state_dict(average["weights"])
