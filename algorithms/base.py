@@ -54,14 +54,16 @@ class EnvInfo:
     obs_size: int
     n_actions: int
     action_spec: TensorSpec  # the per-agent action spec, shape [N] (unbatched over envs)
+    reward_components: tuple[str, ...] = ()  # the task's named reward terms (under ("agents", "info"))
 
     @classmethod
     def from_env(cls, env) -> EnvInfo:
         spec = env.full_action_spec[ACTION]
-        return cls(env.n_agents, env.obs_size, env.task.n_actions, spec[0].clone())
+        return cls(env.n_agents, env.obs_size, env.task.n_actions, spec[0].clone(), tuple(env.task.reward_components))
 
     def with_agents(self, n_agents: int) -> EnvInfo:
-        return EnvInfo(n_agents, self.obs_size, self.n_actions, self.action_spec[:1].expand(n_agents).clone())
+        spec = self.action_spec[:1].expand(n_agents).clone()
+        return EnvInfo(n_agents, self.obs_size, self.n_actions, spec, self.reward_components)
 
 
 def choose(key: str, value: str, allowed: Mapping[str, Any] | Sequence[str]) -> Any:
@@ -145,6 +147,8 @@ class Algorithm(ABC):
         lr: float,
         lr_end: float | None,
         lr_anneal_iterations: int,
+        gamma: float,
+        shaped_components: Sequence[str] = (),
         device: str = "cpu",
         max_updates_per_iteration: int | None = None,
     ) -> None:
@@ -160,6 +164,18 @@ class Algorithm(ABC):
         self.device = torch.device(device)
         self.max_updates = max_updates_per_iteration
         require_positive(lr=lr)
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"algorithm.gamma must be in [0, 1] (got {gamma})")
+        self.gamma = float(gamma)
+        self.shaped_components = tuple(shaped_components)
+        unknown = [c for c in self.shaped_components if c not in env.reward_components]
+        if unknown:
+            raise ValueError(
+                f"algorithm.shaped_components={list(self.shaped_components)}: {unknown} are not reward components "
+                f"of this task; allowed values: {list(env.reward_components)}"
+            )
+        if self.shaped_components and self.gamma >= 1.0:
+            raise ValueError("algorithm.shaped_components needs algorithm.gamma < 1 (the potential is c / (1 - γ))")
         # the shared optimizer knobs (AlgorithmConfig), read once here for every algorithm's GradientStep
         self._gradient_step = functools.partial(
             GradientStep, optimizer=optimizer, lr=lr, lr_end=lr_end, lr_anneal_iterations=lr_anneal_iterations
@@ -208,6 +224,27 @@ class Algorithm(ABC):
         return params
 
     # -- learning -------------------------------------------------------------------------------
+    def learning_reward(self, batch: TensorDictBase) -> torch.Tensor:
+        """The per-agent reward ``[..., N, 1]`` the algorithm learns from: the env's, with each of
+        ``shaped_components`` turned into its potential-based shaping (Ng, Harada & Russell, 1999).
+
+        A shaped component ``c`` is a function of the state reached (the env reports ``c(s')`` under
+        ``("next", "agents", "info", c)`` and ``c(s)`` under ``("agents", "info", c)``). With the potential
+        ``Φ(s) = c(s) / (1 − γ)`` the learning reward ``r + γΦ(s') − Φ(s)`` holds ``(c(s') − c(s)) / (1 − γ)`` in
+        place of ``c(s')``: the same optimal policy, but Q-values no longer carry ``c / (1 − γ)``, which for a
+        distance term dwarfs the differences between actions. Nothing in ``batch`` changes.
+
+        Example::
+
+            algo.shaped_components            # ('distance_to_leader',)
+            algo.learning_reward(batch)       # [B, T, N, 1]
+        """
+        reward = batch.get(("next", AGENTS, "reward"))
+        for c in self.shaped_components:
+            now, after = batch.get((AGENTS, "info", c)), batch.get(("next", AGENTS, "info", c))
+            reward = reward - after + (after - now) / (1.0 - self.gamma)
+        return reward
+
     @abstractmethod
     def process(self, batch: TensorDictBase) -> None:
         """Take one collected batch ``[B, T]`` (replay buffer extend, or advantage computation)."""

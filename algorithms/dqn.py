@@ -82,7 +82,6 @@ class DQN(Algorithm):
     def __init__(
         self,
         *,
-        gamma: float,
         grad_clip: float,
         minibatch_size: int,
         buffer_size: int,
@@ -106,7 +105,6 @@ class DQN(Algorithm):
             require_positive(average_from_iteration=average_from_iteration)
         require_positive(minibatch_size=minibatch_size, buffer_size=buffer_size)
         choose("algorithm.loss_function", loss_function, ("l1", "l2", "smooth_l1"))
-        self.gamma = gamma
         self.updates_per_iteration = updates_per_iteration
         self.value_net = self._make_value_net(self.env)
         self.exploration_module = EGreedyModule(
@@ -119,7 +117,7 @@ class DQN(Algorithm):
         )
         self._policy = TensorDictSequential(self.value_net, self.exploration_module)
         self.loss = self._make_loss(loss_function, double_dqn)
-        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=self.gamma)
         choose("algorithm.target_update", target_update, ("hard", "soft"))
         self.target_updater = (
             HardUpdate(self.loss, value_network_update_interval=target_update_interval)
@@ -189,7 +187,10 @@ class DQN(Algorithm):
 
     # -- learning -------------------------------------------------------------------------------
     def process(self, batch: TensorDictBase) -> None:
-        self.buffer.extend(batch.select(*TRANSITION_KEYS).reshape(-1))
+        frames = batch.select(*TRANSITION_KEYS)  # a new tree: setting in it leaves the batch's reward as it was
+        if self.shaped_components:
+            frames.set(("next", AGENTS, "reward"), self.learning_reward(batch))
+        self.buffer.extend(frames.reshape(-1))
 
     def update(self) -> dict[str, float]:
         total = torch.zeros((), device=self.device)

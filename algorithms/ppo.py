@@ -81,7 +81,6 @@ class PPO(Algorithm):
     def __init__(
         self,
         *,
-        gamma: float,
         grad_clip: float,
         lmbda: float,
         clip_epsilon: float,
@@ -96,8 +95,8 @@ class PPO(Algorithm):
     ) -> None:
         super().__init__(**base)
         require_positive(epochs=epochs, minibatch_size=minibatch_size, clip_epsilon=clip_epsilon)
-        if not 0.0 <= lmbda <= 1.0 or not 0.0 <= gamma <= 1.0:
-            raise ValueError(f"algorithm.gamma and algorithm.lmbda must be in [0, 1] (got {gamma}, {lmbda})")
+        if not 0.0 <= lmbda <= 1.0:
+            raise ValueError(f"algorithm.lmbda must be in [0, 1] (got {lmbda})")
         self.critic_kind = choose("algorithm.critic", critic, CRITICS)
         choose("algorithm.loss_critic_type", loss_critic_type, ("l1", "l2", "smooth_l1"))
         self.epochs, self.minibatch_size = epochs, minibatch_size
@@ -133,7 +132,7 @@ class PPO(Algorithm):
             advantage=ADVANTAGE,
             value_target=VALUE_TARGET,
         )
-        self.loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda)
+        self.loss.make_value_estimator(ValueEstimators.GAE, gamma=self.gamma, lmbda=lmbda)
         self.gradient_step = self.make_gradient_step(self.loss.parameters(), clip_mode="norm", max_value=grad_clip)
         self.optimizer = self.gradient_step.optimizer
         self.buffer: ReplayBuffer | None = None  # sized by the first batch
@@ -166,6 +165,10 @@ class PPO(Algorithm):
     # -- learning -------------------------------------------------------------------------------
     def process(self, batch: TensorDictBase) -> None:
         """GAE over the ``[B, T]`` batch with the current critic, then keep its frames for minibatching."""
+        if self.shaped_components:  # GAE on the learning reward, in a new tree: the batch keeps the env's reward
+            shaped = self.learning_reward(batch)
+            batch = batch.clone(recurse=False)
+            batch.set(("next", AGENTS, "reward"), shaped)
         with torch.no_grad():
             self.loss.value_estimator(
                 batch, params=self.loss.critic_network_params, target_params=self.loss.target_critic_network_params

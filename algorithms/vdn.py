@@ -152,7 +152,7 @@ class VDN(DQN):
         return loss
 
     def process(self, batch: TensorDictBase) -> None:
-        rewards = batch.get(("next", AGENTS, "reward"))  # [B, T, N, 1]
+        rewards = self.learning_reward(batch)  # [B, T, N, 1]
         if self.mixer_kind == "team":
             frames = batch.select(*TRANSITION_KEYS)
             frames.set(TEAM_REWARD, rewards.sum(-2))  # [B, T, N, 1] -> [B, T, 1]

@@ -380,3 +380,61 @@ def test_update_work_flags_mean_optimizer_steps_for_every_algorithm():
     dqn = _cfg("algorithm=dqn").algorithm
     DQN.set_update_work(dqn, 6000, minibatch_size=400, optimizer_steps=675)
     assert (dqn.minibatch_size, dqn.updates_per_iteration) == (400, 675)
+
+
+@pytest.mark.parametrize("algorithm", ["dqn", "ppo", "vdn"])
+def test_shaped_reward_is_the_potential_difference_and_telescopes(algorithm):
+    """learning_reward against the hand-written shaping, and the discounted-sum identity of potential-based
+    shaping over each episode: Σ γ^t r'_t = Σ γ^t r_t − Φ(s_0) + γ^T Φ(s_T), with Φ = c / (1 − γ)."""
+    gamma, key, length = 0.9, "distance_to_leader", 10
+    cfg, env, algo = _built(
+        "task=leader",
+        f"algorithm={algorithm}",
+        f"algorithm.gamma={gamma}",
+        f"task.episode_length={length}",
+        f"algorithm.shaped_components=[{key}]",
+    )
+    # the reset state's component is the task's value at that state (the potential of the first step)
+    reset = env.reset()
+    weight = cfg.task.leader_distance_weight
+    torch.testing.assert_close(reset[AGENTS, "info", key][..., 0], -weight * env.task.leader_distance(env.state))
+    torch.manual_seed(1)
+    batch = env.rollout(
+        2 * length, algo.collection_policy, break_when_any_done=False, auto_reset=False, tensordict=reset
+    )
+    reward = batch["next", AGENTS, "reward"]
+    now, after = batch[AGENTS, "info", key], batch["next", AGENTS, "info", key]
+    shaped = algo.learning_reward(batch)
+    torch.testing.assert_close(shaped, reward - after + (after - now) / (1 - gamma))
+    discount = gamma ** torch.arange(length, dtype=torch.float32).view(1, length, 1, 1)
+    phi = lambda c: c / (1 - gamma)  # noqa: E731  the potential
+    for episode in (slice(0, length), slice(length, 2 * length)):
+        c_now, c_after = now[:, episode], after[:, episode]
+        torch.testing.assert_close(c_after[:, :-1], c_now[:, 1:])  # c(s') of one step is c(s) of the next
+        torch.testing.assert_close(
+            (discount * shaped[:, episode]).sum(1),
+            (discount * reward[:, episode]).sum(1) - phi(c_now[:, 0]) + gamma**length * phi(c_after[:, -1]),
+            rtol=1e-4,
+            atol=1e-3,
+        )
+    before = reward.clone()
+    algo.process(batch)
+    torch.testing.assert_close(batch["next", AGENTS, "reward"], before)  # the batch keeps the env's reward
+
+
+def test_shaped_components_are_checked_against_the_task_before_any_work(tmp_path):
+    cfg = _cfg("task=leader", "algorithm.shaped_components=[distance]")
+    with pytest.raises(ValueError, match=r"allowed values: \['collision', 'distance_to_leader'\]"):
+        Trainer(cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+    with pytest.raises(ValueError, match="gamma < 1"):
+        Trainer(_cfg("task=leader", "algorithm.gamma=1.0", "algorithm.shaped_components=[collision]"), tmp_path / "b")
+
+
+def test_replay_holds_the_shaped_reward():
+    cfg, env, algo = _built("task=leader", "algorithm=dqn", "algorithm.shaped_components=[distance_to_leader]")
+    torch.manual_seed(1)
+    batch = env.rollout(5, break_when_any_done=False)
+    algo.process(batch)
+    stored = algo.buffer[:]["next", AGENTS, "reward"]
+    torch.testing.assert_close(stored, algo.learning_reward(batch).reshape(stored.shape))

@@ -8,6 +8,7 @@ lr: 1.0e-3
 lr_anneal_iterations: 0     # > 0: lr falls linearly to lr_end over this many iterations
 lr_end: null               # null: lr
 gamma: 0.9
+shaped_components: []     # reward components learned as (c(s') - c(s)) / (1 - gamma): potential-based shaping
 optimizer: adam
 minibatch_size: 64         # frames (each holds all N agents' transitions)
 buffer_size: 20000         # frames

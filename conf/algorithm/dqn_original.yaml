@@ -9,6 +9,7 @@ lr: 5.0e-4
 lr_anneal_iterations: 0
 lr_end: null
 gamma: 0.9
+shaped_components: []     # reward components learned as (c(s') - c(s)) / (1 - gamma): potential-based shaping
 optimizer: rmsprop
 minibatch_size: 32
 buffer_size: 10000

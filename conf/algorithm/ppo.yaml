@@ -8,6 +8,7 @@ lr: 3.0e-4
 lr_anneal_iterations: 0     # > 0: lr falls linearly to lr_end over this many iterations
 lr_end: null               # null: lr
 gamma: 0.99
+shaped_components: []     # reward components learned as (c(s') - c(s)) / (1 - gamma): potential-based shaping
 optimizer: adam
 lmbda: 0.95
 clip_epsilon: 0.2

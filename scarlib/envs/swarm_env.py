@@ -151,8 +151,10 @@ class SwarmEnv(EnvBase):
                 self.state.extras[key] = torch.where(mask.view(-1, *([1] * (value.dim() - 1))), value, old)
             self.engine.reset(mask)
         obs = self._observe()
-        zeros = torch.zeros(self.num_envs, self.n_agents, 1, device=self.device)
-        agents = {"observation": obs, "info": {c: zeros for c in self.task.reward_components}}
+        assert self.topology is not None  # set by _observe
+        # the components of the state reset to, c(s0): what a potential-based shaping reads for the first step
+        components = self.task.rewards(self.state, self.topology)
+        agents = {"observation": obs, "info": {c: v.unsqueeze(-1) for c, v in components.items()}}
         flags = self._flags(torch.zeros(self.num_envs, dtype=torch.bool, device=self.device))
         agents.update(flags.pop("agents"))
         return self._pack(agents, flags)

@@ -48,13 +48,14 @@ RENAMED_KEYS = (
 
 #: Keys added since runs were first written, with the value that reproduces how those runs behaved; a task key is
 #: added only where the run's task constructor takes it.
-ADDED_KEYS = (
+ADDED_KEYS: tuple[tuple[str, Any], ...] = (
     ("model.linear", "widening"),  # the layer every MLP used before the option
     ("trainer.collector_workers", 1),  # collection in the trainer's process
     ("algorithm.lr_anneal_iterations", 0),  # a constant learning rate
     ("algorithm.lr_end", None),
     ("algorithm.average_from_iteration", None),  # DQN and VDN: the online network's weights
     ("algorithm.dueling", False),  # DQN and VDN: one Q-value per output
+    ("algorithm.shaped_components", []),  # the env's reward as it is
     ("task.train_spawn_scale", 1.0),  # leader tasks: the plain spawn square
     ("task.train_leader_scale", 1.0),
 )

@@ -228,6 +228,9 @@ class AlgorithmConfig:
     lr_anneal_iterations: int = ranged(MISSING, 0)
     lr_end: float | None = ranged(MISSING, 0)
     gamma: float = ranged(MISSING, 0, 1)
+    # reward components (the task's names) learned through potential-based shaping: (c(s') - c(s)) / (1 - gamma)
+    # in place of c(s'); the same optimal policy, smaller Q-values (see Algorithm.learning_reward)
+    shaped_components: list[str] = MISSING
     optimizer: str = one_of(MISSING, *OPTIMIZER_NAMES)
     # clipping threshold of the gradients: of their global norm (clip_mode=norm), or of each value (clip_mode=value,
     # the original's); 0 turns clipping off
