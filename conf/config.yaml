@@ -27,7 +27,9 @@ trainer:                  # the training budget; experiment presets change it
   checkpoint_every: 20    # iterations; 0: only at the end
   keep_checkpoints: 3
   record_eval: true       # recordings/eval_iter*.mcap of the periodic evaluations
-  collector_workers: 1    # collection processes (TorchRL MultiSyncCollector); 1: in this process
+  collector_workers: 1    # collectors, each stepping num_envs / workers envs; 1: in this process
+  collector_backend: multiprocessing   # where workers run: multiprocessing (this machine) or ray
+  ray_address: null       # collector_backend=ray: HOST:PORT of a cluster, or auto; null: a Ray started for the run
 
 hydra:
   callbacks:

@@ -3,12 +3,23 @@
 from __future__ import annotations
 
 import csv
+import importlib.util
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
 
 import pytest
 
 from scarlib.runtime.config import validate_config
 from scarlib.runtime.trainer import Trainer
-from tests._cli import tiny_config
+from tests._cli import TINY, run_cli, tiny_config
 
 WORKERS = [
     "trainer.collector_workers=2",
@@ -39,3 +50,79 @@ def test_two_workers_train_reproducibly(tmp_path):
     assert [int(r["frames"]) for r in runs["a"]] == [40, 80, 120]
     assert runs["a"] == runs["b"]
     assert [r["reward_mean"] for r in runs["a"]] != [r["reward_mean"] for r in runs["one"]]
+
+
+def test_an_unknown_backend_names_the_allowed_values():
+    with pytest.raises(ValueError, match=r"trainer.collector_backend.*multiprocessing.*ray"):
+        validate_config(tiny_config("trainer.collector_backend=threads"))
+
+
+@pytest.fixture
+def local_ray_cluster(monkeypatch):
+    """A Ray head on 127.0.0.1 only (`ray start --block`, stopped with its process group), with its own token and
+    a short temp dir (Ray's unix socket paths must stay under ~107 characters); yields its address."""
+    if importlib.util.find_spec("ray") is None:
+        pytest.skip("ray not installed (pip install 'scarlib[distributed]')")
+    ray_tmp = Path(tempfile.mkdtemp(prefix="sr"))
+    token = ray_tmp / "token"
+    token.write_text(secrets.token_hex(32))
+    log = ray_tmp / "head.log"
+    env = {
+        "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
+        "RAY_USAGE_STATS_ENABLED": "0",
+        "RAY_AUTH_TOKEN_PATH": str(token),
+    }
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ray = str(Path(sys.executable).with_name("ray"))
+    head = subprocess.Popen(
+        [
+            ray,
+            "start",
+            "--head",
+            "--block",
+            "--node-ip-address=127.0.0.1",
+            f"--port={port}",
+            "--num-cpus=2",
+            "--include-dashboard=false",
+            f"--temp-dir={ray_tmp}",
+        ],
+        stdout=log.open("w"),
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+        env={**os.environ, **env},
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while "Ray runtime started" not in log.read_text():  # the head takes connections only then
+            if head.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"the Ray head did not start:\n{log.read_text()[-2000:]}")
+            time.sleep(0.5)
+        yield f"127.0.0.1:{port}"
+    finally:
+        os.killpg(head.pid, signal.SIGTERM)
+        head.wait(timeout=60)
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_ray_actors_repeat_the_multiprocessing_run(tmp_path, local_ray_cluster):
+    """Two Ray actors on a local cluster collect what two worker processes collect: the same metrics, byte for
+    byte (same per-worker seeds, weights sent to the actors after every update, batches in worker order). The Ray
+    run is a ``scarlib-train`` process (Ray reads its token when it is imported), the cluster outlives it."""
+    Trainer(tiny_config(*WORKERS), tmp_path / "processes", command="test").run()
+    ray = [*WORKERS, "trainer.collector_backend=ray", f"trainer.ray_address={local_ray_cluster}"]
+    result = run_cli("scarlib-train", *TINY, *ray, f"hydra.run.dir={tmp_path / 'ray'}", timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert (tmp_path / "ray" / "metrics.csv").read_bytes() == (tmp_path / "processes" / "metrics.csv").read_bytes()
+    assert [int(r["frames"]) for r in _metrics(tmp_path / "ray")] == [40, 80, 120]
+    status = subprocess.run(
+        [str(Path(sys.executable).with_name("ray")), "status", f"--address={local_ray_cluster}"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert status.returncode == 0 and "0.0/2.0 CPU" in status.stdout, status.stdout[-2000:]  # actors released

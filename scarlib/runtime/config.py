@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import inspect
 from collections.abc import Sequence
 from typing import Any
@@ -51,6 +52,8 @@ RENAMED_KEYS = (
 ADDED_KEYS: tuple[tuple[str, Any], ...] = (
     ("model.linear", "widening"),  # the layer every MLP used before the option
     ("trainer.collector_workers", 1),  # collection in the trainer's process
+    ("trainer.collector_backend", "multiprocessing"),
+    ("trainer.ray_address", None),
     ("algorithm.lr_anneal_iterations", 0),  # a constant learning rate
     ("algorithm.lr_end", None),
     ("algorithm.average_from_iteration", None),  # DQN and VDN: the online network's weights
@@ -236,6 +239,8 @@ def validate_config(cfg: DictConfig) -> None:
             f"trainer.num_envs={t.num_envs} must be a multiple of trainer.collector_workers={t.collector_workers} "
             "(each worker steps the same number of environments)"
         )
+    if t.collector_backend == "ray" and importlib.util.find_spec("ray") is None:
+        raise ValueError("trainer.collector_backend=ray needs Ray: pip install 'scarlib[distributed]'")
     if t.frames_per_batch % t.num_envs:
         raise ValueError(
             f"trainer.frames_per_batch={t.frames_per_batch} must be a multiple of trainer.num_envs={t.num_envs}"

@@ -301,6 +301,10 @@ class TrainerConfig:
     # this process. With more, runs stay reproducible run to run but differ from a one-worker run, and a resume
     # restarts the workers' episodes (see the README).
     collector_workers: int = ranged(MISSING, 1)
+    # where more than one worker runs (scarlib.runtime.collection): multiprocessing (one process each, this
+    # machine) or ray (one Ray actor each, on the cluster at ray_address; ray also runs a single worker)
+    collector_backend: str = one_of(MISSING, "multiprocessing", "ray")
+    ray_address: str | None = MISSING  # collector_backend=ray: HOST:PORT or auto; null: a Ray started for the run
 
 
 @dataclass

@@ -6,7 +6,6 @@ It knows the :class:`~scarlib.algorithms.Algorithm` interface only and never bra
 from __future__ import annotations
 
 import errno
-import functools
 import json
 import logging
 import os
@@ -38,6 +37,7 @@ from scarlib.runtime.checkpoint import (
     storage_error,
     write_atomically,
 )
+from scarlib.runtime.collection import RayCollection, build_collector, seed_everything
 from scarlib.runtime.collector_state import CollectorStateError, pending_observation, restore_pending_observation
 from scarlib.runtime.config import build_algorithm, build_env, upgrade_config, validate_config
 from scarlib.runtime.evaluation import final_metrics, recorded, rollout
@@ -102,19 +102,6 @@ class TrainerCallback:
 
 class RunFinished(RuntimeError):
     """Resuming a run that already reached ``trainer.iterations``: nothing to do (the message says how to extend)."""
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-
-
-def _worker_env(task_cfg: Any, observation_cfg: Any, num_envs: int, seed: int, device: str) -> Any:
-    """A collector worker's environments, built in the worker process, whose random generators (the policy's
-    exploration draws from them) are seeded here: collection is reproducible run to run."""
-    seed_everything(seed)
-    return build_env(task_cfg, observation_cfg, num_envs, seed=seed, device=device)
 
 
 def versions() -> dict[str, str]:
@@ -239,34 +226,8 @@ class Trainer:
         return trainer
 
     # -- pieces ---------------------------------------------------------------------------------
-    def _collector(self, remaining_iterations: int) -> Collector | MultiSyncCollector:
-        """The collector: in this process, or ``trainer.collector_workers`` processes (TorchRL's
-        ``MultiSyncCollector``) each stepping its own ``num_envs / workers`` environments, seeded ``seed*1000+w``;
-        their batches are concatenated along the environment dimension in worker order."""
-        t = self.cfg.trainer
-        common = dict(
-            frames_per_batch=t.frames_per_batch,
-            total_frames=t.frames_per_batch * remaining_iterations,
-            device=self.cfg.device,
-            exploration_type=ExplorationType.RANDOM,
-            trust_policy=True,
-            auto_register_policy_transforms=False,  # feed-forward policies need no InitTracker
-        )
-        workers = int(t.collector_workers)
-        if workers == 1:
-            return Collector(self.env, self.algorithm.collection_policy, **common)
-        make = [
-            functools.partial(
-                _worker_env,
-                self.cfg.task,
-                self.cfg.observation,
-                t.num_envs // workers,
-                int(self.cfg.seed) * 1000 + w,
-                self.cfg.device,
-            )
-            for w in range(workers)
-        ]
-        return MultiSyncCollector(make, self.algorithm.collection_policy, cat_results=0, num_threads=1, **common)
+    def _collector(self, remaining_iterations: int) -> Collector | MultiSyncCollector | RayCollection:
+        return build_collector(self.cfg, self.env, self.algorithm.collection_policy, remaining_iterations)
 
     def evaluate(self) -> dict[str, float]:
         """Greedy policy on the fixed evaluation layouts (the eval env is re-seeded every time)."""
@@ -306,7 +267,7 @@ class Trainer:
         self.env.load_state_dict(state["env"])
         if state["carrier"] is not None and isinstance(collector, Collector):
             restore_pending_observation(collector, state["carrier"])
-        elif isinstance(collector, MultiSyncCollector):
+        elif isinstance(collector, (MultiSyncCollector, RayCollection)):
             log.warning(
                 "resuming with %d collector workers: their episodes restart (the metrics after the resume "
                 "are not those of an uninterrupted run)",

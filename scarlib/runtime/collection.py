@@ -1,0 +1,125 @@
+"""How a training run collects: in its own process, in worker processes, or in Ray actors.
+
+``trainer.collector_workers`` sets how many collectors step the run's ``num_envs`` environments (each steps
+``num_envs / workers`` of them, seeded ``seed * 1000 + w``) and ``trainer.collector_backend`` where they run:
+
+- one worker: TorchRL's :class:`~torchrl.collectors.Collector` in the trainer's process (the backend is not used);
+- ``multiprocessing``: TorchRL's :class:`~torchrl.collectors.MultiSyncCollector`, one process per worker;
+- ``ray``: TorchRL's :class:`~torchrl.collectors.distributed.RayCollector`, one Ray actor per worker, on the
+  cluster at ``trainer.ray_address`` (null: a Ray started for the run, or the one ``RAY_ADDRESS`` names).
+
+Every backend yields the same batch, the workers' ``[num_envs / W, T]`` batches concatenated along the
+environment dimension in worker order, and with the same seeds a Ray run repeats a ``multiprocessing`` run with
+as many workers exactly (tested).
+"""
+
+from __future__ import annotations
+
+import functools
+import random
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs import EnvBase, ExplorationType
+
+from scarlib.runtime.config import build_env
+
+#: ``trainer.collector_backend`` values.
+BACKENDS = ("multiprocessing", "ray")
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python's, NumPy's and torch's global generators."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def worker_env(task_cfg: Any, observation_cfg: Any, num_envs: int, seed: int, device: str) -> EnvBase:
+    """A collector worker's environments, built in the worker process, whose random generators (the policy's
+    exploration draws from them) are seeded here: collection is reproducible run to run."""
+    seed_everything(seed)
+    return build_env(task_cfg, observation_cfg, num_envs, seed=seed, device=device)
+
+
+class RayCollection:
+    """TorchRL's ``RayCollector`` (synchronous: every actor collects its share each iteration) whose batches are
+    laid out as the other backends': ``[W, B/W, T]`` concatenated to ``[B, T]``.
+
+    The Ray runtime is started only when none is running in this process; TorchRL's collector then shuts it
+    down with itself, and one that was running (a cluster the user connected to) stays up.
+
+    Example::
+
+        collection = RayCollection(makers, policy, address=None, frames_per_batch=800, total_frames=8000)
+        for batch in collection: ...          # [num_envs, T]
+        collection.shutdown()
+    """
+
+    def __init__(self, makers: list, policy: TensorDictModuleBase, address: str | None, **collector: Any) -> None:
+        try:
+            from torchrl.collectors.distributed import RayCollector
+        except ImportError as err:  # pragma: no cover - ray is in the dev and distributed installs
+            raise ValueError("trainer.collector_backend=ray needs Ray: pip install 'scarlib[distributed]'") from err
+        self.workers = len(makers)
+        self.collector = RayCollector(
+            makers,
+            policy,
+            num_collectors=self.workers,
+            sync=True,
+            # one CPU each and no GPU: on a CPU-only cluster TorchRL's default GPU share leaves actors unplaced
+            remote_configs={"num_cpus": 1, "num_gpus": 0},
+            ray_init_config={
+                "address": address,
+                "include_dashboard": False,
+                "log_to_driver": False,  # the actors' start-up prints stay in Ray's logs
+                "ignore_reinit_error": False,
+            },
+            collector_kwargs={"auto_register_policy_transforms": False},
+            **collector,
+        )
+
+    def __iter__(self) -> Iterator[TensorDictBase]:
+        for stacked in self.collector:
+            yield torch.cat(list(stacked.unbind(0)), 0)  # [W, B/W, T] -> [B, T], worker 0's envs first
+
+    def update_policy_weights_(self) -> None:
+        self.collector.update_policy_weights_()
+
+    def shutdown(self) -> None:
+        self.collector.shutdown()
+
+
+def build_collector(
+    cfg: Any, env: EnvBase, policy: TensorDictModuleBase, remaining_iterations: int
+) -> Collector | MultiSyncCollector | RayCollection:
+    """The run's collector (see the module docstring), for ``remaining_iterations`` iterations of
+    ``trainer.frames_per_batch`` frames; ``env`` is the trainer's own (used with one worker)."""
+    t = cfg.trainer
+    common: dict[str, Any] = dict(
+        frames_per_batch=t.frames_per_batch,
+        total_frames=t.frames_per_batch * remaining_iterations,
+        device=cfg.device,
+        exploration_type=ExplorationType.RANDOM,
+        trust_policy=True,
+    )
+    workers = int(t.collector_workers)
+    if workers == 1 and t.collector_backend != "ray":
+        # feed-forward policies need no InitTracker
+        return Collector(env, policy, auto_register_policy_transforms=False, **common)
+    makers = [
+        functools.partial(
+            worker_env, cfg.task, cfg.observation, t.num_envs // workers, int(cfg.seed) * 1000 + w, cfg.device
+        )
+        for w in range(workers)
+    ]
+    if t.collector_backend == "ray":
+        return RayCollection(makers, policy, t.ray_address, **common)
+    return MultiSyncCollector(
+        makers, policy, cat_results=0, num_threads=1, auto_register_policy_transforms=False, **common
+    )
