@@ -27,9 +27,12 @@ $(DEV): pyproject.toml $(LOCK) | $(VENV)/bin/python
 train: $(RUNTIME)
 	$(VENV)/bin/scarlib-train $(ARGS)
 
+# the fast tier on two pytest-xdist workers, then the slow tier serially (its kill/resume tests signal runs at set
+# moments, and its subprocess tests use both cores themselves)
 test: $(DEV)
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q -m "not slow" -n 2
+	$(VENV)/bin/python -m pytest -q -m slow
 
 test-fast: $(DEV)
 	$(VENV)/bin/python -m pytest -q -m "not slow" -n auto

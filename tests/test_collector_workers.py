@@ -39,12 +39,20 @@ def test_num_envs_must_split_evenly_across_workers():
         validate_config(tiny_config("trainer.collector_workers=2", "trainer.num_envs=3", "trainer.frames_per_batch=30"))
 
 
+@pytest.fixture(scope="module")
+def two_worker_run(tmp_path_factory) -> Path:
+    """A run collected by two worker processes (multiprocessing), shared by the tests that compare with it."""
+    run = tmp_path_factory.mktemp("two_workers") / "run"
+    Trainer(tiny_config(*WORKERS), run, command="test").run()
+    return run
+
+
 @pytest.mark.slow
-def test_two_workers_train_reproducibly(tmp_path):
+def test_two_workers_train_reproducibly(tmp_path, two_worker_run):
     """Each iteration gets frames_per_batch frames from both workers; the same config gives the same metrics,
     and the data differs from one worker's (the workers step their own, differently seeded envs)."""
-    runs = {}
-    for name, extra in (("a", WORKERS), ("b", WORKERS), ("one", [*WORKERS, "trainer.collector_workers=1"])):
+    runs = {"a": _metrics(two_worker_run)}
+    for name, extra in (("b", WORKERS), ("one", [*WORKERS, "trainer.collector_workers=1"])):
         Trainer(tiny_config(*extra), tmp_path / name, command="test").run()
         runs[name] = _metrics(tmp_path / name)
     assert [int(r["frames"]) for r in runs["a"]] == [40, 80, 120]
@@ -109,15 +117,14 @@ def local_ray_cluster(monkeypatch):
 
 
 @pytest.mark.slow
-def test_ray_actors_repeat_the_multiprocessing_run(tmp_path, local_ray_cluster):
+def test_ray_actors_repeat_the_multiprocessing_run(tmp_path, local_ray_cluster, two_worker_run):
     """Two Ray actors on a local cluster collect what two worker processes collect: the same metrics, byte for
     byte (same per-worker seeds, weights sent to the actors after every update, batches in worker order). The Ray
     run is a ``scarlib-train`` process (Ray reads its token when it is imported), the cluster outlives it."""
-    Trainer(tiny_config(*WORKERS), tmp_path / "processes", command="test").run()
     ray = [*WORKERS, "trainer.collector_backend=ray", f"trainer.ray_address={local_ray_cluster}"]
     result = run_cli("scarlib-train", *TINY, *ray, f"hydra.run.dir={tmp_path / 'ray'}", timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
-    assert (tmp_path / "ray" / "metrics.csv").read_bytes() == (tmp_path / "processes" / "metrics.csv").read_bytes()
+    assert (tmp_path / "ray" / "metrics.csv").read_bytes() == (two_worker_run / "metrics.csv").read_bytes()
     assert [int(r["frames"]) for r in _metrics(tmp_path / "ray")] == [40, 80, 120]
     status = subprocess.run(
         [str(Path(sys.executable).with_name("ray")), "status", f"--address={local_ray_cluster}"],
