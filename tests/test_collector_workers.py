@@ -60,6 +60,23 @@ def test_two_workers_train_reproducibly(tmp_path, two_worker_run):
     assert [r["reward_mean"] for r in runs["a"]] != [r["reward_mean"] for r in runs["one"]]
 
 
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray not installed")
+@pytest.mark.parametrize(
+    ("address", "message"),
+    [("127.0.0.1:1", "no Ray cluster answers there"), ("nowhere", r"allowed values: null, auto, HOST:PORT")],
+)
+def test_an_unreachable_ray_address_fails_before_any_work(tmp_path, address, message):
+    cfg = tiny_config("trainer.collector_backend=ray", f"trainer.ray_address={address}")
+    with pytest.raises(ValueError, match=rf"trainer.ray_address=.*{message}"):
+        Trainer(cfg, tmp_path / "run", command="test")
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_ray_address_without_the_ray_backend_is_refused():
+    with pytest.raises(ValueError, match=r"trainer.ray_address=HEAD:6379 is used only with trainer.collector_backend"):
+        validate_config(tiny_config("trainer.ray_address=HEAD:6379"))
+
+
 def test_an_unknown_backend_names_the_allowed_values():
     with pytest.raises(ValueError, match=r"trainer.collector_backend.*multiprocessing.*ray"):
         validate_config(tiny_config("trainer.collector_backend=threads"))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import inspect
+import socket
 from collections.abc import Sequence
 from typing import Any
 
@@ -215,6 +216,23 @@ def check_constructor_keys(node: DictConfig, key: str) -> None:
             raise ValueError(f"{key}.{name}={value!r} is not valid; allowed values: a {expected.__name__}")
 
 
+def check_ray_address(address: str | None, timeout_s: float = 5.0) -> None:
+    """Fail naming ``trainer.ray_address`` unless it is null, ``auto`` or a ``HOST:PORT`` that takes connections
+    (Ray itself would retry an unreachable address for minutes)."""
+    if address is None or address == "auto":
+        return
+    host, sep, port = str(address).rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise ValueError(f"trainer.ray_address={address!r} is not valid; allowed values: null, auto, HOST:PORT")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as err:
+        raise ValueError(
+            f"trainer.ray_address={address}: no Ray cluster answers there ({err.strerror or err}); start one with "
+            "`ray start --head --port=PORT`, or set trainer.ray_address=null for a Ray started for the run"
+        ) from None
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Every value against its schema's domain, then checks that span groups, before any work starts."""
     check_required(
@@ -239,8 +257,15 @@ def validate_config(cfg: DictConfig) -> None:
             f"trainer.num_envs={t.num_envs} must be a multiple of trainer.collector_workers={t.collector_workers} "
             "(each worker steps the same number of environments)"
         )
-    if t.collector_backend == "ray" and importlib.util.find_spec("ray") is None:
-        raise ValueError("trainer.collector_backend=ray needs Ray: pip install 'scarlib[distributed]'")
+    if t.collector_backend == "ray":
+        if importlib.util.find_spec("ray") is None:
+            raise ValueError("trainer.collector_backend=ray needs Ray: pip install 'scarlib[distributed]'")
+        check_ray_address(t.ray_address)
+    elif t.ray_address is not None:
+        raise ValueError(
+            f"trainer.ray_address={t.ray_address} is used only with trainer.collector_backend=ray "
+            f"(got collector_backend={t.collector_backend}); set both, or leave ray_address null"
+        )
     if t.frames_per_batch % t.num_envs:
         raise ValueError(
             f"trainer.frames_per_batch={t.frames_per_batch} must be a multiple of trainer.num_envs={t.num_envs}"
