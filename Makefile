@@ -32,7 +32,7 @@ train: $(RUNTIME)
 test: $(DEV)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/python -m pytest -q -m "not slow" -n 2
-	$(VENV)/bin/python -m pytest -q -m slow
+	$(VENV)/bin/python -m pytest -q -m slow --durations=12
 
 test-fast: $(DEV)
 	$(VENV)/bin/python -m pytest -q -m "not slow" -n auto

@@ -143,10 +143,14 @@ def test_ray_actors_repeat_the_multiprocessing_run(tmp_path, local_ray_cluster, 
     assert result.returncode == 0, result.stderr[-3000:]
     assert (tmp_path / "ray" / "metrics.csv").read_bytes() == (two_worker_run / "metrics.csv").read_bytes()
     assert [int(r["frames"]) for r in _metrics(tmp_path / "ray")] == [40, 80, 120]
-    status = subprocess.run(
-        [str(Path(sys.executable).with_name("ray")), "status", f"--address={local_ray_cluster}"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert status.returncode == 0 and "0.0/2.0 CPU" in status.stdout, status.stdout[-2000:]  # actors released
+    # the actors are released: the cluster's CPUs free again (its status report lags by a few seconds)
+    deadline, status = time.monotonic() + 90, ""
+    while "0.0/2.0 CPU" not in status and time.monotonic() < deadline:
+        time.sleep(2)
+        status = subprocess.run(
+            [str(Path(sys.executable).with_name("ray")), "status", f"--address={local_ray_cluster}"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        ).stdout
+    assert "0.0/2.0 CPU" in status, status[-2000:]
