@@ -148,7 +148,7 @@ class Algorithm(ABC):
         lr_end: float | None,
         lr_anneal_iterations: int,
         gamma: float,
-        shaped_components: Sequence[str] = (),
+        shaped_components: Sequence[str],
         device: str = "cpu",
         max_updates_per_iteration: int | None = None,
     ) -> None:

@@ -18,111 +18,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import secrets
 import shutil
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-BIN = Path(sys.executable).parent
+from scarlib.runtime.loopback_ray import BIN, LoopbackRayCluster
+
 LAUNCHERS = {
     "basic": [],
     "joblib": ["hydra/launcher=scarlib_joblib", "hydra.launcher.n_jobs=2"],
     "ray": ["hydra/launcher=scarlib_ray_cluster"],  # + hydra.launcher.ray.init.address=127.0.0.1:PORT
     "submitit_local": ["hydra/launcher=scarlib_submitit_local"],
 }
-
-
-def loopback_ray_env(tmp: Path) -> dict[str, str]:
-    """Environment for `ray start` and the sweep's driver: loopback only, no usage report, a private token."""
-    token = tmp / "ray_auth_token"
-    if not token.exists():
-        token.write_text(secrets.token_hex(32))
-        token.chmod(0o600)
-    return {
-        **os.environ,
-        # Ray replaces 127.0.0.1 by the host's routable address unless it believes clusters are off: this keeps
-        # every Ray service (GCS, raylet, object manager, agents) bound to 127.0.0.1.
-        "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
-        "RAY_USAGE_STATS_ENABLED": "0",
-        "RAY_AUTH_TOKEN_PATH": str(token),
-        "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0",  # a local test cluster: SIGTERM tears it down at once
-    }
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class LoopbackRayCluster:
-    """A single-node Ray cluster on 127.0.0.1 (`ray start --head --block`), stopped by its own process group."""
-
-    def __init__(self, tmp: Path, num_cpus: int):
-        self.tmp, self.num_cpus = tmp, num_cpus
-        self.port = free_port()
-        self.address = f"127.0.0.1:{self.port}"
-        self.env = loopback_ray_env(tmp)
-        self.proc: subprocess.Popen | None = None
-
-    def start(self, timeout: float = 120.0) -> None:
-        cmd = [
-            str(BIN / "ray"),
-            "start",
-            "--head",
-            "--block",
-            "--node-ip-address=127.0.0.1",
-            f"--port={self.port}",
-            f"--num-cpus={self.num_cpus}",
-            "--num-gpus=0",
-            "--include-dashboard=false",
-            "--disable-usage-stats",
-            "--dashboard-host=127.0.0.1",
-            f"--ray-client-server-port={free_port()}",
-            "--object-store-memory=100000000",
-            f"--temp-dir={self.tmp / 'ray_session'}",
-        ]
-        self.log = open(self.tmp / "ray_start.log", "w")
-        self.proc = subprocess.Popen(
-            cmd, env=self.env, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True
-        )
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(
-                    f"ray start exited with {self.proc.returncode}: {(self.tmp / 'ray_start.log').read_text()[-2000:]}"
-                )
-            if "Ray runtime started" in (self.tmp / "ray_start.log").read_text():
-                return
-            time.sleep(0.5)
-        raise RuntimeError("ray start did not come up in time")
-
-    def stop(self) -> None:
-        if self.proc is None:
-            return
-        for sig, wait in ((signal.SIGTERM, 20), (signal.SIGKILL, 5)):
-            try:
-                os.killpg(self.proc.pid, sig)
-            except ProcessLookupError:
-                break
-            try:
-                self.proc.wait(timeout=wait)
-            except subprocess.TimeoutExpired:
-                continue
-            # `ray start --block` took its services down; make sure nothing of its group is left
-            time.sleep(1)
-            try:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            break
-        self.log.close()
-        self.proc = None
 
 
 def train_command() -> list[str]:

@@ -396,8 +396,9 @@ def test_shaped_reward_is_the_potential_difference_and_telescopes(algorithm):
     )
     # the reset state's component is the task's value at that state (the potential of the first step)
     reset = env.reset()
-    weight = cfg.task.leader_distance_weight
-    torch.testing.assert_close(reset[AGENTS, "info", key][..., 0], -weight * env.task.leader_distance(env.state))
+    pos, n = env.state.positions, env.n_agents  # the leader is the device after the followers
+    by_hand = -cfg.task.leader_distance_weight * (pos[:, :n] - pos[:, n : n + 1]).pow(2).sum(-1).sqrt()
+    torch.testing.assert_close(reset[AGENTS, "info", key][..., 0], by_hand)
     torch.manual_seed(1)
     batch = env.rollout(
         2 * length, algo.collection_policy, break_when_any_done=False, auto_reset=False, tensordict=reset

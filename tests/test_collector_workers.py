@@ -4,11 +4,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
-import os
-import secrets
 import shutil
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -84,53 +80,22 @@ def test_an_unknown_backend_names_the_allowed_values():
 
 @pytest.fixture
 def local_ray_cluster(monkeypatch):
-    """A Ray head on 127.0.0.1 only (`ray start --block`, stopped with its process group), with its own token and
-    a short temp dir (Ray's unix socket paths must stay under ~107 characters); yields its address."""
+    """A Ray head on 127.0.0.1 only (:class:`LoopbackRayCluster`: its own token, a short temp dir, stopped with its
+    process group); yields its address, with the cluster's environment set for the commands the test runs."""
     if importlib.util.find_spec("ray") is None:
         pytest.skip("ray not installed (pip install 'scarlib[distributed]')")
-    ray_tmp = Path(tempfile.mkdtemp(prefix="sr"))
-    token = ray_tmp / "token"
-    token.write_text(secrets.token_hex(32))
-    log = ray_tmp / "head.log"
-    env = {
-        "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
-        "RAY_USAGE_STATS_ENABLED": "0",
-        "RAY_AUTH_TOKEN_PATH": str(token),
-    }
-    for key, value in env.items():
+    from scarlib.runtime.loopback_ray import LoopbackRayCluster
+
+    tmp = Path(tempfile.mkdtemp(prefix="sr"))  # short: Ray's unix socket paths must stay under ~107 characters
+    cluster = LoopbackRayCluster(tmp, num_cpus=2)
+    for key, value in cluster.env.items():
         monkeypatch.setenv(key, value)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    ray = str(Path(sys.executable).with_name("ray"))
-    head = subprocess.Popen(
-        [
-            ray,
-            "start",
-            "--head",
-            "--block",
-            "--node-ip-address=127.0.0.1",
-            f"--port={port}",
-            "--num-cpus=2",
-            "--include-dashboard=false",
-            f"--temp-dir={ray_tmp}",
-        ],
-        stdout=log.open("w"),
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-        env={**os.environ, **env},
-    )
     try:
-        deadline = time.monotonic() + 120
-        while "Ray runtime started" not in log.read_text():  # the head takes connections only then
-            if head.poll() is not None or time.monotonic() > deadline:
-                pytest.fail(f"the Ray head did not start:\n{log.read_text()[-2000:]}")
-            time.sleep(0.5)
-        yield f"127.0.0.1:{port}"
+        cluster.start()
+        yield cluster.address
     finally:
-        os.killpg(head.pid, signal.SIGTERM)
-        head.wait(timeout=60)
-        shutil.rmtree(ray_tmp, ignore_errors=True)
+        cluster.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 @pytest.mark.slow

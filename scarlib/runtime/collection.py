@@ -29,9 +29,6 @@ from torchrl.envs import EnvBase, ExplorationType
 
 from scarlib.runtime.config import build_env
 
-#: ``trainer.collector_backend`` values.
-BACKENDS = ("multiprocessing", "ray")
-
 
 def seed_everything(seed: int) -> None:
     """Seed Python's, NumPy's and torch's global generators."""
@@ -62,15 +59,12 @@ class RayCollection:
     """
 
     def __init__(self, makers: list, policy: TensorDictModuleBase, address: str | None, **collector: Any) -> None:
-        try:
-            from torchrl.collectors.distributed import RayCollector
-        except ImportError as err:  # pragma: no cover - ray is in the dev and distributed installs
-            raise ValueError("trainer.collector_backend=ray needs Ray: pip install 'scarlib[distributed]'") from err
-        self.workers = len(makers)
+        from torchrl.collectors.distributed import RayCollector  # validate_config names the extra if Ray is missing
+
         self.collector = RayCollector(
             makers,
             policy,
-            num_collectors=self.workers,
+            num_collectors=len(makers),
             sync=True,
             # one CPU each and no GPU: on a CPU-only cluster TorchRL's default GPU share leaves actors unplaced
             remote_configs={"num_cpus": 1, "num_gpus": 0},
@@ -78,7 +72,6 @@ class RayCollection:
                 "address": address,
                 "include_dashboard": False,
                 "log_to_driver": False,  # the actors' start-up prints stay in Ray's logs
-                "ignore_reinit_error": False,
             },
             collector_kwargs={"auto_register_policy_transforms": False},
             **collector,
