@@ -24,7 +24,7 @@ from torch import nn
 from torchrl.data import ReplayBuffer, TensorSpec
 from torchrl.modules import MultiAgentMLP
 
-from scarlib.algorithms.layers import Linear
+from scarlib.algorithms.layers import FusedMultiAgentMLP, Linear
 from scarlib.runtime.process import stop_point
 
 AGENTS = "agents"
@@ -80,8 +80,13 @@ def require_positive(**values: float) -> None:
             raise ValueError(f"algorithm.{key} must be > 0 (got {value})")
 
 
-#: ``model.linear``: the layer class of every MLP (see :mod:`scarlib.algorithms.layers` for when widening helps).
-LINEAR_LAYERS = {"torch": nn.Linear, "widening": Linear}
+#: ``model.linear``: how every MLP computes its layers, as (multi-agent network, layer class); see
+#: :mod:`scarlib.algorithms.layers` for when widening or fused helps.
+LINEAR_LAYERS: dict[str, tuple[type[MultiAgentMLP], type[nn.Module]]] = {
+    "torch": (MultiAgentMLP, nn.Linear),
+    "widening": (MultiAgentMLP, Linear),
+    "fused": (FusedMultiAgentMLP, nn.Linear),
+}
 
 
 def make_mlp(
@@ -92,7 +97,8 @@ def make_mlp(
     centralized: bool = False,
 ) -> MultiAgentMLP:
     """A MultiAgentMLP: ``share_params`` is the CTDE (one shared net) vs DTDE (one net per agent) switch."""
-    return MultiAgentMLP(
+    network, layer = choose("model.linear", model["linear"], LINEAR_LAYERS)
+    return network(
         n_agent_inputs=env.obs_size,
         n_agent_outputs=n_outputs,
         n_agents=env.n_agents,
@@ -101,7 +107,7 @@ def make_mlp(
         depth=len(model["hidden"]),
         num_cells=list(model["hidden"]),
         activation_class=choose("model.activation", model["activation"], ACTIVATIONS),
-        layer_class=choose("model.linear", model["linear"], LINEAR_LAYERS),
+        layer_class=layer,
     )
 
 

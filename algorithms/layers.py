@@ -1,18 +1,28 @@
-"""Layers for the MLPs: an ``nn.Linear`` whose weight gradient is computed in the faster GEMM layout, and the
-dueling head of a Q-network (:class:`DuelingHead`).
+"""Layers for the MLPs: an ``nn.Linear`` whose weight gradient is computed in the faster GEMM layout
+(:class:`Linear`), a whole ReLU/tanh MLP computed block by block while its activations stay in cache
+(:class:`FusedMLP`), and the dueling head of a Q-network (:class:`DuelingHead`).
 
-Why: for ``out = x @ W.T`` autograd computes ``dW = grad.T @ x`` so that ``dW`` has ``W``'s memory layout. When
-the layer widens (``in_features < out_features``, e.g. a 10-dim observation into 256 units) and the batch is
+Why ``Linear``: for ``out = x @ W.T`` autograd computes ``dW = grad.T @ x`` so that ``dW`` has ``W``'s memory layout.
+When the layer widens (``in_features < out_features``, e.g. a 10-dim observation into 256 units) and the batch is
 long (20,000 agent samples), MKL runs that product 3-5x slower than the equal ``(x.T @ grad).T`` on the 2-core
 AVX2 machines we target; at BenchMARL's batch settings this one product cost ~8% of a DQN update. The result
 is the same up to float rounding order.
+
+Why ``FusedMLP``: layer by layer, every 20,000 x 256 activation and gradient (20 MB, beyond the L2 and most of the
+L3) is written to memory and read back by the next op, and the thin layers (10 inputs, 9 outputs) run at a
+fraction of the GEMM rate because they only move memory. Walking the layers one block of rows at a time keeps a
+block's activations in the L2 between the products, the bias and the activation, and no full-size gradient of a
+hidden layer is ever materialised.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torchrl.modules import MLP, MultiAgentMLP
 
 
 class _WideningAffine(torch.autograd.Function):
@@ -58,6 +68,152 @@ class Linear(nn.Linear):
             out = _WideningAffine.apply(x.reshape(-1, self.in_features), self.weight, self.bias)
             return out.view(*x.shape[:-1], self.out_features)
         return F.linear(x, self.weight, self.bias)
+
+
+#: Rows per block of :class:`FusedMLP`: a block's 256-wide activations (1 MiB at 1,024 rows) fit one core's L2.
+BLOCK_ROWS = 1024
+#: The activations :class:`FusedMLP` computes in place, and their backward from the saved output.
+FUSED_ACTIVATIONS: dict[type[nn.Module], tuple[str, Any, Any]] = {
+    nn.ReLU: ("relu", torch.relu_, lambda grad, out: torch.ops.aten.threshold_backward(grad, out, 0)),
+    nn.Tanh: ("tanh", torch.tanh_, torch.ops.aten.tanh_backward),
+}
+_BY_NAME = {name: (forward, backward) for name, forward, backward in FUSED_ACTIVATIONS.values()}
+
+
+def _blocked_forward(x: torch.Tensor, activation: str, weights, biases) -> list[torch.Tensor]:
+    """Every layer's output ``[M, out_i]`` (hidden ones activated), computed one block of rows at a time."""
+    act = _BY_NAME[activation][0]
+    outs = [x.new_empty(x.shape[0], w.shape[0]) for w in weights]
+    last = len(weights) - 1
+    for start in range(0, x.shape[0], BLOCK_ROWS):
+        rows = slice(start, start + BLOCK_ROWS)
+        inp = x[rows]
+        for i, (weight, bias) in enumerate(zip(weights, biases, strict=True)):
+            out = outs[i][rows]
+            torch.addmm(bias, inp, weight.t(), out=out)
+            if i < last:
+                act(out)
+            inp = out
+    return outs
+
+
+class _FusedMLPFunction(torch.autograd.Function):
+    """``FusedMLP``'s forward and backward over 2-D ``x``; saves ``x`` and the hidden outputs, as autograd would."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, activation: str, *weights_and_biases: torch.Tensor) -> torch.Tensor:
+        weights, biases = weights_and_biases[0::2], weights_and_biases[1::2]
+        outs = _blocked_forward(x, activation, weights, biases)
+        ctx.activation, ctx.depth = activation, len(weights)
+        ctx.save_for_backward(x, *weights, *outs[:-1])
+        return outs[-1]
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        saved = ctx.saved_tensors
+        depth = ctx.depth
+        x, weights, hidden = saved[0], saved[1 : 1 + depth], saved[1 + depth :]
+        act_backward = _BY_NAME[ctx.activation][1]
+        # A widening layer's weight gradient is accumulated transposed: (x.T @ grad) is the fast GEMM layout.
+        widening = [w.shape[1] < w.shape[0] for w in weights]
+        grad_w = [x.new_zeros(w.shape[::-1] if wide else w.shape) for w, wide in zip(weights, widening, strict=True)]
+        grad_b = [x.new_zeros(w.shape[0]) for w in weights]
+        grad_x = x.new_empty(x.shape) if ctx.needs_input_grad[0] else None
+        grad = grad.contiguous()
+        for start in range(0, x.shape[0], BLOCK_ROWS):
+            rows = slice(start, start + BLOCK_ROWS)
+            g = grad[rows]
+            for i in range(depth - 1, -1, -1):
+                inp = hidden[i - 1][rows] if i > 0 else x[rows]
+                if widening[i]:
+                    grad_w[i].addmm_(inp.t(), g)
+                else:
+                    grad_w[i].addmm_(g.t(), inp)
+                grad_b[i].add_(g.sum(0))
+                if i > 0:
+                    g = act_backward(g.mm(weights[i]), inp)
+                elif grad_x is not None:
+                    torch.mm(g, weights[0], out=grad_x[rows])
+        grads: list[torch.Tensor | None] = [grad_x, None]
+        for i, wide in enumerate(widening):
+            grads += [grad_w[i].t() if wide else grad_w[i], grad_b[i]]
+        return tuple(grads)
+
+
+class FusedMLP(MLP):
+    """TorchRL's ``MLP`` (same layers, same parameters and state dict) computed as one blocked pass on CPU.
+
+    Needs ``nn.Linear`` layers with biases and a ReLU or tanh activation between them. Results equal the
+    layer-by-layer ones up to float rounding order (the weight gradients are summed block by block). Off the
+    CPU, under ``torch.compile``/``torch.export`` or ``vmap`` (per-agent networks) it runs layer by layer.
+
+    Example::
+
+        net = FusedMLP(in_features=10, out_features=9, num_cells=[256, 256], activation_class=nn.ReLU)
+        net(torch.randn(20_000, 10)).sum().backward()   # the gradients MLP would give
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        layers = list(self)
+        linears, activations = layers[0::2], layers[1::2]
+        kinds = {type(a) for a in activations}
+        if (
+            len(layers) % 2 != 1
+            or any(type(lin) is not nn.Linear or lin.bias is None for lin in linears)
+            or len(kinds) > 1
+            or not kinds <= FUSED_ACTIVATIONS.keys()
+        ):
+            allowed = sorted(name for name, _, _ in FUSED_ACTIVATIONS.values())
+            got = sorted({type(layer).__name__ for layer in activations}) or ["none"]
+            raise ValueError(
+                f"model.linear='fused' needs biased linear layers and one activation of {allowed} (got {got})"
+            )
+        self._linears = linears
+        self._activation = FUSED_ACTIVATIONS[kinds.pop()][0] if kinds else "relu"
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        x = torch.cat(inputs, -1) if len(inputs) > 1 else inputs[0]
+        if (
+            x.device.type != "cpu"
+            or torch.compiler.is_compiling()
+            or torch.compiler.is_exporting()
+            or torch._C._functorch.is_batchedtensor(x)
+        ):
+            return super().forward(x)
+        flat = x.reshape(-1, x.shape[-1])
+        weights = [lin.weight for lin in self._linears]
+        biases = [lin.bias for lin in self._linears]
+        if torch.is_grad_enabled():
+            params = [p for pair in zip(weights, biases, strict=True) for p in pair]
+            out = _FusedMLPFunction.apply(flat, self._activation, *params)
+        else:
+            out = _blocked_forward(flat, self._activation, weights, biases)[-1]
+        return out.view(*x.shape[:-1], out.shape[-1])
+
+
+class FusedMultiAgentMLP(MultiAgentMLP):
+    """TorchRL's ``MultiAgentMLP`` whose network is a :class:`FusedMLP` (``model.linear=fused``).
+
+    Example::
+
+        net = FusedMultiAgentMLP(n_agent_inputs=10, n_agent_outputs=9, n_agents=50, centralized=False,
+                                 share_params=True, num_cells=[256, 256], activation_class=nn.ReLU)
+    """
+
+    def _build_single_net(self, *, device, **kwargs):
+        n_inputs = self.n_agent_inputs
+        if self.centralized and n_inputs is not None:
+            n_inputs = n_inputs * self.n_agents
+        return FusedMLP(
+            in_features=n_inputs,
+            out_features=self.n_agent_outputs,
+            depth=self.depth,
+            num_cells=self.num_cells,
+            activation_class=self.activation_class,
+            device=device,
+            **kwargs,
+        )
 
 
 def dueling_q_values(out: torch.Tensor) -> torch.Tensor:

@@ -173,7 +173,8 @@ class PPO(Algorithm):
             self.loss.value_estimator(
                 batch, params=self.loss.critic_network_params, target_params=self.loss.target_critic_network_params
             )
-            self._entropy = float(self.actor.get_dist(batch).entropy().mean())
+            # The behaviour policy's logits came with the batch: no second forward pass over every frame.
+            self._entropy = float(torch.distributions.Categorical(logits=batch.get(LOGITS)).entropy().mean())
         frames = batch.select(*MINIBATCH_KEYS).reshape(-1).detach()
         if self.buffer is None or frames.numel() != self._frames:
             self._frames = frames.numel()

@@ -234,7 +234,38 @@ def test_linear_layer_matches_torch_linear_values_and_gradients(in_features, out
         assert p.grad.is_contiguous()
 
 
-@pytest.mark.parametrize("linear", ["torch", "widening"])
+@pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh])
+def test_fused_mlp_matches_layer_by_layer_values_and_gradients(activation):
+    """Several row blocks plus a partial one, a widening first layer, a narrowing last one, an input gradient:
+    the blocked pass against TorchRL's MLP with the same parameters (float64, so only rounding order differs)."""
+    from torchrl.modules import MLP
+
+    from scarlib.algorithms.layers import BLOCK_ROWS, FusedMLP
+
+    torch.manual_seed(0)
+    shape = dict(in_features=10, out_features=9, num_cells=[48, 300], activation_class=activation)
+    reference, fused = MLP(**shape).double(), FusedMLP(**shape).double()
+    fused.load_state_dict(reference.state_dict())  # the same parameter names: checkpoints carry over
+    x = torch.randn(2 * BLOCK_ROWS + 37, 2, 10, dtype=torch.double, requires_grad=True)
+    weights = torch.randn(2 * BLOCK_ROWS + 37, 2, 9, dtype=torch.double)
+    grads = {}
+    for name, net in (("reference", reference), ("fused", fused)):
+        out = net(x)
+        grads[name] = (out, *torch.autograd.grad((out * weights).sum(), [x, *net.parameters()]))
+    for ours, theirs in zip(grads["fused"], grads["reference"], strict=True):
+        torch.testing.assert_close(ours, theirs)
+    with torch.no_grad():  # the blocked forward without autograd (target networks, acting)
+        torch.testing.assert_close(fused(x), reference(x))
+
+
+def test_fused_mlp_refuses_an_activation_it_cannot_fuse():
+    from scarlib.algorithms.layers import FusedMLP
+
+    with pytest.raises(ValueError, match=r"model.linear='fused'.*\['relu', 'tanh'\]"):
+        FusedMLP(in_features=4, out_features=2, num_cells=[8], activation_class=torch.nn.GELU)
+
+
+@pytest.mark.parametrize("linear", ["torch", "widening", "fused"])
 @pytest.mark.parametrize("share_params", [True, False])
 def test_mlp_gradients_match_a_plain_torch_mlp(share_params, linear):
     """make_mlp's nets (ctde: one net; dtde: vmapped per-agent nets) against nn.Sequential references."""

@@ -286,8 +286,10 @@ def test_matmul_flop_counter_counts_forward_and_backward_products():
     assert counter.flop == 0
 
 
-def test_bench_train_counts_the_update_flops_of_an_iteration():
-    """Double DQN, MLP 10-64-64-8: per sample 3 forwards (online, online on next, target) and one backward."""
+@pytest.mark.parametrize("linear", ["torch", "fused"])
+def test_bench_train_counts_the_update_flops_of_an_iteration(linear):
+    """Double DQN, MLP 10-64-64-8: per sample 3 forwards (online, online on next, target) and one backward,
+    whether autograd runs the layers or the fused MLP accumulates its weight gradients in place."""
     from scarlib.runtime.bench import bench_train
 
     forward = 2 * (10 * 64 + 64 * 64 + 64 * 8)
@@ -305,6 +307,7 @@ def test_bench_train_counts_the_update_flops_of_an_iteration():
             "algorithm.minibatch_size=16",
             f"algorithm.updates_per_iteration={steps}",
             "algorithm.double_dqn=true",
+            f"model.linear={linear}",
         ],
     )
     expected = steps * frames * n_agents * (3 * forward + backward)

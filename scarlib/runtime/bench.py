@@ -212,9 +212,11 @@ def bench_train(
 
 
 class _TrainProbe(TrainerCallback):
-    """Trainer callback of ``bench_train``: each iteration's timings, and the matmul FLOPs of the first update
-    (an iteration the timing leaves out: counting slows the ops it sees). Every iteration runs the same number of
-    optimizer steps on equally sized minibatches, so that count is the per-iteration figure."""
+    """Trainer callback of ``bench_train``: each iteration's timings, and the matmul FLOPs of the first training
+    phase (the span ``train_s`` times: the algorithm's processing of the batch and its optimizer steps), in an
+    iteration the timing leaves out: counting slows the ops it sees. Every iteration processes an equal batch and
+    runs the same number of optimizer steps on equally sized minibatches, so that count is the per-iteration
+    figure."""
 
     def __init__(self, count_flop: bool) -> None:
         self.timings: list[dict[str, float]] = []
@@ -259,8 +261,8 @@ class MatmulFlopCounter(TorchDispatchMode):
         return out
 
 
-_MATMULS = (torch.ops.aten.mm, torch.ops.aten.addmm, torch.ops.aten.bmm, torch.ops.aten.baddbmm)
-_WITH_BIAS = (torch.ops.aten.addmm, torch.ops.aten.baddbmm)
+_WITH_BIAS = (torch.ops.aten.addmm, torch.ops.aten.addmm_, torch.ops.aten.baddbmm, torch.ops.aten.baddbmm_)
+_MATMULS = (torch.ops.aten.mm, torch.ops.aten.bmm, *_WITH_BIAS)
 
 
 def matmul_gflops(size: int = 2048, repeats: int = 5) -> float:

@@ -193,9 +193,10 @@ class ModelConfig:
     hidden: list[int] = ranged(MISSING, low=1)  # each layer's width
     activation: str = one_of(MISSING, *ACTIVATION_NAMES)
     input_size: int | None = ranged(MISSING, 1)  # None: taken from the observation spec
-    # "widening": scarlib.algorithms.layers.Linear (a faster weight gradient for widening layers on some CPUs;
-    # same results up to float rounding order); "torch": nn.Linear
-    linear: str = one_of(MISSING, "torch", "widening")
+    # "torch": nn.Linear layer by layer; "widening": scarlib.algorithms.layers.Linear (a faster weight gradient for
+    # widening layers on some CPUs); "fused": scarlib.algorithms.layers.FusedMLP (the whole ReLU/tanh MLP one
+    # cache-sized block of rows at a time, on CPU). Same results up to float rounding order.
+    linear: str = one_of(MISSING, "torch", "widening", "fused")
 
 
 @dataclass

@@ -62,7 +62,8 @@ RESUMABLE_KEYS = ("trainer.iterations", "progress")
 class TrainerCallback:
     """A hook into the training loop; override what you need. ``columns`` are the metrics it adds to each row.
 
-    Order within an iteration: ``on_update_start`` → the algorithm's update → ``on_update_end`` →
+    Order within an iteration: ``on_update_start`` → the training phase (the algorithm's ``process``, ``update``
+    and ``end_iteration``: what ``train_s`` times) → ``on_update_end`` →
     ``on_iteration_end`` (may add ``columns`` to the row) → evaluation, ``on_evaluation`` → sinks and
     ``timings.csv`` written → ``on_iteration_logged``. A callback with state returns it from ``state_dict`` (saved
     in checkpoints under its class name, restored on resume).
@@ -79,10 +80,10 @@ class TrainerCallback:
     columns: tuple[str, ...] = ()
 
     def on_update_start(self, trainer: Trainer) -> None:
-        """Before the algorithm's optimizer steps of an iteration."""
+        """Before the training phase of an iteration (the algorithm's ``process`` of the batch, then its updates)."""
 
     def on_update_end(self, trainer: Trainer) -> None:
-        """After the algorithm's optimizer steps of an iteration."""
+        """After the training phase of an iteration (the optimizer steps and ``end_iteration``)."""
 
     def on_iteration_end(self, trainer: Trainer, row: dict[str, Any]) -> None:
         """After the update, before the iteration's evaluation; may add its ``columns`` to ``row``."""
@@ -432,9 +433,9 @@ class Trainer:
                 self.iteration += 1
                 self.frames += batch.numel()
                 t0 = time.perf_counter()
-                self.algorithm.process(batch)
                 for cb in self.callbacks:
                     cb.on_update_start(self)
+                self.algorithm.process(batch)
                 try:
                     losses = self.algorithm.update()
                 except NumericError as err:
@@ -444,9 +445,9 @@ class Trainer:
                 except (RuntimeError, ValueError) as err:
                     self._raise_if_non_finite(collector, err, "the update")
                     raise
+                self.algorithm.end_iteration()
                 for cb in self.callbacks:
                     cb.on_update_end(self)
-                self.algorithm.end_iteration()
                 train_s = time.perf_counter() - t0
                 collector.update_policy_weights_()
                 nxt = batch.get("next")
