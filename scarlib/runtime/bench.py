@@ -169,6 +169,9 @@ def bench_train(
     except Exception as err:  # noqa: BLE001 - Hydra/OmegaConf composition errors have many types
         raise BenchArgumentError(_config_error(err)) from err
     probe = _TrainProbe(count_flop=iterations > 1)
+    # The peak is measured before and after the run and the higher one kept: a machine whose clock drifts
+    # (shared hosts, turbo) is judged against its best, not flattered by a slow moment.
+    peak_before = matmul_gflops() if iterations > 1 else 0.0
     with tempfile.TemporaryDirectory() as tmp:
         try:
             trainer = Trainer(cfg, Path(tmp), command="scarlib-bench train", callbacks=[probe])
@@ -198,7 +201,7 @@ def bench_train(
         "train_s": train_s,
     }
     if flop_counter is not None:
-        peak = matmul_gflops()
+        peak = max(peak_before, matmul_gflops())
         # Roofline: even at the machine's peak matmul rate the updates take flop / peak seconds.
         ceiling_s = len(body) * flop_counter.flop / (peak * 1e9) + collect_s
         result.update(
