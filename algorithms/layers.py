@@ -72,17 +72,16 @@ class Linear(nn.Linear):
 
 #: Rows per block of :class:`FusedMLP`: a block's 256-wide activations (1 MiB at 1,024 rows) fit one core's L2.
 BLOCK_ROWS = 1024
-#: The activations :class:`FusedMLP` computes in place, and their backward from the saved output.
+#: The activations :class:`FusedMLP` computes: (``model.activation`` name, in-place forward, backward from the
+#: saved output).
 FUSED_ACTIVATIONS: dict[type[nn.Module], tuple[str, Any, Any]] = {
     nn.ReLU: ("relu", torch.relu_, lambda grad, out: torch.ops.aten.threshold_backward(grad, out, 0)),
     nn.Tanh: ("tanh", torch.tanh_, torch.ops.aten.tanh_backward),
 }
-_BY_NAME = {name: (forward, backward) for name, forward, backward in FUSED_ACTIVATIONS.values()}
 
 
-def _blocked_forward(x: torch.Tensor, activation: str, weights, biases) -> list[torch.Tensor]:
-    """Every layer's output ``[M, out_i]`` (hidden ones activated), computed one block of rows at a time."""
-    act = _BY_NAME[activation][0]
+def _blocked_forward(x: torch.Tensor, act: Any, weights, biases) -> list[torch.Tensor]:
+    """Every layer's output ``[M, out_i]`` (hidden ones activated in place by ``act``), one block of rows at a time."""
     outs = [x.new_empty(x.shape[0], w.shape[0]) for w in weights]
     last = len(weights) - 1
     for start in range(0, x.shape[0], BLOCK_ROWS):
@@ -101,10 +100,11 @@ class _FusedMLPFunction(torch.autograd.Function):
     """``FusedMLP``'s forward and backward over 2-D ``x``; saves ``x`` and the hidden outputs, as autograd would."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, activation: str, *weights_and_biases: torch.Tensor) -> torch.Tensor:
+    def forward(ctx, x: torch.Tensor, activation: tuple, *weights_and_biases: torch.Tensor) -> torch.Tensor:
         weights, biases = weights_and_biases[0::2], weights_and_biases[1::2]
-        outs = _blocked_forward(x, activation, weights, biases)
-        ctx.activation, ctx.depth = activation, len(weights)
+        _, act, ctx.act_backward = activation
+        outs = _blocked_forward(x, act, weights, biases)
+        ctx.depth = len(weights)
         ctx.save_for_backward(x, *weights, *outs[:-1])
         return outs[-1]
 
@@ -113,7 +113,6 @@ class _FusedMLPFunction(torch.autograd.Function):
         saved = ctx.saved_tensors
         depth = ctx.depth
         x, weights, hidden = saved[0], saved[1 : 1 + depth], saved[1 + depth :]
-        act_backward = _BY_NAME[ctx.activation][1]
         # A widening layer's weight gradient is accumulated transposed: (x.T @ grad) is the fast GEMM layout.
         widening = [w.shape[1] < w.shape[0] for w in weights]
         grad_w = [x.new_zeros(w.shape[::-1] if wide else w.shape) for w, wide in zip(weights, widening, strict=True)]
@@ -131,7 +130,7 @@ class _FusedMLPFunction(torch.autograd.Function):
                     grad_w[i].addmm_(g.t(), inp)
                 grad_b[i].add_(g.sum(0))
                 if i > 0:
-                    g = act_backward(g.mm(weights[i]), inp)
+                    g = ctx.act_backward(g.mm(weights[i]), inp)
                 elif grad_x is not None:
                     torch.mm(g, weights[0], out=grad_x[rows])
         grads: list[torch.Tensor | None] = [grad_x, None]
@@ -170,7 +169,7 @@ class FusedMLP(MLP):
                 f"model.linear='fused' needs biased linear layers and one activation of {allowed} (got {got})"
             )
         self._linears = linears
-        self._activation = FUSED_ACTIVATIONS[kinds.pop()][0] if kinds else "relu"
+        self._activation = FUSED_ACTIVATIONS[kinds.pop() if kinds else nn.ReLU]  # one layer: no activation runs
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         x = torch.cat(inputs, -1) if len(inputs) > 1 else inputs[0]
@@ -188,7 +187,7 @@ class FusedMLP(MLP):
             params = [p for pair in zip(weights, biases, strict=True) for p in pair]
             out = _FusedMLPFunction.apply(flat, self._activation, *params)
         else:
-            out = _blocked_forward(flat, self._activation, weights, biases)[-1]
+            out = _blocked_forward(flat, self._activation[1], weights, biases)[-1]
         return out.view(*x.shape[:-1], out.shape[-1])
 
 

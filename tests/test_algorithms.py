@@ -162,6 +162,18 @@ def test_ppo_policy_runs_at_other_n_and_is_greedy_under_deterministic():
     torch.testing.assert_close(out.get(ACTION), out.get((AGENTS, "logits")).argmax(-1))
 
 
+def test_ppo_entropy_diagnostic_is_the_behaviour_policys_entropy_on_the_batch():
+    """-Σ p log p of the softmax of the actor's own logits on every observation, written out by hand."""
+    _, env, algo = _built("algorithm=ppo")
+    batch = env.rollout(6, algo.collection_policy, break_when_any_done=False)
+    algo.process(batch)
+    net = algo.actor.module[0].module  # the logits network, run again outside the policy
+    with torch.no_grad():
+        p = torch.softmax(net(batch.get(OBS)), dim=-1)
+    expected = float(-(p * torch.log(p)).sum(-1).mean())
+    assert algo.diagnostics()["entropy"] == pytest.approx(expected, rel=1e-5)
+
+
 def test_ppo_minibatches_are_clamped_and_count_optimizer_steps(monkeypatch):
     _, env, algo = _built(
         "algorithm=ppo", "algorithm.epochs=3", "algorithm.minibatch_size=7", "algorithm.max_updates_per_iteration=null"

@@ -350,8 +350,12 @@ def test_trainer_callbacks_run_in_order_and_keep_their_state(tmp_path, tiny_over
             self.count = state["count"]
 
     cb = Recorder()
-    Trainer(compose_config(tiny_overrides), tmp_path, callbacks=[cb]).run()
-    per_iteration = ["update_start", "update_end", "iteration_end"]
+    trainer = Trainer(compose_config(tiny_overrides), tmp_path, callbacks=[cb])
+    for phase in ("process", "update", "end_iteration"):  # the hooks bracket the whole training phase
+        method = getattr(trainer.algorithm, phase)
+        setattr(trainer.algorithm, phase, lambda *a, _m=method, _p=phase: (cb.calls.append(_p), _m(*a))[1])
+    trainer.run()
+    per_iteration = ["update_start", "process", "update", "end_iteration", "update_end", "iteration_end"]
     assert cb.calls == [*per_iteration, "logged"] * 2 + [*per_iteration, "evaluation", "logged"]
     assert [r["seen"] for r in csv.DictReader((tmp_path / "metrics.csv").open())] == ["1", "2", "3"]
     assert load_checkpoint(tmp_path)["callbacks"] == {"Recorder": {"count": 3}}

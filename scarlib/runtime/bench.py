@@ -168,10 +168,11 @@ def bench_train(
             algo_cls.set_update_work(cfg.algorithm, int(cfg.trainer.frames_per_batch), minibatch_size, optimizer_steps)
     except Exception as err:  # noqa: BLE001 - Hydra/OmegaConf composition errors have many types
         raise BenchArgumentError(_config_error(err)) from err
-    probe = _TrainProbe(count_flop=iterations > 1)
+    counting = iterations > 1  # the FLOPs are counted in the first iteration, which the timing leaves out
+    probe = _TrainProbe(count_flop=counting)
     # The peak is measured before and after the run and the higher one kept: a machine whose clock drifts
     # (shared hosts, turbo) is judged against its best, not flattered by a slow moment.
-    peak_before = matmul_gflops() if iterations > 1 else 0.0
+    peak_before = matmul_gflops() if counting else 0.0
     with tempfile.TemporaryDirectory() as tmp:
         try:
             trainer = Trainer(cfg, Path(tmp), command="scarlib-bench train", callbacks=[probe])
@@ -182,7 +183,6 @@ def bench_train(
     body = probe.timings[1:] or probe.timings
     collect_s = sum(t["collect_s"] for t in body)
     train_s = sum(t["train_s"] for t in body)
-    flop_counter = probe.counter if iterations > 1 else None
     fpb = cfg.trainer.frames_per_batch
     agent_steps = len(body) * fpb * n_agents
     result = {
@@ -200,7 +200,8 @@ def bench_train(
         "collect_s": collect_s,
         "train_s": train_s,
     }
-    if flop_counter is not None:
+    if counting:
+        flop_counter = probe.counter
         peak = max(peak_before, matmul_gflops())
         # Roofline: even at the machine's peak matmul rate the updates take flop / peak seconds.
         ceiling_s = len(body) * flop_counter.flop / (peak * 1e9) + collect_s
