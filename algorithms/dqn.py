@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -28,8 +28,6 @@ from scarlib.algorithms.base import (
 from scarlib.algorithms.layers import DuelingHead
 
 ACTION_VALUE = (AGENTS, "action_value")
-#: What a minibatch draws (``algorithm.sampling``).
-SAMPLINGS = ("frames", "transitions")
 CHOSEN_VALUE = (AGENTS, "chosen_action_value")
 #: The keys a transition needs; the rest of the collected batch is not stored.
 TRANSITION_KEYS = [
@@ -48,11 +46,6 @@ class DQN(Algorithm):
     A stored frame holds all N agents' transitions of one env step, so one minibatch of ``minibatch_size``
     frames trains on ``minibatch_size × N`` transitions (ctde: one shared net; dtde: each agent's net on its
     own). Bootstrapping is masked by ``terminated`` only, so time-limit truncation still bootstraps.
-
-    ``sampling="transitions"`` (ctde only) stores each agent's transition on its own and draws a minibatch of
-    ``minibatch_size × N`` of them independently from every stored frame: a large swarm in few envs fills a
-    frame with N transitions of one instant, and a minibatch of two such frames is two instants of one episode.
-    The shared Q-net sees them grouped N to a pseudo-frame, which it treats agent by agent as it does a frame.
 
     ``dueling=True``: the Q-network's last layer gives a value and one advantage per action, ``Q = V + A - mean(A)``
     (:class:`~scarlib.algorithms.layers.DuelingHead`).
@@ -104,17 +97,10 @@ class DQN(Algorithm):
         clip_mode: str,
         average_from_iteration: int | None,
         dueling: bool,
-        sampling: str,
         **base: Any,
     ) -> None:
         super().__init__(**base)
         self.dueling = bool(dueling)
-        self.sampling = choose("algorithm.sampling", sampling, SAMPLINGS)
-        if self.sampling == "transitions" and not self.mode["share_params"]:
-            raise ValueError(
-                f"algorithm.sampling='transitions' needs one shared Q-net (mode=ctde); mode={self.mode['name']} "
-                "trains each agent's own net on that agent's transitions: set algorithm.sampling=frames"
-            )
         if average_from_iteration is not None:
             require_positive(average_from_iteration=average_from_iteration)
         require_positive(minibatch_size=minibatch_size, buffer_size=buffer_size)
@@ -140,11 +126,10 @@ class DQN(Algorithm):
         )
         self.gradient_step = self.make_gradient_step(self.loss.parameters(), clip_mode=clip_mode, max_value=grad_clip)
         self.optimizer = self.gradient_step.optimizer
-        per_frame = self.env.n_agents if self.sampling == "transitions" else 1  # stored items a frame gives
         self.buffer = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(buffer_size * per_frame, device=self.device),
+            storage=LazyTensorStorage(buffer_size, device=self.device),
             sampler=RandomSampler(),
-            batch_size=minibatch_size * per_frame,
+            batch_size=minibatch_size,
         )
         self.average_from = average_from_iteration or 0  # used only with an average_net
         self.iterations = 0  # iterations ended
@@ -205,21 +190,14 @@ class DQN(Algorithm):
         frames = batch.select(*TRANSITION_KEYS)  # a new tree: setting in it leaves the batch's reward as it was
         if self.shaped_components:
             frames.set(("next", AGENTS, "reward"), self.learning_reward(batch))
-        if self.sampling == "transitions":  # [B, T] frames of N agents -> [B * T * N] single-agent transitions
-            shape = frames.get(AGENTS).batch_size
-            agents = {AGENTS: frames.get(AGENTS), "next": TensorDict({AGENTS: frames.get(("next", AGENTS))}, shape)}
-            frames = TensorDict(agents, shape)
         self.buffer.extend(frames.reshape(-1))
-
-    def _sample(self) -> TensorDictBase:
-        sample = self.buffer.sample()
-        return sample.reshape(-1, self.env.n_agents) if self.sampling == "transitions" else sample
 
     def update(self) -> dict[str, float]:
         total = torch.zeros((), device=self.device)
         steps = self.capped(self.updates_per_iteration)
         for _ in range(steps):
-            loss = self.loss(self._sample())["loss"]
+            sample = self.buffer.sample()
+            loss = self.loss(sample)["loss"]
             self.gradient_step(loss)
             self.target_updater.step()
             total += loss.detach()

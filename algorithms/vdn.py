@@ -114,11 +114,9 @@ class VDN(DQN):
 
     supported_modes = ("ctde",)
 
-    def __init__(self, *, double_dqn: bool, mixer: str, sampling: str, **kwargs: Any) -> None:
+    def __init__(self, *, double_dqn: bool, mixer: str, **kwargs: Any) -> None:
         self.mixer_kind = choose("algorithm.mixer", mixer, MIXERS)
-        if sampling != "frames":  # the mixer sums the values of one frame's agents
-            raise ValueError(f"algorithm.sampling={sampling!r} is not supported by vdn; allowed values: ['frames']")
-        super().__init__(double_dqn=double_dqn, sampling=sampling, **kwargs)
+        super().__init__(double_dqn=double_dqn, **kwargs)
 
     def _make_loss(self, loss_function: str, double_dqn: bool) -> LossModule:
         if double_dqn:

@@ -196,13 +196,10 @@ def test_ppo_minibatches_are_clamped_and_count_optimizer_steps(monkeypatch):
     assert info.n_actions == env.full_action_spec[ACTION].space.n
 
 
-@pytest.mark.parametrize(
-    ("algorithm", "extra"), [("ppo", []), ("vdn", []), ("dqn", []), ("dqn", ["algorithm.sampling=transitions"])]
-)
-def test_resume_from_a_checkpoint_matches_the_uninterrupted_run(tmp_path, algorithm, extra):
+@pytest.mark.parametrize("algorithm", ["ppo", "vdn", "dqn"])
+def test_resume_from_a_checkpoint_matches_the_uninterrupted_run(tmp_path, algorithm):
     common = [
         f"algorithm={algorithm}",
-        *extra,
         *(["algorithm.average_from_iteration=2"] if algorithm != "ppo" else []),  # the average is checkpointed
         "algorithm.lr_anneal_iterations=3",  # the schedule's position is part of the checkpoint
         "algorithm.lr_end=1e-4",
@@ -485,41 +482,3 @@ def test_replay_holds_the_shaped_reward():
     algo.process(batch)
     stored = algo.buffer[:]["next", AGENTS, "reward"]
     torch.testing.assert_close(stored, algo.learning_reward(batch).reshape(stored.shape))
-
-
-def test_transition_sampling_stores_each_agents_transition_and_draws_across_frames():
-    """sampling=transitions: stored item f·N + a is agent a's transition of frame f; a minibatch is
-    minibatch_size × N of them, grouped N to a pseudo-frame, drawn from many frames."""
-    cfg, env, algo = _built("algorithm=dqn", "algorithm.sampling=transitions", "algorithm.minibatch_size=2")
-    n = env.n_agents
-    torch.manual_seed(1)
-    batch = env.rollout(6, algo.collection_policy, break_when_any_done=False)  # [B, 6] frames
-    algo.process(batch)
-    frames = batch.reshape(-1)
-    obs_dim = frames[OBS].shape[-1]
-    assert len(algo.buffer) == frames.batch_size[0] * n
-    stored = algo.buffer[:]
-    for f, a in ((0, 0), (3, n - 1), (frames.batch_size[0] - 1, 7)):
-        item = stored[f * n + a]
-        assert torch.equal(item[OBS], frames[OBS][f, a])
-        assert torch.equal(item[ACTION], frames[ACTION][f, a])
-        assert torch.equal(item["next", OBS], frames["next", OBS][f, a])
-        assert torch.equal(item["next", AGENTS, "reward"], frames["next", AGENTS, "reward"][f, a])
-    torch.manual_seed(2)
-    sample = algo._sample()
-    assert sample.batch_size == torch.Size([2, n]) and sample[OBS].shape == (2, n, obs_dim)
-    # every sampled observation is a stored one, and one pseudo-frame mixes several frames
-    source = sample[OBS].reshape(-1, 1, obs_dim) == frames[OBS].reshape(1, -1, obs_dim)
-    matches = source.all(-1)
-    assert matches.any(-1).all()
-    frame_of = matches.float().argmax(-1) // n
-    assert len(set(frame_of[:n].tolist())) > 1
-    assert torch.isfinite(algo.loss(sample)["loss"])
-
-
-def test_transition_sampling_is_refused_where_a_frame_must_stay_whole(tmp_path):
-    with pytest.raises(ValueError, match=r"algorithm.sampling='transitions' needs one shared Q-net \(mode=ctde\)"):
-        Trainer(_cfg("algorithm=dqn", "mode=dtde", "algorithm.sampling=transitions"), tmp_path / "a")
-    with pytest.raises(ValueError, match=r"not supported by vdn; allowed values: \['frames'\]"):
-        Trainer(_cfg("algorithm=vdn", "algorithm.sampling=transitions"), tmp_path / "b")
-    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

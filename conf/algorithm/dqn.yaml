@@ -26,4 +26,3 @@ tau: 0.005                 # soft-update rate (target_update: soft)
 max_updates_per_iteration: null   # a cap on optimizer steps per iteration, for quick checks
 average_from_iteration: null   # from this iteration on, evaluate and export the average of the weights
 dueling: false               # true: Q = V + A - mean(A) (a value and one advantage per action)
-sampling: frames           # transitions: minibatch_size x N agents' transitions, each from any stored frame (ctde)

@@ -261,9 +261,6 @@ class DQNConfig(AlgorithmConfig):
     # the greedy policy averages the online network's weights from this iteration on (null: the online network)
     average_from_iteration: int | None = ranged(MISSING, 1)
     dueling: bool = MISSING  # Q = V + A - mean(A) from a value and one advantage per action
-    # what a minibatch draws: whole frames (minibatch_size frames of N agents), or minibatch_size x N single-agent
-    # transitions drawn independently from every stored frame (one shared Q-net only: mode=ctde)
-    sampling: str = one_of(MISSING, "frames", "transitions")
 
 
 @dataclass
