@@ -70,13 +70,20 @@ class Linear(nn.Linear):
         return F.linear(x, self.weight, self.bias)
 
 
+def _tanh_(x: torch.Tensor) -> torch.Tensor:
+    """tanh in place as ``2·sigmoid(2x) − 1``: within 2e-7 of ``torch.tanh`` in float32. On the AVX2 CPU we
+    measured, ATen's tanh costs ~6 ns an element, about as much as a 256-wide layer's matrix product per row;
+    this form took 0.7 ms instead of 1.6 ms on a 1,024 x 256 block (1 thread)."""
+    return x.mul_(2).sigmoid_().mul_(2).sub_(1)
+
+
 #: Rows per block of :class:`FusedMLP`: a block's 256-wide activations (1 MiB at 1,024 rows) fit one core's L2.
 BLOCK_ROWS = 1024
 #: The activations :class:`FusedMLP` computes: (``model.activation`` name, in-place forward, backward from the
 #: saved output).
 FUSED_ACTIVATIONS: dict[type[nn.Module], tuple[str, Any, Any]] = {
     nn.ReLU: ("relu", torch.relu_, lambda grad, out: torch.ops.aten.threshold_backward(grad, out, 0)),
-    nn.Tanh: ("tanh", torch.tanh_, torch.ops.aten.tanh_backward),
+    nn.Tanh: ("tanh", _tanh_, torch.ops.aten.tanh_backward),
 }
 
 
