@@ -17,7 +17,7 @@ hidden layer is ever materialised.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -79,11 +79,21 @@ def _tanh_(x: torch.Tensor) -> torch.Tensor:
 
 #: Rows per block of :class:`FusedMLP`: a block's 256-wide activations (1 MiB at 1,024 rows) fit one core's L2.
 BLOCK_ROWS = 1024
-#: The activations :class:`FusedMLP` computes: (``model.activation`` name, in-place forward, backward from the
-#: saved output).
-FUSED_ACTIVATIONS: dict[type[nn.Module], tuple[str, Any, Any]] = {
-    nn.ReLU: ("relu", torch.relu_, lambda grad, out: torch.ops.aten.threshold_backward(grad, out, 0)),
-    nn.Tanh: ("tanh", _tanh_, torch.ops.aten.tanh_backward),
+
+
+class FusedActivation(NamedTuple):
+    """An activation :class:`FusedMLP` computes: its ``model.activation`` name, its in-place forward and its
+    backward from the saved output, ``backward(grad, out)``."""
+
+    name: str
+    forward: Any
+    backward: Any
+
+
+#: The activations :class:`FusedMLP` computes, by module class.
+FUSED_ACTIVATIONS: dict[type[nn.Module], FusedActivation] = {
+    nn.ReLU: FusedActivation("relu", torch.relu_, lambda grad, out: torch.ops.aten.threshold_backward(grad, out, 0)),
+    nn.Tanh: FusedActivation("tanh", _tanh_, torch.ops.aten.tanh_backward),
 }
 
 
@@ -107,10 +117,10 @@ class _FusedMLPFunction(torch.autograd.Function):
     """``FusedMLP``'s forward and backward over 2-D ``x``; saves ``x`` and the hidden outputs, as autograd would."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, activation: tuple, *weights_and_biases: torch.Tensor) -> torch.Tensor:
+    def forward(ctx, x: torch.Tensor, activation: FusedActivation, *weights_and_biases: torch.Tensor) -> torch.Tensor:
         weights, biases = weights_and_biases[0::2], weights_and_biases[1::2]
-        _, act, ctx.act_backward = activation
-        outs = _blocked_forward(x, act, weights, biases)
+        ctx.act_backward = activation.backward
+        outs = _blocked_forward(x, activation.forward, weights, biases)
         ctx.depth = len(weights)
         ctx.save_for_backward(x, *weights, *outs[:-1])
         return outs[-1]
@@ -170,7 +180,7 @@ class FusedMLP(MLP):
             or len(kinds) > 1
             or not kinds <= FUSED_ACTIVATIONS.keys()
         ):
-            allowed = sorted(name for name, _, _ in FUSED_ACTIVATIONS.values())
+            allowed = sorted(activation.name for activation in FUSED_ACTIVATIONS.values())
             got = sorted({type(layer).__name__ for layer in activations}) or ["none"]
             raise ValueError(
                 f"model.linear='fused' needs biased linear layers and one activation of {allowed} (got {got})"
@@ -194,7 +204,7 @@ class FusedMLP(MLP):
             params = [p for pair in zip(weights, biases, strict=True) for p in pair]
             out = _FusedMLPFunction.apply(flat, self._activation, *params)
         else:
-            out = _blocked_forward(flat, self._activation[1], weights, biases)[-1]
+            out = _blocked_forward(flat, self._activation.forward, weights, biases)[-1]
         return out.view(*x.shape[:-1], out.shape[-1])
 
 

@@ -273,9 +273,8 @@ def test_fused_mlp_matches_layer_by_layer_values_and_gradients(activation):
 def test_fused_tanh_is_torch_tanh_to_float32_rounding():
     from scarlib.algorithms.layers import FUSED_ACTIVATIONS
 
-    _, forward, _ = FUSED_ACTIVATIONS[torch.nn.Tanh]
     x = torch.linspace(-12.0, 12.0, 100_001)
-    out = forward(x.clone())
+    out = FUSED_ACTIVATIONS[torch.nn.Tanh].forward(x.clone())
     assert (out - torch.tanh(x)).abs().max() <= 2.5e-7  # 2 ulp of 1.0
     assert out.abs().max() <= 1.0 and torch.equal(out.sign(), x.sign())
 
