@@ -9,6 +9,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.postprocs import MultiStep
 from torchrl.data.replay_buffers import RandomSampler
 from torchrl.modules import EGreedyModule, QValueModule
 from torchrl.objectives import DQNLoss, HardUpdate, LossModule, SoftUpdate, ValueEstimators
@@ -29,6 +30,10 @@ from scarlib.algorithms.layers import DuelingHead
 
 ACTION_VALUE = (AGENTS, "action_value")
 CHOSEN_VALUE = (AGENTS, "chosen_action_value")
+#: How many env steps a stored transition's reward sums and its next observation lies ahead (``n_steps`` > 1).
+STEPS_TO_NEXT_OBS = (AGENTS, "steps_to_next_obs")
+#: The env-level end flags an n-step window stops at (one per env step, shared by its agents).
+EPISODE_END_KEYS = ("done", "terminated", "truncated")
 #: The keys a transition needs; the rest of the collected batch is not stored.
 TRANSITION_KEYS = [
     OBS,
@@ -46,6 +51,11 @@ class DQN(Algorithm):
     A stored frame holds all N agents' transitions of one env step, so one minibatch of ``minibatch_size``
     frames trains on ``minibatch_size × N`` transitions (ctde: one shared net; dtde: each agent's net on its
     own). Bootstrapping is masked by ``terminated`` only, so time-limit truncation still bootstraps.
+
+    ``n_steps`` > 1: each stored transition carries the discounted sum of the next ``n_steps`` rewards and the
+    observation ``n_steps`` ahead, and its target bootstraps with ``γ^n_steps`` (TorchRL's ``MultiStep`` on the
+    collected batch). A window stops where the episode ends and where the collected batch does (it then sums
+    fewer rewards and bootstraps sooner, with the matching power of γ), so nothing is carried between batches.
 
     ``dueling=True``: the Q-network's last layer gives a value and one advantage per action, ``Q = V + A - mean(A)``
     (:class:`~scarlib.algorithms.layers.DuelingHead`).
@@ -97,9 +107,11 @@ class DQN(Algorithm):
         clip_mode: str,
         average_from_iteration: int | None,
         dueling: bool,
+        n_steps: int,
         **base: Any,
     ) -> None:
         super().__init__(**base)
+        require_positive(n_steps=n_steps)
         self.dueling = bool(dueling)
         if average_from_iteration is not None:
             require_positive(average_from_iteration=average_from_iteration)
@@ -118,6 +130,7 @@ class DQN(Algorithm):
         self._policy = TensorDictSequential(self.value_net, self.exploration_module)
         self.loss = self._make_loss(loss_function, double_dqn)
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=self.gamma)
+        self.multi_step = self._make_multi_step(n_steps) if n_steps > 1 else None
         choose("algorithm.target_update", target_update, ("hard", "soft"))
         self.target_updater = (
             HardUpdate(self.loss, value_network_update_interval=target_update_interval)
@@ -167,6 +180,33 @@ class DQN(Algorithm):
         )
         return loss
 
+    def _make_multi_step(self, n_steps: int) -> MultiStep:
+        multi_step = MultiStep(gamma=self.gamma, n_steps=n_steps)
+        multi_step.reward_keys = [(AGENTS, "reward")]
+        # windows end at the env's flags; each agent's own done/terminated is read at the window's last step
+        multi_step.done_keys = list(EPISODE_END_KEYS)
+        self.loss.value_estimator.set_keys(steps_to_next_obs=STEPS_TO_NEXT_OBS)
+        return multi_step
+
+    def transitions(self, batch: TensorDictBase, reward: torch.Tensor | None = None) -> TensorDictBase:
+        """The collected batch ``[B, T]`` as the frames to store: :data:`TRANSITION_KEYS`, ``reward`` (default:
+        :meth:`learning_reward`) in place of the env's, and with ``n_steps`` > 1 the n-step sums, the observation
+        reached and :data:`STEPS_TO_NEXT_OBS`.
+
+        Example::
+
+            frames = algo.transitions(batch)     # [B, T]; algo.buffer.extend(frames.reshape(-1))
+        """
+        frames = batch.select(*TRANSITION_KEYS)  # a new tree: setting in it leaves the batch as it was
+        frames.set(("next", AGENTS, "reward"), self.learning_reward(batch) if reward is None else reward)
+        if self.multi_step is None:
+            return frames
+        frames.update(batch.select(*(("next", key) for key in EPISODE_END_KEYS)))
+        frames = self.multi_step(frames)
+        steps = frames.get("steps_to_next_obs")  # [B, T]
+        frames.set(STEPS_TO_NEXT_OBS, steps[..., None, None].expand(frames.get(("next", AGENTS, "reward")).shape))
+        return frames.select(*TRANSITION_KEYS, STEPS_TO_NEXT_OBS)
+
     @property
     def collection_policy(self) -> TensorDictSequential:
         return self._policy
@@ -187,10 +227,7 @@ class DQN(Algorithm):
 
     # -- learning -------------------------------------------------------------------------------
     def process(self, batch: TensorDictBase) -> None:
-        frames = batch.select(*TRANSITION_KEYS)  # a new tree: setting in it leaves the batch's reward as it was
-        if self.shaped_components:
-            frames.set(("next", AGENTS, "reward"), self.learning_reward(batch))
-        self.buffer.extend(frames.reshape(-1))
+        self.buffer.extend(self.transitions(batch).reshape(-1))
 
     def update(self) -> dict[str, float]:
         total = torch.zeros((), device=self.device)

@@ -116,6 +116,8 @@ class VDN(DQN):
 
     def __init__(self, *, double_dqn: bool, mixer: str, **kwargs: Any) -> None:
         self.mixer_kind = choose("algorithm.mixer", mixer, MIXERS)
+        if kwargs.get("n_steps", 1) != 1:  # its frames hold team (or neighbourhood) rewards, not DQN's
+            raise ValueError(f"algorithm.n_steps={kwargs['n_steps']} is not supported by vdn; set algorithm.n_steps=1")
         super().__init__(double_dqn=double_dqn, **kwargs)
 
     def _make_loss(self, loss_function: str, double_dqn: bool) -> LossModule:

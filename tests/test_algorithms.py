@@ -491,3 +491,51 @@ def test_replay_holds_the_shaped_reward():
     algo.process(batch)
     stored = algo.buffer[:]["next", AGENTS, "reward"]
     torch.testing.assert_close(stored, algo.learning_reward(batch).reshape(stored.shape))
+
+
+@pytest.mark.parametrize("mode", ["ctde", "dtde"])
+def test_n_step_dqn_sums_rewards_to_the_episode_or_batch_end_and_bootstraps_with_gamma_to_the_steps(mode):
+    from scarlib.algorithms.dqn import STEPS_TO_NEXT_OBS
+
+    n = 3
+    cfg, env, algo = _built(
+        f"mode={mode}", f"algorithm.n_steps={n}", "task.episode_length=5", "algorithm.loss_function=l2"
+    )
+    gamma, steps = cfg.algorithm.gamma, 12  # episodes end at steps 5 and 10: windows stop there and at 12
+    batch = env.rollout(steps, algo.collection_policy, break_when_any_done=False)
+    frames = algo.transitions(batch)
+    reward, done = batch.get(("next", AGENTS, "reward")), batch.get(("next", "done")).squeeze(-1)
+    for b in range(batch.shape[0]):
+        for t in range(steps):
+            k, ret = 1, reward[b, t].clone()  # the reference: one env step at a time
+            while k < n and t + k < steps and not done[b, t + k - 1]:
+                ret += gamma**k * reward[b, t + k]
+                k += 1
+            last = t + k - 1
+            torch.testing.assert_close(frames.get(("next", AGENTS, "reward"))[b, t], ret)
+            torch.testing.assert_close(frames.get(("next", *OBS))[b, t], batch.get(("next", *OBS))[b, last])
+            assert (frames.get(STEPS_TO_NEXT_OBS)[b, t] == k).all()
+            for key in ("done", "terminated"):
+                assert torch.equal(frames.get(("next", AGENTS, key))[b, t], batch.get(("next", AGENTS, key))[b, last])
+    assert frames.get(STEPS_TO_NEXT_OBS).max() == n and frames.get(STEPS_TO_NEXT_OBS).min() == 1
+
+    # The loss bootstraps each transition with gamma ** (its steps): mean of (Q(o, a) - target)^2 over agents.
+    sample = frames.reshape(-1)
+    with torch.no_grad():
+        q = algo.value_net(sample.clone()).get((AGENTS, "action_value"))
+        pred = q.gather(-1, sample.get(ACTION).unsqueeze(-1)).squeeze(-1)
+        with algo.loss.target_value_network_params.to_module(algo.value_net):
+            q_next = algo.value_net(sample.get("next").clone()).get((AGENTS, "action_value"))
+        greedy_next = algo.value_net(sample.get("next").clone()).get((AGENTS, "action_value")).argmax(-1, True)
+        bootstrap = q_next.gather(-1, greedy_next).squeeze(-1)  # double DQN: the online net picks the action
+        not_term = (~sample.get(("next", AGENTS, "terminated"))).float().squeeze(-1)
+        discount = gamma ** sample.get(STEPS_TO_NEXT_OBS).squeeze(-1).double()
+        target = sample.get(("next", AGENTS, "reward")).squeeze(-1) + (discount * not_term * bootstrap).float()
+        torch.testing.assert_close(algo.loss(sample.clone())["loss"], F.mse_loss(pred, target))
+
+
+def test_n_step_dqn_refuses_a_non_positive_count_and_vdn():
+    with pytest.raises(ValueError, match=r"algorithm.n_steps must be > 0 \(got 0\)"):
+        _built("algorithm.n_steps=0")
+    with pytest.raises(ValueError, match=r"algorithm.n_steps=2 is not supported by vdn; set algorithm.n_steps=1"):
+        _built("algorithm=vdn", "algorithm.n_steps=2")

@@ -37,6 +37,7 @@ def test_added_keys_get_the_value_older_runs_had_and_only_where_the_task_takes_t
     for cfg in (flocking, leader):
         del cfg.model["linear"], cfg.trainer["collector_workers"]
         del cfg.algorithm["lr_anneal_iterations"], cfg.algorithm["lr_end"], cfg.algorithm["dueling"]
+        del cfg.algorithm["n_steps"]
     for key in ("train_spawn_scale", "train_leader_scale"):
         del leader.task[key]
     upgrade_config(flocking)
@@ -45,11 +46,13 @@ def test_added_keys_get_the_value_older_runs_had_and_only_where_the_task_takes_t
     assert flocking.trainer.collector_workers == leader.trainer.collector_workers == 1
     assert (flocking.algorithm.lr_anneal_iterations, flocking.algorithm.lr_end) == (0, None)
     assert flocking.algorithm.dueling is False  # DQN's one Q-value per output
+    assert flocking.algorithm.n_steps == 1  # one-step targets
     ppo = saved("flocking")
     ppo.algorithm = OmegaConf.create(OmegaConf.to_container(compose_config(["algorithm=ppo"]).algorithm, resolve=True))
     del ppo.algorithm["lr_end"]
     upgrade_config(ppo)
-    assert ppo.algorithm.lr_end is None and "dueling" not in ppo.algorithm  # PPO's constructor takes no dueling
+    assert ppo.algorithm.lr_end is None
+    assert "dueling" not in ppo.algorithm and "n_steps" not in ppo.algorithm  # PPO's constructor takes neither
     assert "train_spawn_scale" not in flocking.task  # Flocking does not take it
     assert (leader.task.train_spawn_scale, leader.task.train_leader_scale) == (1.0, 1.0)
 

@@ -27,3 +27,4 @@ tau: 0.005                 # soft-update rate (target_update: soft)
 max_updates_per_iteration: null   # a cap on optimizer steps per iteration, for quick checks
 average_from_iteration: null   # from this iteration on, evaluate and export the average of the weights
 dueling: false               # true: Q = V + A - mean(A) (a value and one advantage per action)
+n_steps: 1                   # > 1: n-step targets (the discounted sum of n rewards, then gamma^n * max Q)

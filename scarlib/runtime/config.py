@@ -59,6 +59,7 @@ ADDED_KEYS: tuple[tuple[str, Any], ...] = (
     ("algorithm.lr_end", None),
     ("algorithm.average_from_iteration", None),  # DQN and VDN: the online network's weights
     ("algorithm.dueling", False),  # DQN and VDN: one Q-value per output
+    ("algorithm.n_steps", 1),  # DQN and VDN: one-step targets
     ("algorithm.shaped_components", []),  # the env's reward as it is
     ("task.train_spawn_scale", 1.0),  # leader tasks: the plain spawn square
     ("task.train_leader_scale", 1.0),

@@ -261,6 +261,7 @@ class DQNConfig(AlgorithmConfig):
     # the greedy policy averages the online network's weights from this iteration on (null: the online network)
     average_from_iteration: int | None = ranged(MISSING, 1)
     dueling: bool = MISSING  # Q = V + A - mean(A) from a value and one advantage per action
+    n_steps: int = ranged(MISSING, 1)  # rewards each target sums before it bootstraps (1: one-step Q-learning)
 
 
 @dataclass
