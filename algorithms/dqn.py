@@ -188,17 +188,17 @@ class DQN(Algorithm):
         self.loss.value_estimator.set_keys(steps_to_next_obs=STEPS_TO_NEXT_OBS)
         return multi_step
 
-    def transitions(self, batch: TensorDictBase, reward: torch.Tensor | None = None) -> TensorDictBase:
-        """The collected batch ``[B, T]`` as the frames to store: :data:`TRANSITION_KEYS`, ``reward`` (default:
-        :meth:`learning_reward`) in place of the env's, and with ``n_steps`` > 1 the n-step sums, the observation
-        reached and :data:`STEPS_TO_NEXT_OBS`.
+    def transitions(self, batch: TensorDictBase) -> TensorDictBase:
+        """The collected batch ``[B, T]`` as the frames to store: :data:`TRANSITION_KEYS` with
+        :meth:`learning_reward` in place of the env's reward, and with ``n_steps`` > 1 the n-step sums, the
+        observation reached and :data:`STEPS_TO_NEXT_OBS`.
 
         Example::
 
             frames = algo.transitions(batch)     # [B, T]; algo.buffer.extend(frames.reshape(-1))
         """
         frames = batch.select(*TRANSITION_KEYS)  # a new tree: setting in it leaves the batch as it was
-        frames.set(("next", AGENTS, "reward"), self.learning_reward(batch) if reward is None else reward)
+        frames.set(("next", AGENTS, "reward"), self.learning_reward(batch))
         if self.multi_step is None:
             return frames
         frames.update(batch.select(*(("next", key) for key in EPISODE_END_KEYS)))
