@@ -114,11 +114,11 @@ class VDN(DQN):
 
     supported_modes = ("ctde",)
 
-    def __init__(self, *, double_dqn: bool, mixer: str, **kwargs: Any) -> None:
+    def __init__(self, *, double_dqn: bool, mixer: str, n_steps: int, **kwargs: Any) -> None:
         self.mixer_kind = choose("algorithm.mixer", mixer, MIXERS)
-        if kwargs.get("n_steps", 1) != 1:  # its frames hold team (or neighbourhood) rewards, not DQN's
-            raise ValueError(f"algorithm.n_steps={kwargs['n_steps']} is not supported by vdn; set algorithm.n_steps=1")
-        super().__init__(double_dqn=double_dqn, **kwargs)
+        if n_steps != 1:  # its frames hold team (or neighbourhood) rewards, not DQN's
+            raise ValueError(f"algorithm.n_steps={n_steps} is not supported by vdn; set algorithm.n_steps=1")
+        super().__init__(double_dqn=double_dqn, n_steps=n_steps, **kwargs)
 
     def _make_loss(self, loss_function: str, double_dqn: bool) -> LossModule:
         if double_dqn:

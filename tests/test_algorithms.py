@@ -196,10 +196,13 @@ def test_ppo_minibatches_are_clamped_and_count_optimizer_steps(monkeypatch):
     assert info.n_actions == env.full_action_spec[ACTION].space.n
 
 
-@pytest.mark.parametrize("algorithm", ["ppo", "vdn", "dqn"])
-def test_resume_from_a_checkpoint_matches_the_uninterrupted_run(tmp_path, algorithm):
+@pytest.mark.parametrize(
+    ("algorithm", "extra"), [("ppo", []), ("vdn", []), ("dqn", []), ("dqn", ["algorithm.n_steps=3"])]
+)
+def test_resume_from_a_checkpoint_matches_the_uninterrupted_run(tmp_path, algorithm, extra):
     common = [
         f"algorithm={algorithm}",
+        *extra,  # n-step windows end with each collected batch: nothing of them is carried past a checkpoint
         *(["algorithm.average_from_iteration=2"] if algorithm != "ppo" else []),  # the average is checkpointed
         "algorithm.lr_anneal_iterations=3",  # the schedule's position is part of the checkpoint
         "algorithm.lr_end=1e-4",
