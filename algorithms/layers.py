@@ -12,11 +12,17 @@ Why ``FusedMLP``: layer by layer, every 20,000 x 256 activation and gradient (20
 L3) is written to memory and read back by the next op, and the thin layers (10 inputs, 9 outputs) run at a
 fraction of the GEMM rate because they only move memory. Walking the layers one block of rows at a time keeps a
 block's activations in the L2 between the products, the bias and the activation, and no full-size gradient of a
-hidden layer is ever materialised.
+hidden layer is ever materialised. Where a C++ compiler and ninja are at hand the pass is compiled
+(``fused_mlp.cpp``, built once per machine into torch's extension cache, :func:`fused_kernel`): each core then walks
+its own range of blocks with single-threaded products and hand-written loops for the thin layers, with no
+fork/join per product and no Python per block; elsewhere the same blocked pass runs op by op from Python.
 """
 
 from __future__ import annotations
 
+import functools
+import warnings
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import torch
@@ -82,19 +88,58 @@ BLOCK_ROWS = 1024
 
 
 class FusedActivation(NamedTuple):
-    """An activation :class:`FusedMLP` computes: its ``model.activation`` name, its in-place forward and its
-    backward from the saved output, ``backward(grad, out)``."""
+    """An activation :class:`FusedMLP` computes: its ``model.activation`` name, its in-place forward, its
+    backward from the saved output, ``backward(grad, out)``, and its code in the compiled kernel."""
 
     name: str
     forward: Any
     backward: Any
+    kernel_code: int
 
 
 #: The activations :class:`FusedMLP` computes, by module class.
 FUSED_ACTIVATIONS: dict[type[nn.Module], FusedActivation] = {
-    nn.ReLU: FusedActivation("relu", torch.relu_, lambda grad, out: torch.ops.aten.threshold_backward(grad, out, 0)),
-    nn.Tanh: FusedActivation("tanh", _tanh_, torch.ops.aten.tanh_backward),
+    nn.ReLU: FusedActivation(
+        "relu", torch.relu_, lambda grad, out: torch.ops.aten.threshold_backward(grad, out, 0), kernel_code=0
+    ),
+    nn.Tanh: FusedActivation("tanh", _tanh_, torch.ops.aten.tanh_backward, kernel_code=1),
 }
+
+_KERNEL_SOURCE = Path(__file__).with_name("fused_mlp.cpp")
+#: The dtypes the compiled kernel computes (others run the Python blocked pass).
+KERNEL_DTYPES = (torch.float32, torch.float64)
+
+
+@functools.cache
+def fused_kernel() -> Any | None:
+    """The compiled blocked pass of :class:`FusedMLP` (``fused_mlp.cpp``), or ``None`` where it cannot be built.
+
+    The first call on a machine compiles it with torch's C++ extension builder (a C++ compiler with OpenMP and
+    ``ninja`` on ``PATH``; about a minute) into torch's extension cache (``TORCH_EXTENSIONS_DIR``, by default
+    ``~/.cache/torch_extensions``); later processes load the cached build. Where the build fails, a warning
+    says why and FusedMLP runs the same blocked pass from Python (slower).
+
+    Example::
+
+        kernel = fused_kernel()   # None without a compiler: FusedMLP still works
+    """
+    from torch.utils import cpp_extension
+
+    try:
+        return cpp_extension.load(
+            name="scarlib_fused_mlp",
+            sources=[str(_KERNEL_SOURCE)],
+            extra_cflags=["-O3", "-fopenmp"],
+            extra_ldflags=["-fopenmp"],
+        )
+    except (OSError, RuntimeError, ImportError) as err:  # no compiler or ninja, a failed build or load
+        reason = (str(err).strip().splitlines() or [type(err).__name__])[-1]
+        warnings.warn(
+            f"model.linear='fused': the compiled kernel could not be built ({reason}); "
+            "FusedMLP runs its blocked pass from Python instead (slower)",
+            stacklevel=2,
+        )
+        return None
 
 
 def _blocked_forward(x: torch.Tensor, act: Any, weights, biases) -> list[torch.Tensor]:
@@ -117,10 +162,15 @@ class _FusedMLPFunction(torch.autograd.Function):
     """``FusedMLP``'s forward and backward over 2-D ``x``; saves ``x`` and the hidden outputs, as autograd would."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, activation: FusedActivation, *weights_and_biases: torch.Tensor) -> torch.Tensor:
+    def forward(
+        ctx, x: torch.Tensor, activation: FusedActivation, kernel: Any, *weights_and_biases: torch.Tensor
+    ) -> torch.Tensor:
         weights, biases = weights_and_biases[0::2], weights_and_biases[1::2]
-        ctx.act_backward = activation.backward
-        outs = _blocked_forward(x, activation.forward, weights, biases)
+        ctx.activation, ctx.kernel = activation, kernel
+        if kernel is not None:
+            outs = kernel.forward(x, list(weights), list(biases), activation.kernel_code, BLOCK_ROWS)
+        else:
+            outs = _blocked_forward(x, activation.forward, weights, biases)
         ctx.depth = len(weights)
         ctx.save_for_backward(x, *weights, *outs[:-1])
         return outs[-1]
@@ -130,6 +180,11 @@ class _FusedMLPFunction(torch.autograd.Function):
         saved = ctx.saved_tensors
         depth = ctx.depth
         x, weights, hidden = saved[0], saved[1 : 1 + depth], saved[1 + depth :]
+        if ctx.kernel is not None:
+            grads_x_w_b = ctx.kernel.backward(
+                grad, x, list(weights), list(hidden), ctx.activation.kernel_code, ctx.needs_input_grad[0], BLOCK_ROWS
+            )
+            return (grads_x_w_b[0] if ctx.needs_input_grad[0] else None, None, None, *grads_x_w_b[1:])
         # A widening layer's weight gradient is accumulated transposed: (x.T @ grad) is the fast GEMM layout.
         widening = [w.shape[1] < w.shape[0] for w in weights]
         grad_w = [x.new_zeros(w.shape[::-1] if wide else w.shape) for w, wide in zip(weights, widening, strict=True)]
@@ -147,10 +202,10 @@ class _FusedMLPFunction(torch.autograd.Function):
                     grad_w[i].addmm_(g.t(), inp)
                 grad_b[i].add_(g.sum(0))
                 if i > 0:
-                    g = ctx.act_backward(g.mm(weights[i]), inp)
+                    g = ctx.activation.backward(g.mm(weights[i]), inp)
                 elif grad_x is not None:
                     torch.mm(g, weights[0], out=grad_x[rows])
-        grads: list[torch.Tensor | None] = [grad_x, None]
+        grads: list[torch.Tensor | None] = [grad_x, None, None]
         for i, wide in enumerate(widening):
             grads += [grad_w[i].t() if wide else grad_w[i], grad_b[i]]
         return tuple(grads)
@@ -162,6 +217,8 @@ class FusedMLP(MLP):
     Needs ``nn.Linear`` layers with biases and a ReLU or tanh activation between them. Results equal the
     layer-by-layer ones up to float rounding order (the weight gradients are summed block by block). Off the
     CPU, under ``torch.compile``/``torch.export`` or ``vmap`` (per-agent networks) it runs layer by layer.
+    ``use_kernel=False`` runs the Python blocked pass even where the compiled one (:func:`fused_kernel`) builds.
+    Weight gradients are summed per thread in thread order: deterministic for a given thread count.
 
     Example::
 
@@ -169,7 +226,7 @@ class FusedMLP(MLP):
         net(torch.randn(20_000, 10)).sum().backward()   # the gradients MLP would give
     """
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, use_kernel: bool = True, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         layers = list(self)
         linears, activations = layers[0::2], layers[1::2]
@@ -187,6 +244,14 @@ class FusedMLP(MLP):
             )
         self._linears = linears
         self._activation = FUSED_ACTIVATIONS[kinds.pop() if kinds else nn.ReLU]  # one layer: no activation runs
+        self.use_kernel = use_kernel
+        if use_kernel:  # built with the model, so a first build's minute is spent before any work starts
+            fused_kernel()
+
+    @property
+    def kernel(self) -> Any | None:
+        """The compiled pass (:func:`fused_kernel`) this net runs, or ``None``: the Python blocked pass."""
+        return fused_kernel() if self.use_kernel else None
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         x = torch.cat(inputs, -1) if len(inputs) > 1 else inputs[0]
@@ -197,12 +262,18 @@ class FusedMLP(MLP):
             or torch._C._functorch.is_batchedtensor(x)
         ):
             return super().forward(x)
-        flat = x.reshape(-1, x.shape[-1])
+        flat = x.reshape(-1, x.shape[-1]).contiguous()
         weights = [lin.weight for lin in self._linears]
         biases = [lin.bias for lin in self._linears]
+        # Under a Python dispatch mode (a FLOP counter, fake tensors) every product must reach the mode: the
+        # compiled pass's products on its pool threads would not, so the Python pass runs.
+        python_mode = torch.utils._python_dispatch._get_current_dispatch_mode() is not None
+        kernel = self.kernel if flat.dtype in KERNEL_DTYPES and not python_mode else None
         if torch.is_grad_enabled():
             params = [p for pair in zip(weights, biases, strict=True) for p in pair]
-            out = _FusedMLPFunction.apply(flat, self._activation, *params)
+            out = _FusedMLPFunction.apply(flat, self._activation, kernel, *params)
+        elif kernel is not None:
+            out = kernel.forward(flat, weights, biases, self._activation.kernel_code, BLOCK_ROWS)[-1]
         else:
             out = _blocked_forward(flat, self._activation.forward, weights, biases)[-1]
         return out.view(*x.shape[:-1], out.shape[-1])

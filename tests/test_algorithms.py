@@ -249,17 +249,37 @@ def test_linear_layer_matches_torch_linear_values_and_gradients(in_features, out
         assert p.grad.is_contiguous()
 
 
+def _kernel_or_skip(use_kernel: bool):
+    """The compiled FusedMLP pass where asked for: it must build wherever a C++ compiler and ninja exist."""
+    import shutil
+
+    from torch.utils.cpp_extension import is_ninja_available
+
+    from scarlib.algorithms.layers import fused_kernel
+
+    if not use_kernel:
+        return None
+    if fused_kernel() is None:
+        assert not (shutil.which("c++") and is_ninja_available()), "the fused kernel failed to build"
+        pytest.skip("no C++ compiler or ninja: the compiled FusedMLP pass cannot be built here")
+    return fused_kernel()
+
+
+@pytest.mark.parametrize("use_kernel", [True, False], ids=["compiled", "python"])
 @pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh])
-def test_fused_mlp_matches_layer_by_layer_values_and_gradients(activation):
+def test_fused_mlp_matches_layer_by_layer_values_and_gradients(activation, use_kernel):
     """Several row blocks plus a partial one, a widening first layer, a narrowing last one, an input gradient:
-    the blocked pass against TorchRL's MLP with the same parameters (float64, so only rounding order differs)."""
+    the blocked pass (compiled and Python) against TorchRL's MLP with the same parameters (float64, so only
+    rounding order differs)."""
     from torchrl.modules import MLP
 
     from scarlib.algorithms.layers import BLOCK_ROWS, FusedMLP
 
+    kernel = _kernel_or_skip(use_kernel)
     torch.manual_seed(0)
     shape = dict(in_features=10, out_features=9, num_cells=[48, 300], activation_class=activation)
-    reference, fused = MLP(**shape).double(), FusedMLP(**shape).double()
+    reference, fused = MLP(**shape).double(), FusedMLP(**shape, use_kernel=use_kernel).double()
+    assert fused.kernel is kernel
     fused.load_state_dict(reference.state_dict())  # the same parameter names: checkpoints carry over
     x = torch.randn(2 * BLOCK_ROWS + 37, 2, 10, dtype=torch.double, requires_grad=True)
     weights = torch.randn(2 * BLOCK_ROWS + 37, 2, 9, dtype=torch.double)
@@ -271,6 +291,68 @@ def test_fused_mlp_matches_layer_by_layer_values_and_gradients(activation):
         torch.testing.assert_close(ours, theirs)
     with torch.no_grad():  # the blocked forward without autograd (target networks, acting)
         torch.testing.assert_close(fused(x), reference(x))
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh])
+def test_compiled_fused_mlp_float32_thin_layers_match_a_float64_reference(activation, threads):
+    """The shapes the compiled pass gives its own loops (a 10-wide input into 256 units, 256 units into a 9-wide
+    output; float32 only) against TorchRL's MLP in float64 with the same parameters, at 1 and 2 threads (each
+    thread sums its own blocks' weight gradients); the same input twice gives the same bits."""
+    from torchrl.modules import MLP
+
+    from scarlib.algorithms.layers import BLOCK_ROWS, FusedMLP
+
+    _kernel_or_skip(True)
+    torch.manual_seed(1)
+    shape = dict(in_features=10, out_features=9, num_cells=[256, 256], activation_class=activation)
+    reference, fused = MLP(**shape).double(), FusedMLP(**shape)
+    fused.load_state_dict(reference.state_dict())
+    reference.load_state_dict(fused.double().state_dict())  # both from the float32 values
+    fused.float()
+    x = torch.randn(3 * BLOCK_ROWS + 101, 10, dtype=torch.double)
+    weights = torch.randn(3 * BLOCK_ROWS + 101, 9, dtype=torch.double)
+    out_ref = reference(x)
+    grads_ref = torch.autograd.grad((out_ref * weights).sum(), list(reference.parameters()))
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        runs = []
+        for _ in range(2):
+            out = fused(x.float())
+            runs.append((out, *torch.autograd.grad((out * weights.float()).sum(), list(fused.parameters()))))
+    finally:
+        torch.set_num_threads(previous)
+    for ours, again in zip(*runs, strict=True):
+        assert torch.equal(ours, again)
+    for ours, theirs in zip(runs[0], (out_ref, *grads_ref), strict=True):
+        scale = theirs.abs().max()
+        assert (ours.double() - theirs).abs().max() <= 2e-6 * scale, (ours.shape, scale)
+
+
+def test_fused_mlp_without_a_toolchain_warns_and_runs_the_python_pass(monkeypatch):
+    """Where the kernel cannot be built (no compiler, no ninja), FusedMLP says so once and still computes."""
+    from torch.utils import cpp_extension
+    from torchrl.modules import MLP
+
+    from scarlib.algorithms.layers import FusedMLP, fused_kernel
+
+    def no_toolchain(*args, **kwargs):
+        raise RuntimeError("Ninja is required to load C++ extensions")
+
+    monkeypatch.setattr(cpp_extension, "load", no_toolchain)
+    fused_kernel.cache_clear()
+    try:
+        shape = dict(in_features=3, out_features=2, num_cells=[8], activation_class=torch.nn.ReLU)
+        with pytest.warns(UserWarning, match=r"could not be built \(Ninja is required.*Python instead"):
+            fused = FusedMLP(**shape)
+        assert fused.kernel is None
+        reference = MLP(**shape)
+        reference.load_state_dict(fused.state_dict())
+        x = torch.randn(5, 3)
+        torch.testing.assert_close(fused(x), reference(x))
+    finally:
+        fused_kernel.cache_clear()  # the next caller builds or loads the real kernel again
 
 
 def test_fused_tanh_is_torch_tanh_to_float32_rounding():

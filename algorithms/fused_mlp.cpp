@@ -1,0 +1,365 @@
+// FusedMLP's blocked forward and backward on the CPU (scarlib.algorithms.layers, model.linear=fused).
+//
+// Each thread of ATen's pool takes its own contiguous range of row blocks and walks every layer over one block
+// before the next, so a block's activations stay in that core's L2 and every matrix product runs single-threaded
+// on data the core already holds (no fork/join per product). The bias, the activation and, backward, the
+// activation's derivative and the bias gradient are one pass each over a block. Weight gradients are
+// accumulated per thread and summed in thread order, so results are deterministic for a given thread count.
+#include <torch/extension.h>
+
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <vector>
+
+// MKL's per-thread thread count (exported by torch's MKL builds; weak, so other BLAS builds link too): the products
+// inside a block run on the calling thread, not on a nested team of their own.
+extern "C" int MKL_Set_Num_Threads_Local(int) __attribute__((weak));
+
+namespace {
+
+// Single-threaded BLAS on this thread for the guard's lifetime.
+struct SequentialBlas {
+  int previous = 0;
+  SequentialBlas() {
+    if (MKL_Set_Num_Threads_Local) previous = MKL_Set_Num_Threads_Local(1);
+  }
+  ~SequentialBlas() {
+    if (MKL_Set_Num_Threads_Local) MKL_Set_Num_Threads_Local(previous);
+  }
+};
+
+enum Activation : int64_t { kRelu = 0, kTanh = 1 };
+
+// out = act(out + bias) in place, row by row; tanh as 2·sigmoid(2x) − 1 (ATen's own sigmoid, vectorized).
+template <typename T>
+void bias_activation(at::Tensor& out, const at::Tensor& bias, int64_t act) {
+  const int64_t rows = out.size(0), width = out.size(1);
+  T* o = out.data_ptr<T>();
+  const T* b = bias.data_ptr<T>();
+  if (act == kRelu) {
+    for (int64_t r = 0; r < rows; ++r) {
+      T* row = o + r * width;
+      for (int64_t c = 0; c < width; ++c) row[c] = std::max(row[c] + b[c], T(0));
+    }
+  } else {
+    for (int64_t r = 0; r < rows; ++r) {
+      T* row = o + r * width;
+      for (int64_t c = 0; c < width; ++c) row[c] = T(2) * (row[c] + b[c]);
+    }
+    out.sigmoid_().mul_(2).sub_(1);
+  }
+}
+
+template <typename T>
+void add_bias(at::Tensor& out, const at::Tensor& bias) {
+  const int64_t rows = out.size(0), width = out.size(1);
+  T* o = out.data_ptr<T>();
+  const T* b = bias.data_ptr<T>();
+  for (int64_t r = 0; r < rows; ++r) {
+    T* row = o + r * width;
+    for (int64_t c = 0; c < width; ++c) row[c] += b[c];
+  }
+}
+
+// grad = grad · act'(out) in place (out: the layer's saved activated output), and bias_grad += its column sums.
+template <typename T>
+void activation_backward(at::Tensor& grad, const at::Tensor& out, T* bias_grad, int64_t act) {
+  const int64_t rows = grad.size(0), width = grad.size(1);
+  T* g = grad.data_ptr<T>();
+  const T* y = out.data_ptr<T>();
+  const int64_t y_stride = out.stride(0);
+  for (int64_t r = 0; r < rows; ++r) {
+    T* grow = g + r * width;
+    const T* yrow = y + r * y_stride;
+    if (act == kRelu) {
+      for (int64_t c = 0; c < width; ++c) {
+        const T v = yrow[c] > T(0) ? grow[c] : T(0);
+        grow[c] = v;
+        bias_grad[c] += v;
+      }
+    } else {
+      for (int64_t c = 0; c < width; ++c) {
+        const T v = grow[c] * (T(1) - yrow[c] * yrow[c]);
+        grow[c] = v;
+        bias_grad[c] += v;
+      }
+    }
+  }
+}
+
+template <typename T>
+void column_sums(const at::Tensor& grad, T* sums) {
+  const int64_t rows = grad.size(0), width = grad.size(1);
+  const T* g = grad.data_ptr<T>();
+  for (int64_t r = 0; r < rows; ++r)
+    for (int64_t c = 0; c < width; ++c) sums[c] += g[r * width + c];
+}
+
+
+// Thin products (a 10-wide observation in, a 9-wide output out) move more memory than they compute, and a
+// general GEMM spends most of their time packing operands; these loops keep the thin side in registers. They
+// are compiled for AVX2+FMA and used only where the CPU has both (float32 only); elsewhere at::mm runs.
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+#define SCARLIB_THIN_KERNELS 1
+typedef float v8 __attribute__((vector_size(32), aligned(4)));
+constexpr int64_t kMaxThin = 16;
+
+// out[n, O] = a[n, K] @ b[K, O] (+ bias), O a multiple of 32.
+__attribute__((target("avx2,fma"))) void thin_k_mm(const float* a, int64_t lda, const float* b, const float* bias,
+                                                    float* out, int64_t ldo, int64_t n, int64_t K, int64_t O) {
+  for (int64_t r = 0; r < n; ++r) {
+    const float* ar = a + r * lda;
+    float* orow = out + r * ldo;
+    for (int64_t c = 0; c < O; c += 32) {
+      v8 s0 = {}, s1 = {}, s2 = {}, s3 = {};
+      if (bias) {
+        s0 = *(const v8*)(bias + c), s1 = *(const v8*)(bias + c + 8);
+        s2 = *(const v8*)(bias + c + 16), s3 = *(const v8*)(bias + c + 24);
+      }
+      for (int64_t k = 0; k < K; ++k) {
+        const v8 av = v8{} + ar[k];
+        const float* bk = b + k * O + c;
+        s0 += av * *(const v8*)bk, s1 += av * *(const v8*)(bk + 8);
+        s2 += av * *(const v8*)(bk + 16), s3 += av * *(const v8*)(bk + 24);
+      }
+      *(v8*)(orow + c) = s0, *(v8*)(orow + c + 8) = s1, *(v8*)(orow + c + 16) = s2, *(v8*)(orow + c + 24) = s3;
+    }
+  }
+}
+
+// acc[K, O] += a[n, K]^T @ b[n, O], O a multiple of 8.
+template <int K>
+__attribute__((target("avx2,fma"))) void thin_k_grad_t(const float* a, int64_t lda, const float* b, int64_t ldb,
+                                                        float* acc, int64_t n, int64_t O) {
+  for (int64_t c = 0; c < O; c += 8) {
+    v8 s[K];
+    for (int k = 0; k < K; ++k) s[k] = v8{};
+    for (int64_t r = 0; r < n; ++r) {
+      const v8 bv = *(const v8*)(b + r * ldb + c);
+      const float* ar = a + r * lda;
+      for (int k = 0; k < K; ++k) s[k] += (v8{} + ar[k]) * bv;
+    }
+    for (int k = 0; k < K; ++k) *(v8*)(acc + k * O + c) += s[k];
+  }
+}
+
+// out[n, N] = h[n, C] @ w[N, C]^T + bias, C a multiple of 8.
+template <int N>
+__attribute__((target("avx2,fma"))) void thin_n_mm_t(const float* h, int64_t ldh, const float* w, const float* bias,
+                                                      float* out, int64_t ldo, int64_t n, int64_t C) {
+  for (int64_t r = 0; r < n; ++r) {
+    v8 s[N];
+    for (int j = 0; j < N; ++j) s[j] = v8{};
+    const float* hr = h + r * ldh;
+    for (int64_t c = 0; c < C; c += 8) {
+      const v8 hv = *(const v8*)(hr + c);
+      for (int j = 0; j < N; ++j) s[j] += hv * *(const v8*)(w + j * C + c);
+    }
+    for (int j = 0; j < N; ++j) {
+      float t = 0;
+      for (int e = 0; e < 8; ++e) t += s[j][e];
+      out[r * ldo + j] = t + bias[j];
+    }
+  }
+}
+
+template <template <int> class F, typename... Args>
+void by_width(int64_t width, Args... args) {
+  switch (width) {
+#define SCARLIB_CASE(W) \
+  case W:               \
+    F<W>::run(args...); \
+    return;
+    SCARLIB_CASE(1) SCARLIB_CASE(2) SCARLIB_CASE(3) SCARLIB_CASE(4) SCARLIB_CASE(5) SCARLIB_CASE(6)
+    SCARLIB_CASE(7) SCARLIB_CASE(8) SCARLIB_CASE(9) SCARLIB_CASE(10) SCARLIB_CASE(11) SCARLIB_CASE(12)
+    SCARLIB_CASE(13) SCARLIB_CASE(14) SCARLIB_CASE(15) SCARLIB_CASE(16)
+#undef SCARLIB_CASE
+  }
+}
+template <int K>
+struct ThinGrad {
+  static void run(const float* a, int64_t lda, const float* b, int64_t ldb, float* acc, int64_t n, int64_t O) {
+    thin_k_grad_t<K>(a, lda, b, ldb, acc, n, O);
+  }
+};
+template <int N>
+struct ThinOut {
+  static void run(const float* h, int64_t ldh, const float* w, const float* bias, float* out, int64_t ldo, int64_t n,
+                  int64_t C) {
+    thin_n_mm_t<N>(h, ldh, w, bias, out, ldo, n, C);
+  }
+};
+
+bool has_avx2_fma() {
+  static const bool yes = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+  return yes;
+}
+#endif
+
+// Which thin kernel, if any, computes a layer [out_features, in_features]'s products.
+struct Thin {
+  bool narrow_in = false;   // in <= 16, out % 32 == 0: forward x @ W.T and the transposed weight gradient
+  bool narrow_out = false;  // out <= 16, in % 32 == 0: forward h @ W.T, the weight gradient and g @ W
+};
+
+Thin thin_of(const at::Tensor& w) {
+  Thin t;
+#ifdef SCARLIB_THIN_KERNELS
+  if (w.scalar_type() == at::kFloat && has_avx2_fma()) {
+    const int64_t out = w.size(0), in = w.size(1);
+    t.narrow_in = in <= kMaxThin && out % 32 == 0;
+    t.narrow_out = out <= kMaxThin && in % 32 == 0;
+  }
+#endif
+  return t;
+}
+
+int64_t ceil_div(int64_t a, int64_t b) { return (a + b - 1) / b; }
+
+// Rows per block: at most `block`, and few enough that every thread gets one (a 400-row critic batch on two
+// threads runs as two blocks of 200, not one of 400).
+int64_t block_rows(int64_t rows, int64_t block) {
+  return std::max<int64_t>(1, std::min(block, ceil_div(rows, at::get_num_threads())));
+}
+
+int64_t blocks_of(int64_t rows, int64_t block) { return ceil_div(rows, block); }
+
+}  // namespace
+
+// Every layer's output [M, out_i], hidden ones activated.
+std::vector<at::Tensor> fused_forward(const at::Tensor& x, const std::vector<at::Tensor>& weights,
+                                      const std::vector<at::Tensor>& biases, int64_t act, int64_t block) {
+  TORCH_CHECK(x.dim() == 2 && x.is_contiguous(), "fused_forward: x must be a contiguous 2-D tensor");
+  const int64_t rows = x.size(0), depth = static_cast<int64_t>(weights.size());
+  block = block_rows(rows, block);
+  std::vector<at::Tensor> outs;
+  for (const auto& w : weights) outs.push_back(at::empty({rows, w.size(0)}, x.options()));
+  std::vector<at::Tensor> weights_t, weights_tc;
+  std::vector<Thin> thin;
+  for (const auto& w : weights) {
+    weights_t.push_back(w.t());
+    thin.push_back(thin_of(w));
+    weights_tc.push_back(thin.back().narrow_in ? w.t().contiguous() : at::Tensor());
+  }
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "fused_forward", [&] {
+    at::parallel_for(0, blocks_of(rows, block), 1, [&](int64_t first, int64_t last) {
+      SequentialBlas sequential;
+      at::AutoDispatchBelowADInplaceOrView below_autograd;  // pool threads have grad mode on
+      for (int64_t blk = first; blk < last; ++blk) {
+        const int64_t start = blk * block, n = std::min(block, rows - start);
+        at::Tensor inp = x.narrow(0, start, n);
+        for (int64_t i = 0; i < depth; ++i) {
+          at::Tensor out = outs[i].narrow(0, start, n);
+#ifdef SCARLIB_THIN_KERNELS
+          if (thin[i].narrow_in) {
+            thin_k_mm(inp.data_ptr<float>(), inp.stride(0), weights_tc[i].data_ptr<float>(), nullptr,
+                      out.data_ptr<float>(), out.stride(0), n, inp.size(1), out.size(1));
+          } else if (thin[i].narrow_out && i + 1 == depth) {
+            by_width<ThinOut>(out.size(1), inp.data_ptr<float>(), inp.stride(0), weights[i].data_ptr<float>(),
+                              biases[i].data_ptr<float>(), out.data_ptr<float>(), out.stride(0), n, inp.size(1));
+            inp = out;
+            continue;
+          } else
+#endif
+            at::mm_out(out, inp, weights_t[i]);
+          if (i + 1 < depth)
+            bias_activation<scalar_t>(out, biases[i], act);
+          else
+            add_bias<scalar_t>(out, biases[i]);
+          inp = out;
+        }
+      }
+    });
+  });
+  return outs;
+}
+
+// [grad_x (undefined unless need_grad_x), grad_w_0, grad_b_0, grad_w_1, ...] of the fused MLP.
+std::vector<at::Tensor> fused_backward(const at::Tensor& grad_out, const at::Tensor& x,
+                                       const std::vector<at::Tensor>& weights, const std::vector<at::Tensor>& hidden,
+                                       int64_t act, bool need_grad_x, int64_t block) {
+  const at::Tensor grad = grad_out.contiguous();
+  const int64_t rows = x.size(0), depth = static_cast<int64_t>(weights.size());
+  const int64_t threads = at::get_num_threads();
+  block = block_rows(rows, block);
+  int64_t widest = 0;
+  for (const auto& w : weights) widest = std::max(widest, w.size(1));
+  // A widening layer's weight gradient is accumulated transposed: (x.T @ grad) is the fast GEMM layout.
+  std::vector<bool> widening;
+  std::vector<Thin> thin;
+  for (const auto& w : weights) {
+    widening.push_back(w.size(1) < w.size(0));
+    thin.push_back(thin_of(w));
+  }
+  // accumulators [thread][layer]
+  std::vector<std::vector<at::Tensor>> grad_w(threads), grad_b(threads);
+  for (int64_t t = 0; t < threads; ++t)
+    for (int64_t i = 0; i < depth; ++i) {
+      const auto& w = weights[i];
+      grad_w[t].push_back(widening[i] ? at::zeros({w.size(1), w.size(0)}, x.options()) : at::zeros_like(w));
+      grad_b[t].push_back(at::zeros({w.size(0)}, x.options()));
+    }
+  at::Tensor grad_x = need_grad_x ? at::empty_like(x) : at::Tensor();
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "fused_backward", [&] {
+    at::parallel_for(0, blocks_of(rows, block), 1, [&](int64_t first, int64_t last) {
+      const int64_t tid = at::get_thread_num();
+      SequentialBlas sequential;
+      at::AutoDispatchBelowADInplaceOrView below_autograd;  // pool threads have grad mode on
+      at::Tensor buffers[2] = {at::empty({block, widest}, x.options()), at::empty({block, widest}, x.options())};
+      for (int64_t blk = first; blk < last; ++blk) {
+        const int64_t start = blk * block, n = std::min(block, rows - start);
+        at::Tensor g = grad.narrow(0, start, n);
+        column_sums<scalar_t>(g, grad_b[tid][depth - 1].data_ptr<scalar_t>());
+        for (int64_t i = depth - 1; i >= 0; --i) {
+          const at::Tensor inp = i > 0 ? hidden[i - 1].narrow(0, start, n) : x.narrow(0, start, n);
+#ifdef SCARLIB_THIN_KERNELS
+          if (thin[i].narrow_in && widening[i])
+            by_width<ThinGrad>(inp.size(1), inp.data_ptr<float>(), inp.stride(0), g.data_ptr<float>(), g.stride(0),
+                               grad_w[tid][i].data_ptr<float>(), n, g.size(1));
+          else if (thin[i].narrow_out)
+            by_width<ThinGrad>(g.size(1), g.data_ptr<float>(), g.stride(0), inp.data_ptr<float>(), inp.stride(0),
+                               grad_w[tid][i].data_ptr<float>(), n, inp.size(1));
+          else
+#endif
+          if (widening[i])
+            grad_w[tid][i].addmm_(inp.t(), g);
+          else
+            grad_w[tid][i].addmm_(g.t(), inp);
+          if (i > 0) {
+            // a dense [n, in_i] view of the buffer (a narrowed width would not be contiguous)
+            at::Tensor next = at::from_blob(buffers[i % 2].data_ptr<scalar_t>(), {n, weights[i].size(1)}, x.options());
+#ifdef SCARLIB_THIN_KERNELS
+            if (thin[i].narrow_out)
+              thin_k_mm(g.data_ptr<float>(), g.stride(0), weights[i].data_ptr<float>(), nullptr,
+                        next.data_ptr<float>(), next.stride(0), n, g.size(1), next.size(1));
+            else
+#endif
+              at::mm_out(next, g, weights[i]);
+            activation_backward<scalar_t>(next, inp, grad_b[tid][i - 1].data_ptr<scalar_t>(), act);
+            g = next;
+          } else if (need_grad_x) {
+            at::Tensor out = grad_x.narrow(0, start, n);
+            at::mm_out(out, g, weights[0]);
+          }
+        }
+      }
+    });
+  });
+  std::vector<at::Tensor> result{grad_x};
+  for (int64_t i = 0; i < depth; ++i) {
+    at::Tensor w = grad_w[0][i], b = grad_b[0][i];
+    for (int64_t t = 1; t < threads; ++t) {
+      w.add_(grad_w[t][i]);
+      b.add_(grad_b[t][i]);
+    }
+    result.push_back(widening[i] ? w.t() : w);
+    result.push_back(b);
+  }
+  return result;
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("forward", &fused_forward, "FusedMLP forward: every layer's output");
+  m.def("backward", &fused_backward, "FusedMLP backward: grad_x, then each layer's weight and bias gradient");
+}
