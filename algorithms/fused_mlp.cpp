@@ -128,19 +128,24 @@ __attribute__((target("avx2,fma"))) void thin_k_mm(const float* a, int64_t lda, 
   }
 }
 
-// acc[K, O] += a[n, K]^T @ b[n, O], O a multiple of 8.
+// acc[K, O] += a[n, K]^T @ b[n, O], O a multiple of 8. Rows go in tiles of 32 so that a tile of b (32 KB at
+// O = 256) stays in L1 while each 8-column strip of it is summed into K register accumulators.
 template <int K>
 __attribute__((target("avx2,fma"))) void thin_k_grad_t(const float* a, int64_t lda, const float* b, int64_t ldb,
                                                         float* acc, int64_t n, int64_t O) {
-  for (int64_t c = 0; c < O; c += 8) {
-    v8 s[K];
-    for (int k = 0; k < K; ++k) s[k] = v8{};
-    for (int64_t r = 0; r < n; ++r) {
-      const v8 bv = *(const v8*)(b + r * ldb + c);
-      const float* ar = a + r * lda;
-      for (int k = 0; k < K; ++k) s[k] += (v8{} + ar[k]) * bv;
+  constexpr int64_t kTile = 32;
+  for (int64_t r0 = 0; r0 < n; r0 += kTile) {
+    const int64_t r1 = std::min(n, r0 + kTile);
+    for (int64_t c = 0; c < O; c += 8) {
+      v8 s[K];
+      for (int k = 0; k < K; ++k) s[k] = v8{};
+      for (int64_t r = r0; r < r1; ++r) {
+        const v8 bv = *(const v8*)(b + r * ldb + c);
+        const float* ar = a + r * lda;
+        for (int k = 0; k < K; ++k) s[k] += (v8{} + ar[k]) * bv;
+      }
+      for (int k = 0; k < K; ++k) *(v8*)(acc + k * O + c) += s[k];
     }
-    for (int k = 0; k < K; ++k) *(v8*)(acc + k * O + c) += s[k];
   }
 }
 
@@ -217,10 +222,12 @@ Thin thin_of(const at::Tensor& w) {
 
 int64_t ceil_div(int64_t a, int64_t b) { return (a + b - 1) / b; }
 
-// Rows per block: at most `block`, and few enough that every thread gets one (a 400-row critic batch on two
-// threads runs as two blocks of 200, not one of 400).
+// Rows per block: at most `block`, in a number of blocks that the threads share evenly (20,000 rows on two
+// threads: 20 blocks of 1,000; a 400-row critic batch: two blocks of 200, not one of 400).
 int64_t block_rows(int64_t rows, int64_t block) {
-  return std::max<int64_t>(1, std::min(block, ceil_div(rows, at::get_num_threads())));
+  const int64_t threads = at::get_num_threads();
+  const int64_t per_thread = ceil_div(ceil_div(rows, threads), block);
+  return std::max<int64_t>(1, ceil_div(rows, threads * per_thread));
 }
 
 int64_t blocks_of(int64_t rows, int64_t block) { return ceil_div(rows, block); }
@@ -313,6 +320,21 @@ std::vector<at::Tensor> fused_backward(const at::Tensor& grad_out, const at::Ten
         column_sums<scalar_t>(g, grad_b[tid][depth - 1].data_ptr<scalar_t>());
         for (int64_t i = depth - 1; i >= 0; --i) {
           const at::Tensor inp = i > 0 ? hidden[i - 1].narrow(0, start, n) : x.narrow(0, start, n);
+          // The input gradient and the activation's derivative first: that pass streams the saved activation
+          // in from memory in order, and the weight-gradient product below then finds it in cache.
+          at::Tensor next;
+          if (i > 0) {
+            // a dense [n, in_i] view of the buffer (a narrowed width would not be contiguous)
+            next = at::from_blob(buffers[i % 2].data_ptr<scalar_t>(), {n, weights[i].size(1)}, x.options());
+#ifdef SCARLIB_THIN_KERNELS
+            if (thin[i].narrow_out)
+              thin_k_mm(g.data_ptr<float>(), g.stride(0), weights[i].data_ptr<float>(), nullptr,
+                        next.data_ptr<float>(), next.stride(0), n, g.size(1), next.size(1));
+            else
+#endif
+              at::mm_out(next, g, weights[i]);
+            activation_backward<scalar_t>(next, inp, grad_b[tid][i - 1].data_ptr<scalar_t>(), act);
+          }
 #ifdef SCARLIB_THIN_KERNELS
           if (thin[i].narrow_in && widening[i])
             by_width<ThinGrad>(inp.size(1), inp.data_ptr<float>(), inp.stride(0), g.data_ptr<float>(), g.stride(0),
@@ -327,16 +349,6 @@ std::vector<at::Tensor> fused_backward(const at::Tensor& grad_out, const at::Ten
           else
             grad_w[tid][i].addmm_(g.t(), inp);
           if (i > 0) {
-            // a dense [n, in_i] view of the buffer (a narrowed width would not be contiguous)
-            at::Tensor next = at::from_blob(buffers[i % 2].data_ptr<scalar_t>(), {n, weights[i].size(1)}, x.options());
-#ifdef SCARLIB_THIN_KERNELS
-            if (thin[i].narrow_out)
-              thin_k_mm(g.data_ptr<float>(), g.stride(0), weights[i].data_ptr<float>(), nullptr,
-                        next.data_ptr<float>(), next.stride(0), n, g.size(1), next.size(1));
-            else
-#endif
-              at::mm_out(next, g, weights[i]);
-            activation_backward<scalar_t>(next, inp, grad_b[tid][i - 1].data_ptr<scalar_t>(), act);
             g = next;
           } else if (need_grad_x) {
             at::Tensor out = grad_x.narrow(0, start, n);
