@@ -242,12 +242,12 @@ std::vector<at::Tensor> fused_forward(const at::Tensor& x, const std::vector<at:
   block = block_rows(rows, block);
   std::vector<at::Tensor> outs;
   for (const auto& w : weights) outs.push_back(at::empty({rows, w.size(0)}, x.options()));
-  std::vector<at::Tensor> weights_t, weights_tc;
+  // W.T laid out row-major: the products read it faster than the transposed view (and the thin loops need it).
+  std::vector<at::Tensor> weights_t;
   std::vector<Thin> thin;
   for (const auto& w : weights) {
-    weights_t.push_back(w.t());
+    weights_t.push_back(w.t().contiguous());
     thin.push_back(thin_of(w));
-    weights_tc.push_back(thin.back().narrow_in ? w.t().contiguous() : at::Tensor());
   }
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "fused_forward", [&] {
     at::parallel_for(0, blocks_of(rows, block), 1, [&](int64_t first, int64_t last) {
@@ -260,7 +260,7 @@ std::vector<at::Tensor> fused_forward(const at::Tensor& x, const std::vector<at:
           at::Tensor out = outs[i].narrow(0, start, n);
 #ifdef SCARLIB_THIN_KERNELS
           if (thin[i].narrow_in) {
-            thin_k_mm(inp.data_ptr<float>(), inp.stride(0), weights_tc[i].data_ptr<float>(), nullptr,
+            thin_k_mm(inp.data_ptr<float>(), inp.stride(0), weights_t[i].data_ptr<float>(), nullptr,
                       out.data_ptr<float>(), out.stride(0), n, inp.size(1), out.size(1));
           } else if (thin[i].narrow_out && i + 1 == depth) {
             by_width<ThinOut>(out.size(1), inp.data_ptr<float>(), inp.stride(0), weights[i].data_ptr<float>(),
