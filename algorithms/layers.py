@@ -21,6 +21,8 @@ fork/join per product and no Python per block; elsewhere the same blocked pass r
 from __future__ import annotations
 
 import functools
+import hashlib
+import os
 import warnings
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -116,8 +118,8 @@ def fused_kernel() -> Any | None:
 
     The first call on a machine compiles it with torch's C++ extension builder (a C++ compiler with OpenMP and
     ``ninja`` on ``PATH``; about a minute) into torch's extension cache (``TORCH_EXTENSIONS_DIR``, by default
-    ``~/.cache/torch_extensions``); later processes load the cached build. Where the build fails, a warning
-    says why and FusedMLP runs the same blocked pass from Python (slower).
+    ``~/.cache/torch_extensions``), as ``scarlib_fused_mlp_<hash of the source>``; later processes load that
+    build. Where the build fails, a warning says why and FusedMLP runs the same blocked pass from Python (slower).
 
     Example::
 
@@ -126,9 +128,21 @@ def fused_kernel() -> Any | None:
     from torch.utils import cpp_extension
 
     try:
+        # One build per version of the source, shared by every checkout: the source is copied to a path named by
+        # its hash, so a checkout elsewhere reuses the build, and two versions running at once never rebuild or
+        # overwrite each other's.
+        source = _KERNEL_SOURCE.read_bytes()
+        name = f"scarlib_fused_mlp_{hashlib.sha256(source).hexdigest()[:12]}"
+        build_dir = Path(cpp_extension._get_build_directory(name, verbose=False))
+        stable = build_dir / _KERNEL_SOURCE.name
+        if not stable.exists() or stable.read_bytes() != source:
+            partial = stable.with_name(f"{stable.name}.{os.getpid()}.part")
+            partial.write_bytes(source)
+            os.replace(partial, stable)  # whole or absent, for a process reading it at the same time
         return cpp_extension.load(
-            name="scarlib_fused_mlp",
-            sources=[str(_KERNEL_SOURCE)],
+            name=name,
+            sources=[str(stable)],
+            build_directory=str(build_dir),
             extra_cflags=["-O3", "-fopenmp"],
             extra_ldflags=["-fopenmp"],
         )
