@@ -10,6 +10,7 @@
 #include <ATen/Parallel.h>
 
 #include <algorithm>
+#include <string>
 #include <vector>
 
 // MKL's per-thread thread count (exported by torch's MKL builds; weak, so other BLAS builds link too): the products
@@ -31,9 +32,15 @@ struct SequentialBlas {
 
 enum Activation : int64_t { kRelu = 0, kTanh = 1 };
 
+// FusedMLP's activation, by its model.activation name.
+Activation activation_of(const std::string& name) {
+  TORCH_CHECK(name == "relu" || name == "tanh", "fused MLP: activation must be 'relu' or 'tanh' (got '", name, "')");
+  return name == "relu" ? kRelu : kTanh;
+}
+
 // out = act(out + bias) in place, row by row; tanh as 2·sigmoid(2x) − 1 (ATen's own sigmoid, vectorized).
 template <typename T>
-void bias_activation(at::Tensor& out, const at::Tensor& bias, int64_t act) {
+void bias_activation(at::Tensor& out, const at::Tensor& bias, Activation act) {
   const int64_t rows = out.size(0), width = out.size(1);
   T* o = out.data_ptr<T>();
   const T* b = bias.data_ptr<T>();
@@ -64,7 +71,7 @@ void add_bias(at::Tensor& out, const at::Tensor& bias) {
 
 // grad = grad · act'(out) in place (out: the layer's saved activated output), and bias_grad += its column sums.
 template <typename T>
-void activation_backward(at::Tensor& grad, const at::Tensor& out, T* bias_grad, int64_t act) {
+void activation_backward(at::Tensor& grad, const at::Tensor& out, T* bias_grad, Activation act) {
   const int64_t rows = grad.size(0), width = grad.size(1);
   T* g = grad.data_ptr<T>();
   const T* y = out.data_ptr<T>();
@@ -105,18 +112,14 @@ void column_sums(const at::Tensor& grad, T* sums) {
 typedef float v8 __attribute__((vector_size(32), aligned(4)));
 constexpr int64_t kMaxThin = 16;
 
-// out[n, O] = a[n, K] @ b[K, O] (+ bias), O a multiple of 32.
-__attribute__((target("avx2,fma"))) void thin_k_mm(const float* a, int64_t lda, const float* b, const float* bias,
-                                                    float* out, int64_t ldo, int64_t n, int64_t K, int64_t O) {
+// out[n, O] = a[n, K] @ b[K, O], O a multiple of 32.
+__attribute__((target("avx2,fma"))) void thin_k_mm(const float* a, int64_t lda, const float* b, float* out,
+                                                    int64_t ldo, int64_t n, int64_t K, int64_t O) {
   for (int64_t r = 0; r < n; ++r) {
     const float* ar = a + r * lda;
     float* orow = out + r * ldo;
     for (int64_t c = 0; c < O; c += 32) {
       v8 s0 = {}, s1 = {}, s2 = {}, s3 = {};
-      if (bias) {
-        s0 = *(const v8*)(bias + c), s1 = *(const v8*)(bias + c + 8);
-        s2 = *(const v8*)(bias + c + 16), s3 = *(const v8*)(bias + c + 24);
-      }
       for (int64_t k = 0; k < K; ++k) {
         const v8 av = v8{} + ar[k];
         const float* bk = b + k * O + c;
@@ -236,7 +239,9 @@ int64_t blocks_of(int64_t rows, int64_t block) { return ceil_div(rows, block); }
 
 // Every layer's output [M, out_i], hidden ones activated.
 std::vector<at::Tensor> fused_forward(const at::Tensor& x, const std::vector<at::Tensor>& weights,
-                                      const std::vector<at::Tensor>& biases, int64_t act, int64_t block) {
+                                      const std::vector<at::Tensor>& biases, const std::string& activation,
+                                      int64_t block) {
+  const Activation act = activation_of(activation);
   TORCH_CHECK(x.dim() == 2 && x.is_contiguous(), "fused_forward: x must be a contiguous 2-D tensor");
   const int64_t rows = x.size(0), depth = static_cast<int64_t>(weights.size());
   block = block_rows(rows, block);
@@ -260,8 +265,8 @@ std::vector<at::Tensor> fused_forward(const at::Tensor& x, const std::vector<at:
           at::Tensor out = outs[i].narrow(0, start, n);
 #ifdef SCARLIB_THIN_KERNELS
           if (thin[i].narrow_in) {
-            thin_k_mm(inp.data_ptr<float>(), inp.stride(0), weights_t[i].data_ptr<float>(), nullptr,
-                      out.data_ptr<float>(), out.stride(0), n, inp.size(1), out.size(1));
+            thin_k_mm(inp.data_ptr<float>(), inp.stride(0), weights_t[i].data_ptr<float>(), out.data_ptr<float>(),
+                       out.stride(0), n, inp.size(1), out.size(1));
           } else if (thin[i].narrow_out && i + 1 == depth) {
             by_width<ThinOut>(out.size(1), inp.data_ptr<float>(), inp.stride(0), weights[i].data_ptr<float>(),
                               biases[i].data_ptr<float>(), out.data_ptr<float>(), out.stride(0), n, inp.size(1));
@@ -285,7 +290,8 @@ std::vector<at::Tensor> fused_forward(const at::Tensor& x, const std::vector<at:
 // [grad_x (undefined unless need_grad_x), grad_w_0, grad_b_0, grad_w_1, ...] of the fused MLP.
 std::vector<at::Tensor> fused_backward(const at::Tensor& grad_out, const at::Tensor& x,
                                        const std::vector<at::Tensor>& weights, const std::vector<at::Tensor>& hidden,
-                                       int64_t act, bool need_grad_x, int64_t block) {
+                                       const std::string& activation, bool need_grad_x, int64_t block) {
+  const Activation act = activation_of(activation);
   const at::Tensor grad = grad_out.contiguous();
   const int64_t rows = x.size(0), depth = static_cast<int64_t>(weights.size());
   const int64_t threads = at::get_num_threads();
@@ -328,8 +334,8 @@ std::vector<at::Tensor> fused_backward(const at::Tensor& grad_out, const at::Ten
             next = at::from_blob(buffers[i % 2].data_ptr<scalar_t>(), {n, weights[i].size(1)}, x.options());
 #ifdef SCARLIB_THIN_KERNELS
             if (thin[i].narrow_out)
-              thin_k_mm(g.data_ptr<float>(), g.stride(0), weights[i].data_ptr<float>(), nullptr,
-                        next.data_ptr<float>(), next.stride(0), n, g.size(1), next.size(1));
+              thin_k_mm(g.data_ptr<float>(), g.stride(0), weights[i].data_ptr<float>(), next.data_ptr<float>(),
+                        next.stride(0), n, g.size(1), next.size(1));
             else
 #endif
               at::mm_out(next, g, weights[i]);

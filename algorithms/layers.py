@@ -90,21 +90,18 @@ BLOCK_ROWS = 1024
 
 
 class FusedActivation(NamedTuple):
-    """An activation :class:`FusedMLP` computes: its ``model.activation`` name, its in-place forward, its
-    backward from the saved output, ``backward(grad, out)``, and its code in the compiled kernel."""
+    """An activation :class:`FusedMLP` computes: its ``model.activation`` name (the compiled pass's name for it
+    too), its in-place forward and its backward from the saved output, ``backward(grad, out)``."""
 
     name: str
     forward: Any
     backward: Any
-    kernel_code: int
 
 
 #: The activations :class:`FusedMLP` computes, by module class.
 FUSED_ACTIVATIONS: dict[type[nn.Module], FusedActivation] = {
-    nn.ReLU: FusedActivation(
-        "relu", torch.relu_, lambda grad, out: torch.ops.aten.threshold_backward(grad, out, 0), kernel_code=0
-    ),
-    nn.Tanh: FusedActivation("tanh", _tanh_, torch.ops.aten.tanh_backward, kernel_code=1),
+    nn.ReLU: FusedActivation("relu", torch.relu_, lambda grad, out: torch.ops.aten.threshold_backward(grad, out, 0)),
+    nn.Tanh: FusedActivation("tanh", _tanh_, torch.ops.aten.tanh_backward),
 }
 
 _KERNEL_SOURCE = Path(__file__).with_name("fused_mlp.cpp")
@@ -182,7 +179,7 @@ class _FusedMLPFunction(torch.autograd.Function):
         weights, biases = weights_and_biases[0::2], weights_and_biases[1::2]
         ctx.activation, ctx.kernel = activation, kernel
         if kernel is not None:
-            outs = kernel.forward(x, list(weights), list(biases), activation.kernel_code, BLOCK_ROWS)
+            outs = kernel.forward(x, list(weights), list(biases), activation.name, BLOCK_ROWS)
         else:
             outs = _blocked_forward(x, activation.forward, weights, biases)
         ctx.depth = len(weights)
@@ -196,7 +193,7 @@ class _FusedMLPFunction(torch.autograd.Function):
         x, weights, hidden = saved[0], saved[1 : 1 + depth], saved[1 + depth :]
         if ctx.kernel is not None:
             grads_x_w_b = ctx.kernel.backward(
-                grad, x, list(weights), list(hidden), ctx.activation.kernel_code, ctx.needs_input_grad[0], BLOCK_ROWS
+                grad, x, list(weights), list(hidden), ctx.activation.name, ctx.needs_input_grad[0], BLOCK_ROWS
             )
             return (grads_x_w_b[0] if ctx.needs_input_grad[0] else None, None, None, *grads_x_w_b[1:])
         # A widening layer's weight gradient is accumulated transposed: (x.T @ grad) is the fast GEMM layout.
@@ -287,7 +284,7 @@ class FusedMLP(MLP):
             params = [p for pair in zip(weights, biases, strict=True) for p in pair]
             out = _FusedMLPFunction.apply(flat, self._activation, kernel, *params)
         elif kernel is not None:
-            out = kernel.forward(flat, weights, biases, self._activation.kernel_code, BLOCK_ROWS)[-1]
+            out = kernel.forward(flat, weights, biases, self._activation.name, BLOCK_ROWS)[-1]
         else:
             out = _blocked_forward(flat, self._activation.forward, weights, biases)[-1]
         return out.view(*x.shape[:-1], out.shape[-1])

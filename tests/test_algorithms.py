@@ -307,9 +307,7 @@ def test_compiled_fused_mlp_float32_thin_layers_match_a_float64_reference(activa
     torch.manual_seed(1)
     shape = dict(in_features=10, out_features=9, num_cells=[256, 256], activation_class=activation)
     reference, fused = MLP(**shape).double(), FusedMLP(**shape)
-    fused.load_state_dict(reference.state_dict())
-    reference.load_state_dict(fused.double().state_dict())  # both from the float32 values
-    fused.float()
+    reference.load_state_dict(fused.state_dict())  # the float32 values, exactly, in float64
     x = torch.randn(3 * BLOCK_ROWS + 101, 10, dtype=torch.double)
     weights = torch.randn(3 * BLOCK_ROWS + 101, 9, dtype=torch.double)
     out_ref = reference(x)
