@@ -295,21 +295,32 @@ def test_fused_mlp_matches_layer_by_layer_values_and_gradients(activation, use_k
 
 @pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh])
-def test_compiled_fused_mlp_float32_thin_layers_match_a_float64_reference(activation, threads):
-    """The shapes the compiled pass gives its own loops (a 10-wide input into 256 units, 256 units into a 9-wide
-    output; float32 only) against TorchRL's MLP in float64 with the same parameters, at 1 and 2 threads (each
-    thread sums its own blocks' weight gradients); the same input twice gives the same bits."""
+@pytest.mark.parametrize(
+    "sizes",
+    [
+        pytest.param((10, [256, 256], 9), id="thin"),  # the thin loops around a 256-wide product
+        pytest.param((37, [300, 50], 20), id="wide"),  # no thin layer: every product in at::mm
+    ],
+)
+def test_compiled_fused_mlp_float32_matches_a_float64_reference(sizes, activation, threads):
+    """The compiled pass in float32 against TorchRL's MLP in float64 with the same parameters, at 1 and 2 threads
+    (each thread sums its own blocks' weight gradients); the same input twice gives the same bits. ``thin``: a
+    10-wide input into 256 units and 256 units into a 9-wide output (the pass's own AVX2 loops), with a 256 × 256
+    product between. ``wide``: no layer thin enough for those loops (a widening and two narrowing layers, widths
+    that are not multiples of 8), so every product runs in at::mm beside the bias, activation and bias-gradient
+    passes."""
     from torchrl.modules import MLP
 
     from scarlib.algorithms.layers import BLOCK_ROWS, FusedMLP
 
     _kernel_or_skip(True)
     torch.manual_seed(1)
-    shape = dict(in_features=10, out_features=9, num_cells=[256, 256], activation_class=activation)
+    n_in, cells, n_out = sizes
+    shape = dict(in_features=n_in, out_features=n_out, num_cells=cells, activation_class=activation)
     reference, fused = MLP(**shape).double(), FusedMLP(**shape)
     reference.load_state_dict(fused.state_dict())  # the float32 values, exactly, in float64
-    x = torch.randn(3 * BLOCK_ROWS + 101, 10, dtype=torch.double)
-    weights = torch.randn(3 * BLOCK_ROWS + 101, 9, dtype=torch.double)
+    x = torch.randn(3 * BLOCK_ROWS + 101, n_in, dtype=torch.double)
+    weights = torch.randn(3 * BLOCK_ROWS + 101, n_out, dtype=torch.double)
     out_ref = reference(x)
     grads_ref = torch.autograd.grad((out_ref * weights).sum(), list(reference.parameters()))
     previous = torch.get_num_threads()
