@@ -27,12 +27,13 @@ $(DEV): pyproject.toml $(LOCK) | $(VENV)/bin/python
 train: $(RUNTIME)
 	$(VENV)/bin/scarlib-train $(ARGS)
 
-# the fast tier on two pytest-xdist workers, then the slow tier serially (its kill/resume tests signal runs at set
-# moments, and its subprocess tests use both cores themselves)
+# the fast tier on two pytest-xdist workers, then the slow tier on two as well, by groups (--dist loadgroup): tests
+# marked xdist_group("name") run on one worker, one after another (those sharing an expensive module fixture, and
+# the Ray tests, whose clusters must not overlap). The kill/resume tests wait for files, not for set times.
 test: $(DEV)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/python -m pytest -q -m "not slow" -n 2
-	$(VENV)/bin/python -m pytest -q -m slow --durations=12
+	$(VENV)/bin/python -m pytest -q -m slow -n 2 --dist loadgroup --durations=12
 
 test-fast: $(DEV)
 	$(VENV)/bin/python -m pytest -q -m "not slow" -n auto

@@ -44,6 +44,7 @@ def two_worker_run(tmp_path_factory) -> Path:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")  # with test_launchers.py: see there
 def test_two_workers_train_reproducibly(tmp_path, two_worker_run):
     """Each iteration gets frames_per_batch frames from both workers; the same config gives the same metrics,
     and the data differs from one worker's (the workers step their own, differently seeded envs)."""
@@ -99,6 +100,7 @@ def local_ray_cluster(monkeypatch):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")  # with test_launchers.py: see there
 def test_ray_actors_repeat_the_multiprocessing_run(tmp_path, local_ray_cluster, two_worker_run):
     """Two Ray actors on a local cluster collect what two worker processes collect: the same metrics, byte for
     byte (same per-worker seeds, weights sent to the actors after every update, batches in worker order). The Ray

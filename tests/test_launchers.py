@@ -15,7 +15,9 @@ from pathlib import Path
 import pytest
 from _cli import TINY, run_cli
 
-pytestmark = pytest.mark.slow  # subprocess sweeps under every launcher
+# subprocess sweeps under every launcher; on one xdist worker (`make test`: --dist loadgroup), with the Ray test of
+# test_collector_workers.py: the `basic` sweep is made once, and two Ray clusters never start at once
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray")]
 
 SEEDS = (0, 1)
 
@@ -56,8 +58,31 @@ def basic(tmp_path_factory) -> dict[int, bytes]:
     return sweep(tmp_path_factory.mktemp("basic") / "sweep")
 
 
+def _composed_launcher(preset: str) -> str:
+    """``hydra.launcher`` with ``hydra/launcher=<preset>``, composed in this process from the config scarlib-train
+    composes (``pkg://scarlib.conf``): the YAML that ``scarlib-train hydra/launcher=<preset> --cfg hydra --package
+    hydra.launcher`` prints below its ``# @package`` line."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from omegaconf import OmegaConf
+
+    from scarlib.runtime.config import CONFIG_MODULE, register_configs
+
+    register_configs()
+    outer = GlobalHydra.instance().hydra
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(config_module=CONFIG_MODULE, version_base=None):
+            cfg = compose(config_name="config", overrides=[f"hydra/launcher={preset}"], return_hydra_config=True)
+    finally:
+        GlobalHydra.instance().hydra = outer
+    return OmegaConf.to_yaml(cfg.hydra.launcher)
+
+
 def test_presets_compose():
-    """Every preset composes on top of its plugin's own launcher config."""
+    """Every preset composes on top of its plugin's own launcher config. All five are composed in this process (a
+    ``scarlib-train --cfg`` process per preset spent ~30 s importing); one goes through ``scarlib-train --cfg`` too,
+    which must print exactly the YAML composed here."""
     targets = {
         "scarlib_joblib": "JoblibLauncher",
         "scarlib_submitit_local": "LocalLauncher",
@@ -65,12 +90,15 @@ def test_presets_compose():
         "scarlib_ray_local": "RayLauncher",
         "scarlib_ray_cluster": "RayLauncher",
     }
+    composed = {preset: _composed_launcher(preset) for preset in targets}
     for preset, target in targets.items():
-        proc = run_cli(
-            "scarlib-train", f"hydra/launcher={preset}", "--cfg", "hydra", "--package", "hydra.launcher", timeout=60
-        )
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        assert target in proc.stdout, (preset, proc.stdout)
+        assert target in composed[preset], (preset, composed[preset])
+    preset = "scarlib_ray_cluster"
+    proc = run_cli(
+        "scarlib-train", f"hydra/launcher={preset}", "--cfg", "hydra", "--package", "hydra.launcher", timeout=60
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout == f"# @package hydra.launcher\n{composed[preset]}", (proc.stdout, composed[preset])
 
 
 @pytest.mark.skipif(not _has("hydra_plugins.hydra_joblib_launcher"), reason="hydra-joblib-launcher not installed")

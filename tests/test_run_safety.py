@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -206,13 +207,45 @@ def test_a_killed_holder_does_not_leave_the_lock_stuck(tmp_path):
     RunLock(tmp_path).acquire().release()  # free again
 
 
+def _lock_holder(run: Path, procs: list[subprocess.Popen], timeout: float = 240) -> subprocess.Popen | None:
+    """The one of ``procs`` whose pid ``run``'s lock file names (it holds the lock: the holder writes its pid right
+    after taking it), or ``None`` once one of them has exited or ``timeout`` has passed without one."""
+    by_pid = {p.pid: p for p in procs}
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and all(p.poll() is None for p in procs):
+        try:
+            holder = by_pid.get(json.loads((run / ".scarlib.lock").read_text())["pid"])
+        except (OSError, ValueError, KeyError, TypeError):  # not written yet, or being rewritten
+            holder = None
+        if holder is not None:
+            return holder
+        time.sleep(0.01)
+    return None
+
+
 @pytest.mark.slow
 def test_two_resumes_at_once_one_is_refused(tmp_path, finished_run):
+    """Both start at once; whichever takes the lock first is paused (SIGSTOP) while it holds it, so the other
+    reaches the lock while it is held however the two starts are scheduled (unpaused, a holder that finished its
+    57 iterations before the other had even imported torchrl would let the other resume a finished run)."""
     run = copy_run(finished_run, tmp_path / "run")
     args = [str(Path(sys.executable).parent / "scarlib-train"), f"resume={run}", "trainer.iterations=60"]
     first = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     second = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    results = [(p.wait(timeout=240), p.communicate()[1]) for p in (first, second)]
+    holder = _lock_holder(run, [first, second])
+    order = [first, second] if holder is None else [second if holder is first else first, holder]
+    errs = {}
+    try:
+        if holder is not None:
+            holder.send_signal(signal.SIGSTOP)
+        for p in order:
+            if p is holder:
+                holder.send_signal(signal.SIGCONT)  # the other one has exited: let the holder finish
+            errs[p] = p.communicate(timeout=240)[1]
+    finally:
+        if holder is not None:
+            holder.send_signal(signal.SIGCONT)  # never leave it stopped (no-op once it has exited)
+    results = [(p.returncode, errs[p]) for p in (first, second)]
     codes = sorted(code for code, _ in results)
     assert codes == [0, 2], results
     refused = next(err for code, err in results if code == 2)

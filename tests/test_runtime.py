@@ -78,11 +78,17 @@ def test_corrupt_or_missing_checkpoint_is_a_clear_error(tmp_path, tiny_overrides
     assert last.read_bytes() == data[: len(data) // 2], "a corrupt checkpoint is never overwritten"
 
 
-KILL_ARGS = [*TINY, "trainer.iterations=8", "trainer.checkpoint_every=2", "trainer.eval_every=3"]
+# The kill tests signal a run as soon as its iteration-4 checkpoint exists (polled every 20 ms). The run must not
+# have passed its last stop point when the signal lands: 16 more iterations (~1 s on an idle core, longer on a busy
+# one) leave the test's wake-up far more margin than 4 (~0.2 s) did when another test loads the machine.
+KILL_AT = 4
+KILL_ARGS = [*TINY, "trainer.iterations=20", "trainer.checkpoint_every=2", "trainer.eval_every=3"]
 
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory) -> Path:
+    """A ``scarlib-train`` run of ``KILL_ARGS`` into ``hydra.run.dir``, made once per module and only read (its tests
+    share the xdist group "uninterrupted", so that ``--dist loadgroup`` makes it on one worker only)."""
     ref = tmp_path_factory.mktemp("uninterrupted") / "ref"
     result = run_cli("scarlib-train", *KILL_ARGS, f"hydra.run.dir={ref}", cwd=ref.parent)
     assert result.returncode == 0, result.stderr
@@ -90,6 +96,7 @@ def uninterrupted(tmp_path_factory) -> Path:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("uninterrupted")
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT], ids=lambda s: s.name)
 def test_kill_and_resume_matches_uninterrupted_run(tmp_path, uninterrupted, sig):
     killed = tmp_path / "killed"
@@ -101,9 +108,14 @@ def test_kill_and_resume_matches_uninterrupted_run(tmp_path, uninterrupted, sig)
             stderr=stderr,
             preexec_fn=default_signals,
         )
-        deadline = time.time() + 120
-        while not (killed / "checkpoints" / "iter_000004.pt").exists() and time.time() < deadline:
+        checkpoint, deadline = killed / "checkpoints" / f"iter_{KILL_AT:06d}.pt", time.time() + 120
+        while not checkpoint.exists() and proc.poll() is None and time.time() < deadline:
             time.sleep(0.02)
+        if not checkpoint.exists():
+            proc.kill()
+            proc.wait()
+            err = (tmp_path / "stderr.txt").read_text()
+            pytest.fail(f"the run wrote no {checkpoint.name} (exit status {proc.returncode}): {err[-3000:]}")
         proc.send_signal(sig)
         proc.wait()
     err = (tmp_path / "stderr.txt").read_text()
@@ -209,18 +221,19 @@ def test_console_scripts_exist():
 
 
 @pytest.mark.slow
-def test_recorded_command_regenerates_identical_metrics(tmp_path):
+@pytest.mark.xdist_group("uninterrupted")  # the uninterrupted run is its first run (on the kill tests' worker)
+def test_recorded_command_regenerates_identical_metrics(tmp_path, uninterrupted):
+    """The command a run's summary.json records (a ``scarlib-train`` run given ``hydra.run.dir``: the kill tests'
+    uninterrupted run, which this test only reads) trains the same run again, into Hydra's default directory."""
     import shlex
 
-    first = run_cli("scarlib-train", *TINY, f"hydra.run.dir={tmp_path / 'first'}", cwd=tmp_path)
-    assert first.returncode == 0, first.stderr
-    command = json.loads((tmp_path / "first" / "summary.json").read_text())["command"]
+    command = json.loads((uninterrupted / "summary.json").read_text())["command"]
     assert command.startswith("scarlib-train ") and "hydra.run.dir" not in command
     script, *args = shlex.split(command)
     again = run_cli(script, *args, cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     [metrics] = list((tmp_path / "outputs").rglob("metrics.csv"))
-    assert metrics.read_bytes() == (tmp_path / "first" / "metrics.csv").read_bytes()
+    assert metrics.read_bytes() == (uninterrupted / "metrics.csv").read_bytes()
     assert (metrics.parent / ".hydra" / "config.yaml").is_file()
 
 
