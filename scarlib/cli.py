@@ -136,6 +136,7 @@ class RunDirectoryGuard(Callback):
 
 @hydra.main(version_base=None, config_path="pkg://scarlib.conf", config_name="config")
 def _train(cfg: DictConfig) -> float | None:
+    _plain_logging()  # here, once Hydra has composed the config: --help, --cfg and a typo need no torchrl
     from scarlib.runtime.checkpoint import CheckpointError, StorageError
     from scarlib.runtime.collector_state import CollectorStateError
     from scarlib.runtime.rundir import LOCK_NAME, RunDirectoryError, write_failure
@@ -205,7 +206,6 @@ def _plain_logging() -> None:
 
 def train() -> None:
     """``scarlib-train [overrides]``: train one experiment (or a sweep with ``-m``)."""
-    _plain_logging()
     _interruptible(_train_main)
 
 
@@ -257,12 +257,13 @@ def _argv(argv: list[str] | None, prog: str) -> Iterator[None]:
         sys.argv = saved
 
 
-def evaluate_main(argv: list[str] | None = None) -> int:
-    """``scarlib-eval run_dir=PATH [key=value ...]`` (``--help`` lists the options); returns the exit code."""
+def evaluate_main(argv: list[str] | None = None, setup: Any = None) -> int:
+    """``scarlib-eval run_dir=PATH [key=value ...]`` (``--help`` lists the options); returns the exit code
+    (``setup``: see _command)."""
     from scarlib.runtime.eval_cli import run
 
     with _argv(argv, "scarlib-eval"):
-        return _command("eval", run)
+        return _command("eval", run, setup)
 
 
 def report_main(argv: list[str] | None = None) -> int:
@@ -277,9 +278,11 @@ def evaluate() -> None:
     """Console entry point of ``scarlib-eval``."""
     from scarlib.runtime.process import configure_cpu
 
-    _plain_logging()
-    configure_cpu()  # process-wide, so here: one torch thread per core, freed activation memory reused
-    _interruptible(evaluate_main)
+    def setup(cfg: DictConfig) -> None:  # once the options are checked: --help and a refused option need no torch
+        _plain_logging()
+        configure_cpu()  # process-wide, so here: one torch thread per core, freed activation memory reused
+
+    _interruptible(lambda: evaluate_main(setup=setup))
 
 
 def report() -> None:
@@ -289,7 +292,11 @@ def report() -> None:
 
 def bench_main(argv: list[str] | None = None, setup: Any = None) -> int:
     """``scarlib-bench [aggregate|env|train] [key=value ...]``; returns the exit code (``setup``: see _command)."""
-    from scarlib.runtime.bench import run
+
+    def run(cfg: DictConfig) -> int:  # imported once the options are checked: --help needs no torch
+        from scarlib.runtime.bench import run as bench
+
+        return bench(cfg)
 
     args = list(sys.argv[1:] if argv is None else argv)
     if args and args[0] in ("aggregate", "env", "train"):  # the benchmark as a first word, like a subcommand

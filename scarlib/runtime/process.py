@@ -11,8 +11,6 @@ import threading
 import warnings
 from typing import Any
 
-import torch
-
 # glibc mallopt parameters (malloc.h).
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -40,6 +38,8 @@ def configure_cpu(threads: int = 0) -> int:
             f"threads={threads} is more than the {cores} cores available; torch will oversubscribe them", stacklevel=2
         )
     n = threads or cores
+    import torch  # here, not at the top: --help and a refused option need no torch
+
     torch.set_num_threads(n)
     _keep_freed_memory()
     return n
