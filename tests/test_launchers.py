@@ -60,23 +60,13 @@ def basic(tmp_path_factory) -> dict[int, bytes]:
 
 def _composed_launcher(preset: str) -> str:
     """``hydra.launcher`` with ``hydra/launcher=<preset>``, composed in this process from the config scarlib-train
-    composes (``pkg://scarlib.conf``): the YAML that ``scarlib-train hydra/launcher=<preset> --cfg hydra --package
-    hydra.launcher`` prints below its ``# @package`` line."""
-    from hydra import compose, initialize_config_module
-    from hydra.core.global_hydra import GlobalHydra
+    composes: the YAML that ``scarlib-train hydra/launcher=<preset> --cfg hydra --package hydra.launcher`` prints
+    below its ``# @package`` line."""
     from omegaconf import OmegaConf
 
-    from scarlib.runtime.config import CONFIG_MODULE, register_configs
+    from scarlib.runtime.config import compose_config
 
-    register_configs()
-    outer = GlobalHydra.instance().hydra
-    GlobalHydra.instance().clear()
-    try:
-        with initialize_config_module(config_module=CONFIG_MODULE, version_base=None):
-            cfg = compose(config_name="config", overrides=[f"hydra/launcher={preset}"], return_hydra_config=True)
-    finally:
-        GlobalHydra.instance().hydra = outer
-    return OmegaConf.to_yaml(cfg.hydra.launcher)
+    return OmegaConf.to_yaml(compose_config([f"hydra/launcher={preset}"], return_hydra_config=True).hydra.launcher)
 
 
 def test_presets_compose():

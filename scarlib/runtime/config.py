@@ -18,9 +18,12 @@ from scarlib.runtime.schema import check_domains, check_required, register_confi
 CONFIG_MODULE = "scarlib.conf"
 
 
-def compose_config(overrides: Sequence[str] = (), config_name: str = "config") -> DictConfig:
+def compose_config(
+    overrides: Sequence[str] = (), config_name: str = "config", return_hydra_config: bool = False
+) -> DictConfig:
     """Compose scarlib's packaged configuration with Hydra's compose API, whatever Hydra state is global (inside a
     user's own ``@hydra.main`` app too: that app's config is set aside for the call and restored after).
+    ``return_hydra_config`` keeps the ``hydra`` node (launcher, sweeper, run directories) in the result.
 
     Example::
 
@@ -35,7 +38,7 @@ def compose_config(overrides: Sequence[str] = (), config_name: str = "config") -
     GlobalHydra.instance().clear()
     try:
         with initialize_config_module(config_module=CONFIG_MODULE, version_base=None):
-            return compose(config_name=config_name, overrides=list(overrides))
+            return compose(config_name=config_name, overrides=list(overrides), return_hydra_config=return_hydra_config)
     finally:
         GlobalHydra.instance().hydra = outer  # initialize_* may have swapped the singleton: look it up again
 
