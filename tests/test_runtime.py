@@ -148,6 +148,29 @@ def test_cli_help_cfg_and_typo(tmp_path):
 
 
 @pytest.mark.parametrize(
+    "entry, args",
+    [
+        ("train", ["--help"]),
+        ("train", ["--cfg", "job"]),
+        ("train", ["algorithm.lrr=1"]),  # a typo: refused by Hydra
+        ("evaluate", ["--help"]),
+        ("bench", ["--help"]),
+    ],
+)
+def test_help_and_a_refused_option_do_not_import_torch(tmp_path, entry, args):
+    """What needs no training answers without importing torch or torchrl (~6 s of every start): the entry point
+    runs in a fresh interpreter, which reports at exit which of them it imported."""
+    program = (
+        "import atexit, sys\n"
+        "atexit.register(lambda: print('IMPORTED', sorted(m for m in ('torch', 'torchrl') if m in sys.modules)))\n"
+        f"sys.argv = ['scarlib', *{args!r}]\n"
+        f"import scarlib.cli\nscarlib.cli.{entry}()\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", program], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert "IMPORTED []" in proc.stdout.splitlines(), (proc.stdout[-1000:], proc.stderr[-2000:])
+
+
+@pytest.mark.parametrize(
     "override, message",
     [
         ("task.n_agents=5", "task.n_agents must be > k=5"),
