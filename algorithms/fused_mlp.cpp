@@ -9,6 +9,10 @@
 
 #include <ATen/Parallel.h>
 
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+#include <immintrin.h>
+#endif
+
 #include <algorithm>
 #include <string>
 #include <vector>
@@ -112,27 +116,45 @@ void column_sums(const at::Tensor& grad, T* sums) {
 typedef float v8 __attribute__((vector_size(32), aligned(4)));
 constexpr int64_t kMaxThin = 16;
 
-// out[n, O] = a[n, K] @ b[K, O], O a multiple of 32.
+// What thin_k_mm does with each output value as it leaves the registers: store it; add the bias and apply ReLU
+// (forward); or, backward, keep it only where the layer's saved ReLU output y is positive and add it to the bias
+// gradient. Fusing saves a pass over the [n, O] block, in the same per-element order as that pass.
+enum class ThinEpilogue { kStore, kBiasRelu, kReluGrad };
+
+// out[n, O] = a[n, K] @ b[K, O], O a multiple of 32, then the epilogue (with bias [O], or y [n, ldy] and bias_grad [O]).
+template <ThinEpilogue E>
 __attribute__((target("avx2,fma"))) void thin_k_mm(const float* a, int64_t lda, const float* b, float* out,
-                                                    int64_t ldo, int64_t n, int64_t K, int64_t O) {
+                                                    int64_t ldo, int64_t n, int64_t K, int64_t O,
+                                                    const float* bias = nullptr, const float* y = nullptr,
+                                                    int64_t ldy = 0, float* bias_grad = nullptr) {
   for (int64_t r = 0; r < n; ++r) {
     const float* ar = a + r * lda;
     float* orow = out + r * ldo;
     for (int64_t c = 0; c < O; c += 32) {
-      v8 s0 = {}, s1 = {}, s2 = {}, s3 = {};
+      v8 s[4] = {};
       for (int64_t k = 0; k < K; ++k) {
         const v8 av = v8{} + ar[k];
         const float* bk = b + k * O + c;
-        s0 += av * *(const v8*)bk, s1 += av * *(const v8*)(bk + 8);
-        s2 += av * *(const v8*)(bk + 16), s3 += av * *(const v8*)(bk + 24);
+        s[0] += av * *(const v8*)bk, s[1] += av * *(const v8*)(bk + 8);
+        s[2] += av * *(const v8*)(bk + 16), s[3] += av * *(const v8*)(bk + 24);
       }
-      *(v8*)(orow + c) = s0, *(v8*)(orow + c + 8) = s1, *(v8*)(orow + c + 16) = s2, *(v8*)(orow + c + 24) = s3;
+      for (int q = 0; q < 4; ++q) {
+        if constexpr (E == ThinEpilogue::kBiasRelu) {
+          const v8 v = s[q] + *(const v8*)(bias + c + 8 * q);
+          s[q] = v < 0 ? 0 : v;  // std::max(v, 0) as bias_activation: a NaN stays NaN
+        } else if constexpr (E == ThinEpilogue::kReluGrad) {
+          s[q] = *(const v8*)(y + r * ldy + c + 8 * q) > 0 ? s[q] : 0;
+          *(v8*)(bias_grad + c + 8 * q) += s[q];
+        }
+        *(v8*)(orow + c + 8 * q) = s[q];
+      }
     }
   }
 }
 
 // acc[K, O] += a[n, K]^T @ b[n, O], O a multiple of 8. Rows go in tiles of 32 so that a tile of b (32 KB at
-// O = 256) stays in L1 while each 8-column strip of it is summed into K register accumulators.
+// O = 256) stays in L1 while each 8-column strip of it is summed into K register accumulators. (The broadcast
+// is an explicit vbroadcastss: the vector-extension form `v8{} + a` compiled to a slower sequence, 2x here.)
 template <int K>
 __attribute__((target("avx2,fma"))) void thin_k_grad_t(const float* a, int64_t lda, const float* b, int64_t ldb,
                                                         float* acc, int64_t n, int64_t O) {
@@ -140,14 +162,15 @@ __attribute__((target("avx2,fma"))) void thin_k_grad_t(const float* a, int64_t l
   for (int64_t r0 = 0; r0 < n; r0 += kTile) {
     const int64_t r1 = std::min(n, r0 + kTile);
     for (int64_t c = 0; c < O; c += 8) {
-      v8 s[K];
-      for (int k = 0; k < K; ++k) s[k] = v8{};
+      __m256 s[K];
+      for (int k = 0; k < K; ++k) s[k] = _mm256_setzero_ps();
       for (int64_t r = r0; r < r1; ++r) {
-        const v8 bv = *(const v8*)(b + r * ldb + c);
+        const __m256 bv = _mm256_loadu_ps(b + r * ldb + c);
         const float* ar = a + r * lda;
-        for (int k = 0; k < K; ++k) s[k] += (v8{} + ar[k]) * bv;
+        for (int k = 0; k < K; ++k) s[k] = _mm256_fmadd_ps(_mm256_broadcast_ss(ar + k), bv, s[k]);
       }
-      for (int k = 0; k < K; ++k) *(v8*)(acc + k * O + c) += s[k];
+      for (int k = 0; k < K; ++k)
+        _mm256_storeu_ps(acc + k * O + c, _mm256_add_ps(_mm256_loadu_ps(acc + k * O + c), s[k]));
     }
   }
 }
@@ -264,9 +287,15 @@ std::vector<at::Tensor> fused_forward(const at::Tensor& x, const std::vector<at:
         for (int64_t i = 0; i < depth; ++i) {
           at::Tensor out = outs[i].narrow(0, start, n);
 #ifdef SCARLIB_THIN_KERNELS
-          if (thin[i].narrow_in) {
-            thin_k_mm(inp.data_ptr<float>(), inp.stride(0), weights_t[i].data_ptr<float>(), out.data_ptr<float>(),
-                       out.stride(0), n, inp.size(1), out.size(1));
+          if (thin[i].narrow_in && act == kRelu && i + 1 < depth) {
+            thin_k_mm<ThinEpilogue::kBiasRelu>(inp.data_ptr<float>(), inp.stride(0), weights_t[i].data_ptr<float>(),
+                                               out.data_ptr<float>(), out.stride(0), n, inp.size(1), out.size(1),
+                                               biases[i].data_ptr<float>());
+            inp = out;
+            continue;
+          } else if (thin[i].narrow_in) {
+            thin_k_mm<ThinEpilogue::kStore>(inp.data_ptr<float>(), inp.stride(0), weights_t[i].data_ptr<float>(),
+                                            out.data_ptr<float>(), out.stride(0), n, inp.size(1), out.size(1));
           } else if (thin[i].narrow_out && i + 1 == depth) {
             by_width<ThinOut>(out.size(1), inp.data_ptr<float>(), inp.stride(0), weights[i].data_ptr<float>(),
                               biases[i].data_ptr<float>(), out.data_ptr<float>(), out.stride(0), n, inp.size(1));
@@ -333,13 +362,21 @@ std::vector<at::Tensor> fused_backward(const at::Tensor& grad_out, const at::Ten
             // a dense [n, in_i] view of the buffer (a narrowed width would not be contiguous)
             next = at::from_blob(buffers[i % 2].data_ptr<scalar_t>(), {n, weights[i].size(1)}, x.options());
 #ifdef SCARLIB_THIN_KERNELS
-            if (thin[i].narrow_out)
-              thin_k_mm(g.data_ptr<float>(), g.stride(0), weights[i].data_ptr<float>(), next.data_ptr<float>(),
-                        next.stride(0), n, g.size(1), next.size(1));
-            else
+            if (thin[i].narrow_out && act == kRelu) {
+              thin_k_mm<ThinEpilogue::kReluGrad>(g.data_ptr<float>(), g.stride(0), weights[i].data_ptr<float>(),
+                                                 next.data_ptr<float>(), next.stride(0), n, g.size(1), next.size(1),
+                                                 nullptr, inp.data_ptr<float>(), inp.stride(0),
+                                                 grad_b[tid][i - 1].data_ptr<float>());
+            } else if (thin[i].narrow_out) {
+              thin_k_mm<ThinEpilogue::kStore>(g.data_ptr<float>(), g.stride(0), weights[i].data_ptr<float>(),
+                                              next.data_ptr<float>(), next.stride(0), n, g.size(1), next.size(1));
+              activation_backward<scalar_t>(next, inp, grad_b[tid][i - 1].data_ptr<scalar_t>(), act);
+            } else
 #endif
+            {
               at::mm_out(next, g, weights[i]);
-            activation_backward<scalar_t>(next, inp, grad_b[tid][i - 1].data_ptr<scalar_t>(), act);
+              activation_backward<scalar_t>(next, inp, grad_b[tid][i - 1].data_ptr<scalar_t>(), act);
+            }
           }
 #ifdef SCARLIB_THIN_KERNELS
           if (thin[i].narrow_in && widening[i])

@@ -27,6 +27,7 @@ from scarlib.algorithms.base import (
     make_mlp,
     require_positive,
 )
+from scarlib.algorithms.distributions import Categorical
 
 LOGITS = (AGENTS, "logits")
 LOG_PROB = (AGENTS, "action_log_prob")
@@ -147,7 +148,7 @@ class PPO(Algorithm):
             TensorDictModule(net, in_keys=[OBS], out_keys=[LOGITS]),
             in_keys={"logits": LOGITS},
             out_keys=[ACTION],
-            distribution_class=torch.distributions.Categorical,
+            distribution_class=Categorical,
             return_log_prob=True,
             log_prob_key=LOG_PROB,
             default_interaction_type=ExplorationType.RANDOM,
@@ -174,7 +175,7 @@ class PPO(Algorithm):
                 batch, params=self.loss.critic_network_params, target_params=self.loss.target_critic_network_params
             )
             # The behaviour policy's logits came with the batch: no second forward pass over every frame.
-            self._entropy = float(torch.distributions.Categorical(logits=batch.get(LOGITS)).entropy().mean())
+            self._entropy = float(Categorical(logits=batch.get(LOGITS)).entropy().mean())
         frames = batch.select(*MINIBATCH_KEYS).reshape(-1).detach()
         if self.buffer is None or frames.numel() != self._frames:
             self._frames = frames.numel()

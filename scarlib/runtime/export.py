@@ -62,9 +62,8 @@ def _greedy(out: torch.Tensor, head: str) -> torch.Tensor:
         from scarlib.algorithms.layers import dueling_q_values
 
         return torch.argmax(dueling_q_values(out), dim=-1)
-    if head == "categorical_mode":  # torch.distributions.Categorical(logits=out).mode, op for op
-        logits = out - out.logsumexp(dim=-1, keepdim=True)
-        return F.softmax(logits, dim=-1).argmax(dim=-1)
+    if head == "categorical_mode":  # scarlib.algorithms.distributions.Categorical(logits=out).mode, op for op
+        return F.softmax(F.log_softmax(out, dim=-1), dim=-1).argmax(dim=-1)
     return torch.argmax(out, dim=-1)  # torchrl QValueModule, categorical action space
 
 
@@ -155,8 +154,10 @@ def _greedy_head(policy: nn.Module) -> str:
     stochastic = [m for m in policy.modules() if isinstance(m, ProbabilisticTensorDictModule)]
     if not stochastic:
         return "argmax"
+    from scarlib.algorithms.distributions import Categorical
+
     dist = stochastic[0].distribution_class
-    if dist is not torch.distributions.Categorical:
+    if dist is not Categorical:
         raise TypeError(f"cannot export the greedy action of a {dist.__name__} actor (only Categorical)")
     return "categorical_mode"
 

@@ -1,0 +1,76 @@
+"""scarlib's Categorical against torch's: the same log-probabilities, entropy, gradients, probabilities and mode."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from scarlib.algorithms.distributions import Categorical
+
+
+def _logits(kind: str) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(0)
+    logits = torch.randn(40, 7, 9, generator=gen, dtype=torch.float64)
+    if kind == "wide":  # probabilities down to e^-60 next to ~1
+        logits = logits * 20
+    elif kind == "masked":  # some actions impossible, as a masked policy gives
+        logits[..., :3] = torch.where(logits[..., :3] > 0.5, float("-inf"), logits[..., :3])
+    return logits
+
+
+def _analytic_gradient(logits, action, w_log_prob, w_entropy) -> torch.Tensor:
+    """d/d logits of sum(w_log_prob * log p[action]) + sum(w_entropy * H), by hand:
+    d log p_a / d l_j = [j = a] - p_j and dH / d l_j = -p_j (log p_j + H), where a masked action (p_j = 0) adds 0."""
+    p = torch.softmax(logits, -1)
+    log_p = torch.where(p > 0, p.log(), torch.zeros_like(p))
+    entropy = -(p * log_p).sum(-1, keepdim=True)
+    onehot = torch.nn.functional.one_hot(action, logits.shape[-1]).to(logits.dtype)
+    return w_log_prob.unsqueeze(-1) * (onehot - p) - w_entropy.unsqueeze(-1) * p * (log_p + entropy)
+
+
+@pytest.mark.parametrize("kind", ["plain", "wide", "masked"])
+def test_log_prob_entropy_and_their_gradients_match_torch(kind: str) -> None:
+    logits = _logits(kind)
+    gen = torch.Generator().manual_seed(1)
+    # actions the policy can take (a masked one has log-probability -inf in both)
+    action = torch.distributions.Categorical(logits=logits).sample().long()
+    w_log_prob, w_entropy = torch.randn(2, 40, 7, generator=gen, dtype=torch.float64)
+    results = []
+    for cls in (torch.distributions.Categorical, Categorical):
+        x = logits.clone().requires_grad_()
+        dist = cls(logits=x)
+        log_prob, entropy = dist.log_prob(action), dist.entropy()
+        ((log_prob * w_log_prob).sum() + (entropy * w_entropy).sum()).backward()
+        results.append(
+            {"log_prob": log_prob, "entropy": entropy, "grad": x.grad, "probs": dist.probs, "mode": dist.mode}
+        )
+    ref, got = results
+    for key in ref:
+        assert torch.isfinite(got[key]).all(), key
+        if key != "grad" or kind != "masked":  # torch's own gradient is NaN there (clamped -inf times p)
+            torch.testing.assert_close(got[key].detach(), ref[key].detach(), rtol=1e-12, atol=1e-12, msg=key)
+    expected = _analytic_gradient(logits, action, w_log_prob, w_entropy)
+    torch.testing.assert_close(got["grad"], expected, rtol=1e-10, atol=1e-12)
+
+
+def test_log_prob_of_a_sample_shaped_value_broadcasts_like_torch() -> None:
+    logits = _logits("plain")
+    value = torch.randint(9, (5, 40, 7))  # five samples of the whole batch
+    ref = torch.distributions.Categorical(logits=logits).log_prob(value)
+    torch.testing.assert_close(Categorical(logits=logits).log_prob(value), ref, rtol=1e-12, atol=1e-12)
+
+
+def test_an_action_outside_the_support_is_refused_under_validation() -> None:
+    dist = Categorical(logits=torch.zeros(4, 3), validate_args=True)
+    with pytest.raises(ValueError, match="support"):
+        dist.log_prob(torch.tensor([0, 1, 2, 3]))
+
+
+def test_sampling_follows_the_probabilities() -> None:
+    # 200,000 draws from one distribution: each frequency within 5 standard errors of its probability
+    logits = torch.tensor([2.0, 0.0, -1.0, 0.5])
+    torch.manual_seed(0)
+    draws = Categorical(logits=logits.expand(200_000, 4)).sample()
+    freq = torch.bincount(draws, minlength=4).double() / draws.numel()
+    p = torch.softmax(logits.double(), -1)
+    assert ((freq - p).abs() < 5 * (p * (1 - p) / draws.numel()).sqrt()).all()
