@@ -155,36 +155,54 @@ __attribute__((target("avx2,fma"))) void thin_k_mm(const float* a, int64_t lda, 
 // acc[K, O] += a[n, K]^T @ b[n, O], O a multiple of 8. Rows go in tiles of 32 so that a tile of b (32 KB at
 // O = 256) stays in L1 while each 8-column strip of it is summed into K register accumulators. (The broadcast
 // is an explicit vbroadcastss: the vector-extension form `v8{} + a` compiled to a slower sequence, 2x here.)
-template <int K>
-__attribute__((target("avx2,fma"))) void thin_k_grad_t(const float* a, int64_t lda, const float* b, int64_t ldb,
-                                                        float* acc, int64_t n, int64_t O) {
+// With kReluMask, b is a pre-activation gradient: each value is first kept only where the layer's saved ReLU
+// output y [n, ldy] is positive (and stored back so masked), and bias_grad [O] gets the masked column sums.
+template <int K, bool kReluMask = false>
+__attribute__((target("avx2,fma"))) void thin_k_grad_t(const float* a, int64_t lda, float* b, int64_t ldb,
+                                                        float* acc, int64_t n, int64_t O, const float* y = nullptr,
+                                                        int64_t ldy = 0, float* bias_grad = nullptr) {
   constexpr int64_t kTile = 32;
   for (int64_t r0 = 0; r0 < n; r0 += kTile) {
     const int64_t r1 = std::min(n, r0 + kTile);
     for (int64_t c = 0; c < O; c += 8) {
       __m256 s[K];
+      __m256 bias_sum = _mm256_setzero_ps();
       for (int k = 0; k < K; ++k) s[k] = _mm256_setzero_ps();
       for (int64_t r = r0; r < r1; ++r) {
-        const __m256 bv = _mm256_loadu_ps(b + r * ldb + c);
+        __m256 bv = _mm256_loadu_ps(b + r * ldb + c);
+        if constexpr (kReluMask) {
+          const __m256 positive = _mm256_cmp_ps(_mm256_loadu_ps(y + r * ldy + c), _mm256_setzero_ps(), _CMP_GT_OQ);
+          bv = _mm256_and_ps(bv, positive);
+          _mm256_storeu_ps(b + r * ldb + c, bv);
+          bias_sum = _mm256_add_ps(bias_sum, bv);
+        }
         const float* ar = a + r * lda;
         for (int k = 0; k < K; ++k) s[k] = _mm256_fmadd_ps(_mm256_broadcast_ss(ar + k), bv, s[k]);
       }
       for (int k = 0; k < K; ++k)
         _mm256_storeu_ps(acc + k * O + c, _mm256_add_ps(_mm256_loadu_ps(acc + k * O + c), s[k]));
+      if constexpr (kReluMask) _mm256_storeu_ps(bias_grad + c, _mm256_add_ps(_mm256_loadu_ps(bias_grad + c), bias_sum));
     }
   }
 }
 
-// out[n, N] = h[n, C] @ w[N, C]^T + bias, C a multiple of 8.
+// out[n, N] = h[n, C] @ w[N, C]^T + bias, C a multiple of 8. With h_bias, h is the previous layer's product
+// before its bias and ReLU: each chunk is activated (as bias_activation would) and stored back, then used.
 template <int N>
-__attribute__((target("avx2,fma"))) void thin_n_mm_t(const float* h, int64_t ldh, const float* w, const float* bias,
-                                                      float* out, int64_t ldo, int64_t n, int64_t C) {
+__attribute__((target("avx2,fma"))) void thin_n_mm_t(float* h, int64_t ldh, const float* w, const float* bias,
+                                                      float* out, int64_t ldo, int64_t n, int64_t C,
+                                                      const float* h_bias) {
   for (int64_t r = 0; r < n; ++r) {
     v8 s[N];
     for (int j = 0; j < N; ++j) s[j] = v8{};
-    const float* hr = h + r * ldh;
+    float* hr = h + r * ldh;
     for (int64_t c = 0; c < C; c += 8) {
-      const v8 hv = *(const v8*)(hr + c);
+      v8 hv = *(const v8*)(hr + c);
+      if (h_bias != nullptr) {
+        hv += *(const v8*)(h_bias + c);
+        hv = hv < 0 ? 0 : hv;  // std::max(v, 0): a NaN stays NaN
+        *(v8*)(hr + c) = hv;
+      }
       for (int j = 0; j < N; ++j) s[j] += hv * *(const v8*)(w + j * C + c);
     }
     for (int j = 0; j < N; ++j) {
@@ -210,15 +228,22 @@ void by_width(int64_t width, Args... args) {
 }
 template <int K>
 struct ThinGrad {
-  static void run(const float* a, int64_t lda, const float* b, int64_t ldb, float* acc, int64_t n, int64_t O) {
+  static void run(const float* a, int64_t lda, float* b, int64_t ldb, float* acc, int64_t n, int64_t O) {
     thin_k_grad_t<K>(a, lda, b, ldb, acc, n, O);
+  }
+};
+template <int K>
+struct ThinGradReluMask {
+  static void run(const float* a, int64_t lda, float* b, int64_t ldb, float* acc, int64_t n, int64_t O,
+                  const float* y, int64_t ldy, float* bias_grad) {
+    thin_k_grad_t<K, true>(a, lda, b, ldb, acc, n, O, y, ldy, bias_grad);
   }
 };
 template <int N>
 struct ThinOut {
-  static void run(const float* h, int64_t ldh, const float* w, const float* bias, float* out, int64_t ldo, int64_t n,
-                  int64_t C) {
-    thin_n_mm_t<N>(h, ldh, w, bias, out, ldo, n, C);
+  static void run(float* h, int64_t ldh, const float* w, const float* bias, float* out, int64_t ldo, int64_t n,
+                  int64_t C, const float* h_bias) {
+    thin_n_mm_t<N>(h, ldh, w, bias, out, ldo, n, C, h_bias);
   }
 };
 
@@ -284,6 +309,7 @@ std::vector<at::Tensor> fused_forward(const at::Tensor& x, const std::vector<at:
       for (int64_t blk = first; blk < last; ++blk) {
         const int64_t start = blk * block, n = std::min(block, rows - start);
         at::Tensor inp = x.narrow(0, start, n);
+        const float* pending_bias = nullptr;  // set where the thin last layer activates its input as it reads it
         for (int64_t i = 0; i < depth; ++i) {
           at::Tensor out = outs[i].narrow(0, start, n);
 #ifdef SCARLIB_THIN_KERNELS
@@ -298,12 +324,20 @@ std::vector<at::Tensor> fused_forward(const at::Tensor& x, const std::vector<at:
                                             out.data_ptr<float>(), out.stride(0), n, inp.size(1), out.size(1));
           } else if (thin[i].narrow_out && i + 1 == depth) {
             by_width<ThinOut>(out.size(1), inp.data_ptr<float>(), inp.stride(0), weights[i].data_ptr<float>(),
-                              biases[i].data_ptr<float>(), out.data_ptr<float>(), out.stride(0), n, inp.size(1));
+                              biases[i].data_ptr<float>(), out.data_ptr<float>(), out.stride(0), n, inp.size(1),
+                              pending_bias);
             inp = out;
             continue;
           } else
 #endif
             at::mm_out(out, inp, weights_t[i]);
+#ifdef SCARLIB_THIN_KERNELS
+          if (act == kRelu && i + 2 == depth && thin[i + 1].narrow_out) {  // saves a pass over the block
+            pending_bias = biases[i].data_ptr<float>();
+            inp = out;
+            continue;
+          }
+#endif
           if (i + 1 < depth)
             bias_activation<scalar_t>(out, biases[i], act);
           else
@@ -343,6 +377,12 @@ std::vector<at::Tensor> fused_backward(const at::Tensor& grad_out, const at::Ten
       grad_b[t].push_back(at::zeros({w.size(0)}, x.options()));
     }
   at::Tensor grad_x = need_grad_x ? at::empty_like(x) : at::Tensor();
+  // A thin first layer under ReLU whose output feeds a product: its loop applies the ReLU mask to the gradient
+  // it reads (and stores it back masked, for grad_x) and sums the bias gradient, saving a pass over the block.
+  bool mask_in_first_layer = false;
+#ifdef SCARLIB_THIN_KERNELS
+  mask_in_first_layer = depth > 1 && act == kRelu && thin[0].narrow_in && widening[0] && !thin[1].narrow_out;
+#endif
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "fused_backward", [&] {
     at::parallel_for(0, blocks_of(rows, block), 1, [&](int64_t first, int64_t last) {
       const int64_t tid = at::get_thread_num();
@@ -375,11 +415,18 @@ std::vector<at::Tensor> fused_backward(const at::Tensor& grad_out, const at::Ten
 #endif
             {
               at::mm_out(next, g, weights[i]);
-              activation_backward<scalar_t>(next, inp, grad_b[tid][i - 1].data_ptr<scalar_t>(), act);
+              // The first layer's thin weight-gradient loop masks this gradient and sums its bias gradient.
+              if (!mask_in_first_layer || i != 1)
+                activation_backward<scalar_t>(next, inp, grad_b[tid][i - 1].data_ptr<scalar_t>(), act);
             }
           }
 #ifdef SCARLIB_THIN_KERNELS
-          if (thin[i].narrow_in && widening[i])
+          if (i == 0 && mask_in_first_layer)
+            by_width<ThinGradReluMask>(inp.size(1), inp.data_ptr<float>(), inp.stride(0), g.data_ptr<float>(),
+                                       g.stride(0), grad_w[tid][0].data_ptr<float>(), n, g.size(1),
+                                       hidden[0].narrow(0, start, n).data_ptr<float>(), hidden[0].stride(0),
+                                       grad_b[tid][0].data_ptr<float>());
+          else if (thin[i].narrow_in && widening[i])
             by_width<ThinGrad>(inp.size(1), inp.data_ptr<float>(), inp.stride(0), g.data_ptr<float>(), g.stride(0),
                                grad_w[tid][i].data_ptr<float>(), n, g.size(1));
           else if (thin[i].narrow_out)

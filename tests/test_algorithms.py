@@ -319,17 +319,18 @@ def test_compiled_fused_mlp_float32_matches_a_float64_reference(sizes, activatio
     shape = dict(in_features=n_in, out_features=n_out, num_cells=cells, activation_class=activation)
     reference, fused = MLP(**shape).double(), FusedMLP(**shape)
     reference.load_state_dict(fused.state_dict())  # the float32 values, exactly, in float64
-    x = torch.randn(3 * BLOCK_ROWS + 101, n_in, dtype=torch.double)
+    x = torch.randn(3 * BLOCK_ROWS + 101, n_in, dtype=torch.double, requires_grad=True)
     weights = torch.randn(3 * BLOCK_ROWS + 101, n_out, dtype=torch.double)
     out_ref = reference(x)
-    grads_ref = torch.autograd.grad((out_ref * weights).sum(), list(reference.parameters()))
+    grads_ref = torch.autograd.grad((out_ref * weights).sum(), [x, *reference.parameters()])
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
         runs = []
         for _ in range(2):
-            out = fused(x.float())
-            runs.append((out, *torch.autograd.grad((out * weights.float()).sum(), list(fused.parameters()))))
+            x32 = x.detach().float().requires_grad_()  # and its gradient: the masked one the first layer stores back
+            out = fused(x32)
+            runs.append((out, *torch.autograd.grad((out * weights.float()).sum(), [x32, *fused.parameters()])))
     finally:
         torch.set_num_threads(previous)
     for ours, again in zip(*runs, strict=True):
