@@ -122,6 +122,8 @@ class PPO(Algorithm):
             # Advantages are [frames, N, 1]: ctde standardizes over all agents' experience (only the
             # trailing 1 is excluded), dtde over each agent's own (the agent dim is excluded too).
             normalize_advantage_exclude_dims=(-1,) if self.mode["share_params"] else (-2, -1),
+            # Not a metric scarlib logs; it costs two variances over the minibatch every optimizer step.
+            log_explained_variance=False,
         )
         self.loss.set_keys(
             reward=(AGENTS, "reward"),

@@ -427,6 +427,52 @@ def test_gradient_step_clips_then_steps(clip_mode, max_value, expected):
     torch.testing.assert_close(p.detach(), torch.tensor(expected))
 
 
+def test_every_optimizer_name_the_schema_allows_is_built():
+    from scarlib.algorithms.base import OPTIMIZERS
+    from scarlib.runtime.schema import OPTIMIZER_NAMES
+
+    assert set(OPTIMIZERS) == set(OPTIMIZER_NAMES)
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "adam_fused"])
+def test_adam_steps_follow_the_adam_update_and_resume_identically(optimizer):
+    """Both Adam implementations against the update written out (Kingma & Ba: bias-corrected moments, eps
+    outside the root), five steps on a quadratic; three steps, a state-dict round trip and two more give the
+    uninterrupted run's bits."""
+    from scarlib.algorithms.base import GradientStep
+
+    target = torch.tensor([1.0, -2.0, 0.5, 3.0], dtype=torch.float64)
+    lr, (b1, b2), eps = 0.1, (0.9, 0.999), 1e-8
+
+    def loss(p):
+        return ((p - target) ** 2 * torch.arange(1, 5)).sum()
+
+    x, m, v = (
+        torch.zeros(4, dtype=torch.float64),
+        torch.zeros(4, dtype=torch.float64),
+        torch.zeros(4, dtype=torch.float64),
+    )
+    for t in range(1, 6):
+        g = 2 * (x - target) * torch.arange(1, 5)
+        m, v = b1 * m + (1 - b1) * g, b2 * v + (1 - b2) * g * g
+        x = x - lr * (m / (1 - b1**t)) / ((v / (1 - b2**t)).sqrt() + eps)
+
+    def steps(p, step, n):
+        for _ in range(n):
+            step(loss(p))
+
+    p = torch.nn.Parameter(torch.zeros(4, dtype=torch.float64))
+    steps(p, GradientStep([p], optimizer=optimizer, lr=lr, clip_mode="norm", max_value=0.0), 5)
+    torch.testing.assert_close(p.detach(), x, rtol=1e-12, atol=1e-12)
+    q = torch.nn.Parameter(torch.zeros(4, dtype=torch.float64))
+    first = GradientStep([q], optimizer=optimizer, lr=lr, clip_mode="norm", max_value=0.0)
+    steps(q, first, 3)
+    second = GradientStep([q], optimizer=optimizer, lr=lr, clip_mode="norm", max_value=0.0)
+    second.load_state_dict(first.state_dict())
+    steps(q, second, 2)
+    assert torch.equal(q.detach(), p.detach())
+
+
 def test_learning_rate_falls_linearly_over_the_anneal_iterations_then_stays():
     from scarlib.algorithms.base import GradientStep
 

@@ -136,7 +136,7 @@ def check_domains(cfg: DictConfig) -> None:
 
 
 #: Closed choices; the modules that map these names to classes test that they agree.
-OPTIMIZER_NAMES = ("adam", "rmsprop", "sgd")
+OPTIMIZER_NAMES = ("adam", "adam_fused", "rmsprop", "sgd")
 ACTIVATION_NAMES = ("relu", "tanh", "elu", "gelu", "silu", "leaky_relu")
 LOGGER_NAMES = ("csv", "tensorboard", "wandb", "mlflow")
 
