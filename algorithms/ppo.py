@@ -37,6 +37,13 @@ VALUE_TARGET = (AGENTS, "value_target")
 #: What a minibatch needs once the advantage is computed; the rest of the collected batch is not kept.
 MINIBATCH_KEYS = [OBS, ACTION, LOG_PROB, ADVANTAGE, VALUE_TARGET]
 CRITICS = ("local", "centralized")
+#: The loss's parameter prefixes in checkpoints from TorchRL's functional mode, and their names now.
+_UNFUNCTIONAL = {"actor_network_params": "actor_network", "critic_network_params": "critic_network"}
+
+
+def _current_name(key: str) -> str:
+    head, dot, rest = key.partition(".")
+    return _UNFUNCTIONAL.get(head, head) + dot + rest
 
 
 class PPO(Algorithm):
@@ -124,6 +131,9 @@ class PPO(Algorithm):
             normalize_advantage_exclude_dims=(-1,) if self.mode["share_params"] else (-2, -1),
             # Not a metric scarlib logs; it costs two variances over the minibatch every optimizer step.
             log_explained_variance=False,
+            # The actor and critic modules themselves, not functional copies of their parameters swapped in on
+            # every forward (~0.8 ms of a MAPPO optimizer step); nothing here needs functional calls.
+            functional=False,
         )
         self.loss.set_keys(
             reward=(AGENTS, "reward"),
@@ -173,9 +183,7 @@ class PPO(Algorithm):
             batch = batch.clone(recurse=False)
             batch.set(("next", AGENTS, "reward"), shaped)
         with torch.no_grad():
-            self.loss.value_estimator(
-                batch, params=self.loss.critic_network_params, target_params=self.loss.target_critic_network_params
-            )
+            self.loss.value_estimator(batch)
             # The behaviour policy's logits came with the batch: no second forward pass over every frame.
             self._entropy = float(Categorical(logits=batch.get(LOGITS)).entropy().mean())
         frames = batch.select(*MINIBATCH_KEYS).reshape(-1).detach()
@@ -216,6 +224,9 @@ class PPO(Algorithm):
         return {"loss": self.loss.state_dict(), "optimizer": self.gradient_step.state_dict(), "entropy": self._entropy}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.loss.load_state_dict(state["loss"])
+        # Checkpoints written before the loss dropped functional mode name the parameters after TorchRL's
+        # functional copies ("actor_network_params.module.0...."); they are the same tensors, in the same order.
+        loss_state = {_current_name(key): value for key, value in state["loss"].items()}
+        self.loss.load_state_dict(loss_state)
         self.gradient_step.load_state_dict(state["optimizer"])
         self._entropy = state["entropy"]

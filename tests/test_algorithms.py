@@ -174,6 +174,34 @@ def test_ppo_entropy_diagnostic_is_the_behaviour_policys_entropy_on_the_batch():
     assert algo.diagnostics()["entropy"] == pytest.approx(expected, rel=1e-5)
 
 
+def test_ppo_loads_a_checkpoint_written_by_the_functional_loss():
+    """Runs saved before PPO's loss left TorchRL's functional mode hold its parameters under the functional
+    copies' names; TorchRL's own functional ClipPPOLoss over other weights writes that layout here, and loading
+    it must give the actor and critic exactly those weights."""
+    import copy
+
+    from torchrl.objectives import ClipPPOLoss, ValueEstimators
+
+    from scarlib.algorithms.ppo import VALUE
+
+    cfg, _, algo = _built("algorithm=ppo", "algorithm.critic=centralized")
+    actor, critic = copy.deepcopy(algo.actor), copy.deepcopy(algo.critic)
+    with torch.no_grad():
+        for i, p in enumerate([*actor.parameters(), *critic.parameters()]):
+            p.copy_(torch.full_like(p, 0.01 * (i + 1)))
+    functional_loss = ClipPPOLoss(actor, critic, functional=True)
+    functional_loss.set_keys(value=VALUE)
+    functional_loss.make_value_estimator(ValueEstimators.GAE, gamma=algo.gamma, lmbda=cfg.algorithm.lmbda)
+    old_layout = functional_loss.state_dict()
+    assert any(k.startswith("actor_network_params.") for k in old_layout)
+    state = algo.state_dict()
+    algo.load_state_dict({**state, "loss": old_layout})
+    for ours, written in zip(
+        [*algo.actor.parameters(), *algo.critic.parameters()], [*actor.parameters(), *critic.parameters()], strict=True
+    ):
+        assert torch.equal(ours, written)
+
+
 def test_ppo_minibatches_are_clamped_and_count_optimizer_steps(monkeypatch):
     _, env, algo = _built(
         "algorithm=ppo", "algorithm.epochs=3", "algorithm.minibatch_size=7", "algorithm.max_updates_per_iteration=null"
