@@ -7,7 +7,7 @@ fp32 matmul peak that scarlib's training phase reached::
 
     python benchmarks/versus_benchmarl.py --benchmarl-python .benchmarl/bin/python --pair mappo --threads 2
     python benchmarks/versus_benchmarl.py --benchmarl-python .benchmarl/bin/python --pair iql --threads 2 \\
-        --scarlib model.linear=fused
+        --scarlib model.linear=fused --scarlib algorithm.optimizer=adam_fused
 
 Pairs (BenchMARL's defaults: a batch of 6,000 frames from 50 agents, MLP 256x256):
 
@@ -16,8 +16,8 @@ Pairs (BenchMARL's defaults: a batch of 6,000 frames from 50 agents, MLP 256x256
 - ``iql``: BenchMARL IQL (1,000 optimizer steps of 128 frames) against ``algorithm=dqn`` without double Q-learning
   (IQL's target) with the same 1,000 steps of 128 frames.
 
-``--scarlib KEY=VALUE`` adds scarlib overrides (``model.linear=fused``, ``model.activation=tanh`` for BenchMARL's
-activation). Run it on an idle machine: both sides are timed in the same invocation, one after the other.
+``--scarlib KEY=VALUE`` adds scarlib overrides (``model.linear=fused``, ``algorithm.optimizer=adam_fused``,
+``model.activation=tanh`` for BenchMARL's activation). Run it on an idle machine: both sides are timed in the same invocation, one after the other.
 """
 
 from __future__ import annotations
