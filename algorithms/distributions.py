@@ -13,20 +13,29 @@ import torch
 
 
 class _Entropy(torch.autograd.Function):
-    """``-sum_j p_j log p_j`` from log-probabilities ``log_p`` (last dim): ``d/d log_p_j = -p_j (log_p_j + 1)``."""
+    """``-sum_j p_j log p_j`` from log-probabilities ``log_p`` (last dim): ``d/d log_p_j = -p_j (log_p_j + 1)``.
+    Under ``create_graph`` the backward recomputes ``p`` from the input with differentiable ops, so a second
+    derivative is right; otherwise it reuses the forward's values."""
 
     @staticmethod
     def forward(ctx, log_p: torch.Tensor) -> torch.Tensor:
-        # log 0 = -inf (a masked action) contributes 0, as in torch's Categorical: clamp before multiplying.
-        log_p = log_p.clamp(min=torch.finfo(log_p.dtype).min)
-        p = log_p.exp()
-        ctx.save_for_backward(log_p, p)
-        return (p * log_p).sum(-1).neg_()
+        finite = _finite(log_p)
+        p = finite.exp()
+        ctx.save_for_backward(log_p, finite, p)
+        return (p * finite).sum(-1).neg_()
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        log_p, p = ctx.saved_tensors
-        return (log_p + 1).mul_(p).mul_(grad.neg().unsqueeze(-1))
+        log_p, finite, p = ctx.saved_tensors
+        if torch.is_grad_enabled():  # create_graph: a graph through log_p
+            finite = _finite(log_p)
+            return -(finite + 1) * finite.exp() * grad.unsqueeze(-1)
+        return (finite + 1).mul_(p).mul_(grad.neg().unsqueeze(-1))
+
+
+def _finite(log_p: torch.Tensor) -> torch.Tensor:
+    # log 0 = -inf (a masked action) contributes 0, as in torch's Categorical: clamp before multiplying.
+    return log_p.clamp(min=torch.finfo(log_p.dtype).min)
 
 
 class Categorical(torch.distributions.Categorical):
@@ -40,14 +49,26 @@ class Categorical(torch.distributions.Categorical):
         loss.backward()   # the gradient torch's Categorical gives, up to float rounding
     """
 
-    def __init__(self, logits: torch.Tensor, validate_args: bool | None = None) -> None:
-        if logits.dim() < 1:
-            raise ValueError("`logits` parameter must be at least one-dimensional.")
+    def __init__(
+        self,
+        probs: torch.Tensor | None = None,
+        logits: torch.Tensor | None = None,
+        validate_args: bool | None = None,
+    ) -> None:
+        if probs is not None or logits is None or logits.dim() < 1:  # torch's own checks and messages
+            super().__init__(probs=probs, logits=logits, validate_args=validate_args)
+            return
         # torch's __init__ with the normalization in one op (it computes ``logits - logits.logsumexp(-1)``)
         self.logits = torch.log_softmax(logits, dim=-1)
         self._param = self.logits
         self._num_events = logits.shape[-1]
         torch.distributions.Distribution.__init__(self, logits.shape[:-1], validate_args=validate_args)
+
+    def expand(
+        self, batch_shape: torch.Size | list[int] | tuple[int, ...], _instance: Categorical | None = None
+    ) -> Categorical:
+        # torch refuses to expand a subclass with its own __init__ unless it is handed the new instance
+        return super().expand(batch_shape, _instance or type(self).__new__(type(self)))
 
     def log_prob(self, value: torch.Tensor) -> torch.Tensor:
         if value.shape != self.batch_shape:  # a sample shape of its own: torch's broadcasting gather

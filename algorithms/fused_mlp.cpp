@@ -3,8 +3,9 @@
 // Each thread of ATen's pool takes its own contiguous range of row blocks and walks every layer over one block
 // before the next, so a block's activations stay in that core's L2 and every matrix product runs single-threaded
 // on data the core already holds (no fork/join per product). The bias, the activation and, backward, the
-// activation's derivative and the bias gradient are one pass each over a block. Weight gradients are
-// accumulated per thread and summed in thread order, so results are deterministic for a given thread count.
+// activation's derivative and the bias gradient are one pass each over a block, or, under ReLU next to a thin
+// layer, part of that layer's loop. Weight gradients are accumulated per thread and summed in thread order, so
+// results are deterministic for a given thread count.
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
@@ -121,7 +122,8 @@ constexpr int64_t kMaxThin = 16;
 // gradient. Fusing saves a pass over the [n, O] block, in the same per-element order as that pass.
 enum class ThinEpilogue { kStore, kBiasRelu, kReluGrad };
 
-// out[n, O] = a[n, K] @ b[K, O], O a multiple of 32, then the epilogue (with bias [O], or y [n, ldy] and bias_grad [O]).
+// out[n, O] = a[n, K] @ b[K, O], O a multiple of 32, then the epilogue (with bias [O], or y [n, ldy] and
+// bias_grad [O]).
 template <ThinEpilogue E>
 __attribute__((target("avx2,fma"))) void thin_k_mm(const float* a, int64_t lda, const float* b, float* out,
                                                     int64_t ldo, int64_t n, int64_t K, int64_t O,
@@ -309,7 +311,8 @@ std::vector<at::Tensor> fused_forward(const at::Tensor& x, const std::vector<at:
       for (int64_t blk = first; blk < last; ++blk) {
         const int64_t start = blk * block, n = std::min(block, rows - start);
         at::Tensor inp = x.narrow(0, start, n);
-        const float* pending_bias = nullptr;  // set where the thin last layer activates its input as it reads it
+        // set where the thin last layer activates its input as it reads it
+        [[maybe_unused]] const float* pending_bias = nullptr;
         for (int64_t i = 0; i < depth; ++i) {
           at::Tensor out = outs[i].narrow(0, start, n);
 #ifdef SCARLIB_THIN_KERNELS
@@ -379,6 +382,7 @@ std::vector<at::Tensor> fused_backward(const at::Tensor& grad_out, const at::Ten
   at::Tensor grad_x = need_grad_x ? at::empty_like(x) : at::Tensor();
   // A thin first layer under ReLU whose output feeds a product: its loop applies the ReLU mask to the gradient
   // it reads (and stores it back masked, for grad_x) and sums the bias gradient, saving a pass over the block.
+  // Not when the next layer is the thin last one: that layer's g @ W loop already applies the mask.
   bool mask_in_first_layer = false;
 #ifdef SCARLIB_THIN_KERNELS
   mask_in_first_layer = depth > 1 && act == kRelu && thin[0].narrow_in && widening[0] && !thin[1].narrow_out;

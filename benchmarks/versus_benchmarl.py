@@ -17,7 +17,8 @@ Pairs (BenchMARL's defaults: a batch of 6,000 frames from 50 agents, MLP 256x256
   (IQL's target) with the same 1,000 steps of 128 frames.
 
 ``--scarlib KEY=VALUE`` adds scarlib overrides (``model.linear=fused``, ``algorithm.optimizer=adam_fused``,
-``model.activation=tanh`` for BenchMARL's activation). Run it on an idle machine: both sides are timed in the same invocation, one after the other.
+``model.activation=tanh`` for BenchMARL's activation). Run it on an idle machine: both sides are timed in the same
+invocation, one after the other.
 """
 
 from __future__ import annotations

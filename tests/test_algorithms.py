@@ -328,6 +328,10 @@ def test_fused_mlp_matches_layer_by_layer_values_and_gradients(activation, use_k
     [
         pytest.param((10, [256, 256], 9), id="thin"),  # the thin loops around a 256-wide product
         pytest.param((37, [300, 50], 20), id="wide"),  # no thin layer: every product in at::mm
+        pytest.param((10, [64], 9), id="thin-thin"),  # thin in and thin out, nothing between
+        pytest.param((10, [], 64), id="one-layer"),  # a single thin layer: no activation at all
+        pytest.param((64, [16, 64], 9), id="thin-middle"),  # a thin layer between two products
+        pytest.param((10, [64, 16, 64], 9), id="deep"),  # thin first, last and middle layers
     ],
 )
 def test_compiled_fused_mlp_float32_matches_a_float64_reference(sizes, activation, threads):
@@ -336,7 +340,8 @@ def test_compiled_fused_mlp_float32_matches_a_float64_reference(sizes, activatio
     10-wide input into 256 units and 256 units into a 9-wide output (the pass's own AVX2 loops), with a 256 × 256
     product between. ``wide``: no layer thin enough for those loops (a widening and two narrowing layers, widths
     that are not multiples of 8), so every product runs in at::mm beside the bias, activation and bias-gradient
-    passes."""
+    passes. The others put thin layers next to each other, alone, in the middle, and all three, so that every
+    pass a thin loop takes over under ReLU is taken over, and left alone where it must be."""
     from torchrl.modules import MLP
 
     from scarlib.algorithms.layers import BLOCK_ROWS, FusedMLP
@@ -365,7 +370,12 @@ def test_compiled_fused_mlp_float32_matches_a_float64_reference(sizes, activatio
         assert torch.equal(ours, again)
     for ours, theirs in zip(runs[0], (out_ref, *grads_ref), strict=True):
         scale = theirs.abs().max()
-        assert (ours.double() - theirs).abs().max() <= 2e-6 * scale, (ours.shape, scale)
+        # A float32 sum of n rounded terms is off by ~eps·√n of its scale: the bias and weight gradients sum all
+        # 3,173 rows (one thread: in one sequence), which takes them to 2.5e-6 of the largest value here.
+        assert (ours.double() - theirs).abs().max() <= torch.finfo(torch.float32).eps * math.sqrt(len(x)) * scale, (
+            ours.shape,
+            scale,
+        )
 
 
 def test_fused_mlp_without_a_toolchain_warns_and_runs_the_python_pass(monkeypatch):

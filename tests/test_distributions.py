@@ -74,3 +74,31 @@ def test_sampling_follows_the_probabilities() -> None:
     freq = torch.bincount(draws, minlength=4).double() / draws.numel()
     p = torch.softmax(logits.double(), -1)
     assert ((freq - p).abs() < 5 * (p * (1 - p) / draws.numel()).sqrt()).all()
+
+
+def test_expand_and_probs_behave_as_in_torch() -> None:
+    logits = _logits("plain")[0]  # [7, 9]
+    dist = Categorical(logits=logits).expand(torch.Size([3, 7]))
+    assert isinstance(dist, Categorical) and dist.batch_shape == (3, 7)
+    ref = torch.distributions.Categorical(logits=logits).expand(torch.Size([3, 7]))
+    value = torch.randint(9, (3, 7))
+    torch.testing.assert_close(dist.log_prob(value), ref.log_prob(value), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(dist.entropy(), ref.entropy(), rtol=1e-12, atol=1e-12)
+    probs = torch.softmax(logits, -1)  # given probabilities, as torch's: the positional argument means probs
+    torch.testing.assert_close(Categorical(probs).entropy(), torch.distributions.Categorical(probs).entropy())
+    with pytest.raises(ValueError, match="Either `probs` or `logits`"):
+        Categorical(probs=probs, logits=logits)
+
+
+def test_second_derivatives_match_torch() -> None:
+    """A Hessian-vector product of the entropy plus the log-probability, through each class's autograd graph."""
+    logits = _logits("plain")
+    action = torch.distributions.Categorical(logits=logits).sample()
+    direction = torch.randn(logits.shape, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    products = []
+    for cls in (torch.distributions.Categorical, Categorical):
+        x = logits.clone().requires_grad_()
+        dist = cls(logits=x)
+        (grad,) = torch.autograd.grad((dist.entropy() + dist.log_prob(action)).sum(), x, create_graph=True)
+        products.append(torch.autograd.grad((grad * direction).sum(), x)[0])
+    torch.testing.assert_close(products[1], products[0], rtol=1e-10, atol=1e-12)

@@ -154,11 +154,12 @@ def _greedy_head(policy: nn.Module) -> str:
     stochastic = [m for m in policy.modules() if isinstance(m, ProbabilisticTensorDictModule)]
     if not stochastic:
         return "argmax"
-    from scarlib.algorithms.distributions import Categorical
-
     dist = stochastic[0].distribution_class
-    if dist is not Categorical:
-        raise TypeError(f"cannot export the greedy action of a {dist.__name__} actor (only Categorical)")
+    if not issubclass(dist, torch.distributions.Categorical):  # scarlib's Categorical is one
+        raise TypeError(
+            f"cannot export the greedy action of a {dist.__module__}.{dist.__qualname__} actor "
+            "(only torch.distributions.Categorical and its subclasses)"
+        )
     return "categorical_mode"
 
 
