@@ -16,6 +16,7 @@
 
 #include <algorithm>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 // MKL's per-thread thread count (exported by torch's MKL builds; weak, so other BLAS builds link too): the products
@@ -160,7 +161,9 @@ __attribute__((target("avx2,fma"))) void thin_k_mm(const float* a, int64_t lda, 
 // With kReluMask, b is a pre-activation gradient: each value is first kept only where the layer's saved ReLU
 // output y [n, ldy] is positive (and stored back so masked), and bias_grad [O] gets the masked column sums.
 template <int K, bool kReluMask = false>
-__attribute__((target("avx2,fma"))) void thin_k_grad_t(const float* a, int64_t lda, float* b, int64_t ldb,
+__attribute__((target("avx2,fma"))) void thin_k_grad_t(const float* a, int64_t lda,
+                                                        std::conditional_t<kReluMask, float*, const float*> b,
+                                                        int64_t ldb,
                                                         float* acc, int64_t n, int64_t O, const float* y = nullptr,
                                                         int64_t ldy = 0, float* bias_grad = nullptr) {
   constexpr int64_t kTile = 32;
@@ -230,7 +233,7 @@ void by_width(int64_t width, Args... args) {
 }
 template <int K>
 struct ThinGrad {
-  static void run(const float* a, int64_t lda, float* b, int64_t ldb, float* acc, int64_t n, int64_t O) {
+  static void run(const float* a, int64_t lda, const float* b, int64_t ldb, float* acc, int64_t n, int64_t O) {
     thin_k_grad_t<K>(a, lda, b, ldb, acc, n, O);
   }
 };
