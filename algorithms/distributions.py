@@ -79,3 +79,8 @@ class Categorical(torch.distributions.Categorical):
 
     def entropy(self) -> torch.Tensor:
         return _Entropy.apply(self.logits)
+
+    @property
+    def deterministic_sample(self) -> torch.Tensor:
+        """The greedy action (``mode``): what TorchRL's actors take under ``ExplorationType.DETERMINISTIC``."""
+        return self.mode

@@ -102,3 +102,24 @@ def test_second_derivatives_match_torch() -> None:
         (grad,) = torch.autograd.grad((dist.entropy() + dist.log_prob(action)).sum(), x, create_graph=True)
         products.append(torch.autograd.grad((grad * direction).sum(), x)[0])
     torch.testing.assert_close(products[1], products[0], rtol=1e-10, atol=1e-12)
+
+
+def test_a_deterministic_actor_takes_the_argmax_without_a_fallback_warning() -> None:
+    import warnings
+
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModule
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from torchrl.modules import ProbabilisticActor
+
+    actor = ProbabilisticActor(
+        TensorDictModule(torch.nn.Identity(), in_keys=["x"], out_keys=["logits"]),
+        in_keys=["logits"],
+        distribution_class=Categorical,
+    )
+    logits = _logits("masked").float()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # tensordict warns when it falls back on the mode
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            action = actor(TensorDict({"x": logits}, batch_size=logits.shape[:-1]))["action"]
+    assert torch.equal(action, logits.argmax(-1))
