@@ -15,6 +15,7 @@
 #endif
 
 #include <algorithm>
+#include <cstdint>
 #include <string>
 #include <type_traits>
 #include <vector>
@@ -125,11 +126,13 @@ enum class ThinEpilogue { kStore, kBiasRelu, kReluGrad };
 
 // out[n, O] = a[n, K] @ b[K, O], O a multiple of 32, then the epilogue (with bias [O], or y [n, ldy] and
 // bias_grad [O]).
+// With saved (32-byte aligned rows), each stored vector is also streamed there (see save_streamed).
 template <ThinEpilogue E>
 __attribute__((target("avx2,fma"))) void thin_k_mm(const float* a, int64_t lda, const float* b, float* out,
                                                     int64_t ldo, int64_t n, int64_t K, int64_t O,
                                                     const float* bias = nullptr, const float* y = nullptr,
-                                                    int64_t ldy = 0, float* bias_grad = nullptr) {
+                                                    int64_t ldy = 0, float* bias_grad = nullptr,
+                                                    float* saved = nullptr, int64_t ld_saved = 0) {
   for (int64_t r = 0; r < n; ++r) {
     const float* ar = a + r * lda;
     float* orow = out + r * ldo;
@@ -150,6 +153,7 @@ __attribute__((target("avx2,fma"))) void thin_k_mm(const float* a, int64_t lda, 
           *(v8*)(bias_grad + c + 8 * q) += s[q];
         }
         *(v8*)(orow + c + 8 * q) = s[q];
+        if (saved != nullptr) _mm256_stream_ps(saved + r * ld_saved + c + 8 * q, (__m256)s[q]);
       }
     }
   }
@@ -192,21 +196,27 @@ __attribute__((target("avx2,fma"))) void thin_k_grad_t(const float* a, int64_t l
 }
 
 // out[n, N] = h[n, C] @ w[N, C]^T + bias, C a multiple of 8. With h_bias, h is the previous layer's product
-// before its bias and ReLU: each chunk is activated (as bias_activation would) and stored back, then used.
+// before its bias and ReLU: each chunk is activated (as bias_activation would) and stored to h_saved [n, ld_saved]
+// (streamed, see save_streamed; or back into h where h_saved is h), then used.
 template <int N>
-__attribute__((target("avx2,fma"))) void thin_n_mm_t(float* h, int64_t ldh, const float* w, const float* bias,
+__attribute__((target("avx2,fma"))) void thin_n_mm_t(const float* h, int64_t ldh, const float* w, const float* bias,
                                                       float* out, int64_t ldo, int64_t n, int64_t C,
-                                                      const float* h_bias) {
+                                                      const float* h_bias, float* h_saved, int64_t ld_saved) {
+  const bool in_place = h_saved == h;
   for (int64_t r = 0; r < n; ++r) {
     v8 s[N];
     for (int j = 0; j < N; ++j) s[j] = v8{};
-    float* hr = h + r * ldh;
+    const float* hr = h + r * ldh;
+    float* sr = h_saved + r * ld_saved;
     for (int64_t c = 0; c < C; c += 8) {
       v8 hv = *(const v8*)(hr + c);
       if (h_bias != nullptr) {
         hv += *(const v8*)(h_bias + c);
         hv = hv < 0 ? 0 : hv;  // std::max(v, 0): a NaN stays NaN
-        *(v8*)(hr + c) = hv;
+        if (in_place)
+          *(v8*)(sr + c) = hv;
+        else
+          _mm256_stream_ps(sr + c, (__m256)hv);
       }
       for (int j = 0; j < N; ++j) s[j] += hv * *(const v8*)(w + j * C + c);
     }
@@ -246,15 +256,43 @@ struct ThinGradReluMask {
 };
 template <int N>
 struct ThinOut {
-  static void run(float* h, int64_t ldh, const float* w, const float* bias, float* out, int64_t ldo, int64_t n,
-                  int64_t C, const float* h_bias) {
-    thin_n_mm_t<N>(h, ldh, w, bias, out, ldo, n, C, h_bias);
+  static void run(const float* h, int64_t ldh, const float* w, const float* bias, float* out, int64_t ldo,
+                  int64_t n, int64_t C, const float* h_bias, float* h_saved, int64_t ld_saved) {
+    thin_n_mm_t<N>(h, ldh, w, bias, out, ldo, n, C, h_bias, h_saved, ld_saved);
   }
 };
 
 bool has_avx2_fma() {
   static const bool yes = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
   return yes;
+}
+
+// The forward keeps each hidden layer's block in a per-thread buffer that stays in cache for the next product,
+// and writes the copy that backward reads (the saved activation) with non-temporal stores: that [rows, width]
+// output is not in any cache, and an ordinary store would first read each of its lines from memory (measured:
+// the 256-wide product of a 20,000-row forward, 15.5 -> 14.0 ms a thread). Rows must be 32-byte aligned.
+bool can_save_streamed(const at::Tensor& saved) {
+  return saved.scalar_type() == at::kFloat && has_avx2_fma() && saved.size(1) % 8 == 0 &&
+         reinterpret_cast<uintptr_t>(saved.data_ptr()) % 32 == 0;
+}
+
+// h = max(h + bias, 0) in place (as bias_activation), and saved = h, streamed; [n, width], width % 8 == 0.
+__attribute__((target("avx2"))) void bias_relu_save(float* h, int64_t ldh, const float* bias, float* saved,
+                                                     int64_t ld_saved, int64_t n, int64_t width) {
+  for (int64_t r = 0; r < n; ++r)
+    for (int64_t c = 0; c < width; c += 8) {
+      v8 v = *(const v8*)(h + r * ldh + c) + *(const v8*)(bias + c);
+      v = v < 0 ? 0 : v;  // std::max(v, 0): a NaN stays NaN
+      *(v8*)(h + r * ldh + c) = v;
+      _mm256_stream_ps(saved + r * ld_saved + c, (__m256)v);
+    }
+}
+
+// saved = h, streamed; [n, width], width % 8 == 0.
+__attribute__((target("avx2"))) void save_streamed(const float* h, int64_t ldh, float* saved, int64_t ld_saved,
+                                                    int64_t n, int64_t width) {
+  for (int64_t r = 0; r < n; ++r)
+    for (int64_t c = 0; c < width; c += 8) _mm256_stream_ps(saved + r * ld_saved + c, _mm256_loadu_ps(h + r * ldh + c));
 }
 #endif
 
@@ -307,31 +345,51 @@ std::vector<at::Tensor> fused_forward(const at::Tensor& x, const std::vector<at:
     weights_t.push_back(w.t().contiguous());
     thin.push_back(thin_of(w));
   }
+  // Hidden layers computed in per-thread cache-resident buffers, their saved copies streamed (can_save_streamed).
+  bool streamed = depth > 1;
+#ifdef SCARLIB_THIN_KERNELS
+  for (int64_t i = 0; i + 1 < depth; ++i) streamed = streamed && can_save_streamed(outs[i]);
+#else
+  streamed = false;
+#endif
+  int64_t widest_hidden = 0;
+  for (int64_t i = 0; i + 1 < depth; ++i) widest_hidden = std::max(widest_hidden, weights[i].size(0));
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "fused_forward", [&] {
     at::parallel_for(0, blocks_of(rows, block), 1, [&](int64_t first, int64_t last) {
       SequentialBlas sequential;
       at::AutoDispatchBelowADInplaceOrView below_autograd;  // pool threads have grad mode on
+      // layer i writes buffers[i % 2] while it reads layer i - 1's
+      at::Tensor buffers[2];
+      if (streamed)
+        for (auto& buffer : buffers) buffer = at::empty({block, widest_hidden}, x.options());
       for (int64_t blk = first; blk < last; ++blk) {
         const int64_t start = blk * block, n = std::min(block, rows - start);
         at::Tensor inp = x.narrow(0, start, n);
-        // set where the thin last layer activates its input as it reads it
+        // set where the thin last layer activates its input as it reads it, and saves it to pending_saved
         [[maybe_unused]] const float* pending_bias = nullptr;
+        at::Tensor pending_saved;
         for (int64_t i = 0; i < depth; ++i) {
-          at::Tensor out = outs[i].narrow(0, start, n);
+          const at::Tensor saved = outs[i].narrow(0, start, n);
+          const bool via_buffer = streamed && i + 1 < depth;
+          at::Tensor out = via_buffer
+                               ? at::from_blob(buffers[i % 2].data_ptr<scalar_t>(), {n, saved.size(1)}, x.options())
+                               : saved;
 #ifdef SCARLIB_THIN_KERNELS
           if (thin[i].narrow_in && act == kRelu && i + 1 < depth) {
             thin_k_mm<ThinEpilogue::kBiasRelu>(inp.data_ptr<float>(), inp.stride(0), weights_t[i].data_ptr<float>(),
                                                out.data_ptr<float>(), out.stride(0), n, inp.size(1), out.size(1),
-                                               biases[i].data_ptr<float>());
+                                               biases[i].data_ptr<float>(), nullptr, 0, nullptr,
+                                               via_buffer ? saved.data_ptr<float>() : nullptr, saved.stride(0));
             inp = out;
             continue;
           } else if (thin[i].narrow_in) {
             thin_k_mm<ThinEpilogue::kStore>(inp.data_ptr<float>(), inp.stride(0), weights_t[i].data_ptr<float>(),
                                             out.data_ptr<float>(), out.stride(0), n, inp.size(1), out.size(1));
           } else if (thin[i].narrow_out && i + 1 == depth) {
+            float* h_saved = pending_bias != nullptr ? pending_saved.data_ptr<float>() : inp.data_ptr<float>();
             by_width<ThinOut>(out.size(1), inp.data_ptr<float>(), inp.stride(0), weights[i].data_ptr<float>(),
                               biases[i].data_ptr<float>(), out.data_ptr<float>(), out.stride(0), n, inp.size(1),
-                              pending_bias);
+                              pending_bias, h_saved, pending_bias != nullptr ? pending_saved.stride(0) : inp.stride(0));
             inp = out;
             continue;
           } else
@@ -340,6 +398,13 @@ std::vector<at::Tensor> fused_forward(const at::Tensor& x, const std::vector<at:
 #ifdef SCARLIB_THIN_KERNELS
           if (act == kRelu && i + 2 == depth && thin[i + 1].narrow_out) {  // saves a pass over the block
             pending_bias = biases[i].data_ptr<float>();
+            pending_saved = saved;
+            inp = out;
+            continue;
+          }
+          if (via_buffer && act == kRelu) {
+            bias_relu_save(out.data_ptr<float>(), out.stride(0), biases[i].data_ptr<float>(), saved.data_ptr<float>(),
+                           saved.stride(0), n, out.size(1));
             inp = out;
             continue;
           }
@@ -348,9 +413,17 @@ std::vector<at::Tensor> fused_forward(const at::Tensor& x, const std::vector<at:
             bias_activation<scalar_t>(out, biases[i], act);
           else
             add_bias<scalar_t>(out, biases[i]);
+#ifdef SCARLIB_THIN_KERNELS
+          if (via_buffer)
+            save_streamed(out.data_ptr<float>(), out.stride(0), saved.data_ptr<float>(), saved.stride(0), n,
+                          out.size(1));
+#endif
           inp = out;
         }
       }
+#ifdef SCARLIB_THIN_KERNELS
+      if (streamed) _mm_sfence();  // the streamed stores are visible to whichever thread runs backward
+#endif
     });
   });
   return outs;
