@@ -314,6 +314,55 @@ Thin thin_of(const at::Tensor& w) {
   return t;
 }
 
+#ifdef SCARLIB_THIN_KERNELS
+// dst[c, r] = src[r, c] for float32 [rows, cols], both multiples of 8: 8 x 8 tiles in registers, in 64 x 64
+// blocks whose source and destination (16 KB each) stay in L1.
+__attribute__((target("avx2"))) void transpose_8x8_tiles(const float* src, float* dst, int64_t rows, int64_t cols) {
+  for (int64_t rb = 0; rb < rows; rb += 64)
+    for (int64_t cb = 0; cb < cols; cb += 64)
+      for (int64_t r = rb; r < std::min(rows, rb + 64); r += 8)
+        for (int64_t c = cb; c < std::min(cols, cb + 64); c += 8) {
+          const float* in = src + r * cols + c;
+          const __m256 r0 = _mm256_loadu_ps(in), r1 = _mm256_loadu_ps(in + cols), r2 = _mm256_loadu_ps(in + 2 * cols),
+                       r3 = _mm256_loadu_ps(in + 3 * cols), r4 = _mm256_loadu_ps(in + 4 * cols),
+                       r5 = _mm256_loadu_ps(in + 5 * cols), r6 = _mm256_loadu_ps(in + 6 * cols),
+                       r7 = _mm256_loadu_ps(in + 7 * cols);
+          const __m256 t0 = _mm256_unpacklo_ps(r0, r1), t1 = _mm256_unpackhi_ps(r0, r1),
+                       t2 = _mm256_unpacklo_ps(r2, r3), t3 = _mm256_unpackhi_ps(r2, r3),
+                       t4 = _mm256_unpacklo_ps(r4, r5), t5 = _mm256_unpackhi_ps(r4, r5),
+                       t6 = _mm256_unpacklo_ps(r6, r7), t7 = _mm256_unpackhi_ps(r6, r7);
+          // columns (0 | 4), (1 | 5), (2 | 6), (3 | 7) of rows 0-3 (u) and 4-7 (w), one per 128-bit lane
+          const __m256 u0 = _mm256_shuffle_ps(t0, t2, 0x44), u1 = _mm256_shuffle_ps(t0, t2, 0xEE),
+                       u2 = _mm256_shuffle_ps(t1, t3, 0x44), u3 = _mm256_shuffle_ps(t1, t3, 0xEE),
+                       w0 = _mm256_shuffle_ps(t4, t6, 0x44), w1 = _mm256_shuffle_ps(t4, t6, 0xEE),
+                       w2 = _mm256_shuffle_ps(t5, t7, 0x44), w3 = _mm256_shuffle_ps(t5, t7, 0xEE);
+          float* out = dst + c * rows + r;
+          _mm256_storeu_ps(out, _mm256_permute2f128_ps(u0, w0, 0x20));
+          _mm256_storeu_ps(out + rows, _mm256_permute2f128_ps(u1, w1, 0x20));
+          _mm256_storeu_ps(out + 2 * rows, _mm256_permute2f128_ps(u2, w2, 0x20));
+          _mm256_storeu_ps(out + 3 * rows, _mm256_permute2f128_ps(u3, w3, 0x20));
+          _mm256_storeu_ps(out + 4 * rows, _mm256_permute2f128_ps(u0, w0, 0x31));
+          _mm256_storeu_ps(out + 5 * rows, _mm256_permute2f128_ps(u1, w1, 0x31));
+          _mm256_storeu_ps(out + 6 * rows, _mm256_permute2f128_ps(u2, w2, 0x31));
+          _mm256_storeu_ps(out + 7 * rows, _mm256_permute2f128_ps(u3, w3, 0x31));
+        }
+}
+#endif
+
+// W.T laid out row-major. ATen's copy of a transposed view took 84 us for 256 x 256 (on the thread that starts
+// the pass, while the others wait); the tiled one a fraction of that.
+at::Tensor transposed(const at::Tensor& w) {
+#ifdef SCARLIB_THIN_KERNELS
+  if (w.scalar_type() == at::kFloat && has_avx2_fma() && w.is_contiguous() && w.size(0) % 8 == 0 &&
+      w.size(1) % 8 == 0) {
+    at::Tensor t = at::empty({w.size(1), w.size(0)}, w.options());
+    transpose_8x8_tiles(w.data_ptr<float>(), t.data_ptr<float>(), w.size(0), w.size(1));
+    return t;
+  }
+#endif
+  return w.t().contiguous();
+}
+
 int64_t ceil_div(int64_t a, int64_t b) { return (a + b - 1) / b; }
 
 // Rows per block: at most `block`, in a number of blocks that the threads share evenly (20,000 rows on two
@@ -341,9 +390,10 @@ std::vector<at::Tensor> fused_forward(const at::Tensor& x, const std::vector<at:
   // W.T laid out row-major: the products read it faster than the transposed view (and the thin loops need it).
   std::vector<at::Tensor> weights_t;
   std::vector<Thin> thin;
-  for (const auto& w : weights) {
-    weights_t.push_back(w.t().contiguous());
-    thin.push_back(thin_of(w));
+  for (int64_t i = 0; i < depth; ++i) {
+    thin.push_back(thin_of(weights[i]));
+    const bool reads_w = thin[i].narrow_out && i + 1 == depth;  // the thin last layer's loop reads W itself
+    weights_t.push_back(reads_w ? at::Tensor() : transposed(weights[i]));
   }
   // Hidden layers computed in per-thread cache-resident buffers, their saved copies streamed (can_save_streamed).
   bool streamed = depth > 1;
