@@ -322,6 +322,16 @@ def test_matmul_flop_counter_counts_forward_and_backward_products():
     assert counter.flop == 0
 
 
+def test_matmul_peak_is_the_best_of_its_timings(monkeypatch):
+    """A slow moment on a shared host must not lower the peak (and so raise every fraction of it): of three
+    timed windows of 2 products of 64^3, the fastest one sets the rate."""
+    import scarlib.runtime.bench as bench
+
+    window_s = iter([0.0, 2.0, 10.0, 11.0, 20.0, 24.0])  # start/end of each window: 2 s, 1 s, 4 s
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: next(window_s))
+    assert bench.matmul_gflops(size=64, repeats=2, trials=3) == pytest.approx(2 * 64**3 * 2 / 1.0 / 1e9)
+
+
 @pytest.mark.parametrize("linear", ["torch", "fused"])
 def test_bench_train_counts_the_update_flops_of_an_iteration(linear):
     """Double DQN, MLP 10-64-64-8: per sample 3 forwards (online, online on next, target) and one backward,

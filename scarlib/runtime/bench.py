@@ -269,14 +269,26 @@ _WITH_BIAS = (torch.ops.aten.addmm, torch.ops.aten.addmm_, torch.ops.aten.baddbm
 _MATMULS = (torch.ops.aten.mm, torch.ops.aten.bmm, *_WITH_BIAS)
 
 
-def matmul_gflops(size: int = 2048, repeats: int = 5) -> float:
-    """This machine's fp32 matmul rate (GFLOP/s) at the current thread count: the roofline for updates."""
+def matmul_gflops(size: int = 2048, repeats: int = 5, trials: int = 3) -> float:
+    """This machine's fp32 matmul rate (GFLOP/s) at the current thread count: the roofline for updates.
+
+    The best of ``trials`` timings of ``repeats`` products each: on a shared host one slow moment would
+    otherwise lower the peak and flatter every fraction of it (a first timing in a fresh process read 126
+    GFLOP/s where the next ones read 178-184).
+
+    Example::
+
+        matmul_gflops(size=512, repeats=2, trials=1)   # a quick, rough figure
+    """
     a, b = torch.randn(size, size), torch.randn(size, size)
-    a @ b  # warm-up (thread pool, caches)
-    start = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
+    out = a @ b  # warm-up (thread pool, caches)
+    best = 0.0
+    for _ in range(trials):
+        start = time.perf_counter()
+        for _ in range(repeats):
+            torch.mm(a, b, out=out)
+        best = max(best, 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9)
+    return best
 
 
 def _print(result: dict[str, Any], as_json: bool) -> None:
