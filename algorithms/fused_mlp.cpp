@@ -195,6 +195,59 @@ __attribute__((target("avx2,fma"))) void thin_k_grad_t(const float* a, int64_t l
   }
 }
 
+// Both backward products of a thin last layer under ReLU in one pass over its input h [n, O] (the previous
+// layer's saved ReLU output), O a multiple of 8: next = (h > 0) · (g @ w) with bias_grad [O] += its column sums
+// (thin_k_mm's kReluGrad), and acc [K, O] += g^T @ h (thin_k_grad_t). Each g value is broadcast once for both
+// and h is read once, not twice. Same order of every sum as the two loops; for K <= 10 (registers).
+template <int K>
+__attribute__((target("avx2,fma"))) void thin_out_grads(const float* g, int64_t ldg, const float* w, const float* h,
+                                                         int64_t ldh, float* next, int64_t ldn, float* bias_grad,
+                                                         float* acc, int64_t n, int64_t O) {
+  constexpr int64_t kTile = 32;
+  for (int64_t r0 = 0; r0 < n; r0 += kTile) {
+    const int64_t r1 = std::min(n, r0 + kTile);
+    for (int64_t c = 0; c < O; c += 8) {
+      __m256 s[K];
+      for (int k = 0; k < K; ++k) s[k] = _mm256_setzero_ps();
+      __m256 bias_sum = _mm256_loadu_ps(bias_grad + c);  // rows are added in order, as thin_k_mm adds them
+      int64_t r = r0;
+      for (; r + 2 <= r1; r += 2) {  // two rows: two independent chains for the input gradient, one load of w
+        const __m256 h0 = _mm256_loadu_ps(h + r * ldh + c), h1 = _mm256_loadu_ps(h + (r + 1) * ldh + c);
+        __m256 gx0 = _mm256_setzero_ps(), gx1 = _mm256_setzero_ps();
+        const float* gr = g + r * ldg;
+        for (int k = 0; k < K; ++k) {
+          const __m256 wk = _mm256_loadu_ps(w + k * O + c);
+          const __m256 g0 = _mm256_broadcast_ss(gr + k), g1 = _mm256_broadcast_ss(gr + ldg + k);
+          gx0 = _mm256_fmadd_ps(g0, wk, gx0);
+          gx1 = _mm256_fmadd_ps(g1, wk, gx1);
+          s[k] = _mm256_fmadd_ps(g1, h1, _mm256_fmadd_ps(g0, h0, s[k]));
+        }
+        gx0 = _mm256_and_ps(gx0, _mm256_cmp_ps(h0, _mm256_setzero_ps(), _CMP_GT_OQ));
+        gx1 = _mm256_and_ps(gx1, _mm256_cmp_ps(h1, _mm256_setzero_ps(), _CMP_GT_OQ));
+        _mm256_storeu_ps(next + r * ldn + c, gx0);
+        _mm256_storeu_ps(next + (r + 1) * ldn + c, gx1);
+        bias_sum = _mm256_add_ps(_mm256_add_ps(bias_sum, gx0), gx1);
+      }
+      for (; r < r1; ++r) {
+        const __m256 hv = _mm256_loadu_ps(h + r * ldh + c);
+        __m256 gx = _mm256_setzero_ps();
+        const float* gr = g + r * ldg;
+        for (int k = 0; k < K; ++k) {
+          const __m256 gk = _mm256_broadcast_ss(gr + k);
+          gx = _mm256_fmadd_ps(gk, _mm256_loadu_ps(w + k * O + c), gx);
+          s[k] = _mm256_fmadd_ps(gk, hv, s[k]);
+        }
+        gx = _mm256_and_ps(gx, _mm256_cmp_ps(hv, _mm256_setzero_ps(), _CMP_GT_OQ));
+        _mm256_storeu_ps(next + r * ldn + c, gx);
+        bias_sum = _mm256_add_ps(bias_sum, gx);
+      }
+      for (int k = 0; k < K; ++k)
+        _mm256_storeu_ps(acc + k * O + c, _mm256_add_ps(_mm256_loadu_ps(acc + k * O + c), s[k]));
+      _mm256_storeu_ps(bias_grad + c, bias_sum);
+    }
+  }
+}
+
 // out[n, N] = h[n, C] @ w[N, C]^T + bias, C a multiple of 8. With h_bias, h is the previous layer's product
 // before its bias and ReLU: each chunk is activated (as bias_activation would) and stored to h_saved [n, ld_saved]
 // (streamed, see save_streamed; or back into h where h_saved is h), then used.
@@ -252,6 +305,13 @@ struct ThinGradReluMask {
   static void run(const float* a, int64_t lda, float* b, int64_t ldb, float* acc, int64_t n, int64_t O,
                   const float* y, int64_t ldy, float* bias_grad) {
     thin_k_grad_t<K, true>(a, lda, b, ldb, acc, n, O, y, ldy, bias_grad);
+  }
+};
+template <int K>
+struct ThinOutGrads {
+  static void run(const float* g, int64_t ldg, const float* w, const float* h, int64_t ldh, float* next, int64_t ldn,
+                  float* bias_grad, float* acc, int64_t n, int64_t O) {
+    thin_out_grads<K>(g, ldg, w, h, ldh, next, ldn, bias_grad, acc, n, O);
   }
 };
 template <int N>
@@ -510,8 +570,12 @@ std::vector<at::Tensor> fused_backward(const at::Tensor& grad_out, const at::Ten
   // it reads (and stores it back masked, for grad_x) and sums the bias gradient, saving a pass over the block.
   // Not when the next layer is the thin last one: that layer's g @ W loop already applies the mask.
   bool mask_in_first_layer = false;
+  // A thin layer after another under ReLU, with at most 10 outputs: one loop for both its products
+  // (thin_out_grads).
+  std::vector<bool> both_out_grads(depth, false);
 #ifdef SCARLIB_THIN_KERNELS
   mask_in_first_layer = depth > 1 && act == kRelu && thin[0].narrow_in && widening[0] && !thin[1].narrow_out;
+  for (int64_t i = 1; i < depth; ++i) both_out_grads[i] = thin[i].narrow_out && act == kRelu && weights[i].size(0) <= 10;
 #endif
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "fused_backward", [&] {
     at::parallel_for(0, blocks_of(rows, block), 1, [&](int64_t first, int64_t last) {
@@ -532,7 +596,12 @@ std::vector<at::Tensor> fused_backward(const at::Tensor& grad_out, const at::Ten
             // a dense [n, in_i] view of the buffer (a narrowed width would not be contiguous)
             next = at::from_blob(buffers[i % 2].data_ptr<scalar_t>(), {n, weights[i].size(1)}, x.options());
 #ifdef SCARLIB_THIN_KERNELS
-            if (thin[i].narrow_out && act == kRelu) {
+            if (both_out_grads[i]) {
+              by_width<ThinOutGrads>(g.size(1), g.data_ptr<float>(), g.stride(0), weights[i].data_ptr<float>(),
+                                     inp.data_ptr<float>(), inp.stride(0), next.data_ptr<float>(), next.stride(0),
+                                     grad_b[tid][i - 1].data_ptr<float>(), grad_w[tid][i].data_ptr<float>(), n,
+                                     inp.size(1));
+            } else if (thin[i].narrow_out && act == kRelu) {
               thin_k_mm<ThinEpilogue::kReluGrad>(g.data_ptr<float>(), g.stride(0), weights[i].data_ptr<float>(),
                                                  next.data_ptr<float>(), next.stride(0), n, g.size(1), next.size(1),
                                                  nullptr, inp.data_ptr<float>(), inp.stride(0),
@@ -559,6 +628,8 @@ std::vector<at::Tensor> fused_backward(const at::Tensor& grad_out, const at::Ten
           else if (thin[i].narrow_in && widening[i])
             by_width<ThinGrad>(inp.size(1), inp.data_ptr<float>(), inp.stride(0), g.data_ptr<float>(), g.stride(0),
                                grad_w[tid][i].data_ptr<float>(), n, g.size(1));
+          else if (both_out_grads[i])
+            ;  // done with the input gradient above
           else if (thin[i].narrow_out)
             by_width<ThinGrad>(g.size(1), g.data_ptr<float>(), g.stride(0), inp.data_ptr<float>(), inp.stride(0),
                                grad_w[tid][i].data_ptr<float>(), n, inp.size(1));
