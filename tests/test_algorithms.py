@@ -332,6 +332,8 @@ def test_fused_mlp_matches_layer_by_layer_values_and_gradients(activation, use_k
         pytest.param((10, [], 64), id="one-layer"),  # a single thin layer: no activation at all
         pytest.param((64, [16, 64], 9), id="thin-middle"),  # a thin layer between two products
         pytest.param((10, [64, 16, 64], 9), id="deep"),  # thin first, last and middle layers
+        pytest.param((10, [64], 3), id="thin-out-3"),  # a thin last layer's one-loop backward, a narrow width
+        pytest.param((10, [64], 13), id="thin-out-13"),  # too wide for that loop's registers: two loops
     ],
 )
 def test_compiled_fused_mlp_float32_matches_a_float64_reference(sizes, activation, threads):
