@@ -1,7 +1,8 @@
 // FusedMLP's blocked forward and backward on the CPU (scarlib.algorithms.layers, model.linear=fused).
 //
 // Each thread of ATen's pool takes its own contiguous range of row blocks and walks every layer over one block
-// before the next, so a block's activations stay in that core's L2 and every matrix product runs single-threaded
+// before the next, so a block's activations stay in that core's cache (hidden layers in per-thread buffers; the
+// copies backward reads are written with non-temporal stores) and every matrix product runs single-threaded
 // on data the core already holds (no fork/join per product). The bias, the activation and, backward, the
 // activation's derivative and the bias gradient are one pass each over a block, or, under ReLU next to a thin
 // layer, part of that layer's loop. Weight gradients are accumulated per thread and summed in thread order, so
@@ -195,10 +196,38 @@ __attribute__((target("avx2,fma"))) void thin_k_grad_t(const float* a, int64_t l
   }
 }
 
+// R consecutive rows [r, r + R) of thin_out_grads at columns [c, c + 8): R independent chains for the input
+// gradient share each load of w; s and bias_sum take the rows in order.
+template <int K, int R>
+__attribute__((target("avx2,fma"))) inline void thin_out_grad_rows(const float* g, int64_t ldg, const float* w,
+                                                                    const float* h, int64_t ldh, float* next,
+                                                                    int64_t ldn, int64_t O, int64_t r, int64_t c,
+                                                                    __m256 (&s)[K], __m256& bias_sum) {
+  __m256 hv[R], gx[R];
+  for (int i = 0; i < R; ++i) {
+    hv[i] = _mm256_loadu_ps(h + (r + i) * ldh + c);
+    gx[i] = _mm256_setzero_ps();
+  }
+  for (int k = 0; k < K; ++k) {
+    const __m256 wk = _mm256_loadu_ps(w + k * O + c);
+    for (int i = 0; i < R; ++i) {
+      const __m256 gk = _mm256_broadcast_ss(g + (r + i) * ldg + k);
+      gx[i] = _mm256_fmadd_ps(gk, wk, gx[i]);
+      s[k] = _mm256_fmadd_ps(gk, hv[i], s[k]);
+    }
+  }
+  for (int i = 0; i < R; ++i) {
+    gx[i] = _mm256_and_ps(gx[i], _mm256_cmp_ps(hv[i], _mm256_setzero_ps(), _CMP_GT_OQ));
+    _mm256_storeu_ps(next + (r + i) * ldn + c, gx[i]);
+    bias_sum = _mm256_add_ps(bias_sum, gx[i]);
+  }
+}
+
 // Both backward products of a thin last layer under ReLU in one pass over its input h [n, O] (the previous
 // layer's saved ReLU output), O a multiple of 8: next = (h > 0) · (g @ w) with bias_grad [O] += its column sums
 // (thin_k_mm's kReluGrad), and acc [K, O] += g^T @ h (thin_k_grad_t). Each g value is broadcast once for both
-// and h is read once, not twice. Same order of every sum as the two loops; for K <= 10 (registers).
+// and h is read once, not twice; rows go two at a time. Same order of every sum as the two loops; for K <= 10
+// (registers).
 template <int K>
 __attribute__((target("avx2,fma"))) void thin_out_grads(const float* g, int64_t ldg, const float* w, const float* h,
                                                          int64_t ldh, float* next, int64_t ldn, float* bias_grad,
@@ -211,36 +240,8 @@ __attribute__((target("avx2,fma"))) void thin_out_grads(const float* g, int64_t 
       for (int k = 0; k < K; ++k) s[k] = _mm256_setzero_ps();
       __m256 bias_sum = _mm256_loadu_ps(bias_grad + c);  // rows are added in order, as thin_k_mm adds them
       int64_t r = r0;
-      for (; r + 2 <= r1; r += 2) {  // two rows: two independent chains for the input gradient, one load of w
-        const __m256 h0 = _mm256_loadu_ps(h + r * ldh + c), h1 = _mm256_loadu_ps(h + (r + 1) * ldh + c);
-        __m256 gx0 = _mm256_setzero_ps(), gx1 = _mm256_setzero_ps();
-        const float* gr = g + r * ldg;
-        for (int k = 0; k < K; ++k) {
-          const __m256 wk = _mm256_loadu_ps(w + k * O + c);
-          const __m256 g0 = _mm256_broadcast_ss(gr + k), g1 = _mm256_broadcast_ss(gr + ldg + k);
-          gx0 = _mm256_fmadd_ps(g0, wk, gx0);
-          gx1 = _mm256_fmadd_ps(g1, wk, gx1);
-          s[k] = _mm256_fmadd_ps(g1, h1, _mm256_fmadd_ps(g0, h0, s[k]));
-        }
-        gx0 = _mm256_and_ps(gx0, _mm256_cmp_ps(h0, _mm256_setzero_ps(), _CMP_GT_OQ));
-        gx1 = _mm256_and_ps(gx1, _mm256_cmp_ps(h1, _mm256_setzero_ps(), _CMP_GT_OQ));
-        _mm256_storeu_ps(next + r * ldn + c, gx0);
-        _mm256_storeu_ps(next + (r + 1) * ldn + c, gx1);
-        bias_sum = _mm256_add_ps(_mm256_add_ps(bias_sum, gx0), gx1);
-      }
-      for (; r < r1; ++r) {
-        const __m256 hv = _mm256_loadu_ps(h + r * ldh + c);
-        __m256 gx = _mm256_setzero_ps();
-        const float* gr = g + r * ldg;
-        for (int k = 0; k < K; ++k) {
-          const __m256 gk = _mm256_broadcast_ss(gr + k);
-          gx = _mm256_fmadd_ps(gk, _mm256_loadu_ps(w + k * O + c), gx);
-          s[k] = _mm256_fmadd_ps(gk, hv, s[k]);
-        }
-        gx = _mm256_and_ps(gx, _mm256_cmp_ps(hv, _mm256_setzero_ps(), _CMP_GT_OQ));
-        _mm256_storeu_ps(next + r * ldn + c, gx);
-        bias_sum = _mm256_add_ps(bias_sum, gx);
-      }
+      for (; r + 2 <= r1; r += 2) thin_out_grad_rows<K, 2>(g, ldg, w, h, ldh, next, ldn, O, r, c, s, bias_sum);
+      if (r < r1) thin_out_grad_rows<K, 1>(g, ldg, w, h, ldh, next, ldn, O, r, c, s, bias_sum);
       for (int k = 0; k < K; ++k)
         _mm256_storeu_ps(acc + k * O + c, _mm256_add_ps(_mm256_loadu_ps(acc + k * O + c), s[k]));
       _mm256_storeu_ps(bias_grad + c, bias_sum);
@@ -628,9 +629,9 @@ std::vector<at::Tensor> fused_backward(const at::Tensor& grad_out, const at::Ten
           else if (thin[i].narrow_in && widening[i])
             by_width<ThinGrad>(inp.size(1), inp.data_ptr<float>(), inp.stride(0), g.data_ptr<float>(), g.stride(0),
                                grad_w[tid][i].data_ptr<float>(), n, g.size(1));
-          else if (both_out_grads[i])
-            ;  // done with the input gradient above
-          else if (thin[i].narrow_out)
+          else if (both_out_grads[i]) {
+            // its weight gradient came with the input gradient (thin_out_grads, above)
+          } else if (thin[i].narrow_out)
             by_width<ThinGrad>(g.size(1), g.data_ptr<float>(), g.stride(0), inp.data_ptr<float>(), inp.stride(0),
                                grad_w[tid][i].data_ptr<float>(), n, inp.size(1));
           else

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import re
 import signal
@@ -327,7 +328,8 @@ def test_matmul_peak_is_the_best_of_its_timings(monkeypatch):
     timed windows of 2 products of 64^3, the fastest one sets the rate."""
     import scarlib.runtime.bench as bench
 
-    window_s = iter([0.0, 2.0, 10.0, 11.0, 20.0, 24.0])  # start/end of each window: 2 s, 1 s, 4 s
+    # start/end of each window: 2 s, 1 s, 4 s; then a clock that keeps going for any other caller
+    window_s = itertools.chain([0.0, 2.0, 10.0, 11.0, 20.0, 24.0], itertools.count(100.0))
     monkeypatch.setattr(bench.time, "perf_counter", lambda: next(window_s))
     assert bench.matmul_gflops(size=64, repeats=2, trials=3) == pytest.approx(2 * 64**3 * 2 / 1.0 / 1e9)
 
