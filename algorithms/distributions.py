@@ -5,11 +5,16 @@ BenchMARL's MAPPO settings), takes the log-probability of the taken actions and 
 through them. torch's ``Categorical`` normalizes the logits with ``logsumexp`` (five ops), gathers through
 ``broadcast_tensors`` and computes the entropy from a separate softmax; with their backward that was ~3-4 ms of a
 ~65 ms step on the 2-core CPU we target, against ~1.5 ms for the same values from one ``log_softmax``.
+Under ``model.linear=fused`` (``compiled=True``) the log-probabilities and the entropy come from one compiled
+pass forward and one backward (``fused_categorical.cpp``): ~0.6 ms less a MAPPO step at BenchMARL's settings.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
+from torch.autograd.function import once_differentiable
 
 
 class _Entropy(torch.autograd.Function):
@@ -33,6 +38,23 @@ class _Entropy(torch.autograd.Function):
         return (finite + 1).mul_(p).mul_(grad.neg().unsqueeze(-1))
 
 
+class _CompiledLogSoftmax(torch.autograd.Function):
+    """``(log_softmax(logits, -1), entropy)`` by the compiled pass, over 2-D float32 ``logits`` on the CPU."""
+
+    @staticmethod
+    def forward(ctx, logits: torch.Tensor, kernel: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        log_p, entropy = kernel.categorical_forward(logits)
+        ctx.kernel = kernel
+        ctx.save_for_backward(log_p, entropy)
+        return log_p, entropy
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_log_p: torch.Tensor | None, grad_entropy: torch.Tensor | None):
+        log_p, entropy = ctx.saved_tensors
+        return ctx.kernel.categorical_backward(grad_log_p, grad_entropy, log_p, entropy), None
+
+
 def _finite(log_p: torch.Tensor) -> torch.Tensor:
     # log 0 = -inf (a masked action) contributes 0, as in torch's Categorical: clamp before multiplying.
     return log_p.clamp(min=torch.finfo(log_p.dtype).min)
@@ -41,6 +63,10 @@ def _finite(log_p: torch.Tensor) -> torch.Tensor:
 class Categorical(torch.distributions.Categorical):
     """``torch.distributions.Categorical`` over ``logits`` (same values, same sampling, same ``mode``), whose
     normalization, ``log_prob`` of a batch-shaped action and ``entropy`` each run as one op forward and backward.
+
+    ``compiled=True`` (what PPO's actor passes under ``model.linear=fused``) computes the normalized logits and
+    the entropy together by the compiled pass of :func:`~scarlib.algorithms.layers.fused_kernel`, for float32 CPU
+    logits; the same values up to float rounding. Elsewhere (another dtype or device, no compiler) the ops above.
 
     Example::
 
@@ -54,12 +80,19 @@ class Categorical(torch.distributions.Categorical):
         probs: torch.Tensor | None = None,
         logits: torch.Tensor | None = None,
         validate_args: bool | None = None,
+        compiled: bool = False,
     ) -> None:
+        self._entropy: torch.Tensor | None = None
         if probs is not None or logits is None or logits.dim() < 1:  # torch's own checks and messages
             super().__init__(probs=probs, logits=logits, validate_args=validate_args)
             return
-        # torch's __init__ with the normalization in one op (it computes ``logits - logits.logsumexp(-1)``)
-        self.logits = torch.log_softmax(logits, dim=-1)
+        kernel = _compiled_pass(logits) if compiled else None
+        if kernel is not None:
+            flat = logits.reshape(-1, logits.shape[-1]).contiguous()
+            log_p, entropy = _CompiledLogSoftmax.apply(flat, kernel)
+            self.logits, self._entropy = log_p.view(logits.shape), entropy.view(logits.shape[:-1])
+        else:  # torch's __init__ with the normalization in one op (it computes ``logits - logits.logsumexp(-1)``)
+            self.logits = torch.log_softmax(logits, dim=-1)
         self._param = self.logits
         self._num_events = logits.shape[-1]
         torch.distributions.Distribution.__init__(self, logits.shape[:-1], validate_args=validate_args)
@@ -78,9 +111,28 @@ class Categorical(torch.distributions.Categorical):
         return self.logits.gather(-1, value.long().unsqueeze(-1)).squeeze(-1)
 
     def entropy(self) -> torch.Tensor:
-        return _Entropy.apply(self.logits)
+        # getattr: an instance made by ``expand`` skips __init__
+        entropy = getattr(self, "_entropy", None)
+        return entropy if entropy is not None else _Entropy.apply(self.logits)
 
     @property
     def deterministic_sample(self) -> torch.Tensor:
         """The greedy action (``mode``): what TorchRL's actors take under ``ExplorationType.DETERMINISTIC``."""
         return self.mode
+
+
+def _compiled_pass(logits: torch.Tensor) -> Any | None:
+    """The compiled module where it applies to ``logits`` (float32 on the CPU, not under vmap, compile or export)."""
+    if (
+        logits.dtype != torch.float32
+        or logits.device.type != "cpu"
+        or logits.numel() == 0
+        or torch.compiler.is_compiling()
+        or torch.compiler.is_exporting()
+        or torch._C._functorch.is_batchedtensor(logits)
+        or torch.utils._python_dispatch._get_current_dispatch_mode() is not None
+    ):
+        return None
+    from scarlib.algorithms.layers import fused_kernel  # the layers module imports torchrl: only when asked
+
+    return fused_kernel()

@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.postprocs import MultiStep
 from torchrl.data.replay_buffers import RandomSampler
 from torchrl.modules import EGreedyModule, QValueModule
@@ -20,6 +20,7 @@ from scarlib.algorithms.base import (
     OBS,
     Algorithm,
     EnvInfo,
+    IndexSelectStorage,
     choose,
     load_replay_buffer_state,
     make_mlp,
@@ -140,7 +141,7 @@ class DQN(Algorithm):
         self.gradient_step = self.make_gradient_step(self.loss.parameters(), clip_mode=clip_mode, max_value=grad_clip)
         self.optimizer = self.gradient_step.optimizer
         self.buffer = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(buffer_size, device=self.device),
+            storage=IndexSelectStorage(buffer_size, device=self.device),
             sampler=RandomSampler(),
             batch_size=minibatch_size,
         )

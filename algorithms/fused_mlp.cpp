@@ -663,7 +663,11 @@ std::vector<at::Tensor> fused_backward(const at::Tensor& grad_out, const at::Ten
   return result;
 }
 
+// The policy head's compiled pass, built into the same module (fused_categorical.cpp).
+void bind_categorical(pybind11::module_& m);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  bind_categorical(m);
   m.def("forward", &fused_forward, "FusedMLP forward: every layer's output");
   m.def("backward", &fused_backward, "FusedMLP backward: grad_x, then each layer's weight and bias gradient");
 }

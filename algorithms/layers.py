@@ -104,18 +104,20 @@ FUSED_ACTIVATIONS: dict[type[nn.Module], FusedActivation] = {
     nn.Tanh: FusedActivation("tanh", _tanh_, torch.ops.aten.tanh_backward),
 }
 
-_KERNEL_SOURCE = Path(__file__).with_name("fused_mlp.cpp")
+#: The compiled module's sources: FusedMLP's pass, and the categorical policy head's (one build, one module).
+_KERNEL_SOURCES = tuple(Path(__file__).with_name(name) for name in ("fused_mlp.cpp", "fused_categorical.cpp"))
 #: The dtypes the compiled kernel computes (others run the Python blocked pass).
 KERNEL_DTYPES = (torch.float32, torch.float64)
 
 
 @functools.cache
 def fused_kernel() -> Any | None:
-    """The compiled blocked pass of :class:`FusedMLP` (``fused_mlp.cpp``), or ``None`` where it cannot be built.
+    """The compiled blocked pass of :class:`FusedMLP` (``fused_mlp.cpp``) and the categorical head's pass
+    (``fused_categorical.cpp``), or ``None`` where it cannot be built.
 
     The first call on a machine compiles it with torch's C++ extension builder (a C++ compiler with OpenMP and
     ``ninja`` on ``PATH``; about a minute) into torch's extension cache (``TORCH_EXTENSIONS_DIR``, by default
-    ``~/.cache/torch_extensions``), as ``scarlib_fused_mlp_<hash of the source>``; later processes load that
+    ``~/.cache/torch_extensions``), as ``scarlib_fused_mlp_<hash of the sources>``; later processes load that
     build. Where the build fails, a warning says why and FusedMLP runs the same blocked pass from Python (slower).
 
     Example::
@@ -125,20 +127,22 @@ def fused_kernel() -> Any | None:
     from torch.utils import cpp_extension
 
     try:
-        # One build per version of the source, shared by every checkout: the source is copied to a path named by
-        # its hash, so a checkout elsewhere reuses the build, and two versions running at once never rebuild or
+        # One build per version of the sources, shared by every checkout: the sources are copied to a path named by
+        # their hash, so a checkout elsewhere reuses the build, and two versions running at once never rebuild or
         # overwrite each other's.
-        source = _KERNEL_SOURCE.read_bytes()
-        name = f"scarlib_fused_mlp_{hashlib.sha256(source).hexdigest()[:12]}"
+        sources = [path.read_bytes() for path in _KERNEL_SOURCES]
+        digest = hashlib.sha256(b"".join(hashlib.sha256(source).digest() for source in sources)).hexdigest()
+        name = f"scarlib_fused_mlp_{digest[:12]}"
         build_dir = Path(cpp_extension._get_build_directory(name, verbose=False))
-        stable = build_dir / _KERNEL_SOURCE.name
-        if not stable.exists() or stable.read_bytes() != source:
-            partial = stable.with_name(f"{stable.name}.{os.getpid()}.part")
-            partial.write_bytes(source)
-            os.replace(partial, stable)  # whole or absent, for a process reading it at the same time
+        stable = [build_dir / path.name for path in _KERNEL_SOURCES]
+        for copy, source in zip(stable, sources, strict=True):
+            if not copy.exists() or copy.read_bytes() != source:
+                partial = copy.with_name(f"{copy.name}.{os.getpid()}.part")
+                partial.write_bytes(source)
+                os.replace(partial, copy)  # whole or absent, for a process reading it at the same time
         return cpp_extension.load(
             name=name,
-            sources=[str(stable)],
+            sources=[str(copy) for copy in stable],
             build_directory=str(build_dir),
             extra_cflags=["-O3", "-fopenmp"],
             extra_ldflags=["-fopenmp"],

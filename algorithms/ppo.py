@@ -11,7 +11,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
-from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data import ReplayBuffer
 from torchrl.data.replay_buffers import SamplerWithoutReplacement
 from torchrl.envs import ExplorationType
 from torchrl.modules import ProbabilisticActor
@@ -23,11 +23,13 @@ from scarlib.algorithms.base import (
     OBS,
     Algorithm,
     EnvInfo,
+    IndexSelectStorage,
     choose,
     make_mlp,
     require_positive,
 )
 from scarlib.algorithms.distributions import Categorical
+from scarlib.algorithms.layers import FusedMultiAgentMLP
 
 LOGITS = (AGENTS, "logits")
 LOG_PROB = (AGENTS, "action_log_prob")
@@ -161,6 +163,8 @@ class PPO(Algorithm):
             in_keys={"logits": LOGITS},
             out_keys=[ACTION],
             distribution_class=Categorical,
+            # a network with a compiled pass (model.linear=fused) gets the policy head's compiled pass too
+            distribution_kwargs={"compiled": isinstance(net, FusedMultiAgentMLP)},
             return_log_prob=True,
             log_prob_key=LOG_PROB,
             default_interaction_type=ExplorationType.RANDOM,
@@ -190,7 +194,7 @@ class PPO(Algorithm):
         if self.buffer is None or frames.numel() != self._frames:
             self._frames = frames.numel()
             self.buffer = ReplayBuffer(
-                storage=LazyTensorStorage(self._frames, device=self.device),
+                storage=IndexSelectStorage(self._frames, device=self.device),
                 sampler=SamplerWithoutReplacement(drop_last=True),
                 batch_size=min(self.minibatch_size, self._frames),
             )

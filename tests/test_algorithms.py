@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 from _cli import tiny_config
+from _kernel import kernel_or_skip
 from tensordict import TensorDict
 from torch.nn import functional as F  # noqa: N812
 
@@ -277,22 +278,6 @@ def test_linear_layer_matches_torch_linear_values_and_gradients(in_features, out
         assert p.grad.is_contiguous()
 
 
-def _kernel_or_skip(use_kernel: bool):
-    """The compiled FusedMLP pass where asked for: it must build wherever a C++ compiler and ninja exist."""
-    import shutil
-
-    from torch.utils.cpp_extension import is_ninja_available
-
-    from scarlib.algorithms.layers import fused_kernel
-
-    if not use_kernel:
-        return None
-    if fused_kernel() is None:
-        assert not (shutil.which("c++") and is_ninja_available()), "the fused kernel failed to build"
-        pytest.skip("no C++ compiler or ninja: the compiled FusedMLP pass cannot be built here")
-    return fused_kernel()
-
-
 @pytest.mark.parametrize("use_kernel", [True, False], ids=["compiled", "python"])
 @pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh])
 def test_fused_mlp_matches_layer_by_layer_values_and_gradients(activation, use_kernel):
@@ -303,7 +288,7 @@ def test_fused_mlp_matches_layer_by_layer_values_and_gradients(activation, use_k
 
     from scarlib.algorithms.layers import BLOCK_ROWS, FusedMLP
 
-    kernel = _kernel_or_skip(use_kernel)
+    kernel = kernel_or_skip(use_kernel)
     torch.manual_seed(0)
     shape = dict(in_features=10, out_features=9, num_cells=[48, 300], activation_class=activation)
     reference, fused = MLP(**shape).double(), FusedMLP(**shape, use_kernel=use_kernel).double()
@@ -348,7 +333,7 @@ def test_compiled_fused_mlp_float32_matches_a_float64_reference(sizes, activatio
 
     from scarlib.algorithms.layers import BLOCK_ROWS, FusedMLP
 
-    _kernel_or_skip(True)
+    kernel_or_skip(True)
     torch.manual_seed(1)
     n_in, cells, n_out = sizes
     shape = dict(in_features=n_in, out_features=n_out, num_cells=cells, activation_class=activation)
@@ -598,6 +583,47 @@ def test_replay_buffer_state_holds_only_the_filled_frames_and_restores_sampling(
     full.extend(batch)
     restored.extend(batch)  # the writer's cursor continues where it was
     assert torch.equal(full.storage[:35]["x"], restored.storage[:35]["x"])
+
+
+def test_index_select_storage_reads_what_torchrls_storage_reads():
+    """Samples (with and without replacement, a full and a partly filled storage), nested batch sizes, and the
+    indices it leaves to TorchRL's indexing (negative, out of range), against LazyTensorStorage itself."""
+    from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
+    from torchrl.data.replay_buffers import RandomSampler, SamplerWithoutReplacement
+
+    from scarlib.algorithms.base import IndexSelectStorage
+
+    frames = TensorDict(
+        {
+            "agents": TensorDict(
+                {"observation": torch.randn(90, 5, 3), "action": torch.randint(8, (90, 5))}, batch_size=[90, 5]
+            ),
+            "reward": torch.randn(90, 1),
+        },
+        batch_size=[90],
+    )
+    for filled, capacity in ((90, 90), (70, 200)):
+        for make, sampler in ((ReplayBuffer, SamplerWithoutReplacement), (TensorDictReplayBuffer, RandomSampler)):
+            buffers = [
+                make(storage=storage(capacity), sampler=sampler(), batch_size=16)
+                for storage in (LazyTensorStorage, IndexSelectStorage)
+            ]
+            samples = []
+            for buffer in buffers:
+                buffer.extend(frames[:filled])
+                torch.manual_seed(4)
+                samples.append([buffer.sample() for _ in range(6)])
+            for theirs, ours in zip(*samples, strict=True):
+                assert ours["agents"].batch_size == theirs["agents"].batch_size == torch.Size([len(theirs), 5])
+                assert (ours == theirs).all()
+            theirs, ours = (buffer.storage for buffer in buffers)
+            index = torch.tensor([0, filled - 1, 3])
+            assert (ours.get(index) == theirs.get(index)).all()
+            assert (ours.get(index).select(*frames.keys(True, True)) == frames[index]).all()
+            negative = torch.tensor([-1, 2])
+            assert (ours.get(negative) == theirs.get(negative)).all()
+            with pytest.raises(IndexError):
+                ours.get(torch.tensor([filled]))
 
 
 def test_update_work_flags_mean_optimizer_steps_for_every_algorithm():

@@ -123,3 +123,71 @@ def test_a_deterministic_actor_takes_the_argmax_without_a_fallback_warning() -> 
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             action = actor(TensorDict({"x": logits}, batch_size=logits.shape[:-1]))["action"]
     assert torch.equal(action, logits.argmax(-1))
+
+
+@pytest.mark.parametrize(
+    ("rows", "actions"),
+    [
+        pytest.param(4003, 8, id="8-actions"),  # the 8 x 8 register tiles, then a scalar tail of 3 rows
+        pytest.param(1001, 9, id="9-actions"),  # gathered tiles
+        pytest.param(37, 3, id="3-actions"),
+        pytest.param(21, 70, id="70-actions"),  # wider than the tiles: the scalar loop
+    ],
+)
+@pytest.mark.parametrize("kind", ["plain", "wide", "masked"])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_the_compiled_pass_matches_the_analytic_values_and_gradient(rows, actions, kind, threads) -> None:
+    """``compiled=True`` in float32 against float64 by hand: log-probabilities, entropy, and the gradient of a
+    weighted sum of both (the PPO loss's shape); the same input twice gives the same bits."""
+    from _kernel import kernel_or_skip
+
+    kernel_or_skip(True)
+    gen = torch.Generator().manual_seed(3)
+    logits = torch.randn(rows, actions, generator=gen, dtype=torch.float64)
+    if kind == "wide":
+        logits = logits * 20
+    elif kind == "masked":
+        logits[:, :2] = torch.where(logits[:, :2] > 0.5, float("-inf"), logits[:, :2])
+    logits = logits.float().double()  # values float32 holds exactly
+    action = torch.multinomial(torch.softmax(logits, -1), 1, generator=gen).squeeze(-1)
+    w_log_prob, w_entropy = torch.randn(2, rows, generator=gen, dtype=torch.float64)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        runs = []
+        for _ in range(2):
+            x = logits.float().requires_grad_()
+            dist = Categorical(logits=x, compiled=True)
+            log_prob, entropy = dist.log_prob(action), dist.entropy()
+            ((log_prob * w_log_prob.float()).sum() + (entropy * w_entropy.float()).sum()).backward()
+            runs.append((dist.logits.detach(), entropy.detach(), x.grad))
+    finally:
+        torch.set_num_threads(previous)
+    for ours, again in zip(*runs, strict=True):
+        assert torch.equal(ours, again)
+    log_p, entropy, grad = runs[0]
+    p = torch.softmax(logits, -1)
+    expected_log_p = torch.log_softmax(logits, -1)
+    finite = torch.isfinite(expected_log_p)
+    assert torch.equal(torch.isfinite(log_p), finite)  # a masked action stays impossible (-inf)
+    torch.testing.assert_close(log_p.double()[finite], expected_log_p[finite], rtol=0, atol=2e-5)
+    expected_entropy = -(p * torch.where(finite, expected_log_p, 0)).sum(-1)
+    torch.testing.assert_close(entropy.double(), expected_entropy, rtol=0, atol=1e-5)
+    expected_grad = _analytic_gradient(logits, action, w_log_prob, w_entropy)
+    assert torch.isfinite(grad).all()
+    torch.testing.assert_close(grad.double(), expected_grad, rtol=0, atol=1e-5 * expected_grad.abs().max().item())
+
+
+def test_the_compiled_pass_stands_aside_where_it_does_not_apply() -> None:
+    """float64 logits, or float32 under a Python dispatch mode (the bench's FLOP counter, fake tensors), whose ops
+    must all reach the mode: torch's ops, the same bits as ``compiled=False``."""
+    from scarlib.runtime.bench import MatmulFlopCounter
+
+    for logits in (_logits("plain"), _logits("plain").float()):
+        with MatmulFlopCounter():
+            dists = [Categorical(logits=logits, compiled=compiled) for compiled in (False, True)]
+        for get in (lambda d: d.logits, lambda d: d.entropy()):
+            assert torch.equal(get(dists[1]), get(dists[0]))
+    assert torch.equal(
+        Categorical(logits=_logits("plain"), compiled=True).logits, torch.log_softmax(_logits("plain"), -1)
+    )
