@@ -6,7 +6,7 @@ through them. torch's ``Categorical`` normalizes the logits with ``logsumexp`` (
 ``broadcast_tensors`` and computes the entropy from a separate softmax; with their backward that was ~3-4 ms of a
 ~65 ms step on the 2-core CPU we target, against ~1.5 ms for the same values from one ``log_softmax``.
 Under ``model.linear=fused`` (``compiled=True``) the log-probabilities and the entropy come from one compiled
-pass forward and one backward (``fused_categorical.cpp``): ~0.6 ms less a MAPPO step at BenchMARL's settings.
+pass forward and one backward, and ``log_prob`` from a compiled gather (``fused_categorical.cpp``).
 """
 
 from __future__ import annotations
@@ -55,6 +55,22 @@ class _CompiledLogSoftmax(torch.autograd.Function):
         return ctx.kernel.categorical_backward(grad_log_p, grad_entropy, log_p, entropy), None
 
 
+class _CompiledLogProb(torch.autograd.Function):
+    """``log_p.gather(-1, action)`` by the compiled pass, over 2-D float32 ``log_p`` and 1-D ``action``."""
+
+    @staticmethod
+    def forward(ctx, log_p: torch.Tensor, action: torch.Tensor, kernel: Any) -> torch.Tensor:
+        ctx.kernel, ctx.width = kernel, log_p.shape[-1]
+        ctx.save_for_backward(action)
+        return kernel.categorical_log_prob(log_p, action)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        (action,) = ctx.saved_tensors
+        return ctx.kernel.categorical_log_prob_backward(grad, action, ctx.width), None, None
+
+
 def _finite(log_p: torch.Tensor) -> torch.Tensor:
     # log 0 = -inf (a masked action) contributes 0, as in torch's Categorical: clamp before multiplying.
     return log_p.clamp(min=torch.finfo(log_p.dtype).min)
@@ -83,6 +99,7 @@ class Categorical(torch.distributions.Categorical):
         compiled: bool = False,
     ) -> None:
         self._entropy: torch.Tensor | None = None
+        self._kernel: Any | None = None
         if probs is not None or logits is None or logits.dim() < 1:  # torch's own checks and messages
             super().__init__(probs=probs, logits=logits, validate_args=validate_args)
             return
@@ -91,6 +108,7 @@ class Categorical(torch.distributions.Categorical):
             flat = logits.reshape(-1, logits.shape[-1]).contiguous()
             log_p, entropy = _CompiledLogSoftmax.apply(flat, kernel)
             self.logits, self._entropy = log_p.view(logits.shape), entropy.view(logits.shape[:-1])
+            self._kernel, self._flat_logits = kernel, log_p
         else:  # torch's __init__ with the normalization in one op (it computes ``logits - logits.logsumexp(-1)``)
             self.logits = torch.log_softmax(logits, dim=-1)
         self._param = self.logits
@@ -108,6 +126,8 @@ class Categorical(torch.distributions.Categorical):
             return super().log_prob(value)
         if self._validate_args:
             self._validate_sample(value)
+        if getattr(self, "_kernel", None) is not None:  # getattr: an instance made by ``expand`` skips __init__
+            return _CompiledLogProb.apply(self._flat_logits, value.reshape(-1), self._kernel).view(value.shape)
         return self.logits.gather(-1, value.long().unsqueeze(-1)).squeeze(-1)
 
     def entropy(self) -> torch.Tensor:

@@ -1,5 +1,6 @@
 // The categorical policy head's compiled pass (scarlib.algorithms.distributions.Categorical, model.linear=fused):
-// log-probabilities and entropy of [rows, actions] logits in one pass forward and one backward.
+// log-probabilities and entropy of [rows, actions] logits in one pass forward and one backward, and the taken
+// actions' log-probabilities.
 //
 // Why: ATen's log_softmax walks a row at a time, and with 8 or 9 actions most of its time goes to each row's
 // partial vectors; the entropy's product, sum and their backward are five more passes. Here 8 rows at a time
@@ -288,7 +289,39 @@ at::Tensor categorical_backward(const c10::optional<at::Tensor>& grad_log_p, con
   return gx;
 }
 
+// log_p[r, action[r]]: the taken actions' log-probabilities (ATen's gather, and its backward's zero-filled scatter,
+// are general kernels: ~0.3 ms of the pair for 20,000 rows, against a few tens of us here).
+at::Tensor categorical_log_prob(const at::Tensor& log_p, const at::Tensor& action) {
+  check_logits(log_p, "log_p");
+  const int64_t rows = log_p.size(0), width = log_p.size(1);
+  const at::Tensor a = action.to(at::kLong).contiguous();
+  TORCH_CHECK(a.numel() == rows, "compiled categorical: one action a row");
+  at::Tensor out = at::empty({rows}, log_p.options());
+  const float* lp = log_p.data_ptr<float>();
+  const int64_t* ap = a.data_ptr<int64_t>();
+  float* o = out.data_ptr<float>();
+  for (int64_t r = 0; r < rows; ++r) {
+    TORCH_CHECK(ap[r] >= 0 && ap[r] < width, "compiled categorical: action ", ap[r], " out of range [0, ", width, ")");
+    o[r] = lp[r * width + ap[r]];
+  }
+  return out;
+}
+
+// The log-probabilities' gradient of categorical_log_prob: grad[r] at action[r], 0 elsewhere.
+at::Tensor categorical_log_prob_backward(const at::Tensor& grad, const at::Tensor& action, int64_t width) {
+  const at::Tensor g = grad.contiguous(), a = action.to(at::kLong).contiguous();
+  const int64_t rows = a.numel();
+  at::Tensor out = at::zeros({rows, width}, g.options());
+  const float* gp = g.data_ptr<float>();
+  const int64_t* ap = a.data_ptr<int64_t>();
+  float* o = out.data_ptr<float>();
+  for (int64_t r = 0; r < rows; ++r) o[r * width + ap[r]] = gp[r];
+  return out;
+}
+
 void bind_categorical(pybind11::module_& m) {
   m.def("categorical_forward", &categorical_forward, "log-probabilities and entropy of [rows, actions] logits");
   m.def("categorical_backward", &categorical_backward, "the logits' gradient of categorical_forward");
+  m.def("categorical_log_prob", &categorical_log_prob, "the taken actions' log-probabilities");
+  m.def("categorical_log_prob_backward", &categorical_log_prob_backward, "the gradient of categorical_log_prob");
 }

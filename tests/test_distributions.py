@@ -160,17 +160,19 @@ def test_the_compiled_pass_matches_the_analytic_values_and_gradient(rows, action
             dist = Categorical(logits=x, compiled=True)
             log_prob, entropy = dist.log_prob(action), dist.entropy()
             ((log_prob * w_log_prob.float()).sum() + (entropy * w_entropy.float()).sum()).backward()
-            runs.append((dist.logits.detach(), entropy.detach(), x.grad))
+            runs.append((dist.logits.detach(), log_prob.detach(), entropy.detach(), x.grad))
     finally:
         torch.set_num_threads(previous)
     for ours, again in zip(*runs, strict=True):
         assert torch.equal(ours, again)
-    log_p, entropy, grad = runs[0]
+    log_p, log_prob, entropy, grad = runs[0]
     p = torch.softmax(logits, -1)
     expected_log_p = torch.log_softmax(logits, -1)
     finite = torch.isfinite(expected_log_p)
     assert torch.equal(torch.isfinite(log_p), finite)  # a masked action stays impossible (-inf)
     torch.testing.assert_close(log_p.double()[finite], expected_log_p[finite], rtol=0, atol=2e-5)
+    expected_log_prob = expected_log_p.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(log_prob.double(), expected_log_prob, rtol=0, atol=2e-5)
     expected_entropy = -(p * torch.where(finite, expected_log_p, 0)).sum(-1)
     torch.testing.assert_close(entropy.double(), expected_entropy, rtol=0, atol=1e-5)
     expected_grad = _analytic_gradient(logits, action, w_log_prob, w_entropy)
@@ -191,3 +193,13 @@ def test_the_compiled_pass_stands_aside_where_it_does_not_apply() -> None:
     assert torch.equal(
         Categorical(logits=_logits("plain"), compiled=True).logits, torch.log_softmax(_logits("plain"), -1)
     )
+
+
+def test_the_compiled_log_prob_refuses_an_action_outside_the_support() -> None:
+    from _kernel import kernel_or_skip
+
+    kernel_or_skip(True)
+    dist = Categorical(logits=torch.zeros(4, 3), compiled=True)
+    assert torch.equal(dist.log_prob(torch.tensor([0, 2, 1, 0])), torch.full((4,), -torch.tensor(3.0).log()))
+    with pytest.raises(RuntimeError, match=r"action 3 out of range \[0, 3\)"):
+        dist.log_prob(torch.tensor([0, 1, 2, 3]))
