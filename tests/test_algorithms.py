@@ -452,6 +452,21 @@ def test_gradient_step_clips_then_steps(clip_mode, max_value, expected):
     torch.testing.assert_close(p.detach(), torch.tensor(expected))
 
 
+def test_total_norm_is_torchs_total_norm_bit_for_bit():
+    """Against the norm written out, and ``get_total_norm``'s bits (what the clipping used before), non-finite
+    values included."""
+    from scarlib.algorithms.base import total_norm
+
+    assert total_norm([torch.tensor([3.0]), torch.tensor([[4.0]])]).item() == 5.0
+    gen = torch.Generator().manual_seed(0)
+    tensors = [torch.randn(shape, generator=gen) for shape in ((256, 500), (256,), (8, 256), (1,))]
+    for extra in (None, float("inf"), float("nan")):
+        case = tensors if extra is None else [*tensors, torch.tensor([extra])]
+        ours, theirs = total_norm(case), torch.nn.utils.get_total_norm(case)
+        assert torch.equal(ours, theirs) or (ours.isnan() and theirs.isnan())
+    assert total_norm([]).item() == 0.0
+
+
 def test_every_optimizer_name_the_schema_allows_is_built():
     from scarlib.algorithms.base import OPTIMIZERS
     from scarlib.runtime.schema import OPTIMIZER_NAMES
