@@ -85,6 +85,16 @@ def _tanh_(x: torch.Tensor) -> torch.Tensor:
     return x.mul_(2).sigmoid_().mul_(2).sub_(1)
 
 
+# The backwards are named module functions, not lambdas or the ATen op objects themselves, so that a FusedMLP
+# pickles: collector worker processes (trainer.collector_workers > 1) receive the policy that way.
+def _relu_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    return torch.ops.aten.threshold_backward(grad, out, 0)
+
+
+def _tanh_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    return torch.ops.aten.tanh_backward(grad, out)
+
+
 #: Rows per block of :class:`FusedMLP`: a block's 256-wide activations (1 MiB at 1,024 rows) fit one core's L2.
 BLOCK_ROWS = 1024
 
@@ -100,8 +110,8 @@ class FusedActivation(NamedTuple):
 
 #: The activations :class:`FusedMLP` computes, by module class.
 FUSED_ACTIVATIONS: dict[type[nn.Module], FusedActivation] = {
-    nn.ReLU: FusedActivation("relu", torch.relu_, lambda grad, out: torch.ops.aten.threshold_backward(grad, out, 0)),
-    nn.Tanh: FusedActivation("tanh", _tanh_, torch.ops.aten.tanh_backward),
+    nn.ReLU: FusedActivation("relu", torch.relu_, _relu_backward),
+    nn.Tanh: FusedActivation("tanh", _tanh_, _tanh_backward),
 }
 
 #: The compiled module's sources: FusedMLP's pass, and the categorical policy head's (one build, one module).

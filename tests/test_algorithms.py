@@ -278,6 +278,35 @@ def test_linear_layer_matches_torch_linear_values_and_gradients(in_features, out
         assert p.grad.is_contiguous()
 
 
+@pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh])
+def test_a_fused_network_pickles_as_collector_workers_receive_it(activation):
+    """trainer.collector_workers > 1 sends the policy to each worker process by pickling it: a fused multi-agent
+    network comes back computing the same outputs and gradients."""
+    import pickle
+
+    from scarlib.algorithms.layers import FusedMultiAgentMLP
+
+    torch.manual_seed(0)
+    net = FusedMultiAgentMLP(
+        n_agent_inputs=6,
+        n_agent_outputs=4,
+        n_agents=3,
+        centralized=False,
+        share_params=True,
+        depth=2,
+        num_cells=[16, 16],
+        activation_class=activation,
+    )
+    copy = pickle.loads(pickle.dumps(net))
+    x = torch.randn(5, 3, 6, requires_grad=True)
+    results = []
+    for module in (net, copy):
+        out = module(x)
+        results.append((out, *torch.autograd.grad(out.square().sum(), [x, *module.parameters()])))
+    for ours, theirs in zip(*results, strict=True):
+        assert torch.equal(ours, theirs)
+
+
 @pytest.mark.parametrize("use_kernel", [True, False], ids=["compiled", "python"])
 @pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh])
 def test_fused_mlp_matches_layer_by_layer_values_and_gradients(activation, use_kernel):
