@@ -236,6 +236,17 @@ class _FusedMLPFunction(torch.autograd.Function):
         return tuple(grads)
 
 
+def runs_blocked(x: torch.Tensor) -> bool:
+    """Whether FusedMLP runs its blocked pass on ``x``: on the CPU, outside ``torch.compile``/``torch.export`` and
+    ``vmap`` (elsewhere it runs layer by layer)."""
+    return not (
+        x.device.type != "cpu"
+        or torch.compiler.is_compiling()
+        or torch.compiler.is_exporting()
+        or torch._C._functorch.is_batchedtensor(x)
+    )
+
+
 class FusedMLP(MLP):
     """TorchRL's ``MLP`` (same layers, same parameters and state dict) computed as one blocked pass on CPU.
 
@@ -280,16 +291,13 @@ class FusedMLP(MLP):
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         x = torch.cat(inputs, -1) if len(inputs) > 1 else inputs[0]
-        if (
-            x.device.type != "cpu"
-            or torch.compiler.is_compiling()
-            or torch.compiler.is_exporting()
-            or torch._C._functorch.is_batchedtensor(x)
-        ):
+        if not runs_blocked(x):
             return super().forward(x)
+        return self.blocked(x, [lin.weight for lin in self._linears], [lin.bias for lin in self._linears])
+
+    def blocked(self, x: torch.Tensor, weights: list[torch.Tensor], biases: list[torch.Tensor]) -> torch.Tensor:
+        """This net's blocked pass over ``x`` (where :func:`runs_blocked`) with these layer parameters."""
         flat = x.reshape(-1, x.shape[-1]).contiguous()
-        weights = [lin.weight for lin in self._linears]
-        biases = [lin.bias for lin in self._linears]
         # Under a Python dispatch mode (a FLOP counter, fake tensors) every product must reach the mode: the
         # compiled pass's products on its pool threads would not, so the Python pass runs.
         python_mode = torch.utils._python_dispatch._get_current_dispatch_mode() is not None
@@ -312,6 +320,28 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         net = FusedMultiAgentMLP(n_agent_inputs=10, n_agent_outputs=9, n_agents=50, centralized=False,
                                  share_params=True, num_cells=[256, 256], activation_class=nn.ReLU)
     """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        # the keys of the shared parameters (``self.params``) by layer: "0.weight", "0.bias", "2.weight", ...
+        self._layer_keys = [name for name, module in self._empty_net.named_children() if isinstance(module, nn.Linear)]
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        x = inputs[0]
+        if not (self.share_params and len(inputs) == 1 and runs_blocked(x) and x.dim() >= 2):
+            return super().forward(*inputs)
+        # One shared net: its blocked pass takes the parameters themselves, where TorchRL's forward first swaps
+        # them into an empty copy of the net and back (``to_module``: ~0.2 ms a call, several calls a PPO step).
+        agent_dim = self.agent_dim % x.dim()
+        x = self._pre_forward_check(x)
+        params = self.params
+        out = self._empty_net.blocked(
+            x, [params[key, "weight"] for key in self._layer_keys], [params[key, "bias"] for key in self._layer_keys]
+        )
+        if self.centralized:  # every agent gets the one value of all agents' observations, as TorchRL's forward
+            out = out.unsqueeze(agent_dim)
+            out = out.expand(*out.shape[:agent_dim], self.n_agents, *out.shape[agent_dim + 1 :])
+        return out
 
     def _build_single_net(self, *, device, **kwargs):
         n_inputs = self.n_agent_inputs

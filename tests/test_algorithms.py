@@ -307,6 +307,50 @@ def test_a_fused_network_pickles_as_collector_workers_receive_it(activation):
         assert torch.equal(ours, theirs)
 
 
+@pytest.mark.parametrize("centralized", [False, True], ids=["local", "centralized"])
+def test_a_shared_fused_network_runs_on_its_own_parameters_without_swapping_them_in(centralized, monkeypatch):
+    """A shared FusedMultiAgentMLP passes its parameters straight to the blocked pass: TorchRL's forward (which
+    swaps them into an empty copy of the net with ``to_module``) gives the same bits, outputs and gradients, and
+    parameters swapped into the outer net (a target network's) are the ones used."""
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictParams
+    from torchrl.modules import MultiAgentMLP
+
+    from scarlib.algorithms.layers import FusedMultiAgentMLP
+
+    torch.manual_seed(0)
+    net = FusedMultiAgentMLP(
+        n_agent_inputs=6,
+        n_agent_outputs=4,
+        n_agents=3,
+        centralized=centralized,
+        share_params=True,
+        depth=2,
+        num_cells=[16, 16],
+        activation_class=torch.nn.ReLU,
+    )
+    x = torch.randn(5, 7, 3, 6, requires_grad=True)
+    results = []
+    for forward in (MultiAgentMLP.forward, FusedMultiAgentMLP.forward):
+        out = forward(net, x)
+        results.append((out, *torch.autograd.grad(out.square().sum(), [x, *net.parameters()])))
+    assert results[0][0].shape == (5, 7, 3, 4)
+    for ours, theirs in zip(*results, strict=True):
+        assert torch.equal(ours, theirs)
+    target = TensorDict.from_module(net).detach().clone().apply(lambda t: t + 0.5)
+    with target.to_module(net):
+        swapped = net(x)
+    with target.to_module(net):
+        expected = MultiAgentMLP.forward(net, x)
+    assert torch.equal(swapped, expected) and not torch.equal(swapped, results[0][0])
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the shared fused network swapped its parameters in")
+
+    monkeypatch.setattr(TensorDictParams, "to_module", refuse)
+    assert torch.equal(net(x), results[0][0])
+
+
 @pytest.mark.parametrize("use_kernel", [True, False], ids=["compiled", "python"])
 @pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh])
 def test_fused_mlp_matches_layer_by_layer_values_and_gradients(activation, use_kernel):
