@@ -12,6 +12,7 @@ and then only calls the methods below, once per training iteration::
 from __future__ import annotations
 
 import functools
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -430,14 +431,15 @@ class GradientStep:
 
     def __call__(self, loss: torch.Tensor) -> None:
         stop_point()  # a pending SIGTERM / Ctrl-C stops here, between optimizer steps
+        # The checks read each scalar once as a Python float: torch.isfinite is four ops (~40 us) a call.
         self.steps += 1
-        if not torch.isfinite(loss.detach()).all():
+        if not math.isfinite(loss.item()):
             raise NumericError(f"the loss is {loss.item()} at optimizer step {self.steps}; no update was applied")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grads = [p.grad for p in self.params if p.grad is not None]
         norm = total_norm(grads)
-        if not torch.isfinite(norm):
+        if not math.isfinite(norm.item()):
             raise NumericError(
                 f"the gradient norm is {norm.item()} at optimizer step {self.steps}; no update was applied"
             )
@@ -449,7 +451,7 @@ class GradientStep:
             raise NumericError(
                 f"the optimizer step failed at optimizer step {self.steps} ({err}; algorithm.lr={self.lr})"
             ) from None
-        if not torch.isfinite(total_norm(self.params)):
+        if not math.isfinite(total_norm(self.params).item()):
             raise NumericError(
                 f"the parameters became non-finite at optimizer step {self.steps} (algorithm.lr={self.lr} is too large)"
             )
