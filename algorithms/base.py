@@ -431,8 +431,8 @@ class GradientStep:
 
     def __call__(self, loss: torch.Tensor) -> None:
         stop_point()  # a pending SIGTERM / Ctrl-C stops here, between optimizer steps
-        # The checks read each scalar once as a Python float: torch.isfinite is four ops (~40 us) a call.
         self.steps += 1
+        # Each check reads its scalar as a Python float: torch.isfinite is composite ops, 8-10 us a call.
         if not math.isfinite(loss.item()):
             raise NumericError(f"the loss is {loss.item()} at optimizer step {self.steps}; no update was applied")
         self.optimizer.zero_grad(set_to_none=True)

@@ -142,17 +142,15 @@ class Categorical(torch.distributions.Categorical):
 
 
 def _compiled_pass(logits: torch.Tensor) -> Any | None:
-    """The compiled module where it applies to ``logits`` (float32 on the CPU, not under vmap, compile or export)."""
+    """The compiled module where it applies to ``logits``: where FusedMLP's pass would run (the CPU, not under vmap,
+    compile or export), for non-empty float32 logits and outside any Python dispatch mode."""
+    from scarlib.algorithms.layers import fused_kernel, runs_blocked  # the layers module imports torchrl: when asked
+
     if (
         logits.dtype != torch.float32
-        or logits.device.type != "cpu"
         or logits.numel() == 0
-        or torch.compiler.is_compiling()
-        or torch.compiler.is_exporting()
-        or torch._C._functorch.is_batchedtensor(logits)
+        or not runs_blocked(logits)
         or torch.utils._python_dispatch._get_current_dispatch_mode() is not None
     ):
         return None
-    from scarlib.algorithms.layers import fused_kernel  # the layers module imports torchrl: only when asked
-
     return fused_kernel()

@@ -331,7 +331,7 @@ class FusedMultiAgentMLP(MultiAgentMLP):
         if not (self.share_params and len(inputs) == 1 and runs_blocked(x) and x.dim() >= 2):
             return super().forward(*inputs)
         # One shared net: its blocked pass takes the parameters themselves, where TorchRL's forward first swaps
-        # them into an empty copy of the net and back (``to_module``: ~0.2 ms a call, several calls a PPO step).
+        # them into an empty copy of the net and back (``to_module``: 0.1-0.2 ms a call, several a PPO step).
         agent_dim = self.agent_dim % x.dim()
         x = self._pre_forward_check(x)
         params = self.params

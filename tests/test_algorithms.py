@@ -278,25 +278,30 @@ def test_linear_layer_matches_torch_linear_values_and_gradients(in_features, out
         assert p.grad.is_contiguous()
 
 
+def _small_shared_fused_net(centralized: bool, activation: type[torch.nn.Module]):
+    """A shared (CTDE) FusedMultiAgentMLP of 3 agents, 6 inputs and 4 outputs each, two hidden layers of 16."""
+    from scarlib.algorithms.layers import FusedMultiAgentMLP
+
+    torch.manual_seed(0)
+    return FusedMultiAgentMLP(
+        n_agent_inputs=6,
+        n_agent_outputs=4,
+        n_agents=3,
+        centralized=centralized,
+        share_params=True,
+        depth=2,
+        num_cells=[16, 16],
+        activation_class=activation,
+    )
+
+
 @pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh])
 def test_a_fused_network_pickles_as_collector_workers_receive_it(activation):
     """trainer.collector_workers > 1 sends the policy to each worker process by pickling it: a fused multi-agent
     network comes back computing the same outputs and gradients."""
     import pickle
 
-    from scarlib.algorithms.layers import FusedMultiAgentMLP
-
-    torch.manual_seed(0)
-    net = FusedMultiAgentMLP(
-        n_agent_inputs=6,
-        n_agent_outputs=4,
-        n_agents=3,
-        centralized=False,
-        share_params=True,
-        depth=2,
-        num_cells=[16, 16],
-        activation_class=activation,
-    )
+    net = _small_shared_fused_net(centralized=False, activation=activation)
     copy = pickle.loads(pickle.dumps(net))
     x = torch.randn(5, 3, 6, requires_grad=True)
     results = []
@@ -318,17 +323,7 @@ def test_a_shared_fused_network_runs_on_its_own_parameters_without_swapping_them
 
     from scarlib.algorithms.layers import FusedMultiAgentMLP
 
-    torch.manual_seed(0)
-    net = FusedMultiAgentMLP(
-        n_agent_inputs=6,
-        n_agent_outputs=4,
-        n_agents=3,
-        centralized=centralized,
-        share_params=True,
-        depth=2,
-        num_cells=[16, 16],
-        activation_class=torch.nn.ReLU,
-    )
+    net = _small_shared_fused_net(centralized=centralized, activation=torch.nn.ReLU)
     x = torch.randn(5, 7, 3, 6, requires_grad=True)
     results = []
     for forward in (MultiAgentMLP.forward, FusedMultiAgentMLP.forward):
