@@ -60,3 +60,33 @@ def test_good_options_still_run(no_work, capsys):
     assert bench_main(["aggregate", "n_agents=10", "num_envs=1", "steps=1", "json=true"]) == 0
     assert bench_main(["env", "sweep_n=[8,9]", "json=true"]) == 0
     assert no_work == ["aggregate", "env", "env"]
+
+
+def _versus_benchmarl():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "benchmarks" / "versus_benchmarl.py"
+    spec = importlib.util.spec_from_file_location("versus_benchmarl", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_mappo_pair_computes_benchmarls_loss():
+    """BenchMARL 1.5's MAPPO: ClipPPOLoss(normalize_advantage=False, loss_critic_type="l2", entropy_coef=0.0),
+    GAE lambda 0.9, lr 5e-5, gradient norms clipped at 5 (its mappo.yaml, base_experiment.yaml and Mappo)."""
+    from scarlib.runtime.config import build_algorithm, build_env, compose_config
+
+    pair = _versus_benchmarl().PAIRS["mappo"]
+    cfg = compose_config([f"algorithm={pair['algorithm']}", "task.n_agents=8", *pair["overrides"]])
+    env = build_env(cfg.task, cfg.observation, num_envs=1, seed=0)
+    ppo = build_algorithm(cfg, env)
+    assert ppo.critic_kind == "centralized"
+    assert ppo.loss.normalize_advantage is False
+    assert ppo.loss.loss_critic_type == "l2"
+    assert float(ppo.loss.entropy_coeff) == 0.0
+    assert ppo.loss.entropy_bonus  # computed with a zero weight, as BenchMARL's loss does
+    assert float(ppo.loss.value_estimator.lmbda) == pytest.approx(0.9)
+    assert ppo.optimizer.param_groups[0]["lr"] == pytest.approx(5e-5)
+    assert ppo.gradient_step.max_value == 5.0
