@@ -12,9 +12,9 @@ fp32 matmul peak that scarlib's training phase reached::
 Pairs (BenchMARL's defaults: a batch of 6,000 frames from 50 agents, MLP 256x256):
 
 - ``mappo``: BenchMARL MAPPO (45 epochs x 15 minibatches of 400 frames = 675 optimizer steps) against
-  ``algorithm=ppo algorithm.critic=centralized`` with the same 675 steps of 400 frames and BenchMARL's loss
-  settings (no advantage normalization, an L2 critic loss, no entropy bonus, lambda 0.9, its learning rate and
-  gradient-norm clip: ``BENCHMARL_MAPPO_LOSS``);
+  ``algorithm=mappo_benchmarl`` (PPO with a centralized critic and BenchMARL's loss and optimizer settings: no
+  advantage normalization, an L2 critic loss, a zero entropy weight, lambda 0.9, its learning rate and
+  gradient-norm clip) with the same 675 steps of 400 frames;
 - ``iql``: BenchMARL IQL (1,000 optimizer steps of 128 frames) against ``algorithm=dqn`` without double Q-learning
   (IQL's target) with the same 1,000 steps of 128 frames.
 
@@ -31,23 +31,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-#: BenchMARL's MAPPO loss and optimizer settings (its mappo.yaml and base_experiment.yaml; its Mappo builds
-#: ClipPPOLoss with normalize_advantage=False): the same loss computed on both sides, not only the same update count.
-BENCHMARL_MAPPO_LOSS = [
-    "algorithm.normalize_advantage=false",
-    "algorithm.loss_critic_type=l2",
-    "algorithm.entropy_coef=0.0",
-    "algorithm.lmbda=0.9",
-    "algorithm.lr=5.0e-5",
-    "algorithm.grad_clip=5.0",
-]
 PAIRS = {
-    "mappo": dict(
-        algorithm="ppo",
-        minibatch_size=400,
-        optimizer_steps=675,
-        overrides=["algorithm.critic=centralized", *BENCHMARL_MAPPO_LOSS],
-    ),
+    # algorithm=mappo_benchmarl: PPO with BenchMARL's MAPPO loss and optimizer settings, the same loss on both sides
+    "mappo": dict(algorithm="mappo_benchmarl", minibatch_size=400, optimizer_steps=675, overrides=[]),
     "iql": dict(algorithm="dqn", minibatch_size=128, optimizer_steps=1000, overrides=["algorithm.double_dqn=false"]),
 }
 BASELINE = Path(__file__).with_name("benchmarl_baseline.py")

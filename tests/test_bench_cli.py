@@ -62,26 +62,23 @@ def test_good_options_still_run(no_work, capsys):
     assert no_work == ["aggregate", "env", "env"]
 
 
-def _versus_benchmarl():
+def test_the_mappo_preset_computes_benchmarls_loss():
+    """``algorithm=mappo_benchmarl`` is BenchMARL 1.5's MAPPO: ClipPPOLoss(normalize_advantage=False,
+    loss_critic_type="l2", entropy_coef=0.0), GAE lambda 0.9, lr 5e-5, gradient norms clipped at 5 (its mappo.yaml,
+    base_experiment.yaml and Mappo); benchmarks/versus_benchmarl.py times BenchMARL's MAPPO against it."""
     import importlib.util
     from pathlib import Path
 
-    path = Path(__file__).parents[1] / "benchmarks" / "versus_benchmarl.py"
-    spec = importlib.util.spec_from_file_location("versus_benchmarl", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_the_mappo_pair_computes_benchmarls_loss():
-    """BenchMARL 1.5's MAPPO: ClipPPOLoss(normalize_advantage=False, loss_critic_type="l2", entropy_coef=0.0),
-    GAE lambda 0.9, lr 5e-5, gradient norms clipped at 5 (its mappo.yaml, base_experiment.yaml and Mappo)."""
     from scarlib.runtime.config import build_algorithm, build_env, compose_config
 
-    pair = _versus_benchmarl().PAIRS["mappo"]
-    cfg = compose_config([f"algorithm={pair['algorithm']}", "task.n_agents=8", *pair["overrides"]])
-    env = build_env(cfg.task, cfg.observation, num_envs=1, seed=0)
-    ppo = build_algorithm(cfg, env)
+    script = Path(__file__).parents[1] / "benchmarks" / "versus_benchmarl.py"
+    spec = importlib.util.spec_from_file_location("versus_benchmarl", script)
+    versus = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(versus)
+    assert versus.PAIRS["mappo"]["algorithm"] == "mappo_benchmarl"
+
+    cfg = compose_config(["algorithm=mappo_benchmarl", "task.n_agents=8"])
+    ppo = build_algorithm(cfg, build_env(cfg.task, cfg.observation, num_envs=1, seed=0))
     assert ppo.critic_kind == "centralized"
     assert ppo.loss.normalize_advantage is False
     assert ppo.loss.loss_critic_type == "l2"
