@@ -53,7 +53,7 @@ docs: $(DEV)
 # Rewrite the lock from the current environment: after changing pyproject.toml, install it (pip install -e
 # '.[dev]', unconstrained where the old pins conflict), run the tests, then `make lock`.
 lock: | $(VENV)/bin/python
-	$(VENV)/bin/python tests/test_install.py $(LOCK)
+	$(VENV)/bin/python scripts/write_lock.py $(LOCK)
 
 clean:
 	rm -rf $(VENV) build *.egg-info docs/api

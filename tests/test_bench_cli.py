@@ -65,7 +65,7 @@ def test_good_options_still_run(no_work, capsys):
 def test_the_mappo_preset_computes_benchmarls_loss():
     """``algorithm=mappo_benchmarl`` is BenchMARL 1.5's MAPPO: ClipPPOLoss(normalize_advantage=False,
     loss_critic_type="l2", entropy_coef=0.0), GAE lambda 0.9, lr 5e-5, gradient norms clipped at 5 (its mappo.yaml,
-    base_experiment.yaml and Mappo); benchmarks/versus_benchmarl.py times BenchMARL's MAPPO against it."""
+    base_experiment.yaml and Mappo); scripts/versus_benchmarl.py times BenchMARL's MAPPO against it."""
     import importlib.util
     from pathlib import Path
 

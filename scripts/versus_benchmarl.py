@@ -1,12 +1,12 @@
 """scarlib against BenchMARL in one run: the same machine, the same minutes, equal update work.
 
-Runs ``benchmarks/benchmarl_baseline.py`` under BenchMARL's own interpreter (its supported stack: see that
+Runs ``scripts/benchmarl_baseline.py`` under BenchMARL's own interpreter (its supported stack: see that
 script's docstring), then ``scarlib-bench train`` at the same batch and update counts, and prints one JSON line
 with both results, scarlib's speed-up end to end and in the training phase, and the fraction of this machine's
 fp32 matmul peak that scarlib's training phase reached::
 
-    python benchmarks/versus_benchmarl.py --benchmarl-python .benchmarl/bin/python --pair mappo --threads 2
-    python benchmarks/versus_benchmarl.py --benchmarl-python .benchmarl/bin/python --pair iql --threads 2 \\
+    python scripts/versus_benchmarl.py --benchmarl-python .benchmarl/bin/python --pair mappo --threads 2
+    python scripts/versus_benchmarl.py --benchmarl-python .benchmarl/bin/python --pair iql --threads 2 \\
         --scarlib model.linear=fused --scarlib algorithm.optimizer=adam_fused
 
 Pairs (BenchMARL's defaults: a batch of 6,000 frames from 50 agents, MLP 256x256):

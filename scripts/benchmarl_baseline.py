@@ -6,7 +6,7 @@ own so scarlib's stays untouched::
     python -m venv .benchmarl
     .benchmarl/bin/pip install torch==2.10.0 torchrl==0.11.1 tensordict==0.11.0 vmas==1.5.2 benchmarl==1.5.2 \
         hydra-core==1.3.2 tqdm
-    .benchmarl/bin/python benchmarks/benchmarl_baseline.py --algorithm mappo --n-agents 50 --iterations 1
+    .benchmarl/bin/python scripts/benchmarl_baseline.py --algorithm mappo --n-agents 50 --iterations 1
 
 It runs BenchMARL's own defaults (6,000 frames a batch from 10 envs, 45 passes of 400-frame minibatches for
 on-policy, MLP 256×256), no evaluation, CSV logging only, and prints one JSON line with agent-steps/s end to end,

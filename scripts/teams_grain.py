@@ -3,7 +3,7 @@ heuristic and random, each evaluated at several grains (same layouts per grain),
 
 Usage (from a checkout with scarlib installed)::
 
-    python benchmarks/teams_grain.py RUN_DIR --grains 1 2 3 4 --n-agents 50 --seeds 16 --out teams_grain.png
+    python scripts/teams_grain.py RUN_DIR --grains 1 2 3 4 --n-agents 50 --seeds 16 --out teams_grain.png
 
 Prints one JSON line per (policy, grain) and writes a figure of n_teams, distance to the own leader, team-size
 spread and leader churn against g.

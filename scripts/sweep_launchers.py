@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Run the same small sweep under each Hydra launcher and print one JSON object per line.
 
-    python benchmarks/sweep_launchers.py [--runs 4] [--iterations 20] [--frames-per-batch 400]
+    python scripts/sweep_launchers.py [--runs 4] [--iterations 20] [--frames-per-batch 400]
         [--launchers basic,joblib,ray,submitit_local] [--keep]
 
 Launchers: ``basic`` (Hydra's sequential default), ``joblib`` (``hydra/launcher=scarlib_joblib``, 2 processes),
