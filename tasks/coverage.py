@@ -123,8 +123,6 @@ class Coverage(Task):
         self.connectivity_weight = connectivity_weight
         super().__init__(**kwargs)
         self.structure = StructureProgram(self._structure_program)
-        self._topo_key: tuple | None = None
-        self._topo: Topology | None = None
 
     def _structure_program(self) -> torch.Tensor:
         return connected_count(self.max_hops)
@@ -147,20 +145,19 @@ class Coverage(Task):
 
     def topology(self, state: WorldState) -> Topology:
         """The communication graph: every other device within ``comm_range`` (symmetric), nearest first."""
-        pos = state.positions
-        key = (id(pos), pos._version, pos.shape)
-        if self._topo_key != key or self._topo is None:
-            self._topo = radius(pos, self.comm_range)
-            self._topo_key = key
-        return self._topo
+        return radius(state.positions, self.comm_range)
 
     def _update_structure(self, state: WorldState, rounds: int, fresh: bool) -> WorldState:
+        """``rounds`` rounds of G, C, G on the graph of ``state``'s positions, which then travels with the state
+        (``state.topology``)."""
         extras = {} if fresh else state.extras
-        count, agg = self.structure.run(self.topology(state), self._base_sensor(state), extras, rounds)
+        topo = self.topology(state)
+        count, agg = self.structure.run(topo, self._base_sensor(state), extras, rounds)
         new_extras = {k: v for k, v in state.extras.items() if not k.startswith(AGG_PREFIX)}
         new_extras.update(agg)
         new_extras["connected_count"] = count.to(torch.float32)
         state.extras = new_extras
+        state.topology = topo
         return state
 
     def spawn(self, num_envs: int, generator: torch.Generator, device: str | torch.device = "cpu") -> WorldState:

@@ -196,8 +196,6 @@ class Teams(Task):
         self.leader_distance_weight = leader_distance_weight
         super().__init__(**kwargs)
         self.structure = StructureProgram(self._structure_program)
-        self._topo_key: tuple | None = None
-        self._topo: Topology | None = None
 
     def _structure_program(self):
         return team_structure(self.grain)
@@ -214,17 +212,15 @@ class Teams(Task):
 
     # -- world rules ----------------------------------------------------------------------------
     def topology(self, state: WorldState) -> Topology:
-        """Symmetric k-nearest links (the first k slots are each device's k nearest); computed once per state."""
-        pos = state.positions
-        key = (id(pos), pos._version, pos.shape)
-        if self._topo_key != key or self._topo is None:
-            self._topo = knn(pos, k=self.k, symmetric=True)
-            self._topo_key = key
-        return self._topo
+        """Symmetric k-nearest links (the first k slots are each device's k nearest)."""
+        return knn(state.positions, k=self.k, symmetric=True)
 
     def _update_structure(self, state: WorldState, rounds: int, fresh: bool) -> WorldState:
+        """``rounds`` rounds of the structure program on the graph of ``state``'s positions, which then travels
+        with the state (``state.topology``)."""
         extras = {} if fresh else state.extras
-        (leader, team), agg = self.structure.run(self.topology(state), {}, extras, rounds)
+        topo = self.topology(state)
+        (leader, team), agg = self.structure.run(topo, {}, extras, rounds)
         old_leader = None if fresh else state.extras["leader"]
         new_extras = {k: v for k, v in state.extras.items() if not k.startswith(AGG_PREFIX)}
         new_extras.update(agg)
@@ -235,6 +231,7 @@ class Teams(Task):
             churn = churn + (leader != old_leader).float().sum(-1) / self.n_agents
         new_extras["churn"] = churn
         state.extras = new_extras
+        state.topology = topo
         return state
 
     def spawn(self, num_envs: int, generator: torch.Generator, device: str | torch.device = "cpu") -> WorldState:

@@ -279,3 +279,66 @@ def test_coverage_env_specs():
     env = scarlib.make_env(task="coverage", num_envs=2, n_agents=12, episode_length=5, spawn_rounds=10)
     check_env_specs(env)
     assert env.obs_size == 2 * 5 + 1
+
+
+# -- the neighbour graph of a state (issue 35) -----------------------------------------------------------------
+def graph_edges(topo, b: int = 0) -> set[frozenset[int]]:
+    """The undirected links a topology holds in env ``b``."""
+    idx, mask = topo.idx[b].tolist(), topo.mask[b].tolist()
+    return {frozenset((i, j)) for i, row in enumerate(idx) for j, m in zip(row, mask[i], strict=True) if m}
+
+
+def reference_edges(task, points: list[tuple[float, float]]) -> set[frozenset[int]]:
+    """The task's graph from the positions alone: symmetric k-nearest (teams) or radius (coverage)."""
+    g = knn_graph(points, task.k) if task.name == "teams" else radius_graph(points, task.comm_range)
+    return {frozenset(e) for e in g.edges}
+
+
+@pytest.mark.parametrize("name", ["teams", "coverage"])
+def test_every_new_state_gets_the_graph_of_its_own_positions(name):
+    """States made and freed in a loop (a freed tensor's id is reused by the next one): each state's graph is
+    the one of its own positions, never a previous state's."""
+    task = make_task(name, n_agents=10)
+    gen = torch.Generator().manual_seed(0)
+    for i in range(200):
+        state = WorldState(torch.rand(1, task.n_devices, 2, generator=gen) * 1.5, torch.zeros(1, dtype=torch.long))
+        assert graph_edges(task.topology(state)) == reference_edges(task, points_of(state)), f"state {i}"
+        del state
+
+
+@pytest.mark.parametrize("name", ["teams", "coverage"])
+def test_a_state_written_in_place_gets_the_graph_of_its_new_positions(name):
+    task = make_task(name, n_agents=10)
+    state = WorldState(
+        torch.rand(1, task.n_devices, 2, generator=torch.Generator().manual_seed(1)) * 1.5,
+        torch.zeros(1, dtype=torch.long),
+    )
+    before = graph_edges(task.topology(state))
+    state.positions.numpy()[0, :5] += 0.7  # through numpy: torch does not see the write
+    after = reference_edges(task, points_of(state))
+    assert after != before  # the write changed the graph
+    assert graph_edges(task.topology(state)) == after
+
+
+@pytest.mark.parametrize("name", ["teams", "coverage"])
+def test_env_graph_after_steps_and_partial_resets_is_that_of_its_positions(name):
+    """What the env hands the observation and the reward: the graph of the state it holds, after moves, a reset
+    of one env (its positions replaced) and a checkpoint load."""
+    env = scarlib.make_env(task=name, num_envs=2, n_agents=10, spawn_rounds=5)
+    td = env.reset()
+
+    def check() -> None:
+        for b in range(2):
+            assert graph_edges(env.topology, b) == reference_edges(env.task, points_of(env.state, b))
+
+    check()
+    for _ in range(3):
+        td = step_mdp(env.step(env.rand_action(td)))
+        check()
+    td.set("_reset", torch.tensor([[True], [False]]))
+    env.reset(td)
+    check()
+    saved = env.state_dict()
+    env.reset()
+    env.load_state_dict(saved)
+    check()

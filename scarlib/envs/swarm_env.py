@@ -66,7 +66,7 @@ class SwarmEnv(EnvBase):
     def _probe_observation_size(self) -> int:
         probe = AggregateEngine(self.observation.program, 1, self.task.n_devices, device=self.device)
         state = self.task.spawn(1, torch.Generator().manual_seed(0), self.device)
-        out = probe.step(self.task.topology(state), self.task.sensors(state), rounds=1)
+        out = probe.step(self._graph(state), self.task.sensors(state), rounds=1)
         if out.dim() != 3:
             raise ValueError(
                 f"observation '{self.observation.name}' must return a [B, D, F] field, got shape {tuple(out.shape)}"
@@ -112,10 +112,15 @@ class SwarmEnv(EnvBase):
         )
 
     # -- dynamics -------------------------------------------------------------------------------
+    def _graph(self, state: WorldState) -> Topology:
+        """The neighbour graph of ``state``: the one the task built with it (``state.topology``, set where the
+        positions were made), else built now from the positions."""
+        return state.topology if state.topology is not None else self.task.topology(state)
+
     def _observe(self) -> TensorDict:
         """Advance the world's neighbour graph and run the observation program on it."""
         assert self.state is not None  # set by _reset, _step or load_state_dict before this
-        self.topology = self.task.topology(self.state)
+        self.topology = self._graph(self.state)
         obs = self.engine.step(self.topology, self.task.sensors(self.state), rounds=self.observation.rounds_per_step)
         return obs[:, : self.n_agents]
 
@@ -211,4 +216,4 @@ class SwarmEnv(EnvBase):
         w = state["world"]
         if w is not None:
             self.state = WorldState(w["positions"].clone(), w["step"].clone(), dict(w["extras"]))
-            self.topology = self.task.topology(self.state)
+            self.topology = self._graph(self.state)

@@ -25,12 +25,26 @@ class WorldState:
     """Everything that changes in a batch of worlds: device positions and per-env step counters.
 
     ``positions`` holds all devices ``[B, D, 2]`` (learning agents first, then scripted devices such as a
-    leader); ``extras`` holds task-specific tensors with a leading ``B`` dimension.
+    leader); ``extras`` holds task-specific tensors with a leading ``B`` dimension. ``topology`` is the neighbour
+    graph of ``positions`` where the task built it with them (a task whose world rules run on the graph, in
+    :meth:`Task.spawn` / :meth:`Task.move`), so the env reuses it instead of building it again; ``None``: not
+    built. Assigning ``positions`` clears it; code that writes ``positions`` in place sets it to ``None``.
+
+    Example::
+
+        state = WorldState(torch.rand(2, 50, 2), torch.zeros(2, dtype=torch.long))
+        state.topology                       # None: Task.topology(state) builds the graph from the positions
     """
 
     positions: torch.Tensor
     step: torch.Tensor
     extras: dict[str, torch.Tensor] = field(default_factory=dict)
+    topology: Topology | None = field(default=None, repr=False, compare=False)
+
+    def __setattr__(self, name: str, value: object) -> None:
+        if name == "positions":  # new positions: a graph built for the old ones no longer belongs to the state
+            object.__setattr__(self, "topology", None)
+        object.__setattr__(self, name, value)
 
 
 #: The metrics every task reports (the original's exporter, :meth:`Task.metrics`) and their better direction.
@@ -120,7 +134,7 @@ class Task:
         return WorldState(pos, state.step + 1, dict(state.extras))
 
     def topology(self, state: WorldState) -> Topology:
-        """The neighbour graph the observation program and the reward see.
+        """The neighbour graph of ``state.positions``, built from them on every call (never a cached one).
 
         Directed k-nearest by default; with ``symmetric_links`` its closure under reversal (more slots, but
         the first ``k`` slots of every device are still its ``k`` nearest: neighbours are sorted by distance).
