@@ -1,5 +1,5 @@
 # @package _global_
-# Coverage (spread around a base, stay linked to it; C counts the linked agents): 50 agents, one shared DQN policy (CTDE).
+# Coverage (spread around a base, stay linked to it): 50 agents, one shared DQN policy (CTDE).
 defaults:
   - override /task: coverage
   - override /algorithm: dqn

@@ -1,10 +1,9 @@
 # @package _global_
 # Cohesion & collision (thesis 6.1): 50 agents, one DQN per agent, each trained on its own transitions.
-# 100 iterations x 8 episodes of 100 steps = 800 episodes (the original trained 500); <= 10 min on 2 cores.
 defaults:
   - override /task: flocking
   - override /algorithm: dqn
   - override /mode: dtde
 trainer:
-  iterations: 100
+  iterations: 100           # x 8 episodes of 100 steps = 800 episodes (the original trained 500)
   eval_every: 10

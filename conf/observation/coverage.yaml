@@ -1,5 +1,4 @@
-# The k nearest in-range neighbours' vectors (2k, zero-padded) and the fraction of the swarm linked to the base
-# (1; counted by C each step, 0 on a device cut off from the base): 2k + 1 numbers.
+# The k nearest in-range neighbours' vectors (2k, zero-padded) and the fraction of the swarm linked to the base (1).
 defaults:
   - /schema_observation@_here_
   - _self_

@@ -5,5 +5,5 @@ defaults:
 
 name: leader
 program: scarlib.envs.observation.neighbour_vectors_and_leader
-rounds_per_step: 4     # the gradient tracks a moving leader faster (5.37 -> 4.44 vs 5.00 with 1 round, N=50)
+rounds_per_step: 4     # the gradient keeps up with a moving leader
 requires: [leader]

@@ -1,6 +1,4 @@
-# `leader_scaled` plus a crowding vector before the leader vector: the sum over the 5 nearest of the unit vector
-# away from each neighbour times clamp(ln(δ/d), 0, 5), the direction in which the collision term rises.
-# 2k + 4 numbers; the leader vector stays last.
+# leader_scaled plus a crowding vector (away from neighbours closer than δ) before the leader vector: 2k + 4 numbers.
 defaults:
   - /schema_observation@_here_
   - _self_

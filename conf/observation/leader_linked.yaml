@@ -1,4 +1,4 @@
-# The original's leader observation (12 numbers), for task=leader_linked (selected by `observation: ${task}`).
+# The leader observation under task=leader_linked's name (the default observation is the one named as the task).
 defaults:
   - leader
   - _self_

@@ -1,4 +1,4 @@
-# The leader observation for task=leader_linked_spread (selected by `observation: ${task}`).
+# The leader observation under task=leader_linked_spread's name (the default observation is the task's name).
 defaults:
   - leader
   - _self_

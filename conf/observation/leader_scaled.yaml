@@ -1,5 +1,4 @@
-# `leader_distance` in units of δ: neighbour vectors / δ, the leader vector of length ln(1 + g/δ) along the
-# gradient's direction (g: the gradient's distance to the leader). 2k + 2 numbers.
+# In units of δ: neighbour vectors / δ, the leader vector ln(1 + g/δ) long (g: gradient distance): 2k + 2 numbers.
 defaults:
   - /schema_observation@_here_
   - _self_

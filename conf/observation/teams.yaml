@@ -1,5 +1,4 @@
-# The k nearest neighbours' vectors (2k), the vector toward the own team's leader along a gradient restricted to
-# the team (next hop, rescaled to the route's length; 2), and whether the device leads its team (1): 2k + 3.
+# k neighbour vectors (2k), the vector toward the own team's leader inside the team (2), leads its team (1).
 defaults:
   - /schema_observation@_here_
   - _self_

@@ -1,4 +1,4 @@
-# Cohesion and collision (thesis 6.1, code scale): 8 moves of 0.05 per axis, delta = 0.2.
+# Cohesion and collision (thesis 6.1): keep the k nearest neighbours at about δ; 8 moves of step_size per axis.
 defaults:
   - /schema_flocking@_here_
   - /task_common@_here_

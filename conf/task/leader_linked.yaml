@@ -1,5 +1,4 @@
-# Follow the leader over symmetric 5-NN links (i and j linked when either is among the other's 5 nearest), so
-# the gradient toward the leader keeps a route through clumps; observation, reward and metrics use the 5 nearest.
+# Follow the leader over symmetric k-NN links, so a clump of more than k followers keeps a route to the leader.
 defaults:
   - leader
   - _self_

@@ -1,9 +1,7 @@
-# leader_linked with wider training worlds: each world's spawn square scaled by a factor uniform in [1, 2], and in
-# half the worlds the leader's position by one in [1, 3], so the replay holds followers as far from the leader as
-# evaluation at N = 200 puts them. Evaluation spawns in the plain square (the task's evaluation_overrides).
+# leader_linked in wider training worlds, so followers meet in training the distances evaluation at N=200 has.
 defaults:
   - leader_linked
   - _self_
 
-train_spawn_scale: 2.0
-train_leader_scale: 3.0
+train_spawn_scale: 2.0   # each training world's spawn square x U[1, 2]
+train_leader_scale: 3.0  # in half of them the leader's position x U[1, 3]; evaluation spawns in the plain square

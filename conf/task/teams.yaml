@@ -1,5 +1,4 @@
-# Teams: leaders elected by the S block every step (grain g), partitions by G (each device joins the team of
-# its nearest leader); reward = collision - distance to the own team's leader. 9 actions (8 moves + stay).
+# Teams: leaders elected by S every step (grain g), each device in its nearest leader's team by G; 9 actions.
 defaults:
   - /schema_teams@_here_
   - /task_common@_here_

@@ -36,29 +36,14 @@ def neighbour_vectors_and_leader() -> torch.Tensor:
     return torch.cat([k_nearest_vectors(), direction_to(sense("leader"))], dim=-1)
 
 
-def neighbour_vectors_and_leader_at_distance() -> torch.Tensor:
-    """The k neighbour vectors plus a vector toward the leader whose length is the gradient's distance to it.
-
-    Same direction as :func:`neighbour_vectors_and_leader` (toward the neighbour with the smallest gradient
-    value), rescaled from that neighbour's distance to the device's own gradient value (the estimated
-    path length to the leader), so the vector says how far the leader is; zeros where no route to the
-    leader is known yet (gradient still +inf) or no neighbour exists. 2k + 2 numbers.
-    """
-    g = distance_to(sense("leader"))
-    hop = nbr_vector()[argmin_hood(nbr(g))]
-    length = hop.norm(dim=-1, keepdim=True)
-    known = torch.isfinite(g).unsqueeze(-1) & (length > 0)
-    scale = torch.where(known, g.unsqueeze(-1) / length.clamp_min(1e-12), torch.zeros_like(length))
-    return torch.cat([k_nearest_vectors(), hop * scale], dim=-1)
-
-
 def scaled_neighbour_vectors_and_leader() -> torch.Tensor:
-    """:func:`neighbour_vectors_and_leader_at_distance` in units of the task's δ, the distance compressed.
+    """The k neighbour vectors and a vector toward the leader that says how far it is, in units of the task's δ.
 
     Neighbour vectors divided by δ (a collision is a length below 0.5, the target spacing 1); the leader
-    vector is the unit gradient direction times ``ln(1 + g/δ)`` (``g``: the gradient's distance to the
-    leader), so near the leader a step changes it visibly and far away it stays O(1) at any N. Needs the
-    task's ``delta`` sensor. 2k + 2 numbers.
+    vector points as in :func:`neighbour_vectors_and_leader` (toward the neighbour with the smallest gradient
+    value) and is ``ln(1 + g/δ)`` long (``g``: the device's gradient distance to the leader), so near the leader
+    a step changes it visibly and far away it stays O(1) at any N; zeros where no route to the leader is known
+    yet (gradient still +inf) or no neighbour exists. Needs the task's ``delta`` sensor. 2k + 2 numbers.
     """
     delta = sense("delta").unsqueeze(-1)
     g = distance_to(sense("leader"))
