@@ -19,13 +19,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase, is_tensor_collection
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorSpec
+from torchrl.data import ReplayBuffer, TensorSpec
 from torchrl.modules import MultiAgentMLP
 
-from scarlib.algorithms.layers import FusedMultiAgentMLP, Linear
 from scarlib.runtime.process import stop_point
 
 AGENTS = "agents"
@@ -40,11 +39,9 @@ ACTIVATIONS: dict[str, type[nn.Module]] = {
     "silu": nn.SiLU,
     "leaky_relu": nn.LeakyReLU,
 }
-#: ``algorithm.optimizer``'s values. ``adam_fused`` is Adam as one fused kernel per step (torch's ``fused=True``):
-#: equal to ``adam`` up to float rounding, ~3x faster a step on CPU (1.2 -> 0.4 ms for MAPPO's 270k parameters).
+#: ``algorithm.optimizer``'s values.
 OPTIMIZERS: dict[str, Callable[..., torch.optim.Optimizer]] = {
     "adam": torch.optim.Adam,
-    "adam_fused": functools.partial(torch.optim.Adam, fused=True),
     "rmsprop": torch.optim.RMSprop,
     "sgd": torch.optim.SGD,
 }
@@ -84,15 +81,6 @@ def require_positive(**values: float) -> None:
             raise ValueError(f"algorithm.{key} must be > 0 (got {value})")
 
 
-#: ``model.linear``: how every MLP computes its layers, as (multi-agent network, layer class); see
-#: :mod:`scarlib.algorithms.layers` for when widening or fused helps.
-LINEAR_LAYERS: dict[str, tuple[type[MultiAgentMLP], type[nn.Module]]] = {
-    "torch": (MultiAgentMLP, nn.Linear),
-    "widening": (MultiAgentMLP, Linear),
-    "fused": (FusedMultiAgentMLP, nn.Linear),
-}
-
-
 def make_mlp(
     env: EnvInfo,
     n_outputs: int,
@@ -101,8 +89,7 @@ def make_mlp(
     centralized: bool = False,
 ) -> MultiAgentMLP:
     """A MultiAgentMLP: ``share_params`` is the CTDE (one shared net) vs DTDE (one net per agent) switch."""
-    network, layer = choose("model.linear", model["linear"], LINEAR_LAYERS)
-    return network(
+    return MultiAgentMLP(
         n_agent_inputs=env.obs_size,
         n_agent_outputs=n_outputs,
         n_agents=env.n_agents,
@@ -111,7 +98,6 @@ def make_mlp(
         depth=len(model["hidden"]),
         num_cells=list(model["hidden"]),
         activation_class=choose("model.activation", model["activation"], ACTIVATIONS),
-        layer_class=layer,
     )
 
 
@@ -281,77 +267,30 @@ class Algorithm(ABC):
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
 
-class IndexSelectStorage(LazyTensorStorage):
-    """TorchRL's ``LazyTensorStorage`` whose reads at a 1-D tensor of row indices (what samplers give) copy the rows
-    with ``index_select``: the same values as indexing, which on the CPU walks every element through ATen's
-    general indexing kernel (a PPO minibatch of 400 frames x 50 agents: ~290 -> ~120 us a sample).
-
-    Example::
-
-        buffer = ReplayBuffer(storage=IndexSelectStorage(6000), batch_size=400)
-    """
-
-    def get(self, index: Any) -> Any:
-        if (
-            isinstance(index, torch.Tensor)
-            and index.dim() == 1
-            and not index.is_floating_point()
-            and index.dtype != torch.bool
-            and self.initialized
-            and is_tensor_collection(self._storage)
-            and bool((index >= 0).all())  # negative indices count from the end: indexing's job
-        ):
-            storage = self._storage if self._is_full else self._storage[: self._len_along_dim0]
-            return _select_rows(storage, index.to(device=storage.device, dtype=torch.long))
-        return super().get(index)
-
-
-def _select_rows(td: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
-    """``td[index]`` for 1-D non-negative ``index``, leaf by leaf with ``index_select`` (nested batch sizes kept)."""
-
-    def rows(value: Any) -> Any:
-        return _select_rows(value, index) if is_tensor_collection(value) else value.index_select(0, index)
-
-    return td.apply(rows, batch_size=[index.numel(), *td.batch_size[1:]], call_on_nested=True)
-
-
 def replay_buffer_state(buffer: ReplayBuffer) -> dict[str, Any]:
     """A replay buffer's state holding only the filled part of its storage, so a checkpoint grows with what is
-    stored, not with the preallocated capacity (sampler, writer cursor and RNG as TorchRL saves them).
+    stored, not with the preallocated capacity (the sampler's and the writer's state as TorchRL gives them).
 
     Example::
 
         state = replay_buffer_state(buffer)        # 60 frames stored of 20,000: 60 frames saved
         load_replay_buffer_state(other, state)     # other samples exactly as buffer would
     """
-    state = buffer.state_dict()
-    storage = buffer.storage
-    n = len(storage)
-    state["_storage"] = {"filled": storage[:n].clone() if n else None, "_len": n}
-    return state
+    n = len(buffer.storage)
+    return {
+        "frames": buffer.storage[:n].clone() if n else None,
+        "sampler": buffer.sampler.state_dict(),
+        "writer": buffer.writer.state_dict(),
+    }
 
 
 def load_replay_buffer_state(buffer: ReplayBuffer, state: dict[str, Any]) -> None:
-    """Restore what :func:`replay_buffer_state` returned into a buffer of the same capacity."""
-    filled = state["_storage"]["filled"]
-    if filled is not None:
-        buffer.storage.set(torch.arange(len(filled)), filled)  # allocates the capacity on first write
-    buffer.load_state_dict({**state, "_storage": {**buffer.storage.state_dict(), "_len": state["_storage"]["_len"]}})
-
-
-def total_norm(tensors: Sequence[torch.Tensor]) -> torch.Tensor:
-    """The 2-norm of all ``tensors`` together: ``torch.nn.utils.get_total_norm``'s value, bit for bit (the same
-    per-tensor norms, stacked in the same order), with the per-tensor norms in one call instead of one Python call
-    each (MAPPO's 12 parameter tensors: ~170 -> ~105 us, twice an optimizer step).
-
-    Example::
-
-        total_norm([torch.ones(3), torch.ones(1)])   # tensor(2.)
-    """
-    tensors = [t.detach() for t in tensors]
-    if not tensors:
-        return torch.tensor(0.0)
-    return torch.linalg.vector_norm(torch.stack(torch._foreach_norm(tensors)))
+    """Restore what :func:`replay_buffer_state` returned into an empty buffer of the same capacity."""
+    frames = state["frames"]
+    if frames is not None:
+        buffer.storage.set(torch.arange(len(frames)), frames)  # allocates the capacity on first write
+    buffer.sampler.load_state_dict(state["sampler"])
+    buffer.writer.load_state_dict(state["writer"])
 
 
 #: clip(params, max_value, total_norm): the norm clipper reuses the gradient norm the finiteness check computed
@@ -422,23 +361,20 @@ class GradientStep:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict`'s result, or a bare optimizer state (checkpoints written before schedules)."""
-        if "lr_schedule" not in state:
-            state = {"optimizer": state, "lr_schedule": None}
+        """Restore :meth:`state_dict`'s result."""
         self.optimizer.load_state_dict(state["optimizer"])
-        if self.schedule is not None and state.get("lr_schedule") is not None:
+        if self.schedule is not None and state["lr_schedule"] is not None:
             self.schedule.load_state_dict(state["lr_schedule"])
 
     def __call__(self, loss: torch.Tensor) -> None:
         stop_point()  # a pending SIGTERM / Ctrl-C stops here, between optimizer steps
         self.steps += 1
-        # Each check reads its scalar as a Python float: torch.isfinite is composite ops, 8-10 us a call.
         if not math.isfinite(loss.item()):
             raise NumericError(f"the loss is {loss.item()} at optimizer step {self.steps}; no update was applied")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grads = [p.grad for p in self.params if p.grad is not None]
-        norm = total_norm(grads)
+        norm = nn.utils.get_total_norm(grads)
         if not math.isfinite(norm.item()):
             raise NumericError(
                 f"the gradient norm is {norm.item()} at optimizer step {self.steps}; no update was applied"
@@ -451,7 +387,7 @@ class GradientStep:
             raise NumericError(
                 f"the optimizer step failed at optimizer step {self.steps} ({err}; algorithm.lr={self.lr})"
             ) from None
-        if not math.isfinite(total_norm(self.params).item()):
+        if not math.isfinite(nn.utils.get_total_norm(self.params).item()):
             raise NumericError(
                 f"the parameters became non-finite at optimizer step {self.steps} (algorithm.lr={self.lr} is too large)"
             )

@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
-from torchrl.data import TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.postprocs import MultiStep
 from torchrl.data.replay_buffers import RandomSampler
 from torchrl.modules import EGreedyModule, QValueModule
@@ -20,7 +20,6 @@ from scarlib.algorithms.base import (
     OBS,
     Algorithm,
     EnvInfo,
-    IndexSelectStorage,
     choose,
     load_replay_buffer_state,
     make_mlp,
@@ -141,7 +140,7 @@ class DQN(Algorithm):
         self.gradient_step = self.make_gradient_step(self.loss.parameters(), clip_mode=clip_mode, max_value=grad_clip)
         self.optimizer = self.gradient_step.optimizer
         self.buffer = TensorDictReplayBuffer(
-            storage=IndexSelectStorage(buffer_size, device=self.device),
+            storage=LazyTensorStorage(buffer_size, device=self.device),
             sampler=RandomSampler(),
             batch_size=minibatch_size,
         )
@@ -275,8 +274,7 @@ class DQN(Algorithm):
         self.exploration_module.load_state_dict(state["exploration"])
         load_replay_buffer_state(self.buffer, state["buffer"])
         self.target_updater.load_state_dict(state["target_updater"])
-        average = state.get("average")  # absent in checkpoints written before weight averaging: none yet
-        if average is not None:
-            self.iterations, self.averaged = average["iterations"], average["averaged"]
-            if self.average_net is not None and average["weights"] is not None:
-                self.average_net.load_state_dict(average["weights"])
+        average = state["average"]
+        self.iterations, self.averaged = average["iterations"], average["averaged"]
+        if self.average_net is not None and average["weights"] is not None:
+            self.average_net.load_state_dict(average["weights"])

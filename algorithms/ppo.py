@@ -11,7 +11,8 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
-from torchrl.data import ReplayBuffer
+from torch.distributions import Categorical
+from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers import SamplerWithoutReplacement
 from torchrl.envs import ExplorationType
 from torchrl.modules import ProbabilisticActor
@@ -23,13 +24,10 @@ from scarlib.algorithms.base import (
     OBS,
     Algorithm,
     EnvInfo,
-    IndexSelectStorage,
     choose,
     make_mlp,
     require_positive,
 )
-from scarlib.algorithms.distributions import Categorical
-from scarlib.algorithms.layers import FusedMultiAgentMLP
 
 LOGITS = (AGENTS, "logits")
 LOG_PROB = (AGENTS, "action_log_prob")
@@ -39,13 +37,6 @@ VALUE_TARGET = (AGENTS, "value_target")
 #: What a minibatch needs once the advantage is computed; the rest of the collected batch is not kept.
 MINIBATCH_KEYS = [OBS, ACTION, LOG_PROB, ADVANTAGE, VALUE_TARGET]
 CRITICS = ("local", "centralized")
-#: The loss's parameter prefixes in checkpoints from TorchRL's functional mode, and their names now.
-_UNFUNCTIONAL = {"actor_network_params": "actor_network", "critic_network_params": "critic_network"}
-
-
-def _current_name(key: str) -> str:
-    head, dot, rest = key.partition(".")
-    return _UNFUNCTIONAL.get(head, head) + dot + rest
 
 
 class PPO(Algorithm):
@@ -131,11 +122,8 @@ class PPO(Algorithm):
             # Advantages are [frames, N, 1]: ctde standardizes over all agents' experience (only the
             # trailing 1 is excluded), dtde over each agent's own (the agent dim is excluded too).
             normalize_advantage_exclude_dims=(-1,) if self.mode["share_params"] else (-2, -1),
-            # Not a metric scarlib logs; it costs two variances over the minibatch every optimizer step.
-            log_explained_variance=False,
-            # The actor and critic modules themselves, not functional copies of their parameters swapped in on
-            # every forward (~0.8 ms of a MAPPO optimizer step); nothing here needs functional calls.
-            functional=False,
+            log_explained_variance=False,  # not a metric scarlib logs
+            functional=False,  # nothing here needs functional copies of the parameters
         )
         self.loss.set_keys(
             reward=(AGENTS, "reward"),
@@ -163,8 +151,6 @@ class PPO(Algorithm):
             in_keys={"logits": LOGITS},
             out_keys=[ACTION],
             distribution_class=Categorical,
-            # a network with a compiled pass (model.linear=fused) gets the policy head's compiled pass too
-            distribution_kwargs={"compiled": isinstance(net, FusedMultiAgentMLP)},
             return_log_prob=True,
             log_prob_key=LOG_PROB,
             default_interaction_type=ExplorationType.RANDOM,
@@ -194,7 +180,7 @@ class PPO(Algorithm):
         if self.buffer is None or frames.numel() != self._frames:
             self._frames = frames.numel()
             self.buffer = ReplayBuffer(
-                storage=IndexSelectStorage(self._frames, device=self.device),
+                storage=LazyTensorStorage(self._frames, device=self.device),
                 sampler=SamplerWithoutReplacement(drop_last=True),
                 batch_size=min(self.minibatch_size, self._frames),
             )
@@ -228,9 +214,6 @@ class PPO(Algorithm):
         return {"loss": self.loss.state_dict(), "optimizer": self.gradient_step.state_dict(), "entropy": self._entropy}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        # Checkpoints written before the loss dropped functional mode name the parameters after TorchRL's
-        # functional copies ("actor_network_params.module.0...."); they are the same tensors, in the same order.
-        loss_state = {_current_name(key): value for key, value in state["loss"].items()}
-        self.loss.load_state_dict(loss_state)
+        self.loss.load_state_dict(state["loss"])
         self.gradient_step.load_state_dict(state["optimizer"])
         self._entropy = state["entropy"]

@@ -9,7 +9,6 @@ from pathlib import Path
 import pytest
 import torch
 from _cli import tiny_config
-from _kernel import kernel_or_skip
 from tensordict import TensorDict
 from torch.nn import functional as F  # noqa: N812
 
@@ -175,34 +174,6 @@ def test_ppo_entropy_diagnostic_is_the_behaviour_policys_entropy_on_the_batch():
     assert algo.diagnostics()["entropy"] == pytest.approx(expected, rel=1e-5)
 
 
-def test_ppo_loads_a_checkpoint_written_by_the_functional_loss():
-    """Runs saved before PPO's loss left TorchRL's functional mode hold its parameters under the functional
-    copies' names; TorchRL's own functional ClipPPOLoss over other weights writes that layout here, and loading
-    it must give the actor and critic exactly those weights."""
-    import copy
-
-    from torchrl.objectives import ClipPPOLoss, ValueEstimators
-
-    from scarlib.algorithms.ppo import VALUE
-
-    cfg, _, algo = _built("algorithm=ppo", "algorithm.critic=centralized")
-    actor, critic = copy.deepcopy(algo.actor), copy.deepcopy(algo.critic)
-    with torch.no_grad():
-        for i, p in enumerate([*actor.parameters(), *critic.parameters()]):
-            p.copy_(torch.full_like(p, 0.01 * (i + 1)))
-    functional_loss = ClipPPOLoss(actor, critic, functional=True)
-    functional_loss.set_keys(value=VALUE)
-    functional_loss.make_value_estimator(ValueEstimators.GAE, gamma=algo.gamma, lmbda=cfg.algorithm.lmbda)
-    old_layout = functional_loss.state_dict()
-    assert any(k.startswith("actor_network_params.") for k in old_layout)
-    state = algo.state_dict()
-    algo.load_state_dict({**state, "loss": old_layout})
-    for ours, written in zip(
-        [*algo.actor.parameters(), *algo.critic.parameters()], [*actor.parameters(), *critic.parameters()], strict=True
-    ):
-        assert torch.equal(ours, written)
-
-
 def test_ppo_minibatches_are_clamped_and_count_optimizer_steps(monkeypatch):
     _, env, algo = _built(
         "algorithm=ppo", "algorithm.epochs=3", "algorithm.minibatch_size=7", "algorithm.max_updates_per_iteration=null"
@@ -256,227 +227,8 @@ def test_update_cap_limits_optimizer_steps(monkeypatch):
         assert len(steps) == expected, algorithm
 
 
-@pytest.mark.parametrize("in_features,out_features", [(10, 256), (256, 8)])
-@pytest.mark.parametrize("bias", [True, False])
-def test_linear_layer_matches_torch_linear_values_and_gradients(in_features, out_features, bias):
-    from scarlib.algorithms.layers import Linear
-
-    torch.manual_seed(0)
-    ours = Linear(in_features, out_features, bias=bias)
-    reference = torch.nn.Linear(in_features, out_features, bias=bias)
-    reference.load_state_dict(ours.state_dict())  # same parameters, same state-dict keys
-    x = torch.randn(7, 5, in_features, requires_grad=True)
-    x_ref = x.detach().clone().requires_grad_(True)
-    out, out_ref = ours(x), reference(x_ref)
-    torch.testing.assert_close(out, out_ref)
-    weights = torch.randn_like(out)
-    (out * weights).sum().backward()
-    (out_ref * weights).sum().backward()
-    torch.testing.assert_close(x.grad, x_ref.grad)
-    for (name, p), p_ref in zip(ours.named_parameters(), reference.parameters(), strict=True):
-        torch.testing.assert_close(p.grad, p_ref.grad, msg=name)
-        assert p.grad.is_contiguous()
-
-
-def _small_shared_fused_net(centralized: bool, activation: type[torch.nn.Module]):
-    """A shared (CTDE) FusedMultiAgentMLP of 3 agents, 6 inputs and 4 outputs each, two hidden layers of 16."""
-    from scarlib.algorithms.layers import FusedMultiAgentMLP
-
-    torch.manual_seed(0)
-    return FusedMultiAgentMLP(
-        n_agent_inputs=6,
-        n_agent_outputs=4,
-        n_agents=3,
-        centralized=centralized,
-        share_params=True,
-        depth=2,
-        num_cells=[16, 16],
-        activation_class=activation,
-    )
-
-
-@pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh])
-def test_a_fused_network_pickles_as_collector_workers_receive_it(activation):
-    """trainer.collector_workers > 1 sends the policy to each worker process by pickling it: a fused multi-agent
-    network comes back computing the same outputs and gradients."""
-    import pickle
-
-    net = _small_shared_fused_net(centralized=False, activation=activation)
-    copy = pickle.loads(pickle.dumps(net))
-    x = torch.randn(5, 3, 6, requires_grad=True)
-    results = []
-    for module in (net, copy):
-        out = module(x)
-        results.append((out, *torch.autograd.grad(out.square().sum(), [x, *module.parameters()])))
-    for ours, theirs in zip(*results, strict=True):
-        assert torch.equal(ours, theirs)
-
-
-@pytest.mark.parametrize("centralized", [False, True], ids=["local", "centralized"])
-def test_a_shared_fused_network_runs_on_its_own_parameters_without_swapping_them_in(centralized, monkeypatch):
-    """A shared FusedMultiAgentMLP passes its parameters straight to the blocked pass: TorchRL's forward (which
-    swaps them into an empty copy of the net with ``to_module``) gives the same bits, outputs and gradients, and
-    parameters swapped into the outer net (a target network's) are the ones used."""
-    from tensordict import TensorDict
-    from tensordict.nn import TensorDictParams
-    from torchrl.modules import MultiAgentMLP
-
-    from scarlib.algorithms.layers import FusedMultiAgentMLP
-
-    net = _small_shared_fused_net(centralized=centralized, activation=torch.nn.ReLU)
-    x = torch.randn(5, 7, 3, 6, requires_grad=True)
-    results = []
-    for forward in (MultiAgentMLP.forward, FusedMultiAgentMLP.forward):
-        out = forward(net, x)
-        results.append((out, *torch.autograd.grad(out.square().sum(), [x, *net.parameters()])))
-    assert results[0][0].shape == (5, 7, 3, 4)
-    for ours, theirs in zip(*results, strict=True):
-        assert torch.equal(ours, theirs)
-    target = TensorDict.from_module(net).detach().clone().apply(lambda t: t + 0.5)
-    with target.to_module(net):
-        swapped = net(x)
-    with target.to_module(net):
-        expected = MultiAgentMLP.forward(net, x)
-    assert torch.equal(swapped, expected) and not torch.equal(swapped, results[0][0])
-
-    def refuse(*args, **kwargs):
-        raise AssertionError("the shared fused network swapped its parameters in")
-
-    monkeypatch.setattr(TensorDictParams, "to_module", refuse)
-    assert torch.equal(net(x), results[0][0])
-
-
-@pytest.mark.parametrize("use_kernel", [True, False], ids=["compiled", "python"])
-@pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh])
-def test_fused_mlp_matches_layer_by_layer_values_and_gradients(activation, use_kernel):
-    """Several row blocks plus a partial one, a widening first layer, a narrowing last one, an input gradient:
-    the blocked pass (compiled and Python) against TorchRL's MLP with the same parameters (float64, so only
-    rounding order differs)."""
-    from torchrl.modules import MLP
-
-    from scarlib.algorithms.layers import BLOCK_ROWS, FusedMLP
-
-    kernel = kernel_or_skip(use_kernel)
-    torch.manual_seed(0)
-    shape = dict(in_features=10, out_features=9, num_cells=[48, 300], activation_class=activation)
-    reference, fused = MLP(**shape).double(), FusedMLP(**shape, use_kernel=use_kernel).double()
-    assert fused.kernel is kernel
-    fused.load_state_dict(reference.state_dict())  # the same parameter names: checkpoints carry over
-    x = torch.randn(2 * BLOCK_ROWS + 37, 2, 10, dtype=torch.double, requires_grad=True)
-    weights = torch.randn(2 * BLOCK_ROWS + 37, 2, 9, dtype=torch.double)
-    grads = {}
-    for name, net in (("reference", reference), ("fused", fused)):
-        out = net(x)
-        grads[name] = (out, *torch.autograd.grad((out * weights).sum(), [x, *net.parameters()]))
-    for ours, theirs in zip(grads["fused"], grads["reference"], strict=True):
-        torch.testing.assert_close(ours, theirs)
-    with torch.no_grad():  # the blocked forward without autograd (target networks, acting)
-        torch.testing.assert_close(fused(x), reference(x))
-
-
-@pytest.mark.parametrize("threads", [1, 2])
-@pytest.mark.parametrize("activation", [torch.nn.ReLU, torch.nn.Tanh])
-@pytest.mark.parametrize(
-    "sizes",
-    [
-        pytest.param((10, [256, 256], 9), id="thin"),  # the thin loops around a 256-wide product
-        pytest.param((37, [300, 50], 20), id="wide"),  # no thin layer: every product in at::mm
-        pytest.param((10, [64], 9), id="thin-thin"),  # thin in and thin out, nothing between
-        pytest.param((10, [], 64), id="one-layer"),  # a single thin layer: no activation at all
-        pytest.param((64, [16, 64], 9), id="thin-middle"),  # a thin layer between two products
-        pytest.param((10, [64, 16, 64], 9), id="deep"),  # thin first, last and middle layers
-        pytest.param((10, [64], 3), id="thin-out-3"),  # a thin last layer's one-loop backward, a narrow width
-        pytest.param((10, [64], 13), id="thin-out-13"),  # too wide for that loop's registers: two loops
-    ],
-)
-def test_compiled_fused_mlp_float32_matches_a_float64_reference(sizes, activation, threads):
-    """The compiled pass in float32 against TorchRL's MLP in float64 with the same parameters, at 1 and 2 threads
-    (each thread sums its own blocks' weight gradients); the same input twice gives the same bits. ``thin``: a
-    10-wide input into 256 units and 256 units into a 9-wide output (the pass's own AVX2 loops), with a 256 × 256
-    product between. ``wide``: no layer thin enough for those loops (a widening and two narrowing layers, widths
-    that are not multiples of 8), so every product runs in at::mm beside the bias, activation and bias-gradient
-    passes. The others put thin layers next to each other, alone, in the middle, and all three, so that every
-    pass a thin loop takes over under ReLU is taken over, and left alone where it must be."""
-    from torchrl.modules import MLP
-
-    from scarlib.algorithms.layers import BLOCK_ROWS, FusedMLP
-
-    kernel_or_skip(True)
-    torch.manual_seed(1)
-    n_in, cells, n_out = sizes
-    shape = dict(in_features=n_in, out_features=n_out, num_cells=cells, activation_class=activation)
-    reference, fused = MLP(**shape).double(), FusedMLP(**shape)
-    reference.load_state_dict(fused.state_dict())  # the float32 values, exactly, in float64
-    x = torch.randn(3 * BLOCK_ROWS + 101, n_in, dtype=torch.double, requires_grad=True)
-    weights = torch.randn(3 * BLOCK_ROWS + 101, n_out, dtype=torch.double)
-    out_ref = reference(x)
-    grads_ref = torch.autograd.grad((out_ref * weights).sum(), [x, *reference.parameters()])
-    previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        runs = []
-        for _ in range(2):
-            x32 = x.detach().float().requires_grad_()  # and its gradient: the masked one the first layer stores back
-            out = fused(x32)
-            runs.append((out, *torch.autograd.grad((out * weights.float()).sum(), [x32, *fused.parameters()])))
-    finally:
-        torch.set_num_threads(previous)
-    for ours, again in zip(*runs, strict=True):
-        assert torch.equal(ours, again)
-    for ours, theirs in zip(runs[0], (out_ref, *grads_ref), strict=True):
-        scale = theirs.abs().max()
-        # A float32 sum of n rounded terms is off by ~eps·√n of its scale: the bias and weight gradients sum all
-        # 3,173 rows (one thread: in one sequence), which takes them to 2.5e-6 of the largest value here.
-        assert (ours.double() - theirs).abs().max() <= torch.finfo(torch.float32).eps * math.sqrt(len(x)) * scale, (
-            ours.shape,
-            scale,
-        )
-
-
-def test_fused_mlp_without_a_toolchain_warns_and_runs_the_python_pass(monkeypatch):
-    """Where the kernel cannot be built (no compiler, no ninja), FusedMLP says so once and still computes."""
-    from torch.utils import cpp_extension
-    from torchrl.modules import MLP
-
-    from scarlib.algorithms.layers import FusedMLP, fused_kernel
-
-    def no_toolchain(*args, **kwargs):
-        raise RuntimeError("Ninja is required to load C++ extensions")
-
-    monkeypatch.setattr(cpp_extension, "load", no_toolchain)
-    fused_kernel.cache_clear()
-    try:
-        shape = dict(in_features=3, out_features=2, num_cells=[8], activation_class=torch.nn.ReLU)
-        with pytest.warns(UserWarning, match=r"could not be built \(Ninja is required.*Python instead"):
-            fused = FusedMLP(**shape)
-        assert fused.kernel is None
-        reference = MLP(**shape)
-        reference.load_state_dict(fused.state_dict())
-        x = torch.randn(5, 3)
-        torch.testing.assert_close(fused(x), reference(x))
-    finally:
-        fused_kernel.cache_clear()  # the next caller builds or loads the real kernel again
-
-
-def test_fused_tanh_is_torch_tanh_to_float32_rounding():
-    from scarlib.algorithms.layers import FUSED_ACTIVATIONS
-
-    x = torch.linspace(-12.0, 12.0, 100_001)
-    out = FUSED_ACTIVATIONS[torch.nn.Tanh].forward(x.clone())
-    assert (out - torch.tanh(x)).abs().max() <= 2.5e-7  # 2 ulp of 1.0
-    assert out.abs().max() <= 1.0 and torch.equal(out.sign(), x.sign())
-
-
-def test_fused_mlp_refuses_an_activation_it_cannot_fuse():
-    from scarlib.algorithms.layers import FusedMLP
-
-    with pytest.raises(ValueError, match=r"model.linear='fused'.*\['relu', 'tanh'\]"):
-        FusedMLP(in_features=4, out_features=2, num_cells=[8], activation_class=torch.nn.GELU)
-
-
-@pytest.mark.parametrize("linear", ["torch", "widening", "fused"])
 @pytest.mark.parametrize("share_params", [True, False])
-def test_mlp_gradients_match_a_plain_torch_mlp(share_params, linear):
+def test_mlp_gradients_match_a_plain_torch_mlp(share_params):
     """make_mlp's nets (ctde: one net; dtde: vmapped per-agent nets) against nn.Sequential references."""
     from torchrl.data import Categorical
 
@@ -485,7 +237,7 @@ def test_mlp_gradients_match_a_plain_torch_mlp(share_params, linear):
     n_agents, obs = 3, 10
     info = EnvInfo(n_agents, obs, 8, Categorical(8, shape=(n_agents,)))
     torch.manual_seed(0)
-    mlp = make_mlp(info, 8, {"hidden": [32, 32], "activation": "relu", "linear": linear}, share_params=share_params)
+    mlp = make_mlp(info, 8, {"hidden": [32, 32], "activation": "relu"}, share_params=share_params)
     x = torch.randn(6, n_agents, obs)
     (mlp(x) ** 2).sum().backward()
     flat = mlp.params.flatten_keys(".")  # ctde: one parameter set; dtde: stacked over agents
@@ -520,21 +272,6 @@ def test_gradient_step_clips_then_steps(clip_mode, max_value, expected):
     torch.testing.assert_close(p.detach(), torch.tensor(expected))
 
 
-def test_total_norm_is_torchs_total_norm_bit_for_bit():
-    """Against the norm written out, and ``get_total_norm``'s bits (what the clipping used before), non-finite
-    values included."""
-    from scarlib.algorithms.base import total_norm
-
-    assert total_norm([torch.tensor([3.0]), torch.tensor([[4.0]])]).item() == 5.0
-    gen = torch.Generator().manual_seed(0)
-    tensors = [torch.randn(shape, generator=gen) for shape in ((256, 500), (256,), (8, 256), (1,))]
-    for extra in (None, float("inf"), float("nan")):
-        case = tensors if extra is None else [*tensors, torch.tensor([extra])]
-        ours, theirs = total_norm(case), torch.nn.utils.get_total_norm(case)
-        assert torch.equal(ours, theirs) or (ours.isnan() and theirs.isnan())
-    assert total_norm([]).item() == 0.0
-
-
 def test_every_optimizer_name_the_schema_allows_is_built():
     from scarlib.algorithms.base import OPTIMIZERS
     from scarlib.runtime.schema import OPTIMIZER_NAMES
@@ -542,9 +279,8 @@ def test_every_optimizer_name_the_schema_allows_is_built():
     assert set(OPTIMIZERS) == set(OPTIMIZER_NAMES)
 
 
-@pytest.mark.parametrize("optimizer", ["adam", "adam_fused"])
-def test_adam_steps_follow_the_adam_update_and_resume_identically(optimizer):
-    """Both Adam implementations against the update written out (Kingma & Ba: bias-corrected moments, eps
+def test_adam_steps_follow_the_adam_update_and_resume_identically():
+    """Adam against the update written out (Kingma & Ba: bias-corrected moments, eps
     outside the root), five steps on a quadratic; three steps, a state-dict round trip and two more give the
     uninterrupted run's bits."""
     from scarlib.algorithms.base import GradientStep
@@ -570,12 +306,12 @@ def test_adam_steps_follow_the_adam_update_and_resume_identically(optimizer):
             step(loss(p))
 
     p = torch.nn.Parameter(torch.zeros(4, dtype=torch.float64))
-    steps(p, GradientStep([p], optimizer=optimizer, lr=lr, clip_mode="norm", max_value=0.0), 5)
+    steps(p, GradientStep([p], optimizer="adam", lr=lr, clip_mode="norm", max_value=0.0), 5)
     torch.testing.assert_close(p.detach(), x, rtol=1e-12, atol=1e-12)
     q = torch.nn.Parameter(torch.zeros(4, dtype=torch.float64))
-    first = GradientStep([q], optimizer=optimizer, lr=lr, clip_mode="norm", max_value=0.0)
+    first = GradientStep([q], optimizer="adam", lr=lr, clip_mode="norm", max_value=0.0)
     steps(q, first, 3)
-    second = GradientStep([q], optimizer=optimizer, lr=lr, clip_mode="norm", max_value=0.0)
+    second = GradientStep([q], optimizer="adam", lr=lr, clip_mode="norm", max_value=0.0)
     second.load_state_dict(first.state_dict())
     steps(q, second, 2)
     assert torch.equal(q.detach(), p.detach())
@@ -654,7 +390,7 @@ def test_replay_buffer_state_holds_only_the_filled_frames_and_restores_sampling(
     full = buffer()
     full.extend(TensorDict({"x": torch.arange(60.0).reshape(30, 2)}, [30]))
     state = replay_buffer_state(full)
-    assert state["_storage"]["filled"].batch_size == torch.Size([30]), "30 of 1000 frames stored, 30 saved"
+    assert state["frames"].batch_size == torch.Size([30]), "30 of 1000 frames stored, 30 saved"
     restored = buffer()
     load_replay_buffer_state(restored, state)
     assert len(restored) == 30
@@ -666,47 +402,6 @@ def test_replay_buffer_state_holds_only_the_filled_frames_and_restores_sampling(
     full.extend(batch)
     restored.extend(batch)  # the writer's cursor continues where it was
     assert torch.equal(full.storage[:35]["x"], restored.storage[:35]["x"])
-
-
-def test_index_select_storage_reads_what_torchrls_storage_reads():
-    """Samples (with and without replacement, a full and a partly filled storage), nested batch sizes, and the
-    indices it leaves to TorchRL's indexing (negative, out of range), against LazyTensorStorage itself."""
-    from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
-    from torchrl.data.replay_buffers import RandomSampler, SamplerWithoutReplacement
-
-    from scarlib.algorithms.base import IndexSelectStorage
-
-    frames = TensorDict(
-        {
-            "agents": TensorDict(
-                {"observation": torch.randn(90, 5, 3), "action": torch.randint(8, (90, 5))}, batch_size=[90, 5]
-            ),
-            "reward": torch.randn(90, 1),
-        },
-        batch_size=[90],
-    )
-    for filled, capacity in ((90, 90), (70, 200)):
-        for make, sampler in ((ReplayBuffer, SamplerWithoutReplacement), (TensorDictReplayBuffer, RandomSampler)):
-            buffers = [
-                make(storage=storage(capacity), sampler=sampler(), batch_size=16)
-                for storage in (LazyTensorStorage, IndexSelectStorage)
-            ]
-            samples = []
-            for buffer in buffers:
-                buffer.extend(frames[:filled])
-                torch.manual_seed(4)
-                samples.append([buffer.sample() for _ in range(6)])
-            for theirs, ours in zip(*samples, strict=True):
-                assert ours["agents"].batch_size == theirs["agents"].batch_size == torch.Size([len(theirs), 5])
-                assert (ours == theirs).all()
-            theirs, ours = (buffer.storage for buffer in buffers)
-            index = torch.tensor([0, filled - 1, 3])
-            assert (ours.get(index) == theirs.get(index)).all()
-            assert (ours.get(index).select(*frames.keys(True, True)) == frames[index]).all()
-            negative = torch.tensor([-1, 2])
-            assert (ours.get(negative) == theirs.get(negative)).all()
-            with pytest.raises(IndexError):
-                ours.get(torch.tensor([filled]))
 
 
 def test_update_work_flags_mean_optimizer_steps_for_every_algorithm():

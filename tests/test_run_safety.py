@@ -174,7 +174,7 @@ def test_a_checkpoint_of_another_format_is_refused(tmp_path, finished_run):
     torch.save(state, run / "checkpoints" / "last.pt")
     with pytest.raises(
         CheckpointError,
-        match=r"format version 1; this scarlib reads version 3 "
+        match=r"format version 1; this scarlib reads version 4 "
         r"\(use the scarlib version that wrote it\)$",
     ):
         load_checkpoint(run)

@@ -334,10 +334,8 @@ def test_matmul_peak_is_the_best_of_its_timings(monkeypatch):
     assert bench.matmul_gflops(size=64, repeats=2, trials=3) == pytest.approx(2 * 64**3 * 2 / 1.0 / 1e9)
 
 
-@pytest.mark.parametrize("linear", ["torch", "fused"])
-def test_bench_train_counts_the_update_flops_of_an_iteration(linear):
-    """Double DQN, MLP 10-64-64-8: per sample 3 forwards (online, online on next, target) and one backward,
-    whether autograd runs the layers or the fused MLP accumulates its weight gradients in place."""
+def test_bench_train_counts_the_update_flops_of_an_iteration():
+    """Double DQN, MLP 10-64-64-8: per sample 3 forwards (online, online on next, target) and one backward."""
     from scarlib.runtime.bench import bench_train
 
     forward = 2 * (10 * 64 + 64 * 64 + 64 * 8)
@@ -355,7 +353,6 @@ def test_bench_train_counts_the_update_flops_of_an_iteration(linear):
             "algorithm.minibatch_size=16",
             f"algorithm.updates_per_iteration={steps}",
             "algorithm.double_dqn=true",
-            f"model.linear={linear}",
         ],
     )
     expected = steps * frames * n_agents * (3 * forward + backward)

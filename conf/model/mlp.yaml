@@ -5,4 +5,3 @@ defaults:
 hidden: [64, 64]
 activation: relu
 input_size: null
-linear: torch         # widening: faster weight gradient on some CPUs (measure with scarlib-bench first)

@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
 import torch
-from torch.utils._python_dispatch import TorchDispatchMode
 
 from scarlib.runtime.trainer import TrainerCallback
 
@@ -164,7 +163,7 @@ def bench_train(
             # The algorithm says how its own keys give this minibatch size and this many optimizer steps.
             from hydra.utils import get_class
 
-            algo_cls = cast("type[Algorithm]", get_class(cfg.algorithm._target_))
+            algo_cls = cast("type[Algorithm]", get_class(cfg.algorithm["_target_"]))
             algo_cls.set_update_work(cfg.algorithm, int(cfg.trainer.frames_per_batch), minibatch_size, optimizer_steps)
     except Exception as err:  # noqa: BLE001 - Hydra/OmegaConf composition errors have many types
         raise BenchArgumentError(_config_error(err)) from err
@@ -240,10 +239,11 @@ class _TrainProbe(TrainerCallback):
         self.timings.append(dict(timing))
 
 
-class MatmulFlopCounter(TorchDispatchMode):
-    """Counts the FLOPs (2·M·N·K) of every matrix product run inside it, forward and backward.
+class MatmulFlopCounter:
+    """Counts the FLOPs (2·M·N·K) of every matrix product run inside it, forward and backward, from torch's profiler.
 
-    (torch's FlopCounterMode tracks modules by hashing them, which TensorDict modules refuse.)
+    Under ``vmap`` a product is recorded twice, per example and batched: only the innermost one counts. (torch's
+    FlopCounterMode tracks modules by comparing them, which TensorDict modules refuse.)
 
     Example::
 
@@ -253,20 +253,25 @@ class MatmulFlopCounter(TorchDispatchMode):
     """
 
     def __init__(self) -> None:
-        super().__init__()
         self.flop = 0.0
+        self._profile = torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], with_flops=True)
 
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        out = func(*args, **(kwargs or {}))
-        packet = func.overloadpacket
-        if packet in _MATMULS:
-            left = args[1] if packet in _WITH_BIAS else args[0]
-            self.flop += 2.0 * left.shape[-1] * out.numel()  # out is [(B,) M, N], left is [(B,) M, K]
-        return out
+    def __enter__(self) -> MatmulFlopCounter:
+        self._profile.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._profile.__exit__(*exc)
+        events = self._profile.events() or []
+        self.flop = float(sum(e.flops for e in events if e.name in MATMULS and not _calls_matmul(e)))
 
 
-_WITH_BIAS = (torch.ops.aten.addmm, torch.ops.aten.addmm_, torch.ops.aten.baddbmm, torch.ops.aten.baddbmm_)
-_MATMULS = (torch.ops.aten.mm, torch.ops.aten.bmm, *_WITH_BIAS)
+#: The profiler's names of the matrix products it gives FLOPs for.
+MATMULS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
+
+
+def _calls_matmul(event: Any) -> bool:
+    return any(child.name in MATMULS or _calls_matmul(child) for child in event.cpu_children)
 
 
 def matmul_gflops(size: int = 2048, repeats: int = 5, trials: int = 3) -> float:

@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 #: Version of the checkpoint layout; bumped whenever a stored key changes meaning.
-FORMAT_VERSION = 3  # 3: the replay buffer keeps only its filled frames
+FORMAT_VERSION = 4  # 4: the replay buffer as its filled frames, its sampler and its writer
 CHECKPOINTS = "checkpoints"
 LAST = "last.pt"
 

@@ -95,18 +95,15 @@ def _violations(node: DictConfig, prefix: str) -> Iterator[str]:
     fields = {f.name: f for f in dataclasses.fields(schema)} if dataclasses.is_dataclass(schema) else {}
     for key in node:
         name = f"{prefix}{key!s}"
-        if OmegaConf.is_missing(node, key):
-            child = node._get_node(key)
-            assert child is not None  # key comes from iterating node
-            value = child._value()
-        else:
-            value = node[key]
+        if OmegaConf.is_missing(node, key):  # no value yet: check_required names it
+            continue
+        value = node[key]
         if isinstance(value, DictConfig):
             yield from _violations(value, f"{name}.")
             continue
         spec = fields.get(str(key))
         domain = spec.metadata.get("domain") if spec is not None else None
-        if domain is None or value is None or OmegaConf.is_missing(node, key):
+        if domain is None or value is None:
             continue
         values = list(value) if isinstance(value, ListConfig) else [value]
         for v in values:
@@ -136,7 +133,7 @@ def check_domains(cfg: DictConfig) -> None:
 
 
 #: Closed choices; the modules that map these names to classes test that they agree.
-OPTIMIZER_NAMES = ("adam", "adam_fused", "rmsprop", "sgd")
+OPTIMIZER_NAMES = ("adam", "rmsprop", "sgd")
 ACTIVATION_NAMES = ("relu", "tanh", "elu", "gelu", "silu", "leaky_relu")
 LOGGER_NAMES = ("csv", "tensorboard", "wandb", "mlflow")
 
@@ -193,10 +190,6 @@ class ModelConfig:
     hidden: list[int] = ranged(MISSING, low=1)  # each layer's width
     activation: str = one_of(MISSING, *ACTIVATION_NAMES)
     input_size: int | None = ranged(MISSING, 1)  # None: taken from the observation spec
-    # "torch": nn.Linear layer by layer; "widening": scarlib.algorithms.layers.Linear (a faster weight gradient for
-    # widening layers on some CPUs); "fused": scarlib.algorithms.layers.FusedMLP (the whole ReLU/tanh MLP one
-    # cache-sized block of rows at a time, on CPU). Same results up to float rounding order.
-    linear: str = one_of(MISSING, "torch", "widening", "fused")
 
 
 @dataclass
