@@ -43,61 +43,6 @@ def compose_config(
         GlobalHydra.instance().hydra = outer  # initialize_* may have swapped the singleton: look it up again
 
 
-#: Keys renamed since runs were first written: (old, new). A run's own config is upgraded when it is loaded
-#: (resume, evaluation), so older run directories keep working.
-RENAMED_KEYS = (
-    ("algorithm.max_grad_norm", "algorithm.grad_clip"),
-    ("algorithm.batch_size", "algorithm.minibatch_size"),  # DQN, VDN: one name with PPO's
-)
-
-
-#: Keys added since runs were first written, with the value that reproduces how those runs behaved; a task key is
-#: added only where the run's task constructor takes it.
-ADDED_KEYS: tuple[tuple[str, Any], ...] = (
-    ("model.linear", "widening"),  # the layer every MLP used before the option
-    ("trainer.collector_workers", 1),  # collection in the trainer's process
-    ("trainer.collector_backend", "multiprocessing"),
-    ("trainer.ray_address", None),
-    ("algorithm.lr_anneal_iterations", 0),  # a constant learning rate
-    ("algorithm.lr_end", None),
-    ("algorithm.average_from_iteration", None),  # DQN and VDN: the online network's weights
-    ("algorithm.dueling", False),  # DQN and VDN: one Q-value per output
-    ("algorithm.n_steps", 1),  # DQN and VDN: one-step targets
-    ("algorithm.shaped_components", []),  # the env's reward as it is
-    ("task.train_spawn_scale", 1.0),  # leader tasks: the plain spawn square
-    ("task.train_leader_scale", 1.0),
-)
-
-
-def upgrade_config(cfg: DictConfig) -> DictConfig:
-    """``cfg`` (a run's saved config) brought up to today's keys in place: :data:`RENAMED_KEYS` renamed (values
-    unchanged), :data:`ADDED_KEYS` added where absent with the value the run had in effect.
-
-    Example::
-
-        upgrade_config(OmegaConf.create({"algorithm": {"max_grad_norm": 1.0}})).algorithm   # {'grad_clip': 1.0}
-    """
-    for old, new in RENAMED_KEYS:
-        parent, _, leaf = old.rpartition(".")
-        node = OmegaConf.select(cfg, parent) if parent else cfg
-        if isinstance(node, DictConfig) and leaf in node:
-            value = node.pop(leaf)
-            OmegaConf.update(cfg, new, value, force_add=True)
-    for key, value in ADDED_KEYS:
-        parent, _, leaf = key.rpartition(".")
-        node = OmegaConf.select(cfg, parent)
-        if not isinstance(node, DictConfig) or leaf in node:
-            continue
-        if parent in ("task", "algorithm"):  # only where the node's constructor takes the key
-            if "_target_" not in node:
-                continue
-            params = _constructor_parameters(import_target(node, parent))
-            if params is not None and leaf not in params:
-                continue
-        OmegaConf.update(cfg, key, value, force_add=True)
-    return cfg
-
-
 def to_container(node: Any) -> Any:
     return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
 
@@ -154,7 +99,7 @@ def build_algorithm(cfg: DictConfig, env):
 
 
 def import_target(node: DictConfig, key: str) -> Any:
-    """The class or function ``node._target_`` names, or a ``ValueError`` that says why it cannot be imported."""
+    """The class or function ``node``'s ``_target_`` names, or a ``ValueError`` saying why it cannot be imported."""
     target = str(node.get("_target_"))
     module, _, attribute = target.rpartition(".")
     try:
@@ -208,7 +153,7 @@ def check_constructor_keys(node: DictConfig, key: str) -> None:
             continue
         if name not in params:
             raise ValueError(
-                f"{key}.{name!s} is not a key of {key}={node.get('name', '?')} ({node._target_}); "
+                f"{key}.{name!s} is not a key of {key}={node.get('name', '?')} ({node.get('_target_')}); "
                 f"allowed keys: {', '.join(sorted(params))}"
             )
         expected, value = params[str(name)].annotation, node[name]
@@ -274,3 +219,11 @@ def validate_config(cfg: DictConfig) -> None:
         raise ValueError(
             f"trainer.frames_per_batch={t.frames_per_batch} must be a multiple of trainer.num_envs={t.num_envs}"
         )
+    if cfg.mode.get("gossip") is not None and t.collector_workers > 1:
+        raise ValueError(
+            f"mode={cfg.mode.name} gossips between the trainer's own environments, which do not step when "
+            f"trainer.collector_workers={t.collector_workers} collect; allowed with it: trainer.collector_workers=1"
+        )
+    from scarlib.runtime.budget import check_memory
+
+    check_memory(cfg)  # before any allocation

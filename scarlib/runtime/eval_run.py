@@ -45,7 +45,7 @@ import torch
 from omegaconf import OmegaConf
 
 from scarlib.runtime.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
-from scarlib.runtime.config import build_algorithm, build_env, upgrade_config
+from scarlib.runtime.config import build_algorithm, build_env
 from scarlib.runtime.evaluation import (
     EvalError,
     baseline_rollouts,
@@ -99,7 +99,7 @@ def load_run(run_dir: str | Path, device: str = "cpu"):
             "train it first with scarlib-train, or point run_dir at a run directory"
         ) from err
     state = load_checkpoint(run_dir)
-    cfg = upgrade_config(OmegaConf.create(state["config"]))
+    cfg = OmegaConf.create(state["config"])
     cfg.device = device
     env = build_env(cfg.task, cfg.observation, 1, seed=0, device=device)
     algorithm = build_algorithm(cfg, env)

@@ -39,7 +39,7 @@ from scarlib.runtime.checkpoint import (
 )
 from scarlib.runtime.collection import RayCollection, build_collector, seed_everything
 from scarlib.runtime.collector_state import CollectorStateError, pending_observation, restore_pending_observation
-from scarlib.runtime.config import build_algorithm, build_env, upgrade_config, validate_config
+from scarlib.runtime.config import build_algorithm, build_env, validate_config
 from scarlib.runtime.evaluation import final_metrics, recorded, rollout
 from scarlib.runtime.export import export_policy
 from scarlib.runtime.process import stop_point
@@ -204,7 +204,7 @@ class Trainer:
         """
         run_dir = run_directory_of(path)
         state = load_checkpoint(path)
-        cfg = upgrade_config(OmegaConf.create(state["config"]))
+        cfg = OmegaConf.create(state["config"])
         for key, value in (overrides or {}).items():
             if key not in RESUMABLE_KEYS:
                 raise ValueError(
