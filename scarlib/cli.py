@@ -83,17 +83,25 @@ def _resume_overrides(overrides: list[str], config: DictConfig) -> dict[str, Any
 
 
 class RunDirectoryGuard(Callback):
-    """Hydra callback of ``scarlib-train``: checks before Hydra creates or writes the run directory."""
+    """Hydra callback of ``scarlib-train``: checks before Hydra creates or writes the run directory.
+
+    A single run takes the run directory's lock here, before Hydra writes ``.hydra/``: of two commands started at
+    once on one directory, the refused one writes nothing, so the run's record describes the process that trains.
+    """
 
     def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
         global _OWNERSHIP
         from scarlib.runtime.checkpoint import CheckpointError, run_directory_of
         from scarlib.runtime.config import validate_config
-        from scarlib.runtime.rundir import Ownership, existing_run_markers
+        from scarlib.runtime.rundir import Ownership, RunDirectoryError, RunLock, existing_run_markers, restartable
+        from scarlib.runtime.trainer import command_line
 
         try:
             if config.resume:
-                run_dir = run_directory_of(config.resume)
+                if restartable(Path(str(config.resume))):  # stopped before its first checkpoint: start it again
+                    run_dir = Path(str(config.resume))
+                else:
+                    run_dir = run_directory_of(config.resume)
                 _resume_overrides(list(config.hydra.overrides.task), config)
                 with read_write(config.hydra), open_dict(config.hydra):
                     config.hydra.run.dir = str(run_dir)  # the run's own directory ...
@@ -101,14 +109,24 @@ class RunDirectoryGuard(Callback):
                 return
             validate_config(_task_config(config))
             run_dir = Path(str(config.hydra.run.dir))
+            ownership = Ownership.before(run_dir)
+            # held until the process exits (the trainer takes it again); never undone on a refusal, since another
+            # process may hold it
+            RunLock(run_dir, command=command_line(list(config.hydra.overrides.task))).acquire()
             markers = existing_run_markers(run_dir)
             if markers:
+                again = (
+                    f"It stopped before its first checkpoint: start it again in place (iteration 1, its own "
+                    f"config) with resume={run_dir}"
+                    if restartable(run_dir)
+                    else f"Continue it with resume={run_dir}"
+                )
                 raise ValueError(
                     f"run directory {run_dir} already holds a run ({', '.join(markers)}); nothing was changed. "
-                    f"Continue it with resume={run_dir}, or choose another hydra.run.dir"
+                    f"{again}, or choose another hydra.run.dir"
                 )
-            _OWNERSHIP = Ownership.before(run_dir)
-        except (ValueError, CheckpointError) as err:
+            _OWNERSHIP = ownership
+        except (ValueError, CheckpointError, RunDirectoryError) as err:
             _fail(str(err))
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
@@ -140,7 +158,7 @@ def _train(cfg: DictConfig) -> float | None:
     from scarlib.runtime.checkpoint import CheckpointError, StorageError
     from scarlib.runtime.collector_state import CollectorStateError
     from scarlib.runtime.rundir import LOCK_NAME, RunDirectoryError, write_failure
-    from scarlib.runtime.trainer import NumericError, RunFinished, Trainer, command_line
+    from scarlib.runtime.trainer import CollectorError, NumericError, RunFinished, Trainer, command_line
 
     hc = HydraConfig.get()
     run_dir = Path(hc.runtime.output_dir)
@@ -158,14 +176,23 @@ def _train(cfg: DictConfig) -> float | None:
         _fail(str(err), code)
 
     from scarlib.runtime.process import configure_cpu, interruption
+    from scarlib.runtime.rundir import restartable
 
     try:
-        if cfg.resume:
+        if cfg.resume and restartable(Path(str(cfg.resume))):
+            trainer = Trainer.restart(cfg.resume, _resume_overrides(list(hc.overrides.task), cfg))
+        elif cfg.resume:
             trainer = Trainer.from_checkpoint(cfg.resume, _resume_overrides(list(hc.overrides.task), cfg))
         else:
             trainer = Trainer(cfg, run_dir, command=command)
     except (ValueError, CheckpointError) as err:
         failed(err, 2, written_by_trainer=False)
+        return None
+    except MemoryError as err:
+        failed(MemoryError(f"out of memory while building the run ({err}); lower the sizes"), 3, False)
+        return None
+    except Exception as err:  # unexpected (a bug): one line; SCARLIB_TRACEBACK=1 shows where
+        failed(RuntimeError(f"{type(err).__name__} while building the run: {err}"), 1, written_by_trainer=False)
         return None
     configure_cpu(trainer.cfg.threads)  # process-wide, so set here (a resume: the run's own setting)
     try:
@@ -184,8 +211,11 @@ def _train(cfg: DictConfig) -> float | None:
     except RunDirectoryError as err:
         failed(err, 2, written_by_trainer=True)
         return None
-    except (CheckpointError, NumericError, StorageError, CollectorStateError) as err:
+    except (CheckpointError, NumericError, StorageError, CollectorStateError, CollectorError) as err:
         failed(err, 3, written_by_trainer=True)
+        return None
+    except Exception as err:  # unexpected (a bug): one line and failure.json; SCARLIB_TRACEBACK=1 shows where
+        failed(RuntimeError(f"{type(err).__name__}: {err}; {trainer.kept()}"), 1, written_by_trainer=True)
         return None
     print(f"run directory: {trainer.run_dir}")
     return summary["final"].get("reward_mean")

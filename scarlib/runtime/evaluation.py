@@ -24,7 +24,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import step_mdp
 
-from scarlib.runtime.process import stop_point
+from scarlib.runtime.process import stop_point, stops_deferred
 
 
 class EvalError(ValueError):
@@ -80,7 +80,7 @@ def rollout(
                 metrics={k: float(v.mean()) for k, v in metrics.items()},
             )
 
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
+    with set_exploration_type(ExplorationType.DETERMINISTIC), stops_deferred():
         td = env.reset()
         observe(0, None)
         for t in range(1, steps + 1):

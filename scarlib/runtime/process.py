@@ -3,12 +3,14 @@ the C allocator's reuse policy (:func:`configure_cpu`) and the signal policy (:f
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import os
 import signal
 import threading
 import warnings
+from collections.abc import Iterator
 from typing import Any
 
 # glibc mallopt parameters (malloc.h).
@@ -71,13 +73,44 @@ def interruption(err: KeyboardInterrupt) -> tuple[str, int]:
 
 
 _REQUESTED: list[int] = []  # signals received and not yet acted on
+_DEFERRING = [0]  # open stops_deferred() blocks; outside them a signal acts at once
+
+
+def _stop_now(signum: int) -> None:
+    raise Terminated("terminated by SIGTERM") if signum == signal.SIGTERM else KeyboardInterrupt()
 
 
 def _request_stop(signum: int, frame: Any) -> None:
+    if not _DEFERRING[0]:  # set-up or shutdown: nothing to keep consistent, stop at once
+        _REQUESTED.clear()
+        _stop_now(signum)
     if signum == signal.SIGINT and _REQUESTED:  # a second Ctrl-C: at once, wherever the program is
         _REQUESTED.clear()
         raise KeyboardInterrupt
     _REQUESTED.append(signum)
+
+
+@contextlib.contextmanager
+def stops_deferred() -> Iterator[None]:
+    """Inside the block, SIGTERM / Ctrl-C wait for the next :func:`stop_point` (the training loop, a rollout);
+    outside it (set-up, shutdown) they stop the command at once.
+
+    Example::
+
+        with stops_deferred():
+            for batch in collector:
+                stop_point()
+                ...
+    """
+    _DEFERRING[0] += 1
+    try:
+        yield
+    finally:
+        _DEFERRING[0] -= 1
+        if not _DEFERRING[0] and _REQUESTED:  # one that came during the block's last step
+            signum = _REQUESTED[0]
+            _REQUESTED.clear()
+            _stop_now(signum)
 
 
 def stop_point() -> None:
@@ -87,12 +120,13 @@ def stop_point() -> None:
     if _REQUESTED:
         signum = _REQUESTED[0]
         _REQUESTED.clear()
-        raise Terminated("terminated by SIGTERM") if signum == signal.SIGTERM else KeyboardInterrupt()
+        _stop_now(signum)
 
 
 def terminate_as_interrupt() -> None:
     """Make SIGTERM (a scheduler's preemption, ``kill``) and Ctrl-C end training and evaluation at the next
-    :func:`stop_point` with an exception in the main thread, so ``finally`` blocks, context managers and the atexit
+    :func:`stop_point` (inside :func:`stops_deferred`; at once elsewhere) with an exception in the main thread,
+    so ``finally`` blocks, context managers and the atexit
     hooks run (a training run keeps its last checkpoint and reports how to resume; an evaluation leaves the previous
     one as it was; open recordings end as incomplete with their footer) instead of the process dying at once, or an
     exception landing in the middle of a library call (Python's own Ctrl-C), which can leave torch or tensordict

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import socket
 import time
 from dataclasses import dataclass, field
@@ -37,6 +38,22 @@ RUN_MARKERS = (
 
 class RunDirectoryError(RuntimeError):
     """A run directory is in use by another process, or already holds someone's run."""
+
+
+def command_line(overrides: list[str]) -> str:
+    """The exact command that regenerates a run (its Hydra overrides)."""
+    return " ".join(["scarlib-train", *(shlex.quote(o) for o in overrides)])
+
+
+def restartable(path: Path) -> bool:
+    """``path`` holds a run that stopped before its first checkpoint: its ``.hydra/config.yaml`` is there, no
+    checkpoint and no ``summary.json``; ``resume=`` starts it again in place from iteration 1."""
+    path = Path(path)
+    return (
+        (path / ".hydra" / "config.yaml").is_file()
+        and not any((path / "checkpoints").glob("*.pt"))
+        and not (path / "summary.json").exists()
+    )
 
 
 def existing_run_markers(path: Path) -> list[str]:
@@ -71,11 +88,17 @@ def write_failure(run_dir: Path, error: BaseException, iteration: int, kept: str
 class RunLock:
     """Hold ``<run_dir>/.scarlib.lock`` exclusively, or fail naming the process that holds it.
 
+    Re-entrant within one process: ``scarlib-train`` takes the lock before Hydra writes ``.hydra/`` and the
+    trainer takes it again around training, on the same open file.
+
     Example::
 
         with RunLock(Path("outputs/runs/x"), command="scarlib-train resume=outputs/runs/x"):
             ...  # the only writer of that directory
     """
+
+    #: Locks this process holds: resolved lock path -> [file descriptor, holders].
+    _held: dict[str, list[int]] = {}
 
     def __init__(self, run_dir: Path, command: str = "") -> None:
         self.path = Path(run_dir) / LOCK_NAME
@@ -86,6 +109,11 @@ class RunLock:
         import fcntl
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        key = str(self.path.resolve())
+        if key in RunLock._held:  # this process holds it already
+            RunLock._held[key][1] += 1
+            self._fd = RunLock._held[key][0]
+            return self
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -109,12 +137,21 @@ class RunLock:
         os.ftruncate(fd, 0)
         os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
         self._fd = fd
+        RunLock._held[key] = [fd, 1]
         return self
 
     def release(self) -> None:
-        if self._fd is not None:
-            os.close(self._fd)  # closing drops the flock
-            self._fd = None
+        if self._fd is None:
+            return
+        key = str(self.path.resolve())
+        held = RunLock._held.get(key)
+        self._fd = None
+        if held is not None:
+            held[1] -= 1
+            if held[1] > 0:
+                return
+            del RunLock._held[key]
+            os.close(held[0])  # closing drops the flock
 
     def __enter__(self) -> RunLock:
         return self.acquire()

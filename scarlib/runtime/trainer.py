@@ -11,7 +11,6 @@ import logging
 import os
 import platform
 import random
-import shlex
 import shutil
 import subprocess
 import sys
@@ -42,8 +41,8 @@ from scarlib.runtime.collector_state import CollectorStateError, pending_observa
 from scarlib.runtime.config import build_algorithm, build_env, validate_config
 from scarlib.runtime.evaluation import final_metrics, recorded, rollout
 from scarlib.runtime.export import export_policy
-from scarlib.runtime.process import stop_point
-from scarlib.runtime.rundir import RunLock, write_failure
+from scarlib.runtime.process import stop_point, stops_deferred
+from scarlib.runtime.rundir import RunLock, command_line, write_failure
 
 if TYPE_CHECKING:
     from scarlib.logging.live import LiveView
@@ -53,7 +52,7 @@ TIMING_COLUMNS = ["iteration", "wall_s", "collect_s", "train_s", "eval_s", "agen
 
 log = logging.getLogger("scarlib.train")
 
-__all__ = ["Trainer", "TrainerCallback", "NumericError", "RunFinished", "command_line"]
+__all__ = ["Trainer", "TrainerCallback", "NumericError", "CollectorError", "RunFinished", "command_line"]
 
 #: Settings a resume may change (they do not change what the run computes up to its checkpoint).
 RESUMABLE_KEYS = ("trainer.iterations", "progress")
@@ -99,6 +98,10 @@ class TrainerCallback:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         pass
+
+
+class CollectorError(RuntimeError):
+    """A collector worker (a process or a Ray actor) died or failed: the run stops, its last checkpoint kept."""
 
 
 class RunFinished(RuntimeError):
@@ -187,6 +190,7 @@ class Trainer:
         self.final: dict[str, Any] = {}
         self.last_checkpoint: Path | None = None
         self._resume_state: dict[str, Any] | None = None
+        self._restart = False  # Trainer.restart: the metrics files start again
         self.live: LiveView | None = None  # a LiveView while run() serves evaluations to the Foxglove app (live=true)
 
     @classmethod
@@ -224,6 +228,29 @@ class Trainer:
         trainer = cls(cfg, run_dir, command=command)
         trainer._resume_state = state
         trainer.last_checkpoint = resolve_checkpoint(path)
+        return trainer
+
+    @classmethod
+    def restart(cls, run_dir: str | Path, overrides: dict[str, Any] | None = None) -> Trainer:
+        """The trainer of a run that stopped before its first checkpoint, set to start again in place (iteration 1)
+        from the run's own ``.hydra/config.yaml``; its metrics files are rewritten from the start.
+
+        Example::
+
+            summary = Trainer.restart("outputs/runs/x").run()
+        """
+        run_dir = Path(run_dir)
+        cfg = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
+        assert isinstance(cfg, DictConfig)
+        for key, value in (overrides or {}).items():
+            if key not in RESUMABLE_KEYS:
+                raise ValueError(f"{key} cannot change when resuming; allowed: {list(RESUMABLE_KEYS)}")
+            OmegaConf.update(cfg, key, value)
+        cfg.resume = None
+        recorded = run_dir / ".hydra" / "overrides.yaml"
+        command = command_line([str(o) for o in OmegaConf.load(recorded)]) if recorded.is_file() else "scarlib-train"
+        trainer = cls(cfg, run_dir, command=command)
+        trainer._restart = True
         return trainer
 
     # -- pieces ---------------------------------------------------------------------------------
@@ -311,8 +338,22 @@ class Trainer:
             except (RuntimeError, ValueError) as err:
                 if self.iteration > 0:
                     self._raise_if_non_finite(collector, err, "collection")
+                self._raise_if_worker_died(collector, err)
+                raise
+            except Exception as err:  # Ray's ActorDiedError and kin
+                self._raise_if_worker_died(collector, err)
                 raise
             yield batch
+
+    def _raise_if_worker_died(self, collector: Any, err: Exception) -> None:
+        """A collection in workers that fails: a worker process or Ray actor died or raised (one line, the run's
+        checkpoint kept)."""
+        if isinstance(collector, (MultiSyncCollector, RayCollection)):
+            first = (str(err).strip().splitlines() or [""])[0][:200]
+            raise CollectorError(
+                f"a collector worker stopped during iteration {self.iteration + 1} ({type(err).__name__}: {first}); "
+                f"the run stopped and {self.kept()}"
+            ) from err
 
     def _raise_if_non_finite(self, collector: Collector, err: Exception, stage: str) -> None:
         """Turn a failure inside torch into a :class:`NumericError` when the policy's outputs are non-finite."""
@@ -379,6 +420,9 @@ class Trainer:
                 failure = storage_error(err, self.run_dir)
                 self._write_failure(failure)
                 raise failure from err
+            except Exception as err:  # anything else (a dead worker, a bug): recorded as well, then reported
+                self._write_failure(err)
+                raise
 
     def _run(self, state: dict[str, Any] | None, start: int) -> dict[str, Any]:
         t = self.cfg.trainer
@@ -407,14 +451,17 @@ class Trainer:
             self.run_dir,
         )
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        resume_after = start if state else (0 if self._restart else None)
+        if resume_after is not None and (self.run_dir / "failure.json").exists():  # the stop it continues from
+            os.replace(self.run_dir / "failure.json", self.run_dir / "failure.resumed.json")
         sinks = make_sinks(
             self.cfg.logger,
             self.run_dir,
             self.columns,
-            resume_after=start if state else None,
+            resume_after=resume_after,
             config=cast(dict[str, Any], OmegaConf.to_container(self.cfg, resolve=True)),
         )
-        timings = CSVSink(self.run_dir / "timings.csv", TIMING_COLUMNS, resume_after=start if state else None)
+        timings = CSVSink(self.run_dir / "timings.csv", TIMING_COLUMNS, resume_after=resume_after)
         from scarlib.logging.progress import Progress
 
         progress = Progress(t.iterations, desc="train", enabled=self.cfg.progress)
@@ -424,91 +471,9 @@ class Trainer:
 
             self.live = LiveView(self.cfg.live_port, delta=float(self.env.task.delta))
             log.info("live view: in the Foxglove app, Open connection -> %s", self.live.url)
-        agent_steps_per_frame = self.n_agents
         try:
-            tick = time.perf_counter()
-            for batch in self._batches(collector):
-                stop_point()  # a pending SIGTERM / Ctrl-C: the iteration is not counted, the last checkpoint stays
-                collect_s = time.perf_counter() - tick
-                self.iteration += 1
-                self.frames += batch.numel()
-                t0 = time.perf_counter()
-                for cb in self.callbacks:
-                    cb.on_update_start(self)
-                self.algorithm.process(batch)
-                try:
-                    losses = self.algorithm.update()
-                except NumericError as err:
-                    raise NumericError(
-                        f"{err} (iteration {self.iteration}); the run stopped and {self.kept()}"
-                    ) from None
-                except (RuntimeError, ValueError) as err:
-                    self._raise_if_non_finite(collector, err, "the update")
-                    raise
-                self.algorithm.end_iteration()
-                for cb in self.callbacks:
-                    cb.on_update_end(self)
-                train_s = time.perf_counter() - t0
-                collector.update_policy_weights_()
-                nxt = batch.get("next")
-                row: dict[str, Any] = {
-                    "iteration": self.iteration,
-                    "frames": self.frames,
-                    "agent_steps": self.frames * agent_steps_per_frame,
-                    "reward_mean": float(nxt.get(("agents", "reward")).mean()),
-                }
-                for c in self.components:
-                    row[f"{c}_mean"] = float(nxt.get(("agents", "info", c)).mean())
-                row.update(losses)
-                row.update(self.algorithm.diagnostics())
-                for cb in self.callbacks:
-                    cb.on_iteration_end(self, row)
-                eval_s = 0.0
-                if t.eval_every and (self.iteration % t.eval_every == 0 or self.iteration == t.iterations):
-                    t1 = time.perf_counter()
-                    self.last_eval = self.evaluate()
-                    if t.record_eval:
-                        log_recording(
-                            sinks, self.run_dir / "recordings" / f"eval_iter{self.iteration:06d}.mcap", self.iteration
-                        )
-                    row.update(self.last_eval)
-                    for cb in self.callbacks:
-                        cb.on_evaluation(self, self.last_eval)
-                    log.info(
-                        "iteration %d: %s", self.iteration, " ".join(f"{k}={v:.4g}" for k, v in self.last_eval.items())
-                    )
-                    eval_s = time.perf_counter() - t1
-                self._check_finite(row, self.iteration)
-                wall = collect_s + train_s + eval_s
-                self.wall_s += wall
-                for sink in sinks:
-                    sink.log(row, step=self.iteration)
-                agent_steps = batch.numel() * agent_steps_per_frame
-                timing = {
-                    "iteration": self.iteration,
-                    "wall_s": wall,
-                    "collect_s": collect_s,
-                    "train_s": train_s,
-                    "eval_s": eval_s,
-                    "agent_steps_per_s": agent_steps / max(1e-9, collect_s + train_s),
-                }
-                timings.log(timing, step=self.iteration)
-                for cb in self.callbacks:
-                    cb.on_iteration_logged(self, row, timing)
-                self.final = row
-                progress.update(
-                    1,
-                    reward=f"{row['reward_mean']:.3f}",
-                    fps=f"{batch.numel() * agent_steps_per_frame / max(1e-9, wall):.0f}",
-                )
-                if (t.checkpoint_every and self.iteration % t.checkpoint_every == 0) or self.iteration == t.iterations:
-                    self.last_checkpoint = save_checkpoint(
-                        self.state_dict(collector),
-                        self.run_dir / "checkpoints",
-                        self.iteration,
-                        keep=t.keep_checkpoints,
-                    )
-                tick = time.perf_counter()
+            with stops_deferred():
+                self._loop(collector, sinks, timings, progress)
         finally:
             progress.close()
             collector.shutdown()
@@ -517,6 +482,97 @@ class Trainer:
                 self.live = None
             for sink in [*sinks, timings]:
                 sink.close()
+        return self._finish()
+
+    def _loop(self, collector: Any, sinks: list, timings: CSVSink, progress: Any) -> None:
+        """collect → update → log → evaluate → checkpoint, to ``trainer.iterations``."""
+        t = self.cfg.trainer
+        agent_steps_per_frame = self.n_agents
+        tick = time.perf_counter()
+        for batch in self._batches(collector):
+            stop_point()  # a pending SIGTERM / Ctrl-C: the iteration is not counted, the last checkpoint stays
+            collect_s = time.perf_counter() - tick
+            self.iteration += 1
+            self.frames += batch.numel()
+            t0 = time.perf_counter()
+            for cb in self.callbacks:
+                cb.on_update_start(self)
+            self.algorithm.process(batch)
+            try:
+                losses = self.algorithm.update()
+            except NumericError as err:
+                raise NumericError(f"{err} (iteration {self.iteration}); the run stopped and {self.kept()}") from None
+            except (RuntimeError, ValueError) as err:
+                self._raise_if_non_finite(collector, err, "the update")
+                raise
+            self.algorithm.end_iteration()
+            for cb in self.callbacks:
+                cb.on_update_end(self)
+            train_s = time.perf_counter() - t0
+            collector.update_policy_weights_()
+            nxt = batch.get("next")
+            row: dict[str, Any] = {
+                "iteration": self.iteration,
+                "frames": self.frames,
+                "agent_steps": self.frames * agent_steps_per_frame,
+                "reward_mean": float(nxt.get(("agents", "reward")).mean()),
+            }
+            for c in self.components:
+                row[f"{c}_mean"] = float(nxt.get(("agents", "info", c)).mean())
+            row.update(losses)
+            row.update(self.algorithm.diagnostics())
+            for cb in self.callbacks:
+                cb.on_iteration_end(self, row)
+            eval_s = 0.0
+            if t.eval_every and (self.iteration % t.eval_every == 0 or self.iteration == t.iterations):
+                t1 = time.perf_counter()
+                self.last_eval = self.evaluate()
+                if t.record_eval:
+                    log_recording(
+                        sinks, self.run_dir / "recordings" / f"eval_iter{self.iteration:06d}.mcap", self.iteration
+                    )
+                row.update(self.last_eval)
+                for cb in self.callbacks:
+                    cb.on_evaluation(self, self.last_eval)
+                log.info(
+                    "iteration %d: %s", self.iteration, " ".join(f"{k}={v:.4g}" for k, v in self.last_eval.items())
+                )
+                eval_s = time.perf_counter() - t1
+            self._check_finite(row, self.iteration)
+            wall = collect_s + train_s + eval_s
+            self.wall_s += wall
+            for sink in sinks:
+                sink.log(row, step=self.iteration)
+            agent_steps = batch.numel() * agent_steps_per_frame
+            timing = {
+                "iteration": self.iteration,
+                "wall_s": wall,
+                "collect_s": collect_s,
+                "train_s": train_s,
+                "eval_s": eval_s,
+                "agent_steps_per_s": agent_steps / max(1e-9, collect_s + train_s),
+            }
+            timings.log(timing, step=self.iteration)
+            for cb in self.callbacks:
+                cb.on_iteration_logged(self, row, timing)
+            self.final = row
+            progress.update(
+                1,
+                reward=f"{row['reward_mean']:.3f}",
+                fps=f"{batch.numel() * agent_steps_per_frame / max(1e-9, wall):.0f}",
+            )
+            if (t.checkpoint_every and self.iteration % t.checkpoint_every == 0) or self.iteration == t.iterations:
+                self.last_checkpoint = save_checkpoint(
+                    self.state_dict(collector),
+                    self.run_dir / "checkpoints",
+                    self.iteration,
+                    keep=t.keep_checkpoints,
+                )
+            tick = time.perf_counter()
+
+    def _finish(self) -> dict[str, Any]:
+        """policy.pt2 and summary.json of a run that reached ``trainer.iterations``."""
+        agent_steps_per_frame = self.n_agents
         export_policy(self.algorithm, self.n_agents, self.run_dir)  # policy.pt2: usable without scarlib
         summary = {
             "status": "finished",
@@ -536,8 +592,3 @@ class Trainer:
         write_atomically(self.run_dir / "summary.json", json.dumps(summary, indent=2).encode())
         log.info("finished at iteration %d (%.1f s of training); summary.json written", self.iteration, self.wall_s)
         return summary
-
-
-def command_line(overrides: list[str]) -> str:
-    """The exact command that regenerates a run (its Hydra overrides)."""
-    return " ".join(["scarlib-train", *(shlex.quote(o) for o in overrides)])
