@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import base64
 import json
+import logging
 import os
 import socket
 import struct
+import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -161,3 +164,115 @@ def test_port_in_use_is_refused_and_close_is_idempotent() -> None:
             LiveView(port=first.port)
     first.close()
     first.add_step(0, np.zeros((1, 3, 2)))  # closed: nothing sent, no error
+
+
+# --- issue 35: the live view never blocks training or shutdown ------------------------------------------------
+
+
+def _stuck_client(port: int) -> Client:
+    """A client that handshakes, subscribes to every channel and then never reads (a tiny receive buffer)."""
+    client = Client(port)
+    client.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    _subscribe(client)
+    return client
+
+
+def _drive(live: LiveView, steps: int, limit_s: float = 30.0) -> float:
+    """Send ``steps`` frames of 400 agents; the seconds it took (asserted under ``limit_s``: sends never wait)."""
+    pos = np.random.default_rng(2).uniform(-3, 3, size=(4, 100, 2)).astype(np.float32)
+    t0 = time.monotonic()
+    for step in range(steps):
+        live.add_step(step, pos, None, {"reward": 0.5})
+        assert time.monotonic() - t0 < limit_s, f"sending blocked: {step} steps in {limit_s} s"
+    return time.monotonic() - t0
+
+
+def _bounded_close(live: LiveView, limit_s: float) -> float:
+    """Run ``live.close()`` in a daemon thread; its duration, failing (not hanging) past ``limit_s``."""
+    closer = threading.Thread(target=live.close, daemon=True)
+    t0 = time.monotonic()
+    closer.start()
+    closer.join(limit_s)
+    assert not closer.is_alive(), f"LiveView.close() still blocked after {limit_s} s"
+    return time.monotonic() - t0
+
+
+def _close_all(clients: list[Client]) -> None:
+    for client in clients:
+        client.sock.close()
+
+
+@pytest.mark.parametrize("n_clients", [1, 30])
+def test_close_returns_with_clients_that_never_read(n_clients: int) -> None:
+    # ~3000 frames x ~6 KB = ~18 MB per client: far past what the kernel's socket buffers can hold for a
+    # client that never reads, so today's server stop() waited on it for ever.
+    kwargs: dict[str, Any] = {"max_clients": n_clients} if n_clients > 8 else {}  # 1: today's signature too
+    live = LiveView(port=0, delta=0.2, **kwargs)
+    clients = [_stuck_client(live.port) for _ in range(n_clients)]
+    try:
+        _drive(live, 3000)
+        assert _bounded_close(live, 5.0) < 5.0
+    finally:
+        _close_all(clients)
+
+
+def test_slow_client_is_dropped_with_one_line_and_memory_stays_bounded(caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO)
+    with LiveView(port=0, delta=0.2, max_clients=4, client_buffer_bytes=256 << 10) as live:
+        clients = [_stuck_client(live.port) for _ in range(4)]
+        try:
+            deadline = time.monotonic() + 20
+            while live.clients:  # each stuck client passes its 256 KiB bound and is dropped
+                assert time.monotonic() < deadline, f"{live.clients} stuck clients still served"
+                _drive(live, 50)
+        finally:
+            _close_all(clients)
+    drops = [r for r in caplog.records if "reads too slowly" in r.getMessage()]
+    assert len(drops) == 4 and len({r.getMessage().split()[3] for r in drops}) == 4  # one line, one client each
+
+
+def test_client_that_leaves_mid_stream_costs_one_line(caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO)
+    with LiveView(port=0, delta=0.2) as live:
+        client = _stuck_client(live.port)
+        port = client.sock.getsockname()[1]
+        _drive(live, 100)
+        client.sock.close()  # gone without a close frame, with data unread: the server's writes fail
+        _drive(live, 1500)
+        time.sleep(0.5)
+    lines = [r for r in caplog.records if r.levelno >= logging.WARNING or f":{port} " in r.getMessage() + " "]
+    assert not [r for r in caplog.records if "Broken pipe" in r.getMessage()]
+    dropped = [r for r in lines if f":{port} " in r.getMessage() and "connected" not in r.getMessage()]
+    assert len(dropped) == 1, [r.getMessage() for r in lines]
+
+
+def test_clients_past_max_clients_are_refused_with_one_line(caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO)
+    with LiveView(port=0, max_clients=2) as live:
+        first, second = Client(live.port), Client(live.port)
+        try:
+            with pytest.raises(AssertionError, match="503"):
+                Client(live.port)
+            assert live.clients == 2
+        finally:
+            first.close()
+            second.close()
+        deadline = time.monotonic() + 5
+        while live.clients:  # the freed slots serve again
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        Client(live.port).close()
+    assert len([r for r in caplog.records if "refused" in r.getMessage()]) == 1
+
+
+def test_only_the_sdk_subprotocol_is_accepted() -> None:
+    with LiveView(port=0) as live, socket.create_connection(("127.0.0.1", live.port), timeout=5) as sock:
+        key = base64.b64encode(os.urandom(16)).decode()
+        sock.sendall(
+            (
+                f"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+                "Sec-WebSocket-Protocol: foxglove.websocket.v1\r\n\r\n"
+            ).encode()
+        )
+        assert sock.recv(4096).startswith(b"HTTP/1.1 400")
