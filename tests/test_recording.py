@@ -1,5 +1,6 @@
 """MCAP recorder: official schemas (decoded with the schema each file carries), round trip, large swarms,
-truncation, SIGKILL / SIGTERM / SIGINT (with and without the entry points' signal policy), older JSON files."""
+truncation, SIGKILL / SIGTERM / SIGINT (with and without the entry points' signal policy), other format versions
+refused."""
 
 from __future__ import annotations
 
@@ -180,27 +181,55 @@ def test_torch_input_links_and_nonfinite(tmp_path: Path) -> None:
     assert len(scene.entities[1].spheres) == N - 1  # and so is its sphere (it stays in the cloud)
 
 
-def test_older_json_recordings_still_read(tmp_path: Path) -> None:
+def _other_version_file(path: Path, info: dict[str, str] | None) -> Path:
+    """A recording the way other format versions look: the JSON ``/swarm`` scene of the recorders before end
+    records (``info``: its ``scarlib.recording`` record, None: none), one step."""
     from mcap.writer import Writer
 
-    path = tmp_path / "old.mcap"
     with open(path, "wb") as f:
         w = Writer(f)
         w.start()
-        w.add_metadata("scarlib.recording", {"delta": "0.5", "dt": "1.0"})
+        if info is not None:
+            w.add_metadata("scarlib.recording", info)
         swarm = w.register_channel("/swarm", "json", w.register_schema("foxglove.SceneUpdate", "jsonschema", b"{}"))
-        for t in range(2):
-            spheres = [
-                {"pose": {"position": {"x": float(i + t), "y": None if i == 1 else -1.0, "z": 0.0}}} for i in range(3)
-            ]
-            entity = {"id": "env/0", "spheres": spheres, "metadata": [{"key": "leaders", "value": "[2]"}]}
-            data = json.dumps({"entities": [entity]}).encode()
-            w.add_message(swarm, log_time=t, publish_time=t, sequence=t, data=data)
+        spheres = [{"pose": {"position": {"x": float(i), "y": -1.0, "z": 0.0}}} for i in range(3)]
+        data = json.dumps({"entities": [{"id": "env/0", "spheres": spheres}]}).encode()
+        w.add_message(swarm, log_time=0, publish_time=0, sequence=0, data=data)
         w.finish()
-    rec = read_recording(path)
-    assert rec.complete and rec.steps.tolist() == [0, 1] and rec.delta == 0.5
-    np.testing.assert_array_equal(rec.positions[1, 0], [[1, -1], [2, np.nan], [3, -1]])
-    assert rec.leader[:, 0].tolist() == [[False, False, True]] * 2
+    return path
+
+
+@pytest.mark.parametrize(
+    ("info", "version"),
+    [
+        ({"delta": "0.5", "dt": "1.0"}, "1"),  # the JSON-scene recorder: no end record, no format key
+        (None, "1"),  # no scarlib.recording record at all
+        ({"format": "3", "end_record": "true", "dt": "1.0"}, "3"),  # a newer marker
+    ],
+)
+def test_recordings_of_another_format_version_are_refused_in_one_line(
+    tmp_path: Path, info: dict[str, str] | None, version: str
+) -> None:
+    from scarlib.logging.mcap_reader import FORMAT_VERSION, RecordingFormatError
+
+    path = _other_version_file(tmp_path / "other.mcap", info)
+    for read in (read_recording, recording_summary):
+        with pytest.raises(RecordingFormatError) as err:
+            read(path)
+        line = str(err.value)
+        assert "\n" not in line and str(path) in line
+        assert f"format version {version}," in line and f"reads format version {FORMAT_VERSION} only" in line
+    assert FORMAT_VERSION == "2" and version != FORMAT_VERSION
+
+
+def test_the_current_recorder_writes_the_read_format(tmp_path: Path) -> None:
+    from scarlib.logging.mcap_reader import FORMAT_VERSION, _format_version
+
+    with McapRecorder(tmp_path / "now.mcap", delta=0.5) as rec:
+        rec.add_step(0, np.zeros((1, 3, 2), np.float32))
+    with open(tmp_path / "now.mcap", "rb") as f:
+        info = dict(next(m for m in make_reader(f).iter_metadata() if m.name == "scarlib.recording").metadata)
+    assert _format_version(info) == FORMAT_VERSION and read_recording(tmp_path / "now.mcap").complete
 
 
 def test_truncated_file_reads_complete_prefix(tmp_path: Path) -> None:

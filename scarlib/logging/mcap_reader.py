@@ -2,7 +2,9 @@
 
 Sequential (non-seeking) reading in file order, so a file cut short (a killed writer) reads up to its last
 complete chunk. Messages are decoded with the schema each file carries (protobuf from its FileDescriptorSet,
-``/metrics`` as JSON; no regular expressions). Older files (JSON ``foxglove.SceneUpdate`` on ``/swarm``) still read.
+``/metrics`` as JSON; no regular expressions). Only recordings of format :data:`FORMAT_VERSION` are read; a
+file of another version (e.g. the JSON ``foxglove.SceneUpdate`` files of recorders before end records) is refused
+with one line naming both versions (:class:`RecordingFormatError`): re-record it.
 
 Example::
 
@@ -24,13 +26,34 @@ from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-__all__ = ["Recording", "read_recording", "recording_summary", "message_class"]
+__all__ = [
+    "FORMAT_VERSION",
+    "Recording",
+    "RecordingFormatError",
+    "read_recording",
+    "recording_summary",
+    "message_class",
+]
 
 SWARM_TOPIC, POINTS_TOPIC, METRICS_TOPIC = "/swarm", "/swarm/points", "/metrics"
 METADATA_NAME, RECORDING_INFO_NAME = "scarlib", "scarlib.recording"
 END_RECORD_NAME = "scarlib.end"  #: written by close(): {"complete": "true"|"false", "steps": ..., "reason": ...}
 END_RECORD_KEY = "end_record"  #: "scarlib.recording" key saying that the file ends with an end record
+FORMAT_KEY = "format"  #: "scarlib.recording" key naming the file's format version
+FORMAT_VERSION = "2"  #: the one format read: protobuf PointCloud on /swarm/points, JSON /metrics, an end record
 _NUMPY_TYPES = {1: "u1", 2: "i1", 3: "<u2", 4: "<i2", 5: "<u4", 6: "<i4", 7: "<f4", 8: "<f8"}  # PackedElementField
+
+
+class RecordingFormatError(ValueError):
+    """A recording of a format version this reader does not read (the message names both versions)."""
+
+
+def _format_version(info: dict[str, str] | None) -> str:
+    """The file's format version: its ``format`` key; files of version 2 written before the key carry the end
+    record key; anything else (no ``scarlib.recording`` record or no end record: the JSON-scene recorders) is 1."""
+    if info is not None and FORMAT_KEY in info:
+        return info[FORMAT_KEY]
+    return FORMAT_VERSION if info is not None and info.get(END_RECORD_KEY) == "true" else "1"
 
 
 @dataclass
@@ -103,26 +126,9 @@ def _decode_points(cloud: Any) -> tuple[np.ndarray, np.ndarray | None]:
     return pos, points["leader"].astype(bool).reshape(b, -1) if "leader" in fields else None
 
 
-def _decode_legacy_scene(data: bytes) -> tuple[np.ndarray, np.ndarray | None]:
-    """A JSON ``/swarm`` SceneUpdate of the recorder before foxglove-sdk (one sphere per agent)."""
-    entities = sorted(json.loads(data)["entities"], key=lambda e: int(e["id"].split("/")[1]))
-    pos = np.array(
-        [[(s["pose"]["position"]["x"], s["pose"]["position"]["y"]) for s in e["spheres"]] for e in entities],
-        dtype=np.float64,
-    ).reshape(len(entities), -1, 2)  # null -> NaN
-    lead, any_leader = np.zeros(pos.shape[:2], bool), False
-    for b, e in enumerate(entities):
-        for kv in e.get("metadata", []):
-            if kv["key"] == "leaders":
-                lead[b, json.loads(kv["value"])], any_leader = True, True
-    return pos.astype(np.float32), lead if any_leader else None
-
-
 def _completeness(footer: bool, info: dict[str, str], end: dict[str, str] | None, steps: int) -> tuple[bool, str]:
     if not footer:
         return False, f"truncated: no footer (the writer did not close it), {steps} complete step(s) read"
-    if info.get(END_RECORD_KEY) != "true":  # written before end records existed: the footer is all we have
-        return True, "complete (footer present; older recording without an end record)"
     if end is None:
         return False, "incomplete: no end record"
     if end.get("complete") != "true":
@@ -133,7 +139,11 @@ def _completeness(footer: bool, info: dict[str, str], end: dict[str, str] | None
 
 
 def _scan(path: str | Path, decode: bool) -> dict[str, Any]:
-    """Everything :func:`read_recording` and :func:`recording_summary` need, in one sequential pass."""
+    """Everything :func:`read_recording` and :func:`recording_summary` need, in one sequential pass.
+
+    Raises :class:`RecordingFormatError` for a file of another format version (checked before any message is
+    decoded: the recorder writes its ``scarlib.recording`` record first).
+    """
     schemas: dict[int, Schema] = {}
     channels: dict[int, tuple[str, Schema | None]] = {}
     out: dict[str, Any] = {
@@ -141,7 +151,6 @@ def _scan(path: str | Path, decode: bool) -> dict[str, Any]:
         "metadata": {},
         "frames": {},
         "metrics": {},
-        "legacy": False,
         "footer": False,
         "times": [],
     }
@@ -164,15 +173,28 @@ def _scan(path: str | Path, decode: bool) -> dict[str, Any]:
                 elif isinstance(record, Metadata):
                     out["metadata"][record.name] = dict(record.metadata)
                 elif isinstance(record, Message):
+                    if not out["times"]:
+                        _check_format(path, out["metadata"].get(RECORDING_INFO_NAME))
                     _add_message(out, record, *channels[record.channel_id], decode)
             out["footer"] = True
         except (EndOfFile, RecordLengthLimitExceeded):  # cut short, or a chunk whose length was never written
             pass
+    if out["footer"] or RECORDING_INFO_NAME in out["metadata"]:  # not a file cut before its first record
+        _check_format(path, out["metadata"].get(RECORDING_INFO_NAME))
     info = out["metadata"].get(RECORDING_INFO_NAME, {})
     out["complete"], out["status"] = _completeness(
         out["footer"], info, out["metadata"].get(END_RECORD_NAME), len(out["frames"])
     )
     return out
+
+
+def _check_format(path: str | Path, info: dict[str, str] | None) -> None:
+    version = _format_version(info)
+    if version != FORMAT_VERSION:
+        raise RecordingFormatError(
+            f"{path}: recording format version {version}, this scarlib reads format version {FORMAT_VERSION} only"
+            " (re-record the episode, or read it with the scarlib release that wrote it)"
+        )
 
 
 def _add_message(out: dict[str, Any], record: Message, topic: str, schema: Schema | None, decode: bool) -> None:
@@ -182,15 +204,14 @@ def _add_message(out: dict[str, Any], record: Message, topic: str, schema: Schem
         out["frames"][record.log_time] = (
             _decode_points(message_class(schema.name, schema.data).FromString(record.data)) if decode else None
         )
-    elif topic == SWARM_TOPIC and schema is not None and schema.encoding == "jsonschema":
-        out["legacy"] = True  # older files: JSON scene, step in the sequence number
-        out["frames"][record.sequence] = _decode_legacy_scene(record.data) if decode else None
     elif topic == METRICS_TOPIC and decode:
         out["metrics"][record.log_time] = json.loads(record.data)
 
 
 def read_recording(path: str | Path) -> Recording:
     """Read a recording written by :class:`McapRecorder`, complete or truncated (non-seeking, in file order).
+
+    Raises :class:`RecordingFormatError` (one line, both versions) for a file of another format version.
 
     Example::
 
@@ -200,10 +221,9 @@ def read_recording(path: str | Path) -> Recording:
     scan = _scan(path, decode=True)
     info = scan["metadata"].get(RECORDING_INFO_NAME, {})
     frames, found = scan["frames"], scan["metrics"]
-    metrics = {int(m["step"]): m for t, m in found.items() if scan["legacy"] or t in frames}
-    if not scan["legacy"]:  # a frame's step is that of the /metrics message of the same time (same chunk)
-        dt_ns = float(info.get("dt") or 1.0) * 1e9
-        frames = {int(found[t]["step"]) if t in found else round(t / dt_ns): f for t, f in frames.items()}
+    metrics = {int(m["step"]): m for t, m in found.items() if t in frames}
+    dt_ns = float(info.get("dt") or 1.0) * 1e9  # a frame's step is that of the /metrics message of its time
+    frames = {int(found[t]["step"]) if t in found else round(t / dt_ns): f for t, f in frames.items()}
     steps = np.asarray(sorted(frames), dtype=np.int64)
     positions = np.stack([frames[s][0] for s in steps]) if len(steps) else np.zeros((0, 0, 0, 2), np.float32)
     leader = None
