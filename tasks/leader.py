@@ -16,7 +16,7 @@ class FollowTheLeader(Task):
 
     Example::
 
-        task = build_task(compose_config(["task=leader"]).task)
+        task = make_task("leader")               # scarlib.envs.make_task: the YAML's values
         state = task.spawn(1, torch.Generator().manual_seed(0))
         task.sensors(state)["leader"].sum()      # tensor(1): only the leader device senses it
     """

@@ -32,7 +32,7 @@ class SwarmEnv(EnvBase):
 
     Example::
 
-        env = SwarmEnv(build_task(compose_config(["task=flocking"]).task), Observation(neighbour_vectors), num_envs=64)
+        env = SwarmEnv(make_task("flocking"), make_observation("flocking"), num_envs=64)
         td = env.rollout(100)          # td["next", "agents", "reward"].shape == (64, 100, 50, 1)
     """
 

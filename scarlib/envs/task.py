@@ -56,7 +56,7 @@ class Task:
 
     Example::
 
-        task = build_task(compose_config(["task=flocking"]).task)   # or make_env("flocking")
+        task = make_task("flocking", n_agents=50)   # conf/task/flocking.yaml's values; or make_env("flocking")
         state = task.spawn(4, torch.Generator().manual_seed(0))
         topo = task.topology(state)            # 5-NN graph of every env
     """
