@@ -57,6 +57,7 @@ def _messages(path: Path) -> dict[str, list]:
     out: dict[str, list] = {}
     with open(path, "rb") as f:
         for schema, channel, message in make_reader(f).iter_messages():
+            assert schema is not None, channel.topic  # every channel has its schema
             if schema.encoding == "protobuf":
                 assert schema.data == OFFICIAL[schema.name] and channel.message_encoding == "protobuf"
                 decoded = message_class(schema.name, schema.data).FromString(message.data)
@@ -329,7 +330,8 @@ def test_interruption_closes_file(tmp_path: Path, sig: int, policy: bool) -> Non
     assert rc == (1 if policy else -signal.SIGINT)  # uncaught: Terminated exits 1, KeyboardInterrupt by SIGINT
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()  # seeking reader: needs the footer and summary section
-    assert summary is not None and summary.statistics.message_count == 3 * 10  # points, scene, metrics
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == 3 * 10  # points, scene, metrics
     rec = read_recording(path)
     # a valid file with every step written so far, but the episode was cut short: never "complete"
     assert not rec.complete and rec.status == "incomplete: the process exited before close()"
