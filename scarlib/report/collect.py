@@ -8,6 +8,10 @@ Nothing here raises on one bad run: every file that cannot be read is *skipped* 
 - ``unfinished``: anything else (no ``summary.json``, the checkpoint short of ``trainer.iterations``, ...).
 
 Only finished runs are aggregated; the others are listed with their status.
+
+No file is read whole whatever its size, nor through a link out of the reported tree: a file over its
+limit (:data:`scarlib.report.safety.READ_LIMITS`, checked with ``stat`` before reading) or one that resolves
+outside the tree is skipped, with the reason.
 """
 
 from __future__ import annotations
@@ -16,11 +20,14 @@ import csv
 import json
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
 from omegaconf import OmegaConf
+
+from scarlib.report.safety import link_problem, size_problem
 
 #: Config keys that never distinguish experiments (bookkeeping), left out of grouping.
 NON_EXPERIMENT_KEYS = ("seed", "resume", "progress", "logger", "threads")
@@ -136,15 +143,23 @@ def _cell(value: str | None, row: int, column: str) -> float:
         raise FileProblem(f"row {row}, column {column!r}: {value!r} is not a number") from None
 
 
+def check_size(path: Path) -> None:
+    """Raise :class:`FileProblem` when ``path`` is over its read limit (:func:`scarlib.report.safety.read_limit`)."""
+    problem = size_problem(path)
+    if problem:
+        raise FileProblem(f"not read: {problem}")
+
+
 def read_csv(path: Path) -> tuple[list[str], list[dict[str, float]]]:
     """``(columns, rows)`` of a scarlib CSV; ``([], [])`` if the file is absent.
 
     Raises :class:`FileProblem` for a file that is not one (a cell that is not a number, a row with more or
-    fewer fields than the header, an ``iteration``/``frames``/``agent_steps`` cell that is not an integer).
-    Rows are numbered as in the file (the header is row 1).
+    fewer fields than the header, an ``iteration``/``frames``/``agent_steps`` cell that is not an integer)
+    and for a file over its size limit (not read). Rows are numbered as in the file (the header is row 1).
     """
     if not path.is_file():
         return [], []
+    check_size(path)
     try:
         with open(path, newline="") as f:
             reader = csv.DictReader(f)
@@ -168,6 +183,8 @@ def read_csv(path: Path) -> tuple[list[str], list[dict[str, float]]]:
 
 
 def read_json(path: Path) -> Any:
+    """The JSON document in ``path``; raises :class:`FileProblem` (unreadable, not JSON, over its size limit)."""
+    check_size(path)
     try:
         return json.loads(path.read_text())
     except (OSError, UnicodeDecodeError) as err:
@@ -177,6 +194,7 @@ def read_json(path: Path) -> Any:
 
 
 def _load_config(path: Path) -> dict[str, Any]:
+    check_size(path)
     try:
         cfg = OmegaConf.load(path)
     except Exception as err:  # noqa: BLE001 - yaml scanner/parser errors, OSError, ...
@@ -234,13 +252,13 @@ def _failure_marker(run_dir: Path) -> Path | None:
     return next((names[m] for m in FAILURE_MARKERS if m in names), None)
 
 
-def _status(run: Run, skipped: list[Skipped]) -> None:
+def _status(run: Run, skipped: list[Skipped], root: Path) -> None:
     """Set ``run.status`` / ``run.status_reason`` (see the module docstring)."""
     marker = _failure_marker(run.path)
     if marker is not None:
         run.status = "failed"
         try:
-            data = read_json(marker)
+            data = read_inside(marker, root, read_json)
         except FileProblem as err:
             skipped.append(Skipped(marker, str(err)))
             data = {}
@@ -262,15 +280,26 @@ def _status(run: Run, skipped: list[Skipped]) -> None:
         run.status_reason = f"newest checkpoint at iteration {got}, trainer.iterations={want}"
 
 
-def load_run(path: Path, skipped: list[Skipped] | None = None) -> Run | None:
+def read_inside(path: Path, root: Path, read: Callable[[Path], Any]) -> Any:
+    """``read(path)``, unless ``path`` resolves outside ``root`` (a link out of the reported tree: it is not
+    followed, :class:`FileProblem`)."""
+    problem = link_problem(path, root)
+    if problem:
+        raise FileProblem(problem)
+    return read(path)
+
+
+def load_run(path: Path, skipped: list[Skipped] | None = None, root: Path | None = None) -> Run | None:
     """One run directory; files that cannot be used are appended to ``skipped``. ``None`` when the run's
-    config cannot be read (then nothing of the run can be grouped)."""
+    config cannot be read (then nothing of the run can be grouped). No file that resolves outside ``root``
+    (default: the run directory) is read."""
     path = Path(path)
+    root = path if root is None else Path(root)
     skipped = [] if skipped is None else skipped
 
     def attempt(file: Path, read, default):
         try:
-            return read(file)
+            return read_inside(file, root, read)
         except FileProblem as err:
             skipped.append(Skipped(file, str(err)))
         except Exception as err:  # noqa: BLE001 - one bad file never stops the report
@@ -293,7 +322,7 @@ def load_run(path: Path, skipped: list[Skipped] | None = None) -> Run | None:
     ev = attempt(ev_path, lambda p: _check_eval(read_json(p)), None) if ev_path.is_file() else None
     run = Run(path, config, metrics, columns, timings, summary, ev)
     run.checkpoint_iteration = checkpoint_iteration(path)
-    _status(run, skipped)
+    _status(run, skipped, root)
     return run
 
 
@@ -319,7 +348,7 @@ def collect(path: str | Path) -> Collection:
     skipped: list[Skipped] = []
     runs, unreadable = [], []
     for d in dirs:
-        run = load_run(d, skipped)
+        run = load_run(d, skipped, root)
         if run is None:
             unreadable.append((d, f".hydra/config.yaml: {skipped[-1].reason}"))
         else:
