@@ -178,6 +178,10 @@ def damaged(multirun, tmp_path_factory) -> tuple[Path, int, str, float]:
     broken = _copy(multirun / "0_flocking_dqn_ctde_seed0", root / "f_badyaml")
     (broken / ".hydra" / "config.yaml").write_text("task: [flocking\n")
     badcsv = _copy(multirun / "0_flocking_dqn_ctde_seed0", root / "g_badcsv")
+    # a seed of its own: a copy under seed 0 would repeat a_ok's seed and be counted once (issue 35)
+    cfg = OmegaConf.load(badcsv / ".hydra" / "config.yaml")
+    cfg.seed = 2
+    OmegaConf.save(cfg, badcsv / ".hydra" / "config.yaml")
     text = (badcsv / "metrics.csv").read_text().splitlines()
     header = text[0].split(",")
     row = text[1].split(",")
@@ -212,7 +216,7 @@ def test_damaged_runs_are_reported_not_fatal(damaged):
     assert "g_badcsv/metrics.csv: row 2, column 'frames': 'x' is not a number" in err
     # only finished runs are in the groups; the curves use the readable metrics.csv files only
     groups = _section(md, "## Groups")
-    assert "| 0, 0, 1 | a_ok<br>g_badcsv<br>b_ok |" in groups and "c_killed" not in groups and "e_failed" not in groups
+    assert "| 0, 1, 2 | a_ok<br>b_ok<br>g_badcsv |" in groups and "c_killed" not in groups and "e_failed" not in groups
     curve = _section(md, "Final `reward_mean`")
     row = next(line for line in curve.splitlines() if line.startswith("| flocking/dqn/ctde/flocking |"))
     assert float(row.split("|")[2]) == pytest.approx(expected, rel=1e-5)
@@ -225,6 +229,6 @@ def test_damaged_runs_are_reported_not_fatal(damaged):
     }
     assert [e["file"] for e in data["skipped_files"]] == ["f_badyaml/.hydra/config.yaml", "g_badcsv/metrics.csv"]
     marl = json.loads((root / "marl_eval.json").read_text())
-    # g_badcsv (seed 0 again) has no readable metrics.csv, so no evaluation step: left out, and said
+    # g_badcsv (seed 2) has no readable metrics.csv, so no evaluation step: left out, and said
     assert set(marl["scarlib"]["flocking"]["dqn_ctde"]) == {"seed_0", "seed_1"}
     assert "runs without any periodic evaluation in metrics.csv, left out: g_badcsv" in data["marl_eval_notes"]

@@ -129,6 +129,32 @@ def group_runs(runs: Sequence[Run]) -> list[Group]:
     return list(groups.values())
 
 
+@dataclass
+class DuplicateSeed:
+    """Runs of one group with the same seed: ``kept`` is counted, ``dropped`` are left out of every statistic."""
+
+    group: str
+    seed: int
+    kept: Run
+    dropped: list[Run]
+
+
+def dedupe_seeds(groups: Sequence[Group]) -> list[DuplicateSeed]:
+    """Keep one run per seed in each group (in place), so that no statistic counts a seed twice.
+
+    Runs with the same seed are copies of one experiment, not independent samples: of each seed's runs the
+    group keeps the first in its order (by path, :func:`group_runs` sorts them so) and drops the others.
+    Returns what was dropped, per group and seed."""
+    found: list[DuplicateSeed] = []
+    for g in groups:
+        by_seed: dict[int, list[Run]] = {}
+        for r in g.runs:
+            by_seed.setdefault(r.seed, []).append(r)
+        found += [DuplicateSeed(g.label, s, rs[0], rs[1:]) for s, rs in by_seed.items() if len(rs) > 1]
+        g.runs = [rs[0] for rs in by_seed.values()]
+    return found
+
+
 def curve_columns(runs: Sequence[Run]) -> list[str]:
     """Reward columns of metrics.csv: ``reward_mean`` and each reward component's ``<c>_mean``."""
     cols: list[str] = []
@@ -162,7 +188,7 @@ def run_eval_values(run: Run) -> tuple[str, dict[str, dict[str, float]]]:
     if run.eval and run.eval.get("summary"):
         out = {}
         for n, s in run.eval["summary"].items():
-            out[str(n)] = {k: v["mean"] for k, v in s.items() if isinstance(v, dict) and _number(v.get("mean"))}
+            out[str(n)] = {k: v["mean"] for k, v in s.items() if isinstance(v, dict) and is_number(v.get("mean"))}
         return "eval/eval.json", out
     last = run.metrics[-1] if run.metrics else {}
     n = run.flat.get("task.n_agents", "?")
@@ -185,7 +211,7 @@ def eval_values(group: Group) -> tuple[dict[str, dict[str, list[float]]], list[s
         for n, metrics in values.items():
             for k, v in metrics.items():
                 per_n.setdefault(n, {}).setdefault(k, []).append(v)
-    return dict(sorted(per_n.items(), key=lambda kv: _n_key(kv[0]))), sources
+    return dict(sorted(per_n.items(), key=lambda kv: n_key(kv[0]))), sources
 
 
 def eval_table(group: Group) -> tuple[dict[str, dict[str, dict[str, float]]], list[str]]:
@@ -194,11 +220,13 @@ def eval_table(group: Group) -> tuple[dict[str, dict[str, dict[str, float]]], li
     return {n: {k: stats(v) for k, v in m.items()} for n, m in per_n.items()}, sources
 
 
-def _number(v: Any) -> bool:
+def is_number(v: Any) -> bool:
+    """A finite int or float (not a bool)."""
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def _n_key(n: str) -> tuple[int, str]:
+def n_key(n: str) -> tuple[int, str]:
+    """Sort key of an N (a number of agents, as a string): numerically, anything else after."""
     return (int(n), "") if n.isdigit() else (10**9, n)
 
 
@@ -216,6 +244,6 @@ def timing_stats(group: Group) -> dict[str, dict[str, float]]:
         sps = [t.get("agent_steps_per_s", math.nan) for t in r.timings]
         per.setdefault("agent_steps_per_s", []).append(float(np.nanmean(sps)))
         steps, wall = r.summary.get("agent_steps"), r.summary.get("wall_s")
-        if _number(steps) and _number(wall) and wall:
+        if is_number(steps) and is_number(wall) and wall:
             per.setdefault("agent_steps_per_wall_s", []).append(steps / wall)
     return {k: stats(v) for k, v in per.items()}

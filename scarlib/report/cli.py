@@ -26,6 +26,12 @@ def run(cfg: DictConfig) -> int:
         print(f"warning: left out {run['run']} ({run['status']}: {run['reason']})", file=sys.stderr)
     for skipped in data["skipped_files"]:
         print(f"warning: skipped {skipped['file']}: {skipped['reason']}", file=sys.stderr)
+    for dup in data.get("duplicate_seeds", []):
+        print(
+            f"warning: group {dup['group']}: seed {dup['seed']} in {1 + len(dup['left_out'])} runs, counted once "
+            f"(kept {dup['kept']}; left out {', '.join(dup['left_out'])})",
+            file=sys.stderr,
+        )
     for note in data.get("marl_eval_notes", []):
         print(f"note: marl_eval.json: {note}", file=sys.stderr)
     if not data.get("rliable", {}).get("available", True):

@@ -119,29 +119,39 @@ def _run_key(run: Run, taken: dict[str, Any]) -> str:
     return key
 
 
-def to_marl_eval(groups: Sequence[Group], env_name: str = ENV_NAME) -> tuple[dict[str, Any], list[str]]:
-    """``(data, notes)``: the marl-eval raw data of ``groups`` and what was left out to make it consistent."""
+Entry = tuple[str, str, str, dict[str, Any]]  # (task, algorithm, run key, the run's entry)
+
+
+def build_entries(groups: Sequence[Group]) -> tuple[list[tuple[Group, Run, dict[str, Any]]], list[str]]:
+    """Every run's :func:`run_entry`, less the runs without periodic evaluations when some run has some
+    (marl-eval needs steps); ``(built, notes)``."""
     built = [(g, run, run_entry(run)) for g in groups for run in g.runs]
-    notes: list[str] = []
-    if any(len(e) > 1 for _, _, e in built):  # some run has periodic evaluations: runs without are left out
-        empty = [run for _, run, e in built if len(e) == 1]
-        if empty:
-            notes.append(
-                "runs without any periodic evaluation in metrics.csv, left out: "
-                + ", ".join(run.path.name for run in empty)
-            )
-        built = [b for b in built if len(b[2]) > 1]
+    if not any(len(e) > 1 for _, _, e in built):
+        return built, []
+    empty = [run for _, run, e in built if len(e) == 1]
+    notes = []
+    if empty:
+        notes.append(
+            "runs without any periodic evaluation in metrics.csv, left out: "
+            + ", ".join(run.path.name for run in empty)
+        )
+    return [b for b in built if len(b[2]) > 1], notes
+
+
+def nest(built: Sequence[tuple[Group, Run, dict[str, Any]]]) -> dict[str, Any]:
+    """``{task: {algorithm: {run key: entry}}}`` (task names lower-cased, as marl-eval reads them)."""
     env: dict[str, Any] = {}
     for g, run, entry in built:
         runs = env.setdefault(g.identity[0].lower(), {}).setdefault(algorithm_name(g), {})
         runs[_run_key(run, runs)] = entry
-    entries = [(t, a, r, e) for t, algos in env.items() for a, runs in algos.items() for r, e in runs.items()]
-    if not entries:
-        return {env_name: env}, notes
+    return env
 
-    # the same evaluation steps in every run: the first k
+
+def same_steps(entries: Sequence[Entry]) -> list[str]:
+    """Keep the first ``k`` evaluation steps of every run (``k``: the fewest any run has), in place; the notes."""
     counts = {(t, a, r): sum(1 for s in e if s != ABSOLUTE) for t, a, r, e in entries}
     k = min(counts.values())
+    notes = []
     if len(set(counts.values())) > 1:
         longer = sorted(f"{t}/{a}/{r} ({c})" for (t, a, r), c in counts.items() if c > k)
         notes.append(
@@ -153,11 +163,16 @@ def to_marl_eval(groups: Sequence[Group], env_name: str = ENV_NAME) -> tuple[dic
             del e[f"step_{i}"]
     if k == 0:
         notes.append("no run has a periodic evaluation (trainer.eval_every=0?): marl-eval needs at least one step")
+    return notes
 
-    # the same metrics everywhere (steps and absolute_metrics, every run)
+
+def same_metrics(entries: Sequence[Entry]) -> list[str]:
+    """Keep the metrics every step and ``absolute_metrics`` of every run has, in place (``absolute_metrics``
+    sorted by name); the notes."""
     per_block = [set(block) - {"step_count"} for _, _, _, e in entries for block in e.values()]
     common = set.intersection(*per_block) if per_block else set()
     dropped = sorted(set.union(*per_block) - common) if per_block else []
+    notes = []
     if dropped:
         notes.append(
             "metrics not in every evaluation step and absolute_metrics of every run, left out: " + ", ".join(dropped)
@@ -167,8 +182,12 @@ def to_marl_eval(groups: Sequence[Group], env_name: str = ENV_NAME) -> tuple[dic
             for m in [m for m in block if m != "step_count" and m not in common]:
                 del block[m]
         e[ABSOLUTE] = {m: e[ABSOLUTE][m] for m in sorted(e[ABSOLUTE])}
+    return notes
 
-    # what cannot be fixed without dropping runs or algorithms: said, not hidden
+
+def mismatch_notes(env: dict[str, Any]) -> list[str]:
+    """What cannot be made consistent without dropping runs or algorithms: said, not hidden."""
+    notes = []
     for t, algos in env.items():
         seed_sets = {a: sorted(runs) for a, runs in algos.items()}
         if len({tuple(v) for v in seed_sets.values()}) > 1:
@@ -184,4 +203,17 @@ def to_marl_eval(groups: Sequence[Group], env_name: str = ENV_NAME) -> tuple[dic
             + "; ".join(f"{t}: {', '.join(v)}" for t, v in algo_sets.items())
             + "): marl-eval compares only the algorithms every task has"
         )
+    return notes
+
+
+def to_marl_eval(groups: Sequence[Group], env_name: str = ENV_NAME) -> tuple[dict[str, Any], list[str]]:
+    """``(data, notes)``: the marl-eval raw data of ``groups`` and what was left out to make it consistent."""
+    built, notes = build_entries(groups)
+    env = nest(built)
+    entries = [(t, a, r, e) for t, algos in env.items() for a, runs in algos.items() for r, e in runs.items()]
+    if not entries:
+        return {env_name: env}, notes
+    notes += same_steps(entries)
+    notes += same_metrics(entries)
+    notes += mismatch_notes(env)
     return {env_name: env}, notes
