@@ -22,6 +22,7 @@ from scarlib.runtime.export import (
     GreedyPolicy,
     _reference_actions,
     export_policy,
+    load_policy,
 )
 from scarlib.runtime.schema import ACTIVATION_NAMES
 
@@ -88,6 +89,77 @@ def test_a_dtde_program_refuses_another_n(tmp_path):
     assert path == tmp_path / "p.pt2" and (tmp_path / WEIGHTS_FILE).is_file()
     with pytest.raises(Exception, match="size"):
         torch.export.load(path).module()(torch.zeros(1, env.n_agents + 1, env.obs_size))
+
+
+# -- bad input (issue 35): non-finite observations never become actions; a wrong shape names the contract ----
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """A tiny CTDE and a tiny DTDE policy exported once: ``{mode: (algorithm, n_agents, obs_size, run dir)}``."""
+    out = {}
+    for mode in ("ctde", "dtde"):
+        cfg = compose_config(["experiment=tiny", f"mode={mode}"])
+        env = build_env(cfg.task, cfg.observation, 1, seed=0)
+        algo = build_algorithm(cfg, env)
+        run_dir = tmp_path_factory.mktemp(mode)
+        export_policy(algo, env.n_agents, run_dir)
+        out[mode] = (algo, env.n_agents, env.obs_size, run_dir)
+    return out
+
+
+BAD = {(0, 1): float("nan"), (1, 0): float("inf"), (2, 3): float("-inf")}  # (env, agent): value in one feature
+
+
+def _with_bad_values(obs: torch.Tensor) -> torch.Tensor:
+    bad = obs.clone()
+    for (b, n), value in BAD.items():
+        bad[b, n, n % obs.shape[-1]] = value
+    return bad
+
+
+@pytest.mark.parametrize("mode", ["ctde", "dtde"])
+def test_the_program_gives_no_action_to_a_non_finite_observation(exported, mode):
+    algo, n_agents, obs_size, run_dir = exported[mode]
+    obs = _observations(n_agents, obs_size, seed=3)
+    got = torch.export.load(run_dir / POLICY_FILE).module()(_with_bad_values(obs))
+    expected = _reference_actions(algo, n_agents, obs)  # the algorithm's own actions where the input is finite
+    for b, n in BAD:
+        expected[b, n] = -1  # never a valid action index (today: 0, a made-up action)
+    assert torch.equal(got, expected)
+
+
+def test_load_policy_refuses_non_finite_input_in_one_clear_error(exported):
+    algo, n_agents, obs_size, run_dir = exported["ctde"]
+    policy = load_policy(run_dir)  # the directory or the file
+    obs = _observations(n_agents, obs_size, seed=4)
+    assert torch.equal(policy(obs), _reference_actions(algo, n_agents, obs))
+    assert torch.equal(load_policy(run_dir / POLICY_FILE)(obs[:1]), _reference_actions(algo, n_agents, obs[:1]))
+    with pytest.raises(
+        ValueError, match=r"not finite: 3 NaN/inf value\(s\), at \(env, agent\) \[\(0, 1\), \(1, 0\), \(2, 3\)\]"
+    ):
+        policy(_with_bad_values(obs))
+
+
+@pytest.mark.parametrize("mode", ["ctde", "dtde"])
+def test_a_wrong_shape_names_the_expected_one(exported, mode):
+    _, n_agents, obs_size, run_dir = exported[mode]
+    policy = load_policy(run_dir)
+    agents = "N" if mode == "ctde" else str(n_agents)
+    contract = re.escape(f"[B, N, obs_size] = [B, {agents}, {obs_size}] float32")
+    cases = {
+        (n_agents, obs_size): "got shape",  # 2-D: today IndexError: tuple index out of range
+        (1, 2, n_agents, obs_size): "got shape",
+        (2, n_agents, obs_size + 1): "got shape",
+    }
+    for shape, what in cases.items():
+        with pytest.raises(ValueError, match=f"{contract}.*{what} {re.escape(str(list(shape)))}"):
+            policy(torch.zeros(shape))
+    with pytest.raises(ValueError, match=f"{contract}, got dtype torch.float64"):
+        policy(torch.zeros(2, n_agents, obs_size, dtype=torch.float64))
+    if mode == "dtde":
+        with pytest.raises(ValueError, match=f"{contract} \\(per-agent parameters\\), got shape"):
+            policy(torch.zeros(2, n_agents + 1, obs_size))
+    with pytest.raises(TypeError, match="must be a torch.Tensor"):
+        policy([[0.0] * obs_size] * n_agents)
 
 
 # -- slow: a trained run, checked in a fresh interpreter with torch only ---------------------------------------

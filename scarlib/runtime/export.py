@@ -13,7 +13,11 @@ Files written next to each other (the run directory, at the end of a run):
 ``policy.pt2``
     a ``torch.export`` program: observation ``[B, N, obs_size]`` float32 → action indices ``[B, N]`` int64, with
     a dynamic batch dimension ``B`` and, for a shared (CTDE) policy, a dynamic ``N``; per-agent (DTDE) parameters
-    fix ``N``. Its example inputs and ``policy.json`` travel inside the archive.
+    fix ``N``. Its example inputs and ``policy.json`` travel inside the archive. The input contract: rank 3,
+    float32, finite. An agent whose observation holds a NaN or an inf gets action ``-1`` (:data:`INVALID_ACTION`,
+    never a valid index), not a made-up action; a wrong rank or size fails the program's input check. torch
+    offers no public in-graph way to raise on data, so the errors that name the contract come from
+    :func:`load_policy` (torch only), which checks each input before the program runs.
 ``policy_weights.pt``
     the weights as a plain state dict of tensors (``layers.<i>.weight`` ``[out, in]``, or ``[N, out, in]`` per
     agent), loadable with ``torch.load(..., weights_only=True)``.
@@ -29,6 +33,10 @@ Example::
     import torch                                  # elsewhere: torch only
     program = torch.export.load("policy.pt2")
     actions = program.module()(torch.randn(4, 50, 10))   # [4, 50] int64
+
+    policy = load_policy("policy.pt2")                    # the same, refusing bad input with a clear error
+    policy(torch.full((4, 50, 10), float("nan")))         # ValueError: ... not finite ...
+    policy(torch.randn(50, 10))                           # ValueError: ... [B, N, obs_size] = [B, N, 10] ...
 """
 
 from __future__ import annotations
@@ -44,12 +52,25 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["GreedyPolicy", "export_policy", "policy_network", "POLICY_FILE", "WEIGHTS_FILE", "METADATA_FILE"]
+__all__ = [
+    "GreedyPolicy",
+    "LoadedPolicy",
+    "check_observation",
+    "export_policy",
+    "load_policy",
+    "policy_network",
+    "INVALID_ACTION",
+    "POLICY_FILE",
+    "WEIGHTS_FILE",
+    "METADATA_FILE",
+]
 
 POLICY_FILE = "policy.pt2"
 WEIGHTS_FILE = "policy_weights.pt"
 METADATA_FILE = "policy.json"
 FORMAT_VERSION = 1
+#: The action of an agent whose observation is not finite (NaN or inf): never a valid action index.
+INVALID_ACTION = -1
 
 #: Activation names of ``model.activation`` and the plain-torch function each stands for.
 ACTIVATION_FUNCTIONS = {name: getattr(F, name) for name in ("relu", "tanh", "elu", "gelu", "silu", "leaky_relu")}
@@ -69,6 +90,8 @@ def _greedy(out: torch.Tensor, head: str) -> torch.Tensor:
 
 class GreedyPolicy(nn.Module):
     """A plain-torch greedy policy: observation ``[B, N, obs_size]`` → action indices ``[B, N]`` (int64).
+
+    An agent whose observation is not finite gets :data:`INVALID_ACTION` (``-1``).
 
     ``weights`` / ``biases``: one tensor per linear layer, ``[out, in]`` / ``[out]`` for one shared network
     (runs at any ``N``) or ``[N, out, in]`` / ``[N, out]`` for one network per agent (runs at that ``N`` only).
@@ -129,7 +152,57 @@ class GreedyPolicy(nn.Module):
         return x
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        return _greedy(self.q_values(observation), self.greedy)
+        actions = _greedy(self.q_values(observation), self.greedy)
+        finite = torch.isfinite(observation).all(dim=-1)  # a NaN or inf never turns into some valid action
+        return actions.masked_fill(~finite, INVALID_ACTION)
+
+
+def check_observation(observation: Any, obs_size: int, n_agents: int | None = None) -> torch.Tensor:
+    """``observation`` if it meets the exported program's input contract, else ``ValueError`` naming it.
+
+    The contract: a float32 tensor ``[B, N, obs_size]`` (``N == n_agents`` when given: per-agent parameters),
+    every value finite. Uses torch only.
+    """
+    shape = f"[B, N, obs_size] = [B, {n_agents if n_agents is not None else 'N'}, {obs_size}] float32"
+    if not isinstance(observation, torch.Tensor):
+        raise TypeError(f"observation must be a torch.Tensor {shape}, got {type(observation).__name__}")
+    if observation.dim() != 3 or observation.shape[-1] != obs_size or observation.shape[0] < 1:
+        raise ValueError(f"observation must be {shape}, got shape {list(observation.shape)}")
+    if n_agents is not None and observation.shape[1] != n_agents:
+        raise ValueError(f"observation must be {shape} (per-agent parameters), got shape {list(observation.shape)}")
+    if observation.dtype != torch.float32:
+        raise ValueError(f"observation must be {shape}, got dtype {observation.dtype}")
+    bad = ~torch.isfinite(observation)
+    if bool(bad.any()):
+        where = [tuple(i) for i in torch.nonzero(bad.any(dim=-1))[:5].tolist()]
+        raise ValueError(
+            f"observation is not finite: {int(bad.sum())} NaN/inf value(s), at (env, agent) {where}"
+            f"{' ...' if int(bad.any(dim=-1).sum()) > 5 else ''}; the policy is defined for finite observations only"
+        )
+    return observation
+
+
+class LoadedPolicy:
+    """An exported program and its ``policy.json``; calling it checks the input (:func:`check_observation`)."""
+
+    def __init__(self, program: torch.export.ExportedProgram, meta: dict[str, Any]) -> None:
+        self.program, self.meta = program, meta
+        self.obs_size = int(meta["obs_size"])
+        self.n_agents = None if meta.get("share_params", True) else int(meta["n_agents"])
+        self._module = program.module()
+
+    def __call__(self, observation: torch.Tensor) -> torch.Tensor:
+        """Action indices ``[B, N]`` int64 of a finite float32 ``observation [B, N, obs_size]``."""
+        return self._module(check_observation(observation, self.obs_size, self.n_agents))
+
+
+def load_policy(path: str | Path) -> LoadedPolicy:
+    """Load ``policy.pt2`` (a file, or the run directory holding it) as a :class:`LoadedPolicy` (torch only)."""
+    path = Path(path)
+    target = path / POLICY_FILE if path.is_dir() else path
+    extra = {METADATA_FILE: ""}
+    program = torch.export.load(target, extra_files=extra)
+    return LoadedPolicy(program, json.loads(extra[METADATA_FILE]))
 
 
 def _multi_agent_mlp(policy: nn.Module):
@@ -189,7 +262,7 @@ def policy_network(algorithm: Any, n_agents: int) -> tuple[GreedyPolicy, dict[st
         "share_params": module.shared,
         "n_agents": int(n_agents),
         "input": "observation [B, N, obs_size] float32",
-        "output": "action indices [B, N] int64",
+        "output": f"action indices [B, N] int64 ({INVALID_ACTION} for an agent whose observation is not finite)",
         "weights": "layers.<i>.weight [out, in] ([N, out, in] per agent), layers.<i>.bias [out] ([N, out])",
     }
     return module, meta
