@@ -82,6 +82,24 @@ def _resume_overrides(overrides: list[str], config: DictConfig) -> dict[str, Any
     return out
 
 
+def refuse_existing_run(run_dir: Path) -> None:
+    """A ``ValueError`` saying what to do when ``run_dir`` already holds a run."""
+    from scarlib.runtime.rundir import existing_run_markers, restartable
+
+    markers = existing_run_markers(run_dir)
+    if markers:
+        again = (
+            f"It stopped before its first checkpoint: start it again in place (iteration 1, its own config) "
+            f"with resume={run_dir}"
+            if restartable(run_dir)
+            else f"Continue it with resume={run_dir}"
+        )
+        raise ValueError(
+            f"run directory {run_dir} already holds a run ({', '.join(markers)}); nothing was changed. "
+            f"{again}, or choose another hydra.run.dir"
+        )
+
+
 class RunDirectoryGuard(Callback):
     """Hydra callback of ``scarlib-train``: checks before Hydra creates or writes the run directory.
 
@@ -93,7 +111,7 @@ class RunDirectoryGuard(Callback):
         global _OWNERSHIP
         from scarlib.runtime.checkpoint import CheckpointError, run_directory_of
         from scarlib.runtime.config import validate_config
-        from scarlib.runtime.rundir import Ownership, RunDirectoryError, RunLock, existing_run_markers, restartable
+        from scarlib.runtime.rundir import Ownership, RunDirectoryError, RunLock, restartable
         from scarlib.runtime.trainer import command_line
 
         try:
@@ -110,21 +128,11 @@ class RunDirectoryGuard(Callback):
             validate_config(_task_config(config))
             run_dir = Path(str(config.hydra.run.dir))
             ownership = Ownership.before(run_dir)
+            refuse_existing_run(run_dir)  # before the lock: a refusal writes nothing
             # held until the process exits (the trainer takes it again); never undone on a refusal, since another
             # process may hold it
             RunLock(run_dir, command=command_line(list(config.hydra.overrides.task))).acquire()
-            markers = existing_run_markers(run_dir)
-            if markers:
-                again = (
-                    f"It stopped before its first checkpoint: start it again in place (iteration 1, its own "
-                    f"config) with resume={run_dir}"
-                    if restartable(run_dir)
-                    else f"Continue it with resume={run_dir}"
-                )
-                raise ValueError(
-                    f"run directory {run_dir} already holds a run ({', '.join(markers)}); nothing was changed. "
-                    f"{again}, or choose another hydra.run.dir"
-                )
+            refuse_existing_run(run_dir)  # one that started and finished between the two checks
             _OWNERSHIP = ownership
         except (ValueError, CheckpointError, RunDirectoryError) as err:
             _fail(str(err))

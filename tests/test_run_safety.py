@@ -184,9 +184,19 @@ def test_a_checkpoint_of_another_format_is_refused(tmp_path, finished_run):
 def test_a_second_writer_is_refused_naming_the_holder(tmp_path, finished_run):
     run = copy_run(finished_run, tmp_path / "run")
     before = snapshot(run)
-    with RunLock(run, command="scarlib-train resume=elsewhere"):
-        with pytest.raises(RunDirectoryError, match=rf"in use by pid {os.getpid()} .*scarlib-train resume=elsewhere"):
+    code = (
+        "import time; from pathlib import Path; from scarlib.runtime.rundir import RunLock; "
+        f"RunLock(Path({str(run)!r}), 'scarlib-train resume=elsewhere').acquire(); print('held', flush=True); "
+        "time.sleep(60)"
+    )
+    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        with pytest.raises(RunDirectoryError, match=rf"in use by pid {holder.pid} .*scarlib-train resume=elsewhere"):
             Trainer.from_checkpoint(run, {"trainer.iterations": 5}).run()
+    finally:
+        holder.kill()
+        holder.wait()
     after = snapshot(run)
     assert {k: v for k, v in after.items() if k != ".scarlib.lock"} == {
         k: v for k, v in before.items() if k != ".scarlib.lock"
