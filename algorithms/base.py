@@ -25,7 +25,7 @@ from torch import nn
 from torchrl.data import ReplayBuffer, TensorSpec
 from torchrl.modules import MultiAgentMLP
 
-from scarlib.runtime.process import stop_point
+from scarlib.stopping import stop_point
 
 AGENTS = "agents"
 OBS = (AGENTS, "observation")

@@ -1,4 +1,4 @@
-# The values of the keys every task has (scarlib.runtime.schema.TaskConfig), at the thesis' code scale; each task's
+# The values of the keys every task has (scarlib.config.schema.TaskConfig), at the thesis' code scale; each task's
 # YAML extends it after its own schema (`- /task_common@_here_`) and may change any of them.
 n_agents: 50
 k: 5                    # neighbours each agent senses

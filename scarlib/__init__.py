@@ -1,70 +1,51 @@
 """scarlib: swarms that learn — vectorized aggregate computing + many-agent RL on TorchRL.
 
+The public Python API is what this module exports (``__all__``); internal modules may move, these names stay.
+The envs' building blocks are :mod:`scarlib.envs` and the field calculus :mod:`scarlib.aggregate`.
+
 Example::
 
     import scarlib
     env = scarlib.make_env("flocking", num_envs=64)         # TorchRL EnvBase, batch [64], agents [64, 50]
     penv = scarlib.make_pettingzoo_env("leader")            # pettingzoo.ParallelEnv
+    task = scarlib.make_task("flocking", n_agents=6)        # a Task with its YAML's values
 """
 
 from __future__ import annotations
 
+import importlib
 from typing import Any
+
+from scarlib.config.registry import make_env, make_observation, make_pettingzoo_env, make_task, option_names
 
 __version__ = "0.1.0"
 
-__all__ = ["make_env", "make_pettingzoo_env", "__version__"]
+#: Names imported on first use (they pull in torch, TorchRL and Hydra's composition).
+_LAZY = {
+    "compose_config": "scarlib.config.build",
+    "Trainer": "scarlib.train.trainer",
+    "TrainerCallback": "scarlib.train.trainer",
+    "evaluate_run": "scarlib.evaluate.run",
+    "load_run": "scarlib.evaluate.run",
+    "rollout": "scarlib.evaluate.rollout",
+    "RandomPolicy": "scarlib.evaluate.rollout",
+    "export_policy": "scarlib.runs.export",
+    "load_policy": "scarlib.runs.export",
+    "build_report": "scarlib.report.write",
+}
+
+__all__ = [
+    "make_env",
+    "make_pettingzoo_env",
+    "make_task",
+    "make_observation",
+    "option_names",
+    *_LAZY,
+    "__version__",
+]
 
 
-def _overrides(task: str, observation: str | None, n_agents: int | None, overrides: dict[str, Any]) -> list[str]:
-    out = [f"task={task}"]
-    if observation is not None:
-        out.append(f"observation={observation}")
-    if n_agents is not None:
-        out.append(f"task.n_agents={n_agents}")
-    out += [f"task.{key}={value}" for key, value in overrides.items()]
-    return out
-
-
-def make_env(
-    task: str = "flocking",
-    observation: str | None = None,
-    num_envs: int = 1,
-    n_agents: int | None = None,
-    seed: int = 0,
-    device: str = "cpu",
-    **overrides: Any,
-):
-    """A batched swarm env (TorchRL ``EnvBase``) from the packaged task/observation configs.
-
-    ``overrides`` set task keys (``delta=0.3``, ``episode_length=50``, ...).
-
-    Example::
-
-        env = make_env("leader", num_envs=8, n_agents=100)
-        td = env.rollout(10)
-    """
-    from scarlib.runtime.config import build_env, compose_config
-
-    cfg = compose_config(_overrides(task, observation, n_agents, overrides))
-    return build_env(cfg.task, cfg.observation, num_envs=num_envs, seed=seed, device=device)
-
-
-def make_pettingzoo_env(
-    task: str = "flocking",
-    observation: str | None = None,
-    n_agents: int | None = None,
-    seed: int | None = None,
-    **overrides: Any,
-):
-    """The same world as a ``pettingzoo.ParallelEnv`` (one env, agents named ``agent_0`` …).
-
-    Example::
-
-        penv = make_pettingzoo_env("flocking", n_agents=10)
-        obs, infos = penv.reset(seed=0)
-    """
-    from scarlib.envs.pettingzoo_env import SwarmParallelEnv
-
-    env = make_env(task, observation, num_envs=1, n_agents=n_agents, seed=seed or 0, **overrides)
-    return SwarmParallelEnv(env)
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'scarlib' has no attribute {name!r}")

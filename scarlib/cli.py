@@ -1,6 +1,6 @@
 """Console entry points (thin): each parses its arguments and calls into ``scarlib.runtime``.
 
-The entry points, and only they, apply the process-wide settings of :mod:`scarlib.runtime.process`: torch threads
+The entry points, and only they, apply the process-wide settings of :mod:`scarlib.process`: torch threads
 and the allocator policy, and (``scarlib-train``, ``scarlib-eval``) the signal policy: SIGTERM and Ctrl-C stop the
 command at its next stop point with one line and exit code 143 or 130; a training run stays resumable from its
 last checkpoint, an evaluation leaves the previous one as it was.
@@ -29,7 +29,7 @@ from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
-from scarlib.runtime.schema import register_configs
+from scarlib.config.schema import register_configs
 
 register_configs()
 
@@ -47,7 +47,8 @@ def _fail(message: str, code: int = 2) -> None:
 def _interruptible(main: Any, signal_policy: bool = True) -> None:
     """Exit with ``main()``'s code (after applying the signal policy of commands that have stop points: training
     and evaluation); an interruption ends with one line."""
-    from scarlib.runtime.process import interruption, terminate_as_interrupt
+    from scarlib.process import terminate_as_interrupt
+    from scarlib.stopping import interruption
 
     if signal_policy:
         terminate_as_interrupt()
@@ -66,7 +67,7 @@ def _task_config(config: DictConfig) -> DictConfig:
 
 def _resume_overrides(overrides: list[str], config: DictConfig) -> dict[str, Any]:
     """The keys a resume may change, from the command line; anything else is refused naming the allowed keys."""
-    from scarlib.runtime.trainer import RESUMABLE_KEYS
+    from scarlib.train.trainer import RESUMABLE_KEYS
 
     out: dict[str, Any] = {}
     for override in overrides:
@@ -84,7 +85,7 @@ def _resume_overrides(overrides: list[str], config: DictConfig) -> dict[str, Any
 
 def refuse_existing_run(run_dir: Path) -> None:
     """A ``ValueError`` saying what to do when ``run_dir`` already holds a run."""
-    from scarlib.runtime.rundir import existing_run_markers, restartable
+    from scarlib.runs.rundir import existing_run_markers, restartable
 
     markers = existing_run_markers(run_dir)
     if markers:
@@ -109,10 +110,10 @@ class RunDirectoryGuard(Callback):
 
     def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
         global _OWNERSHIP
-        from scarlib.runtime.checkpoint import CheckpointError, run_directory_of
-        from scarlib.runtime.config import validate_config
-        from scarlib.runtime.rundir import Ownership, RunDirectoryError, RunLock, restartable
-        from scarlib.runtime.trainer import command_line
+        from scarlib.config.build import validate_config
+        from scarlib.runs.checkpoint import CheckpointError, run_directory_of
+        from scarlib.runs.rundir import Ownership, RunDirectoryError, RunLock, restartable
+        from scarlib.train.trainer import command_line
 
         try:
             if config.resume:
@@ -163,10 +164,10 @@ class RunDirectoryGuard(Callback):
 @hydra.main(version_base=None, config_path="pkg://scarlib.conf", config_name="config")
 def _train(cfg: DictConfig) -> float | None:
     _plain_logging()  # here, once Hydra has composed the config: --help, --cfg and a typo need no torchrl
-    from scarlib.runtime.checkpoint import CheckpointError, StorageError
-    from scarlib.runtime.collector_state import CollectorStateError
-    from scarlib.runtime.rundir import LOCK_NAME, RunDirectoryError, write_failure
-    from scarlib.runtime.trainer import CollectorError, NumericError, RunFinished, Trainer, command_line
+    from scarlib.runs.checkpoint import CheckpointError, StorageError
+    from scarlib.runs.rundir import LOCK_NAME, RunDirectoryError, write_failure
+    from scarlib.train.collector_state import CollectorStateError
+    from scarlib.train.trainer import CollectorError, NumericError, RunFinished, Trainer, command_line
 
     hc = HydraConfig.get()
     run_dir = Path(hc.runtime.output_dir)
@@ -183,8 +184,9 @@ def _train(cfg: DictConfig) -> float | None:
             _OWNERSHIP.remove_created([".hydra", f"{hc.job.name}.log", LOCK_NAME])
         _fail(str(err), code)
 
-    from scarlib.runtime.process import configure_cpu, interruption
-    from scarlib.runtime.rundir import restartable
+    from scarlib.process import configure_cpu
+    from scarlib.runs.rundir import restartable
+    from scarlib.stopping import interruption
 
     try:
         if cfg.resume and restartable(Path(str(cfg.resume))):
@@ -259,7 +261,7 @@ def _command(config_name: str, run: Any, setup: Any = None) -> int:
     is allowed), Hydra's own for a malformed override or an unknown key. ``setup(cfg)`` (an entry point's
     process-wide settings) runs once the options are checked, before ``run``.
     """
-    from scarlib.runtime.schema import check_domains, check_required
+    from scarlib.config.schema import check_domains, check_required
 
     code = 0
 
@@ -298,7 +300,7 @@ def _argv(argv: list[str] | None, prog: str) -> Iterator[None]:
 def evaluate_main(argv: list[str] | None = None, setup: Any = None) -> int:
     """``scarlib-eval run_dir=PATH [key=value ...]`` (``--help`` lists the options); returns the exit code
     (``setup``: see _command)."""
-    from scarlib.runtime.eval_cli import run
+    from scarlib.commands.eval import run
 
     with _argv(argv, "scarlib-eval"):
         return _command("eval", run, setup)
@@ -306,7 +308,7 @@ def evaluate_main(argv: list[str] | None = None, setup: Any = None) -> int:
 
 def report_main(argv: list[str] | None = None) -> int:
     """``scarlib-report path=PATH [out=PATH]``; returns the exit code."""
-    from scarlib.report.cli import run
+    from scarlib.commands.report import run
 
     with _argv(argv, "scarlib-report"):
         return _command("report", run)
@@ -314,7 +316,7 @@ def report_main(argv: list[str] | None = None) -> int:
 
 def evaluate() -> None:
     """Console entry point of ``scarlib-eval``."""
-    from scarlib.runtime.process import configure_cpu
+    from scarlib.process import configure_cpu
 
     def setup(cfg: DictConfig) -> None:  # once the options are checked: --help and a refused option need no torch
         _plain_logging()
@@ -332,7 +334,7 @@ def bench_main(argv: list[str] | None = None, setup: Any = None) -> int:
     """``scarlib-bench [aggregate|env|train] [key=value ...]``; returns the exit code (``setup``: see _command)."""
 
     def run(cfg: DictConfig) -> int:  # imported once the options are checked: --help needs no torch
-        from scarlib.runtime.bench import run as bench
+        from scarlib.commands.bench import run as bench
 
         return bench(cfg)
 
@@ -345,7 +347,7 @@ def bench_main(argv: list[str] | None = None, setup: Any = None) -> int:
 
 def bench() -> None:
     """Console entry point of ``scarlib-bench``; the thread count is process-wide, so it is set here."""
-    from scarlib.runtime.process import configure_cpu
+    from scarlib.process import configure_cpu
 
     # the aggregate and env benchmarks have no stop points: SIGTERM keeps its default action
     _interruptible(lambda: bench_main(setup=lambda cfg: configure_cpu(cfg.threads)), signal_policy=False)

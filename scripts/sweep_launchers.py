@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from scarlib.runtime.loopback_ray import BIN, LoopbackRayCluster
+from scarlib.train.loopback_ray import BIN, LoopbackRayCluster
 
 LAUNCHERS = {
     "basic": [],

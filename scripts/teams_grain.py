@@ -17,9 +17,9 @@ import json
 import numpy as np
 import torch
 
-from scarlib.runtime.config import build_env
-from scarlib.runtime.eval_run import load_run
-from scarlib.runtime.evaluation import baseline_rollouts, finals, heuristic_of, rollout, series_to_numpy
+from scarlib.config.build import build_env
+from scarlib.evaluate.rollout import baseline_rollouts, finals, heuristic_of, rollout, series_to_numpy
+from scarlib.evaluate.run import load_run
 
 METRICS = ("n_teams", "leader_distance_mean", "team_size_std", "leader_churn")
 

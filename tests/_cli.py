@@ -40,7 +40,7 @@ TINY_NO_RECORDING = [*TINY, "trainer.record_eval=false"]
 def task_config(task: str):
     """The default config of ``task=<task>``, composed once per task and test session (composition dominates
     the run time of the environment tests); read it, never change it."""
-    from scarlib.runtime.config import compose_config
+    from scarlib.config.build import compose_config
 
     return compose_config([f"task={task}"])
 
@@ -48,14 +48,14 @@ def task_config(task: str):
 def make_task(task: str, **overrides):
     """The task ``task=<task>`` as its YAML configures it, with ``overrides`` (task constructors take every value
     they need: the config holds them)."""
-    from scarlib.runtime.config import build_task
+    from scarlib.config.build import build_task
 
     return build_task(task_config(task).task, **overrides)
 
 
 def tiny_config(*overrides: str, record_eval: bool = True):
     """The composed config of ``experiment=tiny`` (quiet, one thread) with ``overrides`` on top."""
-    from scarlib.runtime.config import compose_config
+    from scarlib.config.build import compose_config
 
     return compose_config([*(TINY if record_eval else TINY_NO_RECORDING), *overrides])
 

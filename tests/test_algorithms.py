@@ -13,9 +13,9 @@ from tensordict import TensorDict
 from torch.nn import functional as F  # noqa: N812
 
 from scarlib.algorithms.base import ACTION, AGENTS, OBS, EnvInfo
-from scarlib.runtime.config import build_algorithm, build_env
-from scarlib.runtime.trainer import Trainer
+from scarlib.config.build import build_algorithm, build_env
 from scarlib.tasks.flocking import Flocking
+from scarlib.train.trainer import Trainer
 
 #: Fewer optimizer steps per iteration for the replay-based algorithms (the default 50 is for real runs).
 FEW_UPDATES = {"dqn": ["algorithm.updates_per_iteration=10"], "vdn": ["algorithm.updates_per_iteration=10"]}
@@ -274,7 +274,7 @@ def test_gradient_step_clips_then_steps(clip_mode, max_value, expected):
 
 def test_every_optimizer_name_the_schema_allows_is_built():
     from scarlib.algorithms.base import OPTIMIZERS
-    from scarlib.runtime.schema import OPTIMIZER_NAMES
+    from scarlib.config.schema import OPTIMIZER_NAMES
 
     assert set(OPTIMIZERS) == set(OPTIMIZER_NAMES)
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from scarlib.cli import bench_main
-from scarlib.runtime import bench
+from scarlib.commands import bench
 
 
 @pytest.fixture
@@ -15,7 +15,7 @@ def no_work(monkeypatch) -> list[str]:
     calls: list[str] = []
     monkeypatch.setattr(bench, "bench_gradient", lambda **kw: calls.append("aggregate") or {})
     monkeypatch.setattr(bench, "bench_env", lambda *a, **kw: calls.append("env") or {})
-    import scarlib.runtime.process as cpu
+    import scarlib.process as cpu
 
     monkeypatch.setattr(cpu, "configure_cpu", lambda *a: None)  # leave this process's threads alone
     return calls
@@ -69,7 +69,7 @@ def test_the_mappo_preset_computes_benchmarls_loss():
     import importlib.util
     from pathlib import Path
 
-    from scarlib.runtime.config import build_algorithm, build_env, compose_config
+    from scarlib.config.build import build_algorithm, build_env, compose_config
 
     script = Path(__file__).parents[1] / "scripts" / "versus_benchmarl.py"
     spec = importlib.util.spec_from_file_location("versus_benchmarl", script)

@@ -12,10 +12,10 @@ import time
 from pathlib import Path
 
 import pytest
+from _cli import TINY, run_cli, tiny_config
 
-from scarlib.runtime.config import validate_config
-from scarlib.runtime.trainer import Trainer
-from tests._cli import TINY, run_cli, tiny_config
+from scarlib.config.build import validate_config
+from scarlib.train.trainer import Trainer
 
 WORKERS = [
     "trainer.collector_workers=2",
@@ -85,7 +85,7 @@ def local_ray_cluster(monkeypatch):
     process group); yields its address, with the cluster's environment set for the commands the test runs."""
     if importlib.util.find_spec("ray") is None:
         pytest.skip("ray not installed (pip install 'scarlib[distributed]')")
-    from scarlib.runtime.loopback_ray import LoopbackRayCluster
+    from scarlib.train.loopback_ray import LoopbackRayCluster
 
     tmp = Path(tempfile.mkdtemp(prefix="sr"))  # short: Ray's unix socket paths must stay under ~107 characters
     cluster = LoopbackRayCluster(tmp, num_cpus=2)

@@ -8,7 +8,7 @@ import functools
 import pytest
 
 import scarlib
-from scarlib.runtime.config import build_env, compose_config
+from scarlib.config.build import build_env, compose_config
 
 TASKS = ["flocking", "leader"]
 BAD_VALUES = [
@@ -145,7 +145,7 @@ def test_a_training_value_is_written_once_in_yaml():
 
     from omegaconf import MISSING, OmegaConf
 
-    from scarlib.runtime import schema
+    from scarlib.config import schema
 
     structural = {"_target_", "name", "gossip", "trainer", "resume"}
     commands = {schema.EvalConfig, schema.ReportConfig, schema.BenchConfig}

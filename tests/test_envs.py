@@ -13,7 +13,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 import scarlib
-from scarlib.runtime.config import build_env, compose_config
+from scarlib.config.build import build_env, compose_config
 
 K = 5
 

@@ -7,14 +7,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _cli import make_task
 
 from scarlib.cli import evaluate_main as main
+from scarlib.config.build import compose_config
+from scarlib.evaluate.run import EvalError, evaluate_run
 from scarlib.logging.mcap_recorder import read_recording
-from scarlib.runtime.checkpoint import CheckpointError
-from scarlib.runtime.config import compose_config
-from scarlib.runtime.eval_run import EvalError, evaluate_run
-from scarlib.runtime.trainer import Trainer
-from tests._cli import make_task
+from scarlib.runs.checkpoint import CheckpointError
+from scarlib.train.trainer import Trainer
 
 FAST = ["experiment=tiny", "logger=[csv]", "progress=false", "algorithm.updates_per_iteration=2", "threads=1"]
 METRICS = ("nn_dist_mean", "nn_dist_min", "min_pair_distance", "collision_fraction")

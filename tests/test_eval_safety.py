@@ -13,12 +13,12 @@ import pytest
 import torch
 
 from scarlib.cli import evaluate_main as main
+from scarlib.config.build import compose_config
+from scarlib.evaluate import run as eval_run
+from scarlib.evaluate.run import EvalError, evaluate_run
 from scarlib.logging.mcap_recorder import read_recording
-from scarlib.runtime import eval_run
-from scarlib.runtime.config import compose_config
-from scarlib.runtime.eval_run import EvalError, evaluate_run
-from scarlib.runtime.trainer import Trainer
 from scarlib.tasks.flocking import Flocking
+from scarlib.train.trainer import Trainer
 
 FAST = ["experiment=tiny", "logger=[csv]", "progress=false", "algorithm.updates_per_iteration=2", "threads=1"]
 

@@ -13,8 +13,9 @@ import pytest
 import torch
 from _cli import tiny_config
 
-from scarlib.runtime.config import build_algorithm, build_env, compose_config
-from scarlib.runtime.export import (
+from scarlib.config.build import build_algorithm, build_env, compose_config
+from scarlib.config.schema import ACTIVATION_NAMES
+from scarlib.runs.export import (
     ACTIVATION_FUNCTIONS,
     METADATA_FILE,
     POLICY_FILE,
@@ -24,7 +25,6 @@ from scarlib.runtime.export import (
     export_policy,
     load_policy,
 )
-from scarlib.runtime.schema import ACTIVATION_NAMES
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "python-api.md"
 
@@ -192,7 +192,7 @@ print("ok", sorted(cases))
     ("algorithm", "mode"), [("dqn", "ctde"), ("dqn", "dtde"), ("ppo", "ctde"), ("dqn-dueling", "ctde")]
 )
 def test_trained_policy_reproduced_with_torch_only(tmp_path, algorithm, mode):
-    from scarlib.runtime.trainer import Trainer
+    from scarlib.train.trainer import Trainer
 
     run_dir = tmp_path / "run"
     algorithm, dueling = algorithm.removesuffix("-dueling"), algorithm.endswith("-dueling")

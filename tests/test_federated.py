@@ -12,8 +12,8 @@ import torch
 from _cli import tiny_config
 
 from scarlib.aggregate import knn
-from scarlib.runtime.federated import consensus_distance, gossip_once
-from scarlib.runtime.trainer import Trainer
+from scarlib.train.federated import consensus_distance, gossip_once
+from scarlib.train.trainer import Trainer
 
 
 def metropolis_matrix(topology, n: int) -> np.ndarray:

@@ -20,7 +20,11 @@ assert _spec and _spec.loader
 lock = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(lock)
 SELF, STACK = lock.SELF, lock.STACK
-read_lock, requirement_closure, pyproject_requirements = lock.read_lock, lock.requirement_closure, lock.pyproject_requirements
+read_lock, requirement_closure, pyproject_requirements = (
+    lock.read_lock,
+    lock.requirement_closure,
+    lock.pyproject_requirements,
+)
 
 
 def test_lock_pins_every_installed_distribution_that_pyproject_requires():

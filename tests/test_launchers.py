@@ -64,7 +64,7 @@ def _composed_launcher(preset: str) -> str:
     below its ``# @package`` line."""
     from omegaconf import OmegaConf
 
-    from scarlib.runtime.config import compose_config
+    from scarlib.config.build import compose_config
 
     return OmegaConf.to_yaml(compose_config([f"hydra/launcher={preset}"], return_hydra_config=True).hydra.launcher)
 

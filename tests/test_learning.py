@@ -8,9 +8,9 @@ from __future__ import annotations
 import pytest
 from _cli import QUIET
 
-from scarlib.runtime.config import build_env, compose_config
-from scarlib.runtime.evaluation import RandomPolicy, rollout
-from scarlib.runtime.trainer import Trainer
+from scarlib.config.build import build_env, compose_config
+from scarlib.evaluate.rollout import RandomPolicy, rollout
+from scarlib.train.trainer import Trainer
 
 SMALL = [
     "task.n_agents=10",

@@ -13,6 +13,7 @@ import pytest
 from scarlib.logging import sinks as sinks_module
 from scarlib.logging.sinks import (
     BACKENDS,
+    LOGGER_NAMES,
     LoggerUnavailable,
     MetricSink,
     check_loggers,
@@ -20,7 +21,6 @@ from scarlib.logging.sinks import (
     log_recording,
     make_sinks,
 )
-from scarlib.runtime.schema import LOGGER_NAMES
 
 COLUMNS = ["iteration", "frames", "reward_mean", "loss_qvalue", "eval_nn_dist_mean"]
 ROWS = [

@@ -16,8 +16,9 @@ from hydra.utils import get_class, get_method
 from omegaconf import DictConfig
 
 import scarlib
-from scarlib.envs import SwarmEnv, make_observation, make_task
-from scarlib.runtime.schema import register_configs
+from scarlib import make_observation, make_task
+from scarlib.config.schema import register_configs
+from scarlib.envs import SwarmEnv
 
 
 def yaml_options(group: str) -> list[str]:

@@ -10,8 +10,8 @@ from pettingzoo import ParallelEnv
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 import scarlib
+from scarlib.config.build import build_env
 from scarlib.envs.pettingzoo_env import SwarmParallelEnv
-from scarlib.runtime.config import build_env
 
 
 def fast_penv(task: str, seed: int = 0, **task_overrides):

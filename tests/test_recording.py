@@ -258,7 +258,8 @@ CHILD = textwrap.dedent(
     from scarlib.logging.mcap_recorder import McapRecorder
 
     path, chunk_size = sys.argv[1], int(sys.argv[2])
-    from scarlib.runtime.process import stop_point, terminate_as_interrupt
+    from scarlib.process import terminate_as_interrupt
+    from scarlib.stopping import stop_point
 
     if sys.argv[5] == "policy":  # as the console entry points do
         terminate_as_interrupt()

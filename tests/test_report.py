@@ -13,9 +13,9 @@ import pytest
 from omegaconf import OmegaConf
 
 from scarlib.cli import report_main as main
-from scarlib.runtime.config import compose_config
-from scarlib.runtime.eval_run import evaluate_run
-from scarlib.runtime.trainer import Trainer
+from scarlib.config.build import compose_config
+from scarlib.evaluate.run import evaluate_run
+from scarlib.train.trainer import Trainer
 
 FAST = ["experiment=tiny", "logger=[csv]", "progress=false", "algorithm.updates_per_iteration=2", "threads=1"]
 LRS = ("0.001", "0.0005")

@@ -18,9 +18,9 @@ import pytest
 from test_report_stats import _fake_run, marl_eval_layout_problems
 
 from scarlib.cli import report_main as main
+from scarlib.config.build import compose_config
 from scarlib.report.safety import DEFAULT_READ_LIMIT, READ_LIMITS, SLUG_MAX, UnsafePath, slug
 from scarlib.report.write import build_report
-from scarlib.runtime.config import compose_config
 
 FINAL = {"reward_mean": -1.0, "collision_fraction": 0.0}
 HOSTILE = "x/../../../../PWNED_mean"

@@ -33,12 +33,12 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
+from scarlib.config.build import compose_config
 from scarlib.report import stats
 from scarlib.report.aggregate import group_runs
 from scarlib.report.collect import collect
 from scarlib.report.marl_eval import to_marl_eval
 from scarlib.report.write import build_report
-from scarlib.runtime.config import compose_config
 
 #: the statistics tests need rliable; the marl-eval layout tests do not
 _RLIABLE, _WHY = stats.available()

@@ -19,15 +19,15 @@ import pytest
 import torch
 from _cli import TINY, assert_clean_error, run_cli, tiny_config
 
-from scarlib.runtime.checkpoint import (
+from scarlib.runs.checkpoint import (
     CheckpointError,
     StorageError,
     load_checkpoint,
     run_directory_of,
     save_checkpoint,
 )
-from scarlib.runtime.rundir import RunDirectoryError, RunLock
-from scarlib.runtime.trainer import NumericError, RunFinished, Trainer
+from scarlib.runs.rundir import RunDirectoryError, RunLock
+from scarlib.train.trainer import NumericError, RunFinished, Trainer
 
 
 def snapshot(root: Path) -> dict[str, bytes | None]:
@@ -185,7 +185,7 @@ def test_a_second_writer_is_refused_naming_the_holder(tmp_path, finished_run):
     run = copy_run(finished_run, tmp_path / "run")
     before = snapshot(run)
     code = (
-        "import time; from pathlib import Path; from scarlib.runtime.rundir import RunLock; "
+        "import time; from pathlib import Path; from scarlib.runs.rundir import RunLock; "
         f"RunLock(Path({str(run)!r}), 'scarlib-train resume=elsewhere').acquire(); print('held', flush=True); "
         "time.sleep(60)"
     )
@@ -205,7 +205,7 @@ def test_a_second_writer_is_refused_naming_the_holder(tmp_path, finished_run):
 
 def test_a_killed_holder_does_not_leave_the_lock_stuck(tmp_path):
     code = (
-        "import sys, time; from pathlib import Path; from scarlib.runtime.rundir import RunLock; "
+        "import sys, time; from pathlib import Path; from scarlib.runs.rundir import RunLock; "
         f"RunLock(Path({str(tmp_path)!r}), 'holder').acquire(); print('held', flush=True); time.sleep(60)"
     )
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
@@ -377,7 +377,7 @@ def test_one_failed_job_does_not_abort_the_sweep(tmp_path):
 
 # -- TorchRL internals behind one adapter ------------------------------------------------------------
 def test_collector_adapter_fails_loudly_when_torchrl_moves_its_state():
-    from scarlib.runtime.collector_state import CollectorStateError, pending_observation
+    from scarlib.train.collector_state import CollectorStateError, pending_observation
 
     class MovedCollector:
         pass
@@ -387,7 +387,7 @@ def test_collector_adapter_fails_loudly_when_torchrl_moves_its_state():
 
 
 def test_threads_above_the_cores_warns():
-    from scarlib.runtime.process import configure_cpu
+    from scarlib.process import configure_cpu
 
     n = torch.get_num_threads()
     try:

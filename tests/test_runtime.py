@@ -16,9 +16,9 @@ import pytest
 import torch
 from _cli import BIN, TINY, assert_clean_error, default_signals, run_cli
 
-from scarlib.runtime.checkpoint import CheckpointError, load_checkpoint
-from scarlib.runtime.config import compose_config
-from scarlib.runtime.trainer import Trainer
+from scarlib.config.build import compose_config
+from scarlib.runs.checkpoint import CheckpointError, load_checkpoint
+from scarlib.train.trainer import Trainer
 
 
 def _train(tmp: Path, overrides: list[str]) -> dict:
@@ -218,7 +218,7 @@ def test_cli_validation_error_leaves_no_run_directory(tmp_path):
 
 def test_numeric_guard_stops_with_message(tmp_path, tiny_overrides, monkeypatch):
     from scarlib.algorithms.dqn import DQN
-    from scarlib.runtime.trainer import NumericError
+    from scarlib.train.trainer import NumericError
 
     calls = {"n": 0}
     original = DQN.update
@@ -264,10 +264,10 @@ def test_recorded_command_regenerates_identical_metrics(tmp_path, uninterrupted)
 def test_training_eval_recording_matches_the_env(tmp_path, tiny_overrides):
     from mcap.reader import make_reader
 
+    from scarlib.config.build import build_env
+    from scarlib.evaluate.rollout import rollout
     from scarlib.logging import read_recording
     from scarlib.logging.mcap_reader import message_class
-    from scarlib.runtime.config import build_env
-    from scarlib.runtime.evaluation import rollout
 
     cfg = compose_config(tiny_overrides)
     trainer = Trainer(cfg, tmp_path)
@@ -307,7 +307,7 @@ def test_training_eval_recording_matches_the_env(tmp_path, tiny_overrides):
 
 def test_matmul_flop_counter_counts_forward_and_backward_products():
     """2·M·N·K per product: a linear layer's forward, then its input and weight gradients; vmap'd bmm too."""
-    from scarlib.runtime.bench import MatmulFlopCounter
+    from scarlib.commands.bench import MatmulFlopCounter
 
     m, k, n = 5, 3, 4
     x = torch.randn(m, k, requires_grad=True)
@@ -326,7 +326,7 @@ def test_matmul_flop_counter_counts_forward_and_backward_products():
 def test_matmul_peak_is_the_best_of_its_timings(monkeypatch):
     """A slow moment on a shared host must not lower the peak (and so raise every fraction of it): of three
     timed windows of 2 products of 64^3, the fastest one sets the rate."""
-    import scarlib.runtime.bench as bench
+    import scarlib.commands.bench as bench
 
     # start/end of each window: 2 s, 1 s, 4 s; then a clock that keeps going for any other caller
     window_s = itertools.chain([0.0, 2.0, 10.0, 11.0, 20.0, 24.0], itertools.count(100.0))
@@ -336,7 +336,7 @@ def test_matmul_peak_is_the_best_of_its_timings(monkeypatch):
 
 def test_bench_train_counts_the_update_flops_of_an_iteration():
     """Double DQN, MLP 10-64-64-8: per sample 3 forwards (online, online on next, target) and one backward."""
-    from scarlib.runtime.bench import bench_train
+    from scarlib.commands.bench import bench_train
 
     forward = 2 * (10 * 64 + 64 * 64 + 64 * 8)
     backward = forward + 2 * (64 * 64 + 64 * 8)  # every weight gradient; input gradients past the first layer
@@ -361,7 +361,7 @@ def test_bench_train_counts_the_update_flops_of_an_iteration():
 
 
 def test_trainer_callbacks_run_in_order_and_keep_their_state(tmp_path, tiny_overrides):
-    from scarlib.runtime.trainer import TrainerCallback
+    from scarlib.train.trainer import TrainerCallback
 
     class Recorder(TrainerCallback):
         columns = ("seen",)

@@ -11,6 +11,7 @@ import math
 import networkx as nx
 import pytest
 import torch
+from _cli import make_task
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 import scarlib
@@ -18,7 +19,6 @@ from scarlib.aggregate import AggregateEngine
 from scarlib.envs.task import WorldState
 from scarlib.tasks.coverage import coverage_observation
 from scarlib.tasks.teams import teams_observation
-from tests._cli import make_task
 
 
 # -- references ------------------------------------------------------------------------------------------------

@@ -9,12 +9,12 @@ import math
 
 import pytest
 import torch
+from _cli import make_task, task_config
 
 from scarlib.aggregate import knn
 from scarlib.aggregate.lib import distance_to
 from scarlib.envs.task import WorldState
 from scarlib.tasks.leader import LinkedFollowTheLeader
-from tests._cli import make_task, task_config
 
 DELTA = 0.2
 K = 5
@@ -463,7 +463,7 @@ def test_crowding_observation_points_away_from_neighbours_closer_than_delta():
 
 @pytest.mark.parametrize("preset", ["leader_ctde_dqn", "leader_ctde_ppo"])
 def test_leader_presets_weight_the_distance_so_collisions_dominate(preset):
-    from scarlib.runtime.config import build_env, compose_config
+    from scarlib.config.build import build_env, compose_config
 
     cfg = compose_config([f"experiment={preset}"])
     assert cfg.algorithm.name == preset.split("_")[-1]

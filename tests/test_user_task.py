@@ -9,9 +9,9 @@ import sys
 
 import pytest
 import torch
+from _cli import BIN
 
-from scarlib.runtime.config import build_env, compose_config, validate_config
-from tests._cli import BIN
+from scarlib.config.build import build_env, compose_config, validate_config
 
 SPREAD = '''
 import torch

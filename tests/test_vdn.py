@@ -10,7 +10,7 @@ from torch.nn import functional as F  # noqa: N812
 
 from scarlib.algorithms.base import ACTION, AGENTS, OBS
 from scarlib.algorithms.vdn import NEIGHBOURS, mutual_neighbours, neighbourhood_sum
-from scarlib.runtime.config import build_algorithm, build_env, compose_config, validate_config
+from scarlib.config.build import build_algorithm, build_env, compose_config, validate_config
 
 
 def test_mutual_neighbours_by_hand():

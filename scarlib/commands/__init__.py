@@ -1,3 +1,3 @@
 """Hydra configs of ``scarlib-eval``, ``scarlib-report`` and ``scarlib-bench`` (YAML over the schemas in
-:mod:`scarlib.runtime.schema`), kept apart from training's config groups so that their keys (``task``, ``mode``,
+:mod:`scarlib.config.schema`), kept apart from training's config groups so that their keys (``task``, ``mode``,
 ...) are plain options, not group choices."""

@@ -1,4 +1,4 @@
-# scarlib-bench: a Hydra app over scarlib.runtime.bench.
+# scarlib-bench: a Hydra app over scarlib.commands.bench.
 defaults:
   - schema_bench
   - command
@@ -16,7 +16,7 @@ hydra:
         train      end-to-end training (collect + update; no evaluation): agent-steps/s, the collect/train split,
                    the updates' matmul GFLOP/s against this machine's fp32 matmul peak (iterations >= 2)
     footer: |
-      Options (schema scarlib.runtime.schema.BenchConfig):
+      Options (schema scarlib.config.schema.BenchConfig):
         what              aggregate, env or train (also accepted as the first argument)
         task              env, train: a task config (flocking, leader, ...)
         n_agents          env, train: agents; aggregate: devices per environment

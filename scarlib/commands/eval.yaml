@@ -1,4 +1,4 @@
-# scarlib-eval: a Hydra app over scarlib.runtime.eval_run.evaluate_run (nothing is written but eval/ and
+# scarlib-eval: a Hydra app over scarlib.evaluate.run.evaluate_run (nothing is written but eval/ and
 # recordings/eval_n*.mcap in the run directory).
 defaults:
   - schema_eval
@@ -15,7 +15,7 @@ hydra:
       over many seeds, beside the task's baselines (random, stand_still, heuristic). run_dir may also be a sweep
       directory: each run under it is evaluated. Writes <run>/eval/eval.json, per-N plots and recordings.
     footer: |
-      Options (schema scarlib.runtime.schema.EvalConfig):
+      Options (schema scarlib.config.schema.EvalConfig):
         run_dir     a run directory (holding checkpoints/last.pt) or a sweep directory of runs   (required)
         n_agents    N or [N,...]; null: [50,100,200] for a shared (ctde) policy, the run's own N for dtde
         seeds       layouts per N (>= 1)          steps     steps per episode (>= 1)

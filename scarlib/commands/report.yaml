@@ -15,7 +15,7 @@ hydra:
       95% t-interval and, with rliable, IQM with stratified-bootstrap CIs, probability of improvement and
       performance profiles. Failed and unfinished runs are listed apart.
     footer: |
-      Options (schema scarlib.runtime.schema.ReportConfig):
+      Options (schema scarlib.config.schema.ReportConfig):
         path   a run directory, a Hydra multirun directory, or a directory of runs   (required)
         out    where to write the report (default: path)
       Example: scarlib-report path=outputs/multirun/2026-12-14/10-00-00

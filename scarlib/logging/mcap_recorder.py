@@ -11,7 +11,7 @@ Metadata ``"scarlib"`` (run config, seed, ...), ``"scarlib.recording"`` (delta, 
 
 Crash safety: chunks close at step boundaries and go to the OS at once: a killed run's file reads back to its
 last chunk. A step's point cloud is written last, so an exception that interrupts ``add_step`` (Ctrl-C; SIGTERM
-under the command-line entry points' signal policy, :func:`scarlib.runtime.process.terminate_as_interrupt`) leaves
+under the command-line entry points' signal policy, :func:`scarlib.process.terminate_as_interrupt`) leaves
 no partial step: the reader keys steps on it. ``with`` and ``close()`` in a ``finally`` then end the file as
 incomplete; recorders still open at interpreter exit are closed so by an atexit hook, registered while any is
 open. The recorder installs no signal handlers (a process-wide policy belongs to the entry points).

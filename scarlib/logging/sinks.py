@@ -25,8 +25,6 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from scarlib.runtime.schema import LOGGER_NAMES
-
 #: logger name → (the module it needs, the scarlib extra that installs it; None: a core dependency).
 BACKENDS: dict[str, tuple[str | None, str | None]] = {
     "csv": (None, None),
@@ -375,7 +373,8 @@ class MLflowSink(MetricSink):
             mlflow.end_run()
 
 
-SINKS = LOGGER_NAMES  # the schema owns the allowed names; BACKENDS says what each needs
+LOGGER_NAMES = ("csv", "tensorboard", "wandb", "mlflow")  #: the ``logger`` names; BACKENDS says what each needs
+SINKS = LOGGER_NAMES
 
 
 def make_sinks(

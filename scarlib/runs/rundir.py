@@ -69,7 +69,7 @@ def write_failure(run_dir: Path, error: BaseException, iteration: int, kept: str
 
         write_failure(Path("outputs/runs/x"), err, iteration=12, kept="iter_000010.pt is kept", command=cmd)
     """
-    from scarlib.runtime.checkpoint import write_atomically
+    from scarlib.runs.checkpoint import write_atomically
 
     record = {
         "status": "failed",

@@ -25,7 +25,7 @@ def _carrier(collector: Collector) -> TensorDictBase:
 
         raise CollectorStateError(
             f"torchrl {torchrl.__version__}: {type(collector).__name__} has no TensorDict '{_CARRIER}' (found "
-            f"{type(carrier).__name__}); scarlib's resume adapter (scarlib/runtime/collector_state.py) needs "
+            f"{type(carrier).__name__}); scarlib's resume adapter (scarlib/train/collector_state.py) needs "
             "updating for this TorchRL version"
         )
     return carrier

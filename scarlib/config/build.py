@@ -13,7 +13,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from scarlib.runtime.schema import check_domains, check_required, register_configs
+from scarlib.config.schema import check_domains, check_required, register_configs
 
 CONFIG_MODULE = "scarlib.conf"
 
@@ -224,6 +224,6 @@ def validate_config(cfg: DictConfig) -> None:
             f"mode={cfg.mode.name} gossips between the trainer's own environments, which do not step when "
             f"trainer.collector_workers={t.collector_workers} collect; allowed with it: trainer.collector_workers=1"
         )
-    from scarlib.runtime.budget import check_memory
+    from scarlib.config.budget import check_memory
 
     check_memory(cfg)  # before any allocation

@@ -25,8 +25,10 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import ExplorationType
 
 from scarlib.algorithms.base import NumericError
+from scarlib.config.build import build_algorithm, build_env, validate_config
+from scarlib.evaluate.rollout import final_metrics, recorded, rollout
 from scarlib.logging.sinks import CSVSink, log_recording, make_sinks
-from scarlib.runtime.checkpoint import (
+from scarlib.runs.checkpoint import (
     CheckpointError,
     StorageError,
     load_checkpoint,
@@ -36,13 +38,11 @@ from scarlib.runtime.checkpoint import (
     storage_error,
     write_atomically,
 )
-from scarlib.runtime.collection import RayCollection, build_collector, seed_everything
-from scarlib.runtime.collector_state import CollectorStateError, pending_observation, restore_pending_observation
-from scarlib.runtime.config import build_algorithm, build_env, validate_config
-from scarlib.runtime.evaluation import final_metrics, recorded, rollout
-from scarlib.runtime.export import export_policy
-from scarlib.runtime.process import stop_point, stops_deferred
-from scarlib.runtime.rundir import RunLock, command_line, write_failure
+from scarlib.runs.export import export_policy
+from scarlib.runs.rundir import RunLock, command_line, write_failure
+from scarlib.stopping import stop_point, stops_deferred
+from scarlib.train.collection import RayCollection, build_collector, seed_everything
+from scarlib.train.collector_state import CollectorStateError, pending_observation, restore_pending_observation
 
 if TYPE_CHECKING:
     from scarlib.logging.live import LiveView
@@ -109,11 +109,11 @@ class RunFinished(RuntimeError):
 
 
 def versions() -> dict[str, str]:
+    from importlib.metadata import version
+
     import hydra
     import tensordict
     import torchrl
-
-    from scarlib import __version__
 
     return {
         "python": platform.python_version(),
@@ -121,7 +121,7 @@ def versions() -> dict[str, str]:
         "torchrl": torchrl.__version__,
         "tensordict": tensordict.__version__,
         "hydra": hydra.__version__,
-        "scarlib": __version__,
+        "scarlib": version("scarlib"),
     }
 
 
@@ -392,7 +392,7 @@ class Trainer:
     def run(self, resume: str | Path | None = None) -> dict[str, Any]:
         """Train to ``trainer.iterations`` (continuing from a checkpoint when resuming); return the summary.
 
-        One writer per run directory: a second process is refused (:class:`~scarlib.runtime.rundir.
+        One writer per run directory: a second process is refused (:class:`~scarlib.runs.rundir.
         RunDirectoryError`) before anything is written. A resumed run that is already finished raises
         :class:`RunFinished` and changes nothing. A failure writes ``failure.json`` and keeps earlier files.
         """

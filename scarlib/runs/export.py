@@ -27,7 +27,7 @@ Files written next to each other (the run directory, at the end of a run):
 
 Example::
 
-    from scarlib.runtime.export import export_policy
+    from scarlib.runs.export import export_policy
     path = export_policy(trainer.algorithm, trainer.n_agents, trainer.run_dir)   # run_dir/policy.pt2
 
     import torch                                  # elsewhere: torch only

@@ -24,7 +24,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import step_mdp
 
-from scarlib.runtime.process import stop_point, stops_deferred
+from scarlib.stopping import stop_point, stops_deferred
 
 
 class EvalError(ValueError):

@@ -5,137 +5,28 @@ training schema has no defaults but the class it configures; the commands' schem
 YAML files only Hydra's settings).
 
 A typo (``algorithm.lrr=1``) or a wrong type fails at load with Hydra's own message naming the key. Each field's
-value domain (range or closed choice) is declared here with :func:`ranged` / :func:`one_of`, and
-:func:`check_domains` enforces them before any work starts, naming the key and what is allowed.
+value domain (range or closed choice) is declared with :mod:`scarlib.fields` (:func:`~scarlib.fields.ranged`,
+:func:`~scarlib.fields.one_of`), and :func:`~scarlib.fields.check_domains` enforces them before any work starts.
+The schemas live here, not beside their classes, so that ``--help`` and a refused option answer without importing
+torch (the task and algorithm modules do).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import math
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
+from omegaconf import MISSING, OmegaConf
 
-INF = math.inf
-#: torch, numpy and Python all accept seeds in this range.
-MAX_SEED = 2**63 - 1
+from scarlib.fields import INF, MAX_SEED, check_domains, check_required, one_of, positive, ranged
+from scarlib.logging.sinks import LOGGER_NAMES
 
-
-@dataclass(frozen=True)
-class Domain:
-    """The allowed values of one field: a closed choice, or a numeric range (``None`` passes where typed
-    optional; a list is checked element by element)."""
-
-    low: float = -INF
-    high: float = INF
-    low_open: bool = False
-    high_open: bool = False
-    choices: tuple[str, ...] | None = None
-
-    def describe(self) -> str:
-        if self.choices is not None:
-            return f"allowed values: {list(self.choices)}"
-        lo = "(" if self.low_open or math.isinf(self.low) else "["
-        hi = ")" if self.high_open or math.isinf(self.high) else "]"
-        return f"allowed range: {lo}{_num(self.low)}, {_num(self.high)}{hi}"
-
-    def admits(self, value: Any) -> bool:
-        if self.choices is not None:
-            return value in self.choices
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            return False
-        if isinstance(value, float) and not math.isfinite(value):
-            return False
-        above = value > self.low if self.low_open else value >= self.low
-        below = value < self.high if self.high_open else value <= self.high
-        return above and below
-
-
-def _num(x: float) -> str:
-    if math.isinf(x):
-        return "-inf" if x < 0 else "inf"
-    return str(int(x)) if float(x).is_integer() and abs(x) < 1e15 else repr(x)
-
-
-def ranged(
-    default: Any = MISSING,
-    low: float = -INF,
-    high: float = INF,
-    *,
-    low_open: bool = False,
-    high_open: bool = False,
-    factory: Any = None,
-) -> Any:
-    """A dataclass field with a numeric domain, e.g. ``gamma: float = ranged(0.9, 0, 1)``."""
-    meta = {"domain": Domain(low, high, low_open, high_open)}
-    if factory is not None:
-        return field(default_factory=factory, metadata=meta)
-    return field(default=default, metadata=meta)
-
-
-def positive(default: Any = MISSING) -> Any:
-    """A field that must be > 0 (and finite)."""
-    return ranged(default, 0, INF, low_open=True)
-
-
-def one_of(default: Any, *choices: str, factory: Any = None) -> Any:
-    """A dataclass field with a closed set of values, e.g. ``optimizer: str = one_of("adam", "adam", "sgd")``."""
-    meta = {"domain": Domain(choices=tuple(choices))}
-    if factory is not None:
-        return field(default_factory=factory, metadata=meta)
-    return field(default=default, metadata=meta)
-
-
-def _violations(node: DictConfig, prefix: str) -> Iterator[str]:
-    schema = OmegaConf.get_type(node)
-    fields = {f.name: f for f in dataclasses.fields(schema)} if dataclasses.is_dataclass(schema) else {}
-    for key in node:
-        name = f"{prefix}{key!s}"
-        if OmegaConf.is_missing(node, key):  # no value yet: check_required names it
-            continue
-        value = node[key]
-        if isinstance(value, DictConfig):
-            yield from _violations(value, f"{name}.")
-            continue
-        spec = fields.get(str(key))
-        domain = spec.metadata.get("domain") if spec is not None else None
-        if domain is None or value is None:
-            continue
-        values = list(value) if isinstance(value, ListConfig) else [value]
-        for v in values:
-            if not domain.admits(v):
-                shown = list(value) if isinstance(value, ListConfig) else value
-                yield f"{name}={shown!r} is not valid; {domain.describe()}"
-                break
-
-
-def check_required(cfg: DictConfig, hint: str) -> None:
-    """Raise ``ValueError`` naming every key of ``cfg`` left without a value (``???``), then ``hint``."""
-    missing = sorted(OmegaConf.missing_keys(cfg))
-    if missing:
-        raise ValueError(f"{', '.join(missing)}: no value set; {hint}")
-
-
-def check_domains(cfg: DictConfig) -> None:
-    """Raise ``ValueError`` naming the first key whose value lies outside its schema's domain.
-
-    Example::
-
-        check_domains(compose_config(["algorithm.gamma=1.5"]))
-        # ValueError: algorithm.gamma=1.5 is not valid; allowed range: [0, 1]
-    """
-    for message in _violations(cfg, ""):
-        raise ValueError(message)
-
+__all__ = ["SCHEMAS", "register_configs", "check_domains", "check_required"]
 
 #: Closed choices; the modules that map these names to classes test that they agree.
 OPTIMIZER_NAMES = ("adam", "rmsprop", "sgd")
 ACTIVATION_NAMES = ("relu", "tanh", "elu", "gelu", "silu", "leaky_relu")
-LOGGER_NAMES = ("csv", "tensorboard", "wandb", "mlflow")
 
 
 # -- task ----------------------------------------------------------------------------------------
@@ -201,7 +92,7 @@ class ModeConfig:
 
 @dataclass
 class GossipConfig:
-    _target_: str = "scarlib.runtime.federated.Gossip"
+    _target_: str = "scarlib.train.federated.Gossip"
     every: int = ranged(MISSING, 0)  # training iterations between exchanges; 0 never gossips (= dtde)
     mixing: float = ranged(MISSING, 0, 1, low_open=True)  # step toward the neighbours' Metropolis average
     k: int | None = ranged(MISSING, 1)  # gossip graph's k (symmetrised k-NN of env 0); None: the task's k
@@ -296,7 +187,7 @@ class TrainerConfig:
     # this process. With more, runs stay reproducible run to run but differ from a one-worker run, and a resume
     # restarts the workers' episodes (see the README).
     collector_workers: int = ranged(MISSING, 1)
-    # where more than one worker runs (scarlib.runtime.collection): multiprocessing (one process each, this
+    # where more than one worker runs (scarlib.train.collection): multiprocessing (one process each, this
     # machine) or ray (one Ray actor each, on the cluster at ray_address; ray also runs a single worker)
     collector_backend: str = one_of(MISSING, "multiprocessing", "ray")
     ray_address: str | None = MISSING  # collector_backend=ray: HOST:PORT or auto; null: a Ray started for the run
@@ -324,7 +215,7 @@ class Config:
 #: ``algorithm=schema_dqn`` is not a choice): a group's YAML extends one with ``- /schema_dqn@_here_``.
 SCHEMAS: dict[str, type] = {}
 #: Open schemas: their keys are typed and checked, and a user's task or observation may add keys of its own, which
-#: :func:`scarlib.runtime.config.check_constructor_keys` checks against the target's constructor before any work.
+#: :func:`scarlib.config.build.check_constructor_keys` checks against the target's constructor before any work.
 OPEN_SCHEMAS = ("schema_task", "schema_observation")
 
 

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, cast
 
 import torch
 
-from scarlib.runtime.trainer import TrainerCallback
+from scarlib.train.trainer import TrainerCallback
 
 if TYPE_CHECKING:
     from scarlib.algorithms.base import Algorithm
@@ -95,7 +95,7 @@ def bench_env(
     """Random-action agent-steps/s of ``SwarmEnv.step`` (world + knn + observation program + reward)."""
     from torchrl.envs.utils import step_mdp
 
-    from scarlib import make_env
+    from scarlib.config.registry import make_env
 
     try:
         env = make_env(task, num_envs=num_envs, n_agents=n_agents, seed=seed)
@@ -138,8 +138,8 @@ def bench_train(
     extra: Sequence[str] = (),
 ) -> dict[str, Any]:
     """End-to-end training agent-steps/s with the collect/train split (no evaluation, no logging)."""
-    from scarlib.runtime.config import compose_config
-    from scarlib.runtime.trainer import Trainer
+    from scarlib.config.build import compose_config
+    from scarlib.train.trainer import Trainer
 
     overrides = [
         f"algorithm={algorithm}",
@@ -342,7 +342,7 @@ def run(cfg: Any) -> int:
 
 def _check_env(task: str, n_agents: int, option: str) -> None:
     """Build the task's env once at ``n_agents`` (one env): a bad task or N fails before any timing."""
-    from scarlib import make_env
+    from scarlib.config.registry import make_env
 
     try:
         make_env(task, num_envs=1, n_agents=n_agents)

@@ -7,7 +7,7 @@ Note that the layouts of one N are drawn for the whole batch at once, so seed ``
 
 Baselines (``baselines=true``):
 
-- ``random``: uniformly random actions (``RandomPolicy`` of :mod:`scarlib.runtime.evaluation`).
+- ``random``: uniformly random actions (``RandomPolicy`` of :mod:`scarlib.evaluate.rollout`).
 - ``heuristic``: the task's scripted policy (``Task.heuristic_actions(observation) -> [B, N] long``), when the
   task has one (the method returns None otherwise, and the baseline is left out with a note); its description
   is the first line of the method's docstring.
@@ -44,9 +44,8 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from scarlib.runtime.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
-from scarlib.runtime.config import build_algorithm, build_env
-from scarlib.runtime.evaluation import (
+from scarlib.config.build import build_algorithm, build_env
+from scarlib.evaluate.rollout import (
     EvalError,
     baseline_rollouts,
     finals,
@@ -55,6 +54,7 @@ from scarlib.runtime.evaluation import (
     rollout,
     series_to_numpy,
 )
+from scarlib.runs.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
 
 DEFAULT_N = (50, 100, 200)
 
@@ -143,11 +143,11 @@ def _list_text(values: Any) -> str:
 def validate_args(n_agents: Any = None, device: Any = "cpu", **options: Any) -> None:
     """Raise :class:`EvalError` (one line: the key, what it got, the allowed values) for the first bad argument.
 
-    ``options`` (seeds, steps, ...) are checked against :class:`~scarlib.runtime.schema.EvalConfig`'s types and
+    ``options`` (seeds, steps, ...) are checked against :class:`~scarlib.config.schema.EvalConfig`'s types and
     domains, as on the command line. Task- and mode-dependent checks of ``n_agents`` (``N > k``, a dtde policy's
     own N) come after the run is loaded, still before any work (:func:`check_n_agents`).
     """
-    from scarlib.runtime.schema import EvalConfig, check_domains
+    from scarlib.config.schema import EvalConfig, check_domains
 
     schema = OmegaConf.structured(EvalConfig)
     for key, value in options.items():
@@ -227,7 +227,7 @@ def check_n_agents(cfg, algorithm, n_agents: Sequence[int], device: str = "cpu")
 def _run_lock(run_dir: Path, command: str):
     """The run directory's writer lock when the runtime offers one (a no-op context otherwise)."""
     try:
-        from scarlib.runtime.rundir import RunLock
+        from scarlib.runs.rundir import RunLock
     except ImportError:  # pragma: no cover - older runtime without run-directory locks
         import contextlib
 

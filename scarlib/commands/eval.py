@@ -1,5 +1,5 @@
 """The body of ``scarlib-eval`` (a Hydra app, :func:`scarlib.cli.evaluate_main`): one run directory, or every run
-of a sweep directory, through :func:`scarlib.runtime.eval_run.evaluate_run`."""
+of a sweep directory, through :func:`scarlib.evaluate.run.evaluate_run`."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from typing import Any, cast
 
 from omegaconf import DictConfig, OmegaConf
 
-from scarlib.runtime.process import interruption
+from scarlib.stopping import interruption
 
 
 def stale_stages(run_dir: str | Path) -> list[str]:
@@ -32,9 +32,9 @@ def runs_of(path: str | Path) -> list[Path]:
 
 
 def _one(args: dict[str, Any]) -> int:
-    from scarlib.runtime.checkpoint import CheckpointError
-    from scarlib.runtime.eval_run import evaluate_run
-    from scarlib.runtime.rundir import RunDirectoryError
+    from scarlib.evaluate.run import evaluate_run
+    from scarlib.runs.checkpoint import CheckpointError
+    from scarlib.runs.rundir import RunDirectoryError
 
     for name in stale_stages(args["run_dir"]):
         print(
@@ -65,7 +65,7 @@ def _one(args: dict[str, Any]) -> int:
 
 def run(cfg: DictConfig) -> int:
     """Evaluate ``cfg.run_dir`` (or each run of a sweep directory); the exit code is the worst run's."""
-    from scarlib.runtime.eval_run import validate_args
+    from scarlib.evaluate.run import validate_args
 
     args = cast(dict[str, Any], OmegaConf.to_container(cfg, resolve=True))  # a DictConfig gives a dict
     try:

@@ -27,7 +27,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase, ExplorationType
 
-from scarlib.runtime.config import build_env
+from scarlib.config.build import build_env
 
 
 def seed_everything(seed: int) -> None:

@@ -7,7 +7,7 @@ Hydra exactly as ``scarlib-train task=<name>`` does, apply the keyword overrides
 
 Example::
 
-    from scarlib.envs import make_observation, make_task
+    from scarlib import make_observation, make_task
 
     task = make_task("flocking", n_agents=6, delta=0.25)   # cohesion_weight, collision_weight, ...: the YAML's
     obs = make_observation("flocking")
@@ -42,7 +42,7 @@ def option_names(group: str) -> tuple[str, ...]:
 @functools.cache
 def _default_node(group: str, name: str) -> DictConfig:
     """``group=<name>`` as the packaged config composes it (cached: composing takes a fraction of a second)."""
-    from scarlib.runtime.config import compose_config
+    from scarlib.config.build import compose_config
 
     if name not in option_names(group):
         raise ValueError(f"{group}={name!r} is not a built-in {group}; choose one of: {', '.join(option_names(group))}")
@@ -53,8 +53,8 @@ def _default_node(group: str, name: str) -> DictConfig:
 
 def _configured(group: str, name: str, overrides: dict[str, Any]) -> DictConfig:
     """The composed node of ``group=<name>`` with ``overrides`` merged in and checked against its schema."""
-    from scarlib.runtime.config import check_constructor_keys
-    from scarlib.runtime.schema import check_domains
+    from scarlib.config.build import check_constructor_keys
+    from scarlib.config.schema import check_domains
 
     node = _default_node(group, name)
     try:
@@ -81,7 +81,7 @@ def make_task(name: str, **overrides: Any) -> Task:
         task.cohesion_weight                  # 1.0, from conf/task/flocking.yaml
         state = task.spawn(2, torch.Generator().manual_seed(0))
     """
-    from scarlib.runtime.config import build_task
+    from scarlib.config.build import build_task
 
     return build_task(_configured("task", name, overrides))
 
@@ -97,3 +97,57 @@ def make_observation(name: str, **overrides: Any) -> Observation:
     from hydra.utils import instantiate
 
     return instantiate(_configured("observation", name, overrides))
+
+
+def _overrides(task: str, observation: str | None, n_agents: int | None, overrides: dict[str, Any]) -> list[str]:
+    out = [f"task={task}"]
+    if observation is not None:
+        out.append(f"observation={observation}")
+    if n_agents is not None:
+        out.append(f"task.n_agents={n_agents}")
+    out += [f"task.{key}={value}" for key, value in overrides.items()]
+    return out
+
+
+def make_env(
+    task: str = "flocking",
+    observation: str | None = None,
+    num_envs: int = 1,
+    n_agents: int | None = None,
+    seed: int = 0,
+    device: str = "cpu",
+    **overrides: Any,
+):
+    """A batched swarm env (TorchRL ``EnvBase``) from the packaged task/observation configs.
+
+    ``overrides`` set task keys (``delta=0.3``, ``episode_length=50``, ...).
+
+    Example::
+
+        env = make_env("leader", num_envs=8, n_agents=100)
+        td = env.rollout(10)
+    """
+    from scarlib.config.build import build_env, compose_config
+
+    cfg = compose_config(_overrides(task, observation, n_agents, overrides))
+    return build_env(cfg.task, cfg.observation, num_envs=num_envs, seed=seed, device=device)
+
+
+def make_pettingzoo_env(
+    task: str = "flocking",
+    observation: str | None = None,
+    n_agents: int | None = None,
+    seed: int | None = None,
+    **overrides: Any,
+):
+    """The same world as a ``pettingzoo.ParallelEnv`` (one env, agents named ``agent_0`` …).
+
+    Example::
+
+        penv = make_pettingzoo_env("flocking", n_agents=10)
+        obs, infos = penv.reset(seed=0)
+    """
+    from scarlib.envs.pettingzoo_env import SwarmParallelEnv
+
+    env = make_env(task, observation, num_envs=1, n_agents=n_agents, seed=seed or 0, **overrides)
+    return SwarmParallelEnv(env)
