@@ -16,6 +16,7 @@ progress: true
 logger: [csv, tensorboard]   # any of csv, tensorboard, wandb, mlflow
 live: false               # serve the recordings' channels to the Foxglove app while training
 live_port: 8765           # 0: any free port
+live_max_clients: 8       # Foxglove clients at once (subprotocol foxglove.sdk.v1); slow ones are dropped
 trainer:                  # the training budget; experiment presets change it
   iterations: 60
   num_envs: 8

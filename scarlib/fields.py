@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -36,8 +37,11 @@ class Domain:
     low_open: bool = False
     high_open: bool = False
     choices: tuple[str, ...] | None = None
+    identifier: bool = False  # a name that becomes part of a path: letters, digits and _, a letter first
 
     def describe(self) -> str:
+        if self.identifier:
+            return "allowed values: an identifier (letters, digits and _, starting with a letter)"
         if self.choices is not None:
             return f"allowed values: {list(self.choices)}"
         lo = "(" if self.low_open or math.isinf(self.low) else "["
@@ -45,6 +49,8 @@ class Domain:
         return f"allowed range: {lo}{_num(self.low)}, {_num(self.high)}{hi}"
 
     def admits(self, value: Any) -> bool:
+        if self.identifier:
+            return isinstance(value, str) and re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", value) is not None
         if self.choices is not None:
             return value in self.choices
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -76,6 +82,11 @@ def ranged(
     if factory is not None:
         return field(default_factory=factory, metadata=meta)
     return field(default=default, metadata=meta)
+
+
+def identifier(default: Any = MISSING) -> Any:
+    """A name that becomes part of a path (a run directory's name), e.g. ``name: str = identifier("dqn")``."""
+    return field(default=default, metadata={"domain": Domain(identifier=True)})
 
 
 def positive(default: Any = MISSING) -> Any:

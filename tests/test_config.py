@@ -164,3 +164,12 @@ def test_a_training_value_is_written_once_in_yaml():
     assert len(options) > 25
     for overrides in options:
         assert OmegaConf.missing_keys(compose_config(overrides)) == set(), overrides
+
+
+@pytest.mark.parametrize("key", ["algorithm.name", "mode.name", "observation.name", "task.name"])
+@pytest.mark.parametrize("value", ["q/../../../../elsewhere", "a b", ".hidden", "x;rm"])
+def test_a_name_that_becomes_a_path_must_be_an_identifier(key, value):
+    from scarlib.config.build import compose_config, validate_config
+
+    with pytest.raises(ValueError, match=rf"{key}=.* is not valid; allowed values: an identifier"):
+        validate_config(compose_config(["experiment=tiny", f"{key}={value!r}"]))

@@ -22,6 +22,6 @@ hydra:
         baselines   random, stand_still and the task's heuristic beside the policy (true/false)
         record      recordings/eval_n<N>.mcap (true/false)    render   per-N GIF and first/last frames
         env_seed    seed of the layouts' generator (>= 0)     device   cpu, cuda, cuda:<index>
-        live        serve the recordings' channels to the Foxglove app while evaluating; live_port (0: any)
+        live        serve the recordings' channels to the Foxglove app while evaluating; live_port (0: any), live_max_clients
       Example: scarlib-eval run_dir=outputs/runs/RUN n_agents=[50,100,200] seeds=16 steps=100
       --cfg job prints the resolved options; Hydra's own flags: --hydra-help.

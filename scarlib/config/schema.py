@@ -19,7 +19,7 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
-from scarlib.fields import INF, MAX_SEED, check_domains, check_required, one_of, positive, ranged
+from scarlib.fields import INF, MAX_SEED, check_domains, check_required, identifier, one_of, positive, ranged
 from scarlib.logging.sinks import LOGGER_NAMES
 
 __all__ = ["SCHEMAS", "register_configs", "check_domains", "check_required"]
@@ -33,7 +33,7 @@ ACTIVATION_NAMES = ("relu", "tanh", "elu", "gelu", "silu", "leaky_relu")
 @dataclass
 class TaskConfig:
     _target_: str = MISSING
-    name: str = MISSING
+    name: str = identifier(MISSING)
     n_agents: int = ranged(MISSING, 1)
     k: int = ranged(MISSING, 1)
     delta: float = positive()
@@ -47,7 +47,7 @@ class TaskConfig:
 @dataclass
 class FlockingConfig(TaskConfig):
     _target_: str = "scarlib.tasks.flocking.Flocking"
-    name: str = "flocking"
+    name: str = identifier("flocking")
     cohesion_weight: float = ranged(MISSING, 0)
     collision_weight: float = ranged(MISSING, 0)
 
@@ -55,7 +55,7 @@ class FlockingConfig(TaskConfig):
 @dataclass
 class LeaderConfig(TaskConfig):
     _target_: str = "scarlib.tasks.leader.FollowTheLeader"
-    name: str = "leader"
+    name: str = identifier("leader")
     leader_moves: bool = MISSING
     change_every: int = ranged(MISSING, 1)  # h: steps between the moving leader's direction changes
     leader_step_size: float | None = positive()
@@ -69,7 +69,7 @@ class LeaderConfig(TaskConfig):
 @dataclass
 class ObservationConfig:
     _target_: str = "scarlib.envs.observation.Observation"
-    name: str = MISSING
+    name: str = identifier(MISSING)
     program: str = MISSING  # dotted path of the aggregate program
     rounds_per_step: int = ranged(MISSING, 1)
     requires: list[str] = MISSING  # sensors the program reads
@@ -85,7 +85,7 @@ class ModelConfig:
 
 @dataclass
 class ModeConfig:
-    name: str = MISSING
+    name: str = identifier(MISSING)
     share_params: bool = MISSING  # one homogeneous policy (ctde) or one parameter set per agent (dtde)
     gossip: Any = None  # federated modes only: the parameter-gossip callback (GossipConfig)
 
@@ -107,7 +107,7 @@ class FederatedModeConfig(ModeConfig):
 @dataclass
 class AlgorithmConfig:
     _target_: str = MISSING
-    name: str = MISSING
+    name: str = identifier(MISSING)
     lr: float = positive()
     # linear decay of the learning rate from lr to lr_end over this many iterations (0: constant; null lr_end: lr)
     lr_anneal_iterations: int = ranged(MISSING, 0)
@@ -130,7 +130,7 @@ class DQNConfig(AlgorithmConfig):
     """Values in ``conf/algorithm/dqn.yaml``; ``algorithm=dqn_original`` has the original's hyper-parameters."""
 
     _target_: str = "scarlib.algorithms.dqn.DQN"
-    name: str = "dqn"
+    name: str = identifier("dqn")
     buffer_size: int = ranged(MISSING, 1)  # frames
     updates_per_iteration: int = ranged(MISSING, 1)
     loss_function: str = one_of(MISSING, "l1", "l2", "smooth_l1")
@@ -151,7 +151,7 @@ class DQNConfig(AlgorithmConfig):
 @dataclass
 class VDNConfig(DQNConfig):
     _target_: str = "scarlib.algorithms.vdn.VDN"
-    name: str = "vdn"
+    name: str = identifier("vdn")
     double_dqn: bool = MISSING  # QMixerLoss has no double-Q variant
     mixer: str = one_of(MISSING, "team", "neighbourhood")  # team: textbook Σ over all N; neighbourhood: vdn_local
 
@@ -159,7 +159,7 @@ class VDNConfig(DQNConfig):
 @dataclass
 class PPOConfig(AlgorithmConfig):
     _target_: str = "scarlib.algorithms.ppo.PPO"
-    name: str = "ppo"
+    name: str = identifier("ppo")
     lmbda: float = ranged(MISSING, 0, 1)
     clip_epsilon: float = positive()
     entropy_coef: float = ranged(MISSING, 0)
@@ -208,6 +208,7 @@ class Config:
     logger: list[str] = one_of(MISSING, *LOGGER_NAMES)
     live: bool = MISSING  # serve the recording channels to the Foxglove app while the run goes on
     live_port: int = ranged(MISSING, 0, 65535)  # 0: any free port (logged)
+    live_max_clients: int = ranged(MISSING, 1)  # more are refused (HTTP 503); a client that stops reading is dropped
     resume: str | None = None  # a run directory or checkpoint to continue (a command-line setting)
 
 
@@ -235,7 +236,7 @@ class TeamsConfig(TaskConfig):
     """``task=teams``: leaders by S (grain), partitions by G, every step (scarlib.tasks.teams)."""
 
     _target_: str = "scarlib.tasks.teams.Teams"
-    name: str = "teams"
+    name: str = identifier("teams")
     grain: float = positive()  # g: shortest-path distance between leaders is >= g
     structure_rounds: int = ranged(MISSING, 1)  # structure-program rounds per env step
     spawn_rounds: int = ranged(MISSING, 1)  # structure-program rounds at spawn
@@ -248,7 +249,7 @@ class CoverageConfig(TaskConfig):
     """``task=coverage``: spread around a base, stay linked to it; the linked count by G, C (scarlib.tasks.coverage)."""
 
     _target_: str = "scarlib.tasks.coverage.Coverage"
-    name: str = "coverage"
+    name: str = identifier("coverage")
     spawn_half_side: float = positive()
     comm_range: float = positive()  # r: devices within r are linked
     max_hops: int = ranged(MISSING, 1)  # routes to the base longer than this count as cut off
@@ -274,6 +275,7 @@ class EvalConfig:
     device: str = "cpu"
     live: bool = False  # serve the recordings' channels to the Foxglove app while evaluating
     live_port: int = ranged(8765, 0, 65535)  # 0: any free port
+    live_max_clients: int = ranged(8, 1)  # more are refused (HTTP 503)
 
 
 @dataclass

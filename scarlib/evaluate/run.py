@@ -248,6 +248,7 @@ def evaluate_run(
     write: bool = True,
     live: bool = False,
     live_port: int = 8765,
+    live_max_clients: int = 8,
 ) -> dict[str, Any]:
     """Evaluate the run's greedy policy; write ``eval/eval.json`` + plots (and recordings) when ``write``.
 
@@ -298,7 +299,7 @@ def evaluate_run(
         if live:
             from scarlib.logging.live import LiveView
 
-            view = stack.enter_context(LiveView(live_port, delta=float(cfg.task.delta)))
+            view = stack.enter_context(LiveView(live_port, delta=float(cfg.task.delta), max_clients=live_max_clients))
             print(f"live view: in the Foxglove app, Open connection -> {view.url}", file=sys.stderr)
 
         def run(stage: Path | None) -> dict[str, Any]:

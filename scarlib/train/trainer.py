@@ -469,7 +469,9 @@ class Trainer:
         if self.cfg.get("live"):
             from scarlib.logging.live import LiveView
 
-            self.live = LiveView(self.cfg.live_port, delta=float(self.env.task.delta))
+            self.live = LiveView(
+                self.cfg.live_port, delta=float(self.env.task.delta), max_clients=self.cfg.live_max_clients
+            )
             log.info("live view: in the Foxglove app, Open connection -> %s", self.live.url)
         try:
             with stops_deferred():
