@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, cast
 
 import torch
 
-from scarlib.train.trainer import TrainerCallback
+from scarlib.train.callbacks import TrainerCallback
 
 if TYPE_CHECKING:
     from scarlib.algorithms.base import Algorithm

@@ -279,7 +279,10 @@ class McapRecorder:
             "links": str(links),
             "expected_steps": "" if expected_steps is None else str(self.expected_steps),
         }
-        self._writer.write_metadata(_reader.RECORDING_INFO_NAME, {**info, _reader.END_RECORD_KEY: "true", _reader.FORMAT_KEY: _reader.FORMAT_VERSION})
+        self._writer.write_metadata(
+            _reader.RECORDING_INFO_NAME,
+            {**info, _reader.END_RECORD_KEY: "true", _reader.FORMAT_KEY: _reader.FORMAT_VERSION},
+        )
         self._writer.flush()  # header + metadata on disk (schemas and channels go with the first chunk)
         with _LOCK:
             _OPEN.add(self)

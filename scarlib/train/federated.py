@@ -27,7 +27,7 @@ from torch import Tensor
 
 from scarlib.aggregate import AggregateEngine, Topology, knn
 from scarlib.aggregate.primitives import nbr, sense, sum_hood
-from scarlib.train.trainer import TrainerCallback
+from scarlib.train.callbacks import TrainerCallback
 
 __all__ = ["Gossip", "gossip_program", "gossip_once", "consensus_distance"]
 

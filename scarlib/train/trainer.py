@@ -27,7 +27,7 @@ from torchrl.envs import ExplorationType
 from scarlib.algorithms.base import NumericError
 from scarlib.config.build import build_algorithm, build_env, validate_config
 from scarlib.evaluate.rollout import final_metrics, recorded, rollout
-from scarlib.logging.sinks import CSVSink, log_recording, make_sinks
+from scarlib.logging.sinks import log_recording, make_sinks
 from scarlib.runs.checkpoint import (
     CheckpointError,
     StorageError,
@@ -41,63 +41,21 @@ from scarlib.runs.checkpoint import (
 from scarlib.runs.export import export_policy
 from scarlib.runs.rundir import RunLock, command_line, write_failure
 from scarlib.stopping import stop_point, stops_deferred
+from scarlib.train.callbacks import TrainerCallback, builtin_callbacks
 from scarlib.train.collection import RayCollection, build_collector, seed_everything
 from scarlib.train.collector_state import CollectorStateError, pending_observation, restore_pending_observation
 
 if TYPE_CHECKING:
     from scarlib.logging.live import LiveView
 
-TIMING_COLUMNS = ["iteration", "wall_s", "collect_s", "train_s", "eval_s", "agent_steps_per_s"]
-
 
 log = logging.getLogger("scarlib.train")
 
 __all__ = ["Trainer", "TrainerCallback", "NumericError", "CollectorError", "RunFinished", "command_line"]
 
+
 #: Settings a resume may change (they do not change what the run computes up to its checkpoint).
 RESUMABLE_KEYS = ("trainer.iterations", "progress")
-
-
-class TrainerCallback:
-    """A hook into the training loop; override what you need. ``columns`` are the metrics it adds to each row.
-
-    Order within an iteration: ``on_update_start`` → the training phase (the algorithm's ``process``, ``update``
-    and ``end_iteration``: what ``train_s`` times) → ``on_update_end`` →
-    ``on_iteration_end`` (may add ``columns`` to the row) → evaluation, ``on_evaluation`` → sinks and
-    ``timings.csv`` written → ``on_iteration_logged``. A callback with state returns it from ``state_dict`` (saved
-    in checkpoints under its class name, restored on resume).
-
-    Example::
-
-        class PrintReward(TrainerCallback):
-            def on_iteration_logged(self, trainer, row, timing):
-                print(trainer.iteration, row["reward_mean"], timing["train_s"])
-
-        Trainer(cfg, run_dir, callbacks=[PrintReward()]).run()
-    """
-
-    columns: tuple[str, ...] = ()
-
-    def on_update_start(self, trainer: Trainer) -> None:
-        """Before the training phase of an iteration (the algorithm's ``process`` of the batch, then its updates)."""
-
-    def on_update_end(self, trainer: Trainer) -> None:
-        """After the training phase of an iteration (the optimizer steps and ``end_iteration``)."""
-
-    def on_iteration_end(self, trainer: Trainer, row: dict[str, Any]) -> None:
-        """After the update, before the iteration's evaluation; may add its ``columns`` to ``row``."""
-
-    def on_evaluation(self, trainer: Trainer, metrics: dict[str, float]) -> None:
-        """After a periodic evaluation, with its metrics."""
-
-    def on_iteration_logged(self, trainer: Trainer, row: dict[str, Any], timing: dict[str, float]) -> None:
-        """After the iteration's row and timings were written."""
-
-    def state_dict(self) -> dict[str, Any]:
-        return {}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        pass
 
 
 class CollectorError(RuntimeError):
@@ -169,7 +127,7 @@ class Trainer:
         self.eval_steps = t.eval_steps or self.env.task.episode_length
         self.n_agents = self.env.n_agents
         self.components = list(self.env.task.reward_components)
-        self.callbacks: list[TrainerCallback] = list(callbacks or [])
+        self.callbacks: list[TrainerCallback] = [*builtin_callbacks(cfg), *(callbacks or [])]
         if cfg.mode.get("gossip") is not None:  # a federated mode brings its parameter gossip
             from hydra.utils import instantiate
 
@@ -191,6 +149,7 @@ class Trainer:
         self.last_checkpoint: Path | None = None
         self._resume_state: dict[str, Any] | None = None
         self._restart = False  # Trainer.restart: the metrics files start again
+        self.resume_after: int | None = None  # the iteration whose rows the metrics files keep (None: a new run)
         self.live: LiveView | None = None  # a LiveView while run() serves evaluations to the Foxglove app (live=true)
 
     @classmethod
@@ -331,6 +290,7 @@ class Trainer:
         huge ``lr`` gives finite but enormous weights) is reported as a :class:`NumericError`."""
         batches = iter(collector)
         while True:
+            tick = time.perf_counter()
             try:
                 batch = next(batches)
             except StopIteration:
@@ -343,7 +303,7 @@ class Trainer:
             except Exception as err:  # Ray's ActorDiedError and kin
                 self._raise_if_worker_died(collector, err)
                 raise
-            yield batch
+            yield batch, time.perf_counter() - tick
 
     def _raise_if_worker_died(self, collector: Any, err: Exception) -> None:
         """A collection in workers that fails: a worker process or Ray actor died or raised (one line, the run's
@@ -451,137 +411,122 @@ class Trainer:
             self.run_dir,
         )
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        resume_after = start if state else (0 if self._restart else None)
-        if resume_after is not None and (self.run_dir / "failure.json").exists():  # the stop it continues from
+        self.resume_after = start if state else (0 if self._restart else None)
+        if self.resume_after is not None and (self.run_dir / "failure.json").exists():  # the stop it continues from
             os.replace(self.run_dir / "failure.json", self.run_dir / "failure.resumed.json")
-        sinks = make_sinks(
-            self.cfg.logger,
-            self.run_dir,
-            self.columns,
-            resume_after=resume_after,
-            config=cast(dict[str, Any], OmegaConf.to_container(self.cfg, resolve=True)),
-        )
-        timings = CSVSink(self.run_dir / "timings.csv", TIMING_COLUMNS, resume_after=resume_after)
-        from scarlib.logging.progress import Progress
-
-        progress = Progress(t.iterations, desc="train", enabled=self.cfg.progress)
-        progress.update(start)
-        if self.cfg.get("live"):
-            from scarlib.logging.live import LiveView
-
-            self.live = LiveView(
-                self.cfg.live_port, delta=float(self.env.task.delta), max_clients=self.cfg.live_max_clients
-            )
-            log.info("live view: in the Foxglove app, Open connection -> %s", self.live.url)
+        config = cast(dict[str, Any], OmegaConf.to_container(self.cfg, resolve=True))
+        self.sinks = make_sinks(self.cfg.logger, self.run_dir, self.columns, self.resume_after, config=config)
+        started: list[TrainerCallback] = []
         try:
+            for cb in self.callbacks:
+                cb.on_train_start(self, start)
+                started.append(cb)
             with stops_deferred():
-                self._loop(collector, sinks, timings, progress)
+                for batch, collect_s in self._batches(collector):
+                    self._iteration(batch, collect_s, collector)
         finally:
-            progress.close()
             collector.shutdown()
-            if self.live is not None:
-                self.live.close()
-                self.live = None
-            for sink in [*sinks, timings]:
+            for cb in reversed(started):
+                cb.on_train_end(self)
+            for sink in self.sinks:
                 sink.close()
         return self._finish()
 
-    def _loop(self, collector: Any, sinks: list, timings: CSVSink, progress: Any) -> None:
-        """collect → update → log → evaluate → checkpoint, to ``trainer.iterations``."""
+    def _iteration(self, batch: Any, collect_s: float, collector: Any) -> None:
+        """One iteration: update on the batch → log → evaluate → checkpoint."""
+        stop_point()  # a pending SIGTERM / Ctrl-C: the iteration is not counted, the last checkpoint stays
+        self.iteration += 1
+        self.frames += batch.numel()
+        t0 = time.perf_counter()
+        losses = self._update(batch, collector)
+        train_s = time.perf_counter() - t0
+        collector.update_policy_weights_()
+        row = self._row(batch, losses)
+        t1 = time.perf_counter()
+        self._evaluate_if_due(row)
+        eval_s = time.perf_counter() - t1 if self._eval_due() else 0.0
+        self._check_finite(row, self.iteration)
+        wall = collect_s + train_s + eval_s
+        self.wall_s += wall
+        for sink in self.sinks:
+            sink.log(row, step=self.iteration)
+        timing = {
+            "iteration": self.iteration,
+            "wall_s": wall,
+            "collect_s": collect_s,
+            "train_s": train_s,
+            "eval_s": eval_s,
+            "agent_steps_per_s": batch.numel() * self.n_agents / max(1e-9, collect_s + train_s),
+        }
+        for cb in self.callbacks:
+            cb.on_iteration_logged(self, row, timing)
+        self.final = row
         t = self.cfg.trainer
-        agent_steps_per_frame = self.n_agents
-        tick = time.perf_counter()
-        for batch in self._batches(collector):
-            stop_point()  # a pending SIGTERM / Ctrl-C: the iteration is not counted, the last checkpoint stays
-            collect_s = time.perf_counter() - tick
-            self.iteration += 1
-            self.frames += batch.numel()
-            t0 = time.perf_counter()
-            for cb in self.callbacks:
-                cb.on_update_start(self)
-            self.algorithm.process(batch)
-            try:
-                losses = self.algorithm.update()
-            except NumericError as err:
-                raise NumericError(f"{err} (iteration {self.iteration}); the run stopped and {self.kept()}") from None
-            except (RuntimeError, ValueError) as err:
-                self._raise_if_non_finite(collector, err, "the update")
-                raise
-            self.algorithm.end_iteration()
-            for cb in self.callbacks:
-                cb.on_update_end(self)
-            train_s = time.perf_counter() - t0
-            collector.update_policy_weights_()
-            nxt = batch.get("next")
-            row: dict[str, Any] = {
-                "iteration": self.iteration,
-                "frames": self.frames,
-                "agent_steps": self.frames * agent_steps_per_frame,
-                "reward_mean": float(nxt.get(("agents", "reward")).mean()),
-            }
-            for c in self.components:
-                row[f"{c}_mean"] = float(nxt.get(("agents", "info", c)).mean())
-            row.update(losses)
-            row.update(self.algorithm.diagnostics())
-            for cb in self.callbacks:
-                cb.on_iteration_end(self, row)
-            eval_s = 0.0
-            if t.eval_every and (self.iteration % t.eval_every == 0 or self.iteration == t.iterations):
-                t1 = time.perf_counter()
-                self.last_eval = self.evaluate()
-                if t.record_eval:
-                    log_recording(
-                        sinks, self.run_dir / "recordings" / f"eval_iter{self.iteration:06d}.mcap", self.iteration
-                    )
-                row.update(self.last_eval)
-                for cb in self.callbacks:
-                    cb.on_evaluation(self, self.last_eval)
-                log.info(
-                    "iteration %d: %s", self.iteration, " ".join(f"{k}={v:.4g}" for k, v in self.last_eval.items())
-                )
-                eval_s = time.perf_counter() - t1
-            self._check_finite(row, self.iteration)
-            wall = collect_s + train_s + eval_s
-            self.wall_s += wall
-            for sink in sinks:
-                sink.log(row, step=self.iteration)
-            agent_steps = batch.numel() * agent_steps_per_frame
-            timing = {
-                "iteration": self.iteration,
-                "wall_s": wall,
-                "collect_s": collect_s,
-                "train_s": train_s,
-                "eval_s": eval_s,
-                "agent_steps_per_s": agent_steps / max(1e-9, collect_s + train_s),
-            }
-            timings.log(timing, step=self.iteration)
-            for cb in self.callbacks:
-                cb.on_iteration_logged(self, row, timing)
-            self.final = row
-            progress.update(
-                1,
-                reward=f"{row['reward_mean']:.3f}",
-                fps=f"{batch.numel() * agent_steps_per_frame / max(1e-9, wall):.0f}",
+        if (t.checkpoint_every and self.iteration % t.checkpoint_every == 0) or self.iteration == t.iterations:
+            self.last_checkpoint = save_checkpoint(
+                self.state_dict(collector), self.run_dir / "checkpoints", self.iteration, keep=t.keep_checkpoints
             )
-            if (t.checkpoint_every and self.iteration % t.checkpoint_every == 0) or self.iteration == t.iterations:
-                self.last_checkpoint = save_checkpoint(
-                    self.state_dict(collector),
-                    self.run_dir / "checkpoints",
-                    self.iteration,
-                    keep=t.keep_checkpoints,
-                )
-            tick = time.perf_counter()
+
+    def _update(self, batch: Any, collector: Any) -> dict[str, float]:
+        """The training phase: the algorithm's ``process``, ``update`` and ``end_iteration``, between the hooks."""
+        for cb in self.callbacks:
+            cb.on_update_start(self)
+        self.algorithm.process(batch)
+        try:
+            losses = self.algorithm.update()
+        except NumericError as err:
+            raise NumericError(f"{err} (iteration {self.iteration}); the run stopped and {self.kept()}") from None
+        except (RuntimeError, ValueError) as err:
+            self._raise_if_non_finite(collector, err, "the update")
+            raise
+        self.algorithm.end_iteration()
+        for cb in self.callbacks:
+            cb.on_update_end(self)
+        return losses
+
+    def _row(self, batch: Any, losses: dict[str, float]) -> dict[str, Any]:
+        """The iteration's metrics row: counters, the batch's rewards, losses, diagnostics, callbacks' columns."""
+        nxt = batch.get("next")
+        row: dict[str, Any] = {
+            "iteration": self.iteration,
+            "frames": self.frames,
+            "agent_steps": self.frames * self.n_agents,
+            "reward_mean": float(nxt.get(("agents", "reward")).mean()),
+        }
+        for c in self.components:
+            row[f"{c}_mean"] = float(nxt.get(("agents", "info", c)).mean())
+        row.update(losses)
+        row.update(self.algorithm.diagnostics())
+        for cb in self.callbacks:
+            cb.on_iteration_end(self, row)
+        return row
+
+    def _eval_due(self) -> bool:
+        t = self.cfg.trainer
+        return bool(t.eval_every) and (self.iteration % t.eval_every == 0 or self.iteration == t.iterations)
+
+    def _evaluate_if_due(self, row: dict[str, Any]) -> None:
+        """The periodic evaluation (and its recording, rendered for the sinks that take media) into ``row``."""
+        if not self._eval_due():
+            return
+        self.last_eval = self.evaluate()
+        if self.cfg.trainer.record_eval:
+            recording = self.run_dir / "recordings" / f"eval_iter{self.iteration:06d}.mcap"
+            log_recording(self.sinks, recording, self.iteration)
+        row.update(self.last_eval)
+        for cb in self.callbacks:
+            cb.on_evaluation(self, self.last_eval)
+        log.info("iteration %d: %s", self.iteration, " ".join(f"{k}={v:.4g}" for k, v in self.last_eval.items()))
 
     def _finish(self) -> dict[str, Any]:
         """policy.pt2 and summary.json of a run that reached ``trainer.iterations``."""
-        agent_steps_per_frame = self.n_agents
         export_policy(self.algorithm, self.n_agents, self.run_dir)  # policy.pt2: usable without scarlib
         summary = {
             "status": "finished",
             "iteration": self.iteration,
             "seed": self.cfg.seed,
             "frames": self.frames,
-            "agent_steps": self.frames * agent_steps_per_frame,
+            "agent_steps": self.frames * self.n_agents,
             "wall_s": self.wall_s,
             "final": self.final,
             "eval": self.last_eval,
