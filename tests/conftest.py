@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 from _cli import TINY
@@ -15,3 +17,19 @@ torch.set_num_threads(1)
 def tiny_overrides() -> list[str]:
     """``experiment=tiny``, quiet and on one thread: a fresh list per test (tests extend it)."""
     return list(TINY)
+
+
+#: Skips that stand for a broken dev install when CI runs the suite (every extra is installed there).
+MISSING_EXTRA = ("not installed", "could not import", "does not import")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """In CI, a test skipped because an extra is missing fails instead: a broken install must not read as skips."""
+    outcome = yield
+    report = outcome.get_result()
+    if os.environ.get("CI") and report.skipped and isinstance(report.longrepr, tuple):
+        reason = str(report.longrepr[2])
+        if any(m in reason.lower() for m in MISSING_EXTRA):
+            report.outcome = "failed"
+            report.longrepr = f"skipped in CI, where every extra is installed: {reason}"

@@ -11,17 +11,19 @@ import torch
 
 import scarlib.aggregate
 
+#: Internal modules with no public API of their own, hence no examples.
+WITHOUT_EXAMPLES = {"scarlib.aggregate.kdtree"}
 #: The package and each of its modules (a new module's examples are run without being listed here).
-MODULES = [
-    "scarlib.aggregate",
-    *(f"scarlib.aggregate.{m.name}" for m in pkgutil.iter_modules(scarlib.aggregate.__path__)),
-]
+ALL = ["scarlib.aggregate", *(f"scarlib.aggregate.{m.name}" for m in pkgutil.iter_modules(scarlib.aggregate.__path__))]
+MODULES = [m for m in ALL if m not in WITHOUT_EXAMPLES]
 
 
-def test_the_package_has_examples():
-    finder = doctest.DocTestFinder()
-    counts = {name: sum(len(t.examples) for t in finder.find(importlib.import_module(name))) for name in MODULES}
-    assert counts["scarlib.aggregate"] > 0 and counts["scarlib.aggregate.primitives"] > 0, counts
+def _examples(name: str) -> int:
+    return sum(len(t.examples) for t in doctest.DocTestFinder().find(importlib.import_module(name)))
+
+
+def test_every_module_but_the_internal_ones_has_examples():
+    assert {name for name in ALL if _examples(name) == 0} == WITHOUT_EXAMPLES
 
 
 @pytest.mark.parametrize("name", MODULES)
@@ -32,4 +34,5 @@ def test_docstring_examples(name):
     torch.manual_seed(0)
     for test in doctest.DocTestFinder().find(module):  # the objects defined in this module, not its imports
         runner.run(test, out=report.append)
+    assert runner.tries > 0, f"{name} has no examples"
     assert runner.failures == 0, "".join(report)
