@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import os
+import sys
+from pathlib import Path
 
 import pytest
 import torch
-from _cli import TINY
+
+sys.path.insert(0, str(Path(__file__).parent))  # _cli, the command helpers, for the tests in every room
+from _cli import TINY  # noqa: E402
 
 # The tests' tensors are small: one intra-op thread is faster than two that synchronise on every op (the fast tier
 # took 106 s on 2 idle cores with the default, against ~80 s on one). Subprocess tests pass threads=1 themselves.

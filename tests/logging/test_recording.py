@@ -26,7 +26,7 @@ except ImportError:  # pragma: no cover
     jsonschema = None
 from scarlib.logging.mcap_recorder import METRICS_SCHEMA, McapRecorder, read_recording, recording_summary
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 B, N, T, DT = 2, 7, 12, 0.1
 OFFICIAL = {"foxglove.PointCloud": PointCloud.get_schema().data, "foxglove.SceneUpdate": SceneUpdate.get_schema().data}
 

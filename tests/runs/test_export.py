@@ -26,7 +26,7 @@ from scarlib.runs.export import (
     load_policy,
 )
 
-DOCS = Path(__file__).resolve().parents[1] / "docs" / "python-api.md"
+DOCS = Path(__file__).resolve().parents[2] / "docs" / "python-api.md"
 
 
 def _plain_rebuild_snippet() -> str:

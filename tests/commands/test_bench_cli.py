@@ -71,7 +71,7 @@ def test_the_mappo_preset_computes_benchmarls_loss():
 
     from scarlib.config.build import build_algorithm, build_env, compose_config
 
-    script = Path(__file__).parents[1] / "scripts" / "versus_benchmarl.py"
+    script = Path(__file__).parents[2] / "scripts" / "versus_benchmarl.py"
     spec = importlib.util.spec_from_file_location("versus_benchmarl", script)
     versus = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(versus)
