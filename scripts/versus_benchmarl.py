@@ -2,12 +2,10 @@
 
 Runs ``scripts/benchmarl_baseline.py`` under BenchMARL's own interpreter (its supported stack: see that
 script's docstring), then ``scarlib-bench train`` at the same batch and update counts, and prints one JSON line
-with both results, scarlib's speed-up end to end and in the training phase, and the fraction of this machine's
-fp32 matmul peak that scarlib's training phase reached::
+with both results and scarlib's speed-up end to end and in the training phase::
 
     python scripts/versus_benchmarl.py --benchmarl-python .benchmarl/bin/python --pair mappo --threads 2
-    python scripts/versus_benchmarl.py --benchmarl-python .benchmarl/bin/python --pair iql --threads 2 \\
-        --scarlib model.linear=fused --scarlib algorithm.optimizer=adam_fused
+    python scripts/versus_benchmarl.py --benchmarl-python .benchmarl/bin/python --pair iql --threads 2
 
 Pairs (BenchMARL's defaults: a batch of 6,000 frames from 50 agents, MLP 256x256):
 
@@ -18,8 +16,7 @@ Pairs (BenchMARL's defaults: a batch of 6,000 frames from 50 agents, MLP 256x256
 - ``iql``: BenchMARL IQL (1,000 optimizer steps of 128 frames) against ``algorithm=dqn`` without double Q-learning
   (IQL's target) with the same 1,000 steps of 128 frames.
 
-``--scarlib KEY=VALUE`` adds scarlib overrides (``model.linear=fused``, ``algorithm.optimizer=adam_fused``,
-``model.activation=tanh`` for BenchMARL's activation). Run it on an idle machine: both sides are timed in the same
+``--scarlib KEY=VALUE`` adds scarlib overrides (e.g. ``model.activation=tanh`` for BenchMARL's activation). Run it on an idle machine: both sides are timed in the same
 invocation, one after the other.
 """
 
@@ -108,7 +105,6 @@ def main() -> None:
                 "scarlib_overrides": overrides,
                 "speedup_end_to_end": ours["agent_steps_per_s"] / theirs["agent_steps_per_s"],
                 "speedup_training": theirs["train_s"] / theirs["iterations"] / (ours["train_s"] / iterations),
-                "scarlib_training_fraction_of_peak": ours["update_gflops"] / ours["peak_matmul_gflops"],
                 "scarlib": ours,
                 "benchmarl": theirs,
             }

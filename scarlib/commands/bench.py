@@ -167,11 +167,7 @@ def bench_train(
             algo_cls.set_update_work(cfg.algorithm, int(cfg.trainer.frames_per_batch), minibatch_size, optimizer_steps)
     except Exception as err:  # noqa: BLE001 - Hydra/OmegaConf composition errors have many types
         raise BenchArgumentError(_config_error(err)) from err
-    counting = iterations > 1  # the FLOPs are counted in the first iteration, which the timing leaves out
-    probe = _TrainProbe(count_flop=counting)
-    # The peak is measured before and after the run and the higher one kept: a machine whose clock drifts
-    # (shared hosts, turbo) is judged against its best, not flattered by a slow moment.
-    peak_before = matmul_gflops() if counting else 0.0
+    probe = _TrainProbe()
     with tempfile.TemporaryDirectory() as tmp:
         try:
             trainer = Trainer(cfg, Path(tmp), command="scarlib-bench train", callbacks=[probe])
@@ -199,101 +195,18 @@ def bench_train(
         "collect_s": collect_s,
         "train_s": train_s,
     }
-    if counting:
-        flop_counter = probe.counter
-        peak = max(peak_before, matmul_gflops())
-        # Roofline: even at the machine's peak matmul rate the updates take flop / peak seconds.
-        ceiling_s = len(body) * flop_counter.flop / (peak * 1e9) + collect_s
-        result.update(
-            update_gflop_per_iteration=flop_counter.flop / 1e9,
-            update_gflops=len(body) * flop_counter.flop / 1e9 / train_s,
-            peak_matmul_gflops=peak,
-            ceiling_agent_steps_per_s=agent_steps / ceiling_s,
-        )
     result["peak_rss_mb"] = peak_rss_mb()
     return result
 
 
 class _TrainProbe(TrainerCallback):
-    """Trainer callback of ``bench_train``: each iteration's timings, and the matmul FLOPs of the first training
-    phase (the span ``train_s`` times: the algorithm's processing of the batch and its optimizer steps), in an
-    iteration the timing leaves out: counting slows the ops it sees. Every iteration processes an equal batch and
-    runs the same number of optimizer steps on equally sized minibatches, so that count is the per-iteration
-    figure."""
+    """Trainer callback of ``bench_train``: each iteration's timings."""
 
-    def __init__(self, count_flop: bool) -> None:
+    def __init__(self) -> None:
         self.timings: list[dict[str, float]] = []
-        self.counter = MatmulFlopCounter()
-        self._count = count_flop
-
-    def on_update_start(self, trainer: Any) -> None:
-        if self._count:
-            self.counter.__enter__()
-
-    def on_update_end(self, trainer: Any) -> None:
-        if self._count:
-            self.counter.__exit__(None, None, None)
-            self._count = False
 
     def on_iteration_logged(self, trainer: Any, row: dict[str, Any], timing: dict[str, float]) -> None:
         self.timings.append(dict(timing))
-
-
-class MatmulFlopCounter:
-    """Counts the FLOPs (2·M·N·K) of every matrix product run inside it, forward and backward, from torch's profiler.
-
-    Under ``vmap`` a product is recorded twice, per example and batched: only the innermost one counts. (torch's
-    FlopCounterMode tracks modules by comparing them, which TensorDict modules refuse.)
-
-    Example::
-
-        with MatmulFlopCounter() as c:
-            torch.randn(4, 3) @ torch.randn(3, 2)
-        assert c.flop == 2 * 4 * 2 * 3
-    """
-
-    def __init__(self) -> None:
-        self.flop = 0.0
-        self._profile = torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], with_flops=True)
-
-    def __enter__(self) -> MatmulFlopCounter:
-        self._profile.__enter__()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._profile.__exit__(*exc)
-        events = self._profile.events() or []
-        self.flop = float(sum(e.flops for e in events if e.name in MATMULS and not _calls_matmul(e)))
-
-
-#: The profiler's names of the matrix products it gives FLOPs for.
-MATMULS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
-
-
-def _calls_matmul(event: Any) -> bool:
-    return any(child.name in MATMULS or _calls_matmul(child) for child in event.cpu_children)
-
-
-def matmul_gflops(size: int = 2048, repeats: int = 5, trials: int = 3) -> float:
-    """This machine's fp32 matmul rate (GFLOP/s) at the current thread count: the roofline for updates.
-
-    The best of ``trials`` timings of ``repeats`` products each: on a shared host one slow moment would
-    otherwise lower the peak and flatter every fraction of it (a first timing in a fresh process read 126
-    GFLOP/s where the next ones read 178-184).
-
-    Example::
-
-        matmul_gflops(size=512, repeats=2, trials=1)   # a quick, rough figure
-    """
-    a, b = torch.randn(size, size), torch.randn(size, size)
-    out = a @ b  # warm-up (thread pool, caches)
-    best = 0.0
-    for _ in range(trials):
-        start = time.perf_counter()
-        for _ in range(repeats):
-            torch.mm(a, b, out=out)
-        best = max(best, 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9)
-    return best
 
 
 def _print(result: dict[str, Any], as_json: bool) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import itertools
 import json
 import re
 import signal
@@ -305,63 +304,21 @@ def test_training_eval_recording_matches_the_env(tmp_path, tiny_overrides):
     assert rec.metadata["seed"] == "0" and "n_agents: 8" in rec.metadata["config"]
 
 
-def test_matmul_flop_counter_counts_forward_and_backward_products():
-    """2·M·N·K per product: a linear layer's forward, then its input and weight gradients; vmap'd bmm too."""
-    from scarlib.commands.bench import MatmulFlopCounter
-
-    m, k, n = 5, 3, 4
-    x = torch.randn(m, k, requires_grad=True)
-    layer = torch.nn.Linear(k, n)
-    with MatmulFlopCounter() as counter:
-        layer(x).sum().backward()
-    assert counter.flop == 3 * (2 * m * k * n)  # forward, dX, dW
-    with MatmulFlopCounter() as counter:
-        torch.vmap(lambda w, v: v @ w)(torch.randn(6, k, n), torch.randn(6, m, k))
-    assert counter.flop == 6 * 2 * m * k * n
-    with MatmulFlopCounter() as counter:
-        torch.randn(m, k) + 1.0  # not a matrix product
-    assert counter.flop == 0
-
-
-def test_matmul_peak_is_the_best_of_its_timings(monkeypatch):
-    """A slow moment on a shared host must not lower the peak (and so raise every fraction of it): of three
-    timed windows of 2 products of 64^3, the fastest one sets the rate."""
-    import scarlib.commands.bench as bench
-
-    # start/end of each window: 2 s, 1 s, 4 s; then a clock that keeps going for any other caller
-    window_s = itertools.chain([0.0, 2.0, 10.0, 11.0, 20.0, 24.0], itertools.count(100.0))
-    monkeypatch.setattr(bench.time, "perf_counter", lambda: next(window_s))
-    assert bench.matmul_gflops(size=64, repeats=2, trials=3) == pytest.approx(2 * 64**3 * 2 / 1.0 / 1e9)
-
-
-def test_bench_train_counts_the_update_flops_of_an_iteration():
-    """Double DQN, MLP 10-64-64-8: per sample 3 forwards (online, online on next, target) and one backward."""
+def test_bench_train_times_every_iteration_but_the_first():
+    """agent-steps/s is the frames of the timed iterations (all but the first) times N over their seconds."""
     from scarlib.commands.bench import bench_train
 
-    forward = 2 * (10 * 64 + 64 * 64 + 64 * 8)
-    backward = forward + 2 * (64 * 64 + 64 * 8)  # every weight gradient; input gradients past the first layer
-    steps, frames, n_agents = 3, 16, 10
+    frames, n_agents, iterations = 20, 10, 3
     result = bench_train(
-        "dqn",
-        n_agents=n_agents,
-        num_envs=4,
-        iterations=2,
-        hidden=[64, 64],
-        extra=[
-            "experiment=tiny",
-            "threads=1",
-            "algorithm.minibatch_size=16",
-            f"algorithm.updates_per_iteration={steps}",
-            "algorithm.double_dqn=true",
-        ],
+        "dqn", n_agents=n_agents, num_envs=2, iterations=iterations, extra=["experiment=tiny", "threads=1"]
     )
-    expected = steps * frames * n_agents * (3 * forward + backward)
-    assert result["update_gflop_per_iteration"] * 1e9 == pytest.approx(expected)
-    assert result["ceiling_agent_steps_per_s"] > result["agent_steps_per_s"] > 0
+    timed = (iterations - 1) * frames * n_agents
+    assert result["agent_steps_per_s"] * (result["collect_s"] + result["train_s"]) == pytest.approx(timed)
+    assert result["collect_agent_steps_per_s"] * result["collect_s"] == pytest.approx(timed)
 
 
 def test_trainer_callbacks_run_in_order_and_keep_their_state(tmp_path, tiny_overrides):
-    from scarlib.train.trainer import TrainerCallback
+    from scarlib.train.callbacks import TrainerCallback
 
     class Recorder(TrainerCallback):
         columns = ("seen",)
