@@ -1,4 +1,5 @@
-"""Console entry points (thin): each parses its arguments and calls into ``scarlib.runtime``.
+"""Console entry points (thin): each parses its arguments and calls into the library (``scarlib.train``,
+``scarlib.evaluate``, ``scarlib.report``, ``scarlib.commands``).
 
 The entry points, and only they, apply the process-wide settings of :mod:`scarlib.process`: torch threads
 and the allocator policy, and (``scarlib-train``, ``scarlib-eval``) the signal policy: SIGTERM and Ctrl-C stop the

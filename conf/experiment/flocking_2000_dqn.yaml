@@ -1,5 +1,5 @@
 # @package _global_
-# flocking_ctde_dqn trained at 2,000 agents in one env (README, "Large swarms in training").
+# flocking_ctde_dqn trained at 2,000 agents in one env (docs/results.md).
 # Why: small minibatches from a short replay, the cohesion term shaped and the weights averaged keep it to minutes.
 defaults:
   - flocking_ctde_dqn

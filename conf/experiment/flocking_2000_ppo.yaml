@@ -1,5 +1,5 @@
 # @package _global_
-# flocking_ctde_ppo trained at 2,000 agents in one env (README, "Large swarms in training").
+# flocking_ctde_ppo trained at 2,000 agents in one env (docs/results.md).
 defaults:
   - flocking_ctde_ppo
   - _self_

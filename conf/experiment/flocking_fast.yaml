@@ -1,5 +1,5 @@
 # @package _global_
-# Flocking to the bar in under a minute of training on 2 cores (README, "Time to quality").
+# Flocking to the bar in under a minute of training on 2 cores (docs/results.md).
 defaults:
   - override /task: flocking
   - override /algorithm: vdn_local

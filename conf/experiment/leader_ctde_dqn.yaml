@@ -1,5 +1,5 @@
 # @package _global_
-# Follow the leader (thesis 6.2): 50 followers, one shared DQN policy; why each choice: README, "Results".
+# Follow the leader (thesis 6.2): 50 followers, one shared DQN policy; figures: docs/results.md.
 defaults:
   - override /task: leader_linked_spread
   - override /observation: leader_crowding
