@@ -74,13 +74,6 @@ def choose(key: str, value: str, allowed: Mapping[str, Any] | Sequence[str]) -> 
     return allowed[value] if isinstance(allowed, Mapping) else value
 
 
-def require_positive(**values: float) -> None:
-    """Fail naming the first ``algorithm.<key>`` whose value is not > 0."""
-    for key, value in values.items():
-        if value <= 0:
-            raise ValueError(f"algorithm.{key} must be > 0 (got {value})")
-
-
 def make_mlp(
     env: EnvInfo,
     n_outputs: int,
@@ -159,9 +152,6 @@ class Algorithm(ABC):
         self.name = name
         self.device = torch.device(device)
         self.max_updates = max_updates_per_iteration
-        require_positive(lr=lr)
-        if not 0.0 <= gamma <= 1.0:
-            raise ValueError(f"algorithm.gamma must be in [0, 1] (got {gamma})")
         self.gamma = float(gamma)
         self.shaped_components = tuple(shaped_components)
         unknown = [c for c in self.shaped_components if c not in env.reward_components]

@@ -24,7 +24,6 @@ from scarlib.algorithms.base import (
     load_replay_buffer_state,
     make_mlp,
     replay_buffer_state,
-    require_positive,
 )
 from scarlib.algorithms.layers import DuelingHead
 
@@ -111,12 +110,7 @@ class DQN(Algorithm):
         **base: Any,
     ) -> None:
         super().__init__(**base)
-        require_positive(n_steps=n_steps)
         self.dueling = bool(dueling)
-        if average_from_iteration is not None:
-            require_positive(average_from_iteration=average_from_iteration)
-        require_positive(minibatch_size=minibatch_size, buffer_size=buffer_size)
-        choose("algorithm.loss_function", loss_function, ("l1", "l2", "smooth_l1"))
         self.updates_per_iteration = updates_per_iteration
         self.value_net = self._make_value_net(self.env)
         self.exploration_module = EGreedyModule(

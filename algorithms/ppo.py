@@ -26,7 +26,6 @@ from scarlib.algorithms.base import (
     EnvInfo,
     choose,
     make_mlp,
-    require_positive,
 )
 
 LOGITS = (AGENTS, "logits")
@@ -95,11 +94,7 @@ class PPO(Algorithm):
         **base: Any,
     ) -> None:
         super().__init__(**base)
-        require_positive(epochs=epochs, minibatch_size=minibatch_size, clip_epsilon=clip_epsilon)
-        if not 0.0 <= lmbda <= 1.0:
-            raise ValueError(f"algorithm.lmbda must be in [0, 1] (got {lmbda})")
         self.critic_kind = choose("algorithm.critic", critic, CRITICS)
-        choose("algorithm.loss_critic_type", loss_critic_type, ("l1", "l2", "smooth_l1"))
         self.epochs, self.minibatch_size = epochs, minibatch_size
         self.actor = self._make_actor(self.env)
         critic_net = make_mlp(

@@ -127,17 +127,6 @@ class Coverage(Task):
     def _structure_program(self) -> torch.Tensor:
         return connected_count(self.max_hops)
 
-    def validate(self) -> None:
-        super().validate()
-        for key, ok in (
-            ("comm_range", self.comm_range > 0),
-            ("max_hops", self.max_hops >= 1),
-            ("structure_rounds", self.structure_rounds >= 1),
-            ("spawn_rounds", self.spawn_rounds >= 1),
-        ):
-            if not ok:
-                raise ValueError(f"task.{key} must be > 0 (got {getattr(self, key)})")
-
     # -- world rules ----------------------------------------------------------------------------
     @property
     def n_devices(self) -> int:

@@ -46,17 +46,6 @@ class FollowTheLeader(Task):
         self.leader_distance_weight = leader_distance_weight
         super().__init__(**kwargs)
 
-    def validate(self) -> None:
-        super().validate()
-        if self.change_every <= 0:
-            raise ValueError(f"task.change_every must be > 0 (got {self.change_every})")
-        if self.leader_step_size is not None and self.leader_step_size <= 0:
-            raise ValueError(f"task.leader_step_size must be > 0 or null (got {self.leader_step_size})")
-        if self.train_spawn_scale < 1:
-            raise ValueError(f"task.train_spawn_scale must be >= 1 (got {self.train_spawn_scale})")
-        if self.train_leader_scale < 1:
-            raise ValueError(f"task.train_leader_scale must be >= 1 (got {self.train_leader_scale})")
-
     @property
     def n_devices(self) -> int:
         return self.n_agents + 1

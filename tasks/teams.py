@@ -200,16 +200,6 @@ class Teams(Task):
     def _structure_program(self):
         return team_structure(self.grain)
 
-    def validate(self) -> None:
-        super().validate()
-        for key, ok in (
-            ("grain", self.grain > 0),
-            ("structure_rounds", self.structure_rounds >= 1),
-            ("spawn_rounds", self.spawn_rounds >= 1),
-        ):
-            if not ok:
-                raise ValueError(f"task.{key} must be > 0 (got {getattr(self, key)})")
-
     # -- world rules ----------------------------------------------------------------------------
     def topology(self, state: WorldState) -> Topology:
         """Symmetric k-nearest links (the first k slots are each device's k nearest)."""

@@ -46,11 +46,11 @@ def task_config(task: str):
 
 
 def make_task(task: str, **overrides):
-    """The task ``task=<task>`` as its YAML configures it, with ``overrides`` (task constructors take every value
-    they need: the config holds them)."""
-    from scarlib.config.build import build_task
+    """The task ``task=<task>`` as its YAML configures it, with ``overrides`` checked at load
+    (:func:`scarlib.make_task`)."""
+    from scarlib import make_task as make
 
-    return build_task(task_config(task).task, **overrides)
+    return make(task, **overrides)
 
 
 def tiny_config(*overrides: str, record_eval: bool = True):

@@ -129,7 +129,10 @@ def make_env(
     """
     from scarlib.config.build import build_env, compose_config
 
+    from scarlib.fields import check_domains
+
     cfg = compose_config(_overrides(task, observation, n_agents, overrides))
+    check_domains(cfg)  # checked once, here at load: the constructors trust their values
     return build_env(cfg.task, cfg.observation, num_envs=num_envs, seed=seed, device=device)
 
 

@@ -94,8 +94,6 @@ class Observation:
             from hydra.utils import get_method
 
             program = get_method(program)
-        if rounds_per_step < 1:
-            raise ValueError(f"observation.rounds_per_step must be >= 1 (got {rounds_per_step})")
         self.program = program
         self.rounds_per_step = rounds_per_step
         self.requires = tuple(requires)

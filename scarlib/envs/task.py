@@ -98,12 +98,6 @@ class Task:
         """Raise ``ValueError`` naming the key and the allowed values for an impossible setting."""
         checks = [
             ("n_agents", self.n_agents > self.k, f"must be > k={self.k} (got {self.n_agents})"),
-            ("k", self.k >= 1, f"must be >= 1 (got {self.k})"),
-            ("delta", self.delta > 0, f"must be > 0 (got {self.delta})"),
-            ("step_size", self.step_size > 0, f"must be > 0 (got {self.step_size})"),
-            ("episode_length", self.episode_length > 0, f"must be > 0 (got {self.episode_length})"),
-            ("spawn_half_side", self.spawn_half_side > 0, f"must be > 0 (got {self.spawn_half_side})"),
-            ("collision_floor", self.collision_floor < 0, f"must be < 0 (got {self.collision_floor})"),
         ]
         for key, ok, msg in checks:
             if not ok:

@@ -13,7 +13,7 @@ from tensordict import TensorDict
 from torch.nn import functional as F  # noqa: N812
 
 from scarlib.algorithms.base import ACTION, AGENTS, OBS, EnvInfo
-from scarlib.config.build import build_algorithm, build_env
+from scarlib.config.build import build_algorithm, build_env, validate_config
 from scarlib.tasks.flocking import Flocking
 from scarlib.train.trainer import Trainer
 
@@ -520,7 +520,7 @@ def test_n_step_dqn_sums_rewards_to_the_episode_or_batch_end_and_bootstraps_with
 
 
 def test_n_step_dqn_refuses_a_non_positive_count_and_vdn():
-    with pytest.raises(ValueError, match=r"algorithm.n_steps must be > 0 \(got 0\)"):
-        _built("algorithm.n_steps=0")
+    with pytest.raises(ValueError, match=r"algorithm.n_steps=0 is not valid; allowed range: \[1, inf\)"):
+        validate_config(_cfg("algorithm.n_steps=0"))  # the schema's domain, checked at load
     with pytest.raises(ValueError, match=r"algorithm.n_steps=2 is not supported by vdn; set algorithm.n_steps=1"):
         _built("algorithm=vdn", "algorithm.n_steps=2")

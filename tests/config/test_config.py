@@ -8,7 +8,7 @@ import functools
 import pytest
 
 import scarlib
-from scarlib.config.build import build_env, compose_config
+from scarlib.config.build import build_env, compose_config, validate_config
 
 TASKS = ["flocking", "leader"]
 BAD_VALUES = [
@@ -30,6 +30,7 @@ def base_cfg(task: str):
 
 def build(overrides, num_envs=1):
     cfg = compose_config(overrides)
+    validate_config(cfg)  # at load, as every command does
     return build_env(cfg.task, cfg.observation, num_envs=num_envs, seed=0)
 
 
@@ -45,10 +46,11 @@ def test_defaults_compose():
 
 @pytest.mark.parametrize("task", TASKS)
 @pytest.mark.parametrize("key, value, name", BAD_VALUES)
-def test_build_env_rejects_bad_numbers(task, key, value, name):
+def test_validation_at_load_rejects_bad_numbers(task, key, value, name):
     cfg = copy.deepcopy(base_cfg(task))
     cfg.task[key] = value
-    with pytest.raises(ValueError, match=name):
+    with pytest.raises(ValueError, match=name):  # a domain at load; N > k (across keys) by the task
+        validate_config(cfg)
         build_env(cfg.task, cfg.observation, num_envs=1, seed=0)
 
 
