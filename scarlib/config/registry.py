@@ -128,7 +128,6 @@ def make_env(
         td = env.rollout(10)
     """
     from scarlib.config.build import build_env, compose_config
-
     from scarlib.fields import check_domains
 
     cfg = compose_config(_overrides(task, observation, n_agents, overrides))

@@ -5,14 +5,10 @@ It knows the :class:`~scarlib.algorithms.Algorithm` interface only and never bra
 
 from __future__ import annotations
 
-import errno
 import json
 import logging
 import os
-import platform
 import random
-import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -22,7 +18,6 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.envs import ExplorationType
 
 from scarlib.algorithms.base import NumericError
 from scarlib.config.build import build_algorithm, build_env, validate_config
@@ -39,11 +34,21 @@ from scarlib.runs.checkpoint import (
     write_atomically,
 )
 from scarlib.runs.export import export_policy
+from scarlib.runs.provenance import git_commit, versions
 from scarlib.runs.rundir import RunLock, command_line, write_failure
 from scarlib.stopping import stop_point, stops_deferred
 from scarlib.train.callbacks import TrainerCallback, builtin_callbacks
 from scarlib.train.collection import RayCollection, build_collector, seed_everything
-from scarlib.train.collector_state import CollectorStateError, pending_observation, restore_pending_observation
+from scarlib.train.collector_state import pending_observation, restore_pending_observation
+from scarlib.train.guards import (
+    CollectorError,
+    RunFinished,
+    batches,
+    check_finite,
+    check_space,
+    raise_if_non_finite,
+    workers_watched,
+)
 
 if TYPE_CHECKING:
     from scarlib.logging.live import LiveView
@@ -56,40 +61,6 @@ __all__ = ["Trainer", "TrainerCallback", "NumericError", "CollectorError", "RunF
 
 #: Settings a resume may change (they do not change what the run computes up to its checkpoint).
 RESUMABLE_KEYS = ("trainer.iterations", "progress")
-
-
-class CollectorError(RuntimeError):
-    """A collector worker (a process or a Ray actor) died or failed: the run stops, its last checkpoint kept."""
-
-
-class RunFinished(RuntimeError):
-    """Resuming a run that already reached ``trainer.iterations``: nothing to do (the message says how to extend)."""
-
-
-def versions() -> dict[str, str]:
-    from importlib.metadata import version
-
-    import hydra
-    import tensordict
-    import torchrl
-
-    return {
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "torchrl": torchrl.__version__,
-        "tensordict": tensordict.__version__,
-        "hydra": hydra.__version__,
-        "scarlib": version("scarlib"),
-    }
-
-
-def git_commit() -> str:
-    here = Path(__file__).resolve().parent
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 class Trainer:
@@ -277,74 +248,6 @@ class Trainer:
             return "no checkpoint was written yet (nothing to resume from)"
         return f"the last good checkpoint, {self.last_checkpoint.name}, is kept"
 
-    def _check_finite(self, row: dict[str, Any], iteration: int) -> None:
-        for key, value in row.items():
-            if isinstance(value, float) and not np.isfinite(value):
-                raise NumericError(
-                    f"{key}={value} at iteration {iteration}: a non-finite value reached a loss or metric; "
-                    f"the run stopped and {self.kept()}"
-                )
-
-    def _batches(self, collector: Collector):
-        """The collector's batches; a collection that fails because the policy's outputs went non-finite (a
-        huge ``lr`` gives finite but enormous weights) is reported as a :class:`NumericError`."""
-        batches = iter(collector)
-        while True:
-            tick = time.perf_counter()
-            try:
-                batch = next(batches)
-            except StopIteration:
-                return
-            except (RuntimeError, ValueError) as err:
-                if self.iteration > 0:
-                    self._raise_if_non_finite(collector, err, "collection")
-                self._raise_if_worker_died(collector, err)
-                raise
-            except Exception as err:  # Ray's ActorDiedError and kin
-                self._raise_if_worker_died(collector, err)
-                raise
-            yield batch, time.perf_counter() - tick
-
-    def _raise_if_worker_died(self, collector: Any, err: Exception) -> None:
-        """A collection in workers that fails: a worker process or Ray actor died or raised (one line, the run's
-        checkpoint kept)."""
-        if isinstance(collector, (MultiSyncCollector, RayCollection)):
-            first = (str(err).strip().splitlines() or [""])[0][:200]
-            raise CollectorError(
-                f"a collector worker stopped during iteration {self.iteration + 1} ({type(err).__name__}: {first}); "
-                f"the run stopped and {self.kept()}"
-            ) from err
-
-    def _raise_if_non_finite(self, collector: Collector, err: Exception, stage: str) -> None:
-        """Turn a failure inside torch into a :class:`NumericError` when the policy's outputs are non-finite."""
-        from torchrl.envs.utils import set_exploration_type
-
-        try:
-            td = pending_observation(collector)
-        except CollectorStateError:  # the failure left the collector without a pending step: not a numeric one
-            return
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            out = self.algorithm.collection_policy(td)
-        leaves = out.values(include_nested=True, leaves_only=True)
-        if all(bool(torch.isfinite(v).all()) for v in leaves if v.is_floating_point()):
-            return
-        raise NumericError(
-            f"the policy's outputs are non-finite at iteration {self.iteration} ({stage} failed: "
-            f"{str(err).splitlines()[0]}); the run stopped and {self.kept()}"
-        ) from None
-
-    def _check_space(self) -> None:
-        """Before a resume rewrites anything: room for the next checkpoint, which is larger than the last one while
-        the replay buffer fills (1.5 times the last, plus 1 MiB for the metrics and logs)."""
-        need = int(1.5 * self.last_checkpoint.stat().st_size) + 2**20 if self.last_checkpoint is not None else 0
-        free = shutil.disk_usage(self.run_dir).free
-        if free < need:
-            raise StorageError(
-                errno.ENOSPC,
-                f"{os.strerror(errno.ENOSPC)}: {free} bytes free, a checkpoint needs {need}; nothing was changed",
-                str(self.run_dir),
-            )
-
     def _write_failure(self, error: BaseException) -> None:
         write_failure(self.run_dir, error, self.iteration, self.kept(), self.command)
 
@@ -397,7 +300,7 @@ class Trainer:
                     f"checkpoint {self.last_checkpoint} does not fit this run "
                     f"({type(err).__name__}: {err}); nothing was changed"
                 ) from None
-            self._check_space()
+            check_space(self.run_dir, self.last_checkpoint)
         c = self.cfg
         log.info(
             "%s %s/%s/%s, %d agents, iterations %d..%d, in %s",
@@ -422,7 +325,7 @@ class Trainer:
                 cb.on_train_start(self, start)
                 started.append(cb)
             with stops_deferred():
-                for batch, collect_s in self._batches(collector):
+                for batch, collect_s in batches(self, collector):
                     self._iteration(batch, collect_s, collector)
         finally:
             collector.shutdown()
@@ -440,12 +343,13 @@ class Trainer:
         t0 = time.perf_counter()
         losses = self._update(batch, collector)
         train_s = time.perf_counter() - t0
-        collector.update_policy_weights_()
+        with workers_watched(self, collector):  # TorchRL waits for every worker's acknowledgement
+            collector.update_policy_weights_()
         row = self._row(batch, losses)
         t1 = time.perf_counter()
         self._evaluate_if_due(row)
         eval_s = time.perf_counter() - t1 if self._eval_due() else 0.0
-        self._check_finite(row, self.iteration)
+        check_finite(row, self.iteration, self.kept())
         wall = collect_s + train_s + eval_s
         self.wall_s += wall
         for sink in self.sinks:
@@ -477,7 +381,7 @@ class Trainer:
         except NumericError as err:
             raise NumericError(f"{err} (iteration {self.iteration}); the run stopped and {self.kept()}") from None
         except (RuntimeError, ValueError) as err:
-            self._raise_if_non_finite(collector, err, "the update")
+            raise_if_non_finite(self, collector, err, "the update")
             raise
         self.algorithm.end_iteration()
         for cb in self.callbacks:
