@@ -11,7 +11,8 @@ from _cli import make_task
 
 from scarlib.cli import evaluate_main as main
 from scarlib.config.build import compose_config
-from scarlib.evaluate.run import EvalError, evaluate_run
+from scarlib.evaluate.rollout import EvalError
+from scarlib.evaluate.run import evaluate_run
 from scarlib.logging.mcap_recorder import read_recording
 from scarlib.runs.checkpoint import CheckpointError
 from scarlib.train.trainer import Trainer

@@ -15,7 +15,8 @@ import torch
 from scarlib.cli import evaluate_main as main
 from scarlib.config.build import compose_config
 from scarlib.evaluate import run as eval_run
-from scarlib.evaluate.run import EvalError, evaluate_run
+from scarlib.evaluate.rollout import EvalError
+from scarlib.evaluate.run import evaluate_run
 from scarlib.logging.mcap_recorder import read_recording
 from scarlib.tasks.flocking import Flocking
 from scarlib.train.trainer import Trainer
