@@ -16,8 +16,8 @@ Pairs (BenchMARL's defaults: a batch of 6,000 frames from 50 agents, MLP 256x256
 - ``iql``: BenchMARL IQL (1,000 optimizer steps of 128 frames) against ``algorithm=dqn`` without double Q-learning
   (IQL's target) with the same 1,000 steps of 128 frames.
 
-``--scarlib KEY=VALUE`` adds scarlib overrides (e.g. ``model.activation=tanh`` for BenchMARL's activation). Run it on an idle machine: both sides are timed in the same
-invocation, one after the other.
+``--scarlib KEY=VALUE`` adds scarlib overrides (e.g. ``model.activation=tanh`` for BenchMARL's activation). Run
+it on an idle machine: both sides are timed in the same invocation, one after the other.
 """
 
 from __future__ import annotations
