@@ -113,18 +113,6 @@ class Algorithm(ABC):
     #: The optimizer step over the learnable parameters (built by each subclass's ``__init__``).
     gradient_step: GradientStep
 
-    @classmethod
-    def set_update_work(
-        cls,
-        algorithm_cfg: Any,
-        frames_per_batch: int,
-        minibatch_size: int | None = None,
-        optimizer_steps: int | None = None,
-    ) -> None:
-        """Set, in ``algorithm_cfg``, the minibatch size (frames) and the number of optimizer steps per iteration:
-        the same quantities for every algorithm (scarlib-bench's ``minibatch_size``/``optimizer_steps``)."""
-        raise NotImplementedError(f"{cls.__name__} does not declare how to set its update work")
-
     def __init__(
         self,
         *,

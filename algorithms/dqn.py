@@ -74,20 +74,6 @@ class DQN(Algorithm):
     loss_keys = ("loss_qvalue",)
     diagnostic_keys = ("epsilon",)
 
-    @classmethod
-    def set_update_work(
-        cls,
-        algorithm_cfg: Any,
-        frames_per_batch: int,
-        minibatch_size: int | None = None,
-        optimizer_steps: int | None = None,
-    ) -> None:
-        """One optimizer step per sampled minibatch: ``updates_per_iteration`` steps of ``minibatch_size`` frames."""
-        if minibatch_size:
-            algorithm_cfg.minibatch_size = minibatch_size
-        if optimizer_steps:
-            algorithm_cfg.updates_per_iteration = optimizer_steps
-
     def __init__(
         self,
         *,

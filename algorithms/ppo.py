@@ -56,28 +56,6 @@ class PPO(Algorithm):
     loss_keys = ("loss_objective", "loss_critic", "loss_entropy")
     diagnostic_keys = ("entropy",)
 
-    @classmethod
-    def set_update_work(
-        cls,
-        algorithm_cfg: Any,
-        frames_per_batch: int,
-        minibatch_size: int | None = None,
-        optimizer_steps: int | None = None,
-    ) -> None:
-        """``epochs`` x (frames_per_batch // minibatch_size) optimizer steps: ``optimizer_steps`` must be a whole
-        number of epochs (BenchMARL's MAPPO: 6,000 frames, minibatch 400, 675 steps = 45 epochs)."""
-        if minibatch_size:
-            algorithm_cfg.minibatch_size = minibatch_size
-        if optimizer_steps:
-            per_epoch = max(1, frames_per_batch // min(int(algorithm_cfg.minibatch_size), frames_per_batch))
-            if optimizer_steps % per_epoch:
-                raise ValueError(
-                    f"optimizer_steps={optimizer_steps} is not a whole number of PPO epochs of {per_epoch} "
-                    f"minibatches ({frames_per_batch} frames / minibatch {algorithm_cfg.minibatch_size}); "
-                    f"allowed: multiples of {per_epoch}"
-                )
-            algorithm_cfg.epochs = optimizer_steps // per_epoch
-
     def __init__(
         self,
         *,

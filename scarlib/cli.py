@@ -113,8 +113,7 @@ class RunDirectoryGuard(Callback):
         global _OWNERSHIP
         from scarlib.config.build import validate_config
         from scarlib.runs.checkpoint import CheckpointError, run_directory_of
-        from scarlib.runs.rundir import Ownership, RunDirectoryError, RunLock, restartable
-        from scarlib.train.trainer import command_line
+        from scarlib.runs.rundir import Ownership, RunDirectoryError, RunLock, command_line, restartable
 
         try:
             if config.resume:
@@ -162,57 +161,84 @@ class RunDirectoryGuard(Callback):
             sys.exit(1)
 
 
+class _Job:
+    """One training job (a single run, or one job of a sweep) and how its failures are reported."""
+
+    def __init__(self) -> None:
+        from scarlib.runs.rundir import command_line
+
+        hc = HydraConfig.get()
+        self.overrides = list(hc.overrides.task)
+        self.run_dir = Path(hc.runtime.output_dir)
+        self.sweep = hc.mode == RunMode.MULTIRUN
+        self.num, self.log_name = hc.job.num, f"{hc.job.name}.log"
+        self.command = command_line(self.overrides)
+
+    def failed(self, err: BaseException, code: int, written_by_trainer: bool) -> None:
+        """One line; in a sweep the job's failure.json and the sweep goes on (it exits non-zero at its end); a
+        single run removes what this command created when the trainer wrote nothing."""
+        from scarlib.runs.rundir import LOCK_NAME, write_failure
+
+        if self.sweep:
+            if not written_by_trainer:
+                kept = "no checkpoint was written (the job failed before training)"
+                write_failure(self.run_dir, err, 0, kept, self.command)
+            print(f"error: job {self.num} ({' '.join(self.overrides)}): {err}", file=sys.stderr)
+            return
+        if not written_by_trainer and _OWNERSHIP is not None:
+            _OWNERSHIP.remove_created([".hydra", self.log_name, LOCK_NAME])
+        _fail(str(err), code)
+
+
+def _make_trainer(cfg: DictConfig, job: _Job) -> Any:
+    """A new run's trainer, a resumed one's, or one that restarts a run killed before its first checkpoint."""
+    from scarlib.runs.rundir import restartable
+    from scarlib.train.trainer import Trainer
+
+    if cfg.resume and restartable(Path(str(cfg.resume))):
+        return Trainer.restart(cfg.resume, _resume_overrides(job.overrides, cfg))
+    if cfg.resume:
+        return Trainer.from_checkpoint(cfg.resume, _resume_overrides(job.overrides, cfg))
+    return Trainer(cfg, job.run_dir, command=job.command)
+
+
 @hydra.main(version_base=None, config_path="pkg://scarlib.conf", config_name="config")
 def _train(cfg: DictConfig) -> float | None:
     _plain_logging()  # here, once Hydra has composed the config: --help, --cfg and a typo need no torchrl
-    from scarlib.runs.checkpoint import CheckpointError, StorageError
-    from scarlib.runs.rundir import LOCK_NAME, RunDirectoryError, write_failure
-    from scarlib.train.collector_state import CollectorStateError
-    from scarlib.train.trainer import CollectorError, NumericError, RunFinished, Trainer, command_line
-
-    hc = HydraConfig.get()
-    run_dir = Path(hc.runtime.output_dir)
-    sweep = hc.mode == RunMode.MULTIRUN
-    command = command_line(list(hc.overrides.task))
-
-    def failed(err: BaseException, code: int, written_by_trainer: bool) -> None:
-        if sweep:  # recorded in the job's directory; the sweep goes on and exits non-zero at its end
-            if not written_by_trainer:
-                write_failure(run_dir, err, 0, "no checkpoint was written (the job failed before training)", command)
-            print(f"error: job {hc.job.num} ({' '.join(hc.overrides.task)}): {err}", file=sys.stderr)
-            return
-        if not written_by_trainer and _OWNERSHIP is not None:
-            _OWNERSHIP.remove_created([".hydra", f"{hc.job.name}.log", LOCK_NAME])
-        _fail(str(err), code)
-
     from scarlib.process import configure_cpu
-    from scarlib.runs.rundir import restartable
-    from scarlib.stopping import interruption
+    from scarlib.runs.checkpoint import CheckpointError
 
+    job = _Job()
     try:
-        if cfg.resume and restartable(Path(str(cfg.resume))):
-            trainer = Trainer.restart(cfg.resume, _resume_overrides(list(hc.overrides.task), cfg))
-        elif cfg.resume:
-            trainer = Trainer.from_checkpoint(cfg.resume, _resume_overrides(list(hc.overrides.task), cfg))
-        else:
-            trainer = Trainer(cfg, run_dir, command=command)
+        trainer = _make_trainer(cfg, job)
     except (ValueError, CheckpointError) as err:
-        failed(err, 2, written_by_trainer=False)
+        job.failed(err, 2, written_by_trainer=False)
         return None
     except MemoryError as err:
-        failed(MemoryError(f"out of memory while building the run ({err}); lower the sizes"), 3, False)
+        job.failed(MemoryError(f"out of memory while building the run ({err}); lower the sizes"), 3, False)
         return None
     except Exception as err:  # unexpected (a bug): one line; SCARLIB_TRACEBACK=1 shows where
-        failed(RuntimeError(f"{type(err).__name__} while building the run: {err}"), 1, written_by_trainer=False)
+        job.failed(RuntimeError(f"{type(err).__name__} while building the run: {err}"), 1, written_by_trainer=False)
         return None
     configure_cpu(trainer.cfg.threads)  # process-wide, so set here (a resume: the run's own setting)
+    return _run(trainer, job)
+
+
+def _run(trainer: Any, job: _Job) -> float | None:
+    """Train; every way it can end is one line (and failure.json, written by the trainer)."""
+    from scarlib.runs.checkpoint import CheckpointError, StorageError
+    from scarlib.runs.rundir import RunDirectoryError
+    from scarlib.stopping import interruption
+    from scarlib.train.collector_state import CollectorStateError
+    from scarlib.train.trainer import CollectorError, NumericError, RunFinished
+
     try:
         summary = trainer.run()
     except KeyboardInterrupt as err:  # Ctrl-C or SIGTERM: the run directory stays as the last checkpoint left it
         why, code = interruption(err)
-        message = f"{why} after iteration {trainer.iteration}; {trainer.kept()}; continue with resume={run_dir}"
-        if sweep:
-            print(f"error: job {hc.job.num}: {message}; the sweep stops", file=sys.stderr)
+        message = f"{why} after iteration {trainer.iteration}; {trainer.kept()}; continue with resume={job.run_dir}"
+        if job.sweep:
+            print(f"error: job {job.num}: {message}; the sweep stops", file=sys.stderr)
             raise
         _fail(message, code)
         return None
@@ -220,13 +246,13 @@ def _train(cfg: DictConfig) -> float | None:
         print(str(done), file=sys.stderr)
         return None
     except RunDirectoryError as err:
-        failed(err, 2, written_by_trainer=True)
+        job.failed(err, 2, written_by_trainer=True)
         return None
     except (CheckpointError, NumericError, StorageError, CollectorStateError, CollectorError) as err:
-        failed(err, 3, written_by_trainer=True)
+        job.failed(err, 3, written_by_trainer=True)
         return None
     except Exception as err:  # unexpected (a bug): one line and failure.json; SCARLIB_TRACEBACK=1 shows where
-        failed(RuntimeError(f"{type(err).__name__}: {err}; {trainer.kept()}"), 1, written_by_trainer=True)
+        job.failed(RuntimeError(f"{type(err).__name__}: {err}; {trainer.kept()}"), 1, written_by_trainer=True)
         return None
     print(f"run directory: {trainer.run_dir}")
     return summary["final"].get("reward_mean")

@@ -30,8 +30,17 @@ from pathlib import Path
 
 PAIRS = {
     # algorithm=mappo_benchmarl: PPO with BenchMARL's MAPPO loss and optimizer settings, the same loss on both sides
-    "mappo": dict(algorithm="mappo_benchmarl", minibatch_size=400, optimizer_steps=675, overrides=[]),
-    "iql": dict(algorithm="dqn", minibatch_size=128, optimizer_steps=1000, overrides=["algorithm.double_dqn=false"]),
+    # 45 epochs x (6,000 frames / 400) = 675 optimizer steps of 400 frames, as BenchMARL's MAPPO
+    "mappo": dict(algorithm="mappo_benchmarl", overrides=["algorithm.minibatch_size=400", "algorithm.epochs=45"]),
+    # 1,000 optimizer steps of 128 frames, as BenchMARL's IQL
+    "iql": dict(
+        algorithm="dqn",
+        overrides=[
+            "algorithm.minibatch_size=128",
+            "algorithm.updates_per_iteration=1000",
+            "algorithm.double_dqn=false",
+        ],
+    ),
 }
 BASELINE = Path(__file__).with_name("benchmarl_baseline.py")
 
@@ -73,8 +82,6 @@ def main() -> None:
         f"n_agents={args.n_agents}",
         "num_envs=60",
         "frames_per_batch=6000",
-        f"minibatch_size={pair['minibatch_size']}",
-        f"optimizer_steps={pair['optimizer_steps']}",
         "hidden=[256,256]",
         "iterations=2",
         f"threads={args.threads}",

@@ -11,14 +11,14 @@ import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from scarlib.train.callbacks import TrainerCallback
 
 if TYPE_CHECKING:
-    from scarlib.algorithms.base import Algorithm
+    pass
 
 
 def peak_rss_mb() -> float:
@@ -124,22 +124,19 @@ def bench_env(
     }
 
 
-def bench_train(
-    algorithm: str = "dqn",
-    mode: str = "ctde",
-    task: str = "flocking",
-    n_agents: int = 50,
-    num_envs: int = 8,
-    frames_per_batch: int | None = None,
-    minibatch_size: int | None = None,
-    optimizer_steps: int | None = None,
-    hidden: Sequence[int] | None = None,
-    iterations: int = 5,
-    extra: Sequence[str] = (),
-) -> dict[str, Any]:
-    """End-to-end training agent-steps/s with the collect/train split (no evaluation, no logging)."""
+def _train_config(
+    algorithm: str,
+    mode: str,
+    task: str,
+    n_agents: int,
+    num_envs: int,
+    frames_per_batch: int | None,
+    hidden: Sequence[int] | None,
+    iterations: int,
+    extra: Sequence[str],
+) -> Any:
+    """The training config a bench run times: no evaluation, no checkpoints, the CSV logger only."""
     from scarlib.config.build import compose_config
-    from scarlib.train.trainer import Trainer
 
     overrides = [
         f"algorithm={algorithm}",
@@ -158,15 +155,26 @@ def bench_train(
     if hidden:
         overrides.append(f"model.hidden=[{','.join(str(h) for h in hidden)}]")
     try:
-        cfg = compose_config([*overrides, *extra])
-        if minibatch_size or optimizer_steps:
-            # The algorithm says how its own keys give this minibatch size and this many optimizer steps.
-            from hydra.utils import get_class
-
-            algo_cls = cast("type[Algorithm]", get_class(cfg.algorithm["_target_"]))
-            algo_cls.set_update_work(cfg.algorithm, int(cfg.trainer.frames_per_batch), minibatch_size, optimizer_steps)
+        return compose_config([*overrides, *extra])
     except Exception as err:  # noqa: BLE001 - Hydra/OmegaConf composition errors have many types
         raise BenchArgumentError(_config_error(err)) from err
+
+
+def bench_train(
+    algorithm: str = "dqn",
+    mode: str = "ctde",
+    task: str = "flocking",
+    n_agents: int = 50,
+    num_envs: int = 8,
+    frames_per_batch: int | None = None,
+    hidden: Sequence[int] | None = None,
+    iterations: int = 5,
+    extra: Sequence[str] = (),
+) -> dict[str, Any]:
+    """End-to-end training agent-steps/s with the collect/train split (no evaluation, no logging)."""
+    from scarlib.train.trainer import Trainer
+
+    cfg = _train_config(algorithm, mode, task, n_agents, num_envs, frames_per_batch, hidden, iterations, extra)
     probe = _TrainProbe()
     with tempfile.TemporaryDirectory() as tmp:
         try:
@@ -176,6 +184,7 @@ def bench_train(
         trainer.run()
     # The first iteration pays one-off costs (lazy buffer allocation, warm caches): report the rest.
     body = probe.timings[1:] or probe.timings
+    timed_steps = trainer.algorithm.gradient_step.steps - (probe.first_steps if len(probe.timings) > 1 else 0)
     collect_s = sum(t["collect_s"] for t in body)
     train_s = sum(t["train_s"] for t in body)
     fpb = cfg.trainer.frames_per_batch
@@ -194,8 +203,9 @@ def bench_train(
         "collect_agent_steps_per_s": agent_steps / collect_s,
         "collect_s": collect_s,
         "train_s": train_s,
+        "optimizer_steps_per_iteration": timed_steps / len(body),
+        "peak_rss_mb": peak_rss_mb(),
     }
-    result["peak_rss_mb"] = peak_rss_mb()
     return result
 
 
@@ -204,9 +214,12 @@ class _TrainProbe(TrainerCallback):
 
     def __init__(self) -> None:
         self.timings: list[dict[str, float]] = []
+        self.first_steps = 0  # optimizer steps of the untimed first iteration
 
     def on_iteration_logged(self, trainer: Any, row: dict[str, Any], timing: dict[str, float]) -> None:
         self.timings.append(dict(timing))
+        if len(self.timings) == 1:
+            self.first_steps = trainer.algorithm.gradient_step.steps
 
 
 def _print(result: dict[str, Any], as_json: bool) -> None:
@@ -239,8 +252,6 @@ def run(cfg: Any) -> int:
                     cfg.n_agents,
                     cfg.num_envs,
                     cfg.frames_per_batch,
-                    cfg.minibatch_size,
-                    cfg.optimizer_steps,
                     cfg.hidden,
                     cfg.iterations,
                     list(cfg.overrides),

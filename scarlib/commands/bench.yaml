@@ -24,10 +24,8 @@ hydra:
         steps             env steps / aggregate rounds timed   iterations train iterations (the first untimed)
         algorithm, mode   train: dqn, ppo, vdn, ...; ctde, dtde, federated
         frames_per_batch  train: env frames per iteration (null: the preset's)
-        minibatch_size    train: frames per minibatch        optimizer_steps  train: optimizer steps per iteration
-                          (the same quantities for every algorithm)
         hidden            train: layer widths, e.g. [256,256]
         overrides         train: more scarlib-train overrides, quoted, e.g. ['algorithm.critic=centralized']
         json              one JSON object per line          threads    torch threads (0: one per core)
-      Example: scarlib-bench train algorithm=ppo optimizer_steps=675 minibatch_size=400 json=true
+      Example: scarlib-bench train algorithm=ppo "overrides=[algorithm.epochs=45,algorithm.minibatch_size=400]" json=true
       --cfg job prints the resolved options; Hydra's own flags: --hydra-help.

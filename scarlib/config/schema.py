@@ -299,8 +299,6 @@ class BenchConfig:
     algorithm: str = "dqn"  # train
     mode: str = "ctde"  # train
     frames_per_batch: int | None = ranged(None, 1)  # train; None: the preset's
-    minibatch_size: int | None = ranged(None, 1)  # train: frames per minibatch, for every algorithm
-    optimizer_steps: int | None = ranged(None, 1)  # train: optimizer steps per iteration, for every algorithm
     hidden: list[int] | None = ranged(None, 1)  # train: e.g. [256,256]
     iterations: int = ranged(5, 1)  # train (the first is left out of the timing)
     overrides: list[str] = field(default_factory=list)  # train: more scarlib-train overrides

@@ -117,24 +117,11 @@ def evaluate_run(
     )
     run_dir = Path(run_dir).resolve()
     cfg, algorithm, state = load_run(run_dir, device)
-    own_n = int(cfg.task.n_agents)
-    shared = bool(cfg.mode.get("share_params", True))
     notes: list[str] = []
-    if n_agents is None:
-        n_agents = list(DEFAULT_N) if shared else [own_n]
-        if not shared:
-            notes.append(f"mode={cfg.mode.name} (one parameter set per agent): evaluated at its own n_agents={own_n}")
-    n_agents = [int(n) for n in n_agents]
+    n_agents = _default_n(cfg, n_agents, notes)
     policies = check_n_agents(cfg, algorithm, n_agents, device)
-
     probe = build_env(cfg.task, cfg.observation, 1, seed=0, device=device)
-    heuristic = None  # the heuristic baseline's description; None: no heuristic baseline
-    if baselines:
-        fn, why = heuristic_of(probe)  # checked on a first observation, before any work starts
-        if fn is None:
-            notes.append(f"no heuristic baseline: {why}")
-        else:
-            heuristic = why
+    heuristic = _heuristic(probe, notes) if baselines else None
     options = {"n_agents": n_agents, "seeds": seeds, "steps": steps, "render": render, "record": record}
     options.update({"baselines": baselines, "env_seed": env_seed, "device": device})
     command = eval_command(run_dir, n_agents, seeds, steps, render, record, baselines, env_seed)
@@ -151,22 +138,45 @@ def evaluate_run(
         def run(stage: Path | None) -> dict[str, Any]:
             return _evaluate(run_dir, stage, cfg, state, policies, options, heuristic, notes, command, probe, view)
 
-        if not write:
-            return run(None)
-        with _run_lock(run_dir, command):
-            stage = Path(tempfile.mkdtemp(prefix=f".eval-tmp-{os.getpid()}-", dir=run_dir))
-            keep = False
+        return run(None) if not write else _staged(run_dir, command, run)
+
+
+def _default_n(cfg: Any, n_agents: Sequence[int] | None, notes: list[str]) -> list[int]:
+    """The N to evaluate at: those asked, else ``DEFAULT_N`` for a shared policy and the run's own N for dtde."""
+    if n_agents is not None:
+        return [int(n) for n in n_agents]
+    own_n = int(cfg.task.n_agents)
+    if bool(cfg.mode.get("share_params", True)):
+        return list(DEFAULT_N)
+    notes.append(f"mode={cfg.mode.name} (one parameter set per agent): evaluated at its own n_agents={own_n}")
+    return [own_n]
+
+
+def _heuristic(probe: Any, notes: list[str]) -> str | None:
+    """The heuristic baseline's description (checked on a first observation, before any work), or None."""
+    fn, why = heuristic_of(probe)
+    if fn is None:
+        notes.append(f"no heuristic baseline: {why}")
+        return None
+    return why
+
+
+def _staged(run_dir: Path, command: str, run: Any) -> dict[str, Any]:
+    """``run(stage)`` under the run's lock in a fresh staging directory, committed into place as a whole."""
+    with _run_lock(run_dir, command):
+        stage = Path(tempfile.mkdtemp(prefix=f".eval-tmp-{os.getpid()}-", dir=run_dir))
+        keep = False
+        try:
+            out = run(stage)
             try:
-                out = run(stage)
-                try:
-                    commit(stage, run_dir, [Path(p).name for p in out["recordings"].values()])
-                except EvalCommitError:
-                    keep = True  # it holds the previous evaluation now
-                    raise
-            finally:
-                if not keep:
-                    shutil.rmtree(stage, ignore_errors=True)  # only the directory this invocation created
-        return out
+                commit(stage, run_dir, [Path(p).name for p in out["recordings"].values()])
+            except EvalCommitError:
+                keep = True  # it holds the previous evaluation now
+                raise
+        finally:
+            if not keep:
+                shutil.rmtree(stage, ignore_errors=True)  # only the directory this invocation created
+    return out
 
 
 def _evaluate(
@@ -209,44 +219,59 @@ def _evaluate(
         if path is not None:
             recordings[str(n)] = str(rel)
         last = finals(series)
-        for s in range(seeds):
-            entry: dict[str, Any] = {"n_agents": n, "seed": s}
-            entry.update({k: json_float(v[s]) for k, v in last.items()})
-            entry["series"] = {k: listify(v[:, s]) for k, v in series.items()}
-            results.append(entry)
+        results += _per_seed(n, last, series, seeds)
         summary[str(n)] = summarize(last)
         mean_series[str(n)] = {"policy": mean_std_series(series)}
         if options["baselines"]:
-            for name, run in baseline_rollouts(make_env, steps, heuristic).items():
-                ser = series_to_numpy(run.series)
-                entry = base.setdefault(name, {"summary": {}, "mean_series": {}, "description": run.description})
-                if run.note:
-                    entry["note"] = run.note
-                entry["summary"][str(n)] = summarize(finals(ser))
-                entry["mean_series"][str(n)] = mean_series[str(n)][name] = mean_std_series(ser)
+            _add_baselines(base, mean_series[str(n)], n, baseline_rollouts(make_env, steps, heuristic))
 
     out: dict[str, Any] = {"task": task_name, "delta": delta, "steps": steps, "results": results, "summary": summary}
     if options["baselines"]:
         out["baselines"] = base
-    directions = probe.task.metric_directions()
-    out.update(
-        {
-            "algorithm": str(cfg.algorithm.name),
-            "mode": str(cfg.mode.name),
-            "observation": str(cfg.observation.name),
-            "train_n_agents": int(cfg.task.n_agents),
-            "seeds": seeds,
-            "env_seed": env_seed,
-            "iteration": int(state["iteration"]),
-            "k": int(cfg.task.k),
-            # the task's metrics in its own order, then the episode's reward; each with its better direction
-            "metrics": [k for k in (*directions, "reward_mean", "return") if k in results[0]],
-            "metric_directions": {**directions, "reward_mean": 1, "return": 1},
-            "recordings": recordings,
-            "notes": notes,
-            "command": command,
-        }
-    )
+    out.update(_about(cfg, state, probe, results, options, recordings, notes, command))
     if stage is not None:
         write(stage, out, mean_series, render=options["render"], record=options["record"])
     return out
+
+
+def _per_seed(n: int, last: dict[str, Any], series: dict[str, Any], seeds: int) -> list[dict[str, Any]]:
+    """One ``results`` entry per seed: its final metrics and its per-step series."""
+    entries = []
+    for s in range(seeds):
+        entry: dict[str, Any] = {"n_agents": n, "seed": s}
+        entry.update({k: json_float(v[s]) for k, v in last.items()})
+        entry["series"] = {k: listify(v[:, s]) for k, v in series.items()}
+        entries.append(entry)
+    return entries
+
+
+def _add_baselines(base: dict[str, Any], mean_series: dict[str, Any], n: int, runs: dict[str, Any]) -> None:
+    """The baselines' summaries and mean series at ``n`` into ``base`` (and beside the policy's series)."""
+    for name, run in runs.items():
+        ser = series_to_numpy(run.series)
+        entry = base.setdefault(name, {"summary": {}, "mean_series": {}, "description": run.description})
+        if run.note:
+            entry["note"] = run.note
+        entry["summary"][str(n)] = summarize(finals(ser))
+        entry["mean_series"][str(n)] = mean_series[name] = mean_std_series(ser)
+
+
+def _about(cfg, state, probe, results, options, recordings, notes, command) -> dict[str, Any]:
+    """What ``eval.json`` says of the evaluation itself: the run, the metrics and their directions, the command."""
+    directions = probe.task.metric_directions()
+    return {
+        "algorithm": str(cfg.algorithm.name),
+        "mode": str(cfg.mode.name),
+        "observation": str(cfg.observation.name),
+        "train_n_agents": int(cfg.task.n_agents),
+        "seeds": options["seeds"],
+        "env_seed": options["env_seed"],
+        "iteration": int(state["iteration"]),
+        "k": int(cfg.task.k),
+        # the task's metrics in its own order, then the episode's reward; each with its better direction
+        "metrics": [k for k in (*directions, "reward_mean", "return") if k in results[0]],
+        "metric_directions": {**directions, "reward_mean": 1, "return": 1},
+        "recordings": recordings,
+        "notes": notes,
+        "command": command,
+    }

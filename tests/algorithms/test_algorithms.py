@@ -404,21 +404,6 @@ def test_replay_buffer_state_holds_only_the_filled_frames_and_restores_sampling(
     assert torch.equal(full.storage[:35]["x"], restored.storage[:35]["x"])
 
 
-def test_update_work_flags_mean_optimizer_steps_for_every_algorithm():
-    """BenchMARL's MAPPO batch: 6,000 frames, minibatches of 400, 675 optimizer steps = 45 epochs of 15."""
-    from scarlib.algorithms.dqn import DQN
-    from scarlib.algorithms.ppo import PPO
-
-    ppo = _cfg("algorithm=ppo").algorithm
-    PPO.set_update_work(ppo, 6000, minibatch_size=400, optimizer_steps=675)
-    assert (ppo.minibatch_size, ppo.epochs) == (400, 45)
-    with pytest.raises(ValueError, match=r"optimizer_steps=100 is not a whole number of PPO epochs of 15"):
-        PPO.set_update_work(ppo, 6000, optimizer_steps=100)
-    dqn = _cfg("algorithm=dqn").algorithm
-    DQN.set_update_work(dqn, 6000, minibatch_size=400, optimizer_steps=675)
-    assert (dqn.minibatch_size, dqn.updates_per_iteration) == (400, 675)
-
-
 @pytest.mark.parametrize("algorithm", ["dqn", "ppo", "vdn"])
 def test_shaped_reward_is_the_potential_difference_and_telescopes(algorithm):
     """learning_reward against the hand-written shaping, and the discounted-sum identity of potential-based

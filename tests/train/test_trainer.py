@@ -309,12 +309,17 @@ def test_bench_train_times_every_iteration_but_the_first():
     from scarlib.commands.bench import bench_train
 
     frames, n_agents, iterations = 20, 10, 3
-    result = bench_train(
-        "dqn", n_agents=n_agents, num_envs=2, iterations=iterations, extra=["experiment=tiny", "threads=1"]
-    )
+    tiny = ["experiment=tiny", "threads=1"]
+    dqn = [*tiny, "algorithm.updates_per_iteration=3"]
+    result = bench_train("dqn", n_agents=n_agents, num_envs=2, iterations=iterations, extra=dqn)
     timed = (iterations - 1) * frames * n_agents
     assert result["agent_steps_per_s"] * (result["collect_s"] + result["train_s"]) == pytest.approx(timed)
     assert result["collect_agent_steps_per_s"] * result["collect_s"] == pytest.approx(timed)
+    assert result["optimizer_steps_per_iteration"] == 3
+    # PPO: epochs x (frames_per_batch / minibatch_size) = 2 x (20 / 10) optimizer steps an iteration
+    ppo = [*tiny, "algorithm.epochs=2", "algorithm.minibatch_size=10"]
+    result = bench_train("ppo", n_agents=n_agents, num_envs=2, iterations=iterations, extra=ppo)
+    assert result["optimizer_steps_per_iteration"] == 4
 
 
 def test_trainer_callbacks_run_in_order_and_keep_their_state(tmp_path, tiny_overrides):
