@@ -11,9 +11,11 @@ Example:
 
 from .engine import AggregateEngine
 from .field import NbrField, NbrIndex
+from .hoods import *  # noqa: F403 - the fold-hoods too
+from .hoods import __all__ as _HOODS
 from .primitives import *  # noqa: F403 - the primitives are the package's vocabulary
 from .primitives import __all__ as _PRIMITIVES
 from .run import run_program
 from .topology import Topology, knn, radius
 
-__all__ = ["AggregateEngine", "NbrField", "NbrIndex", "Topology", "knn", "radius", "run_program", *_PRIMITIVES]
+__all__ = ["AggregateEngine", "NbrField", "NbrIndex", "Topology", "knn", "radius", "run_program", *_PRIMITIVES, *_HOODS]

@@ -20,21 +20,8 @@ import torch
 from torch import Tensor
 
 from .field import NbrField, NbrIndex
-from .primitives import (
-    all_hood,
-    any_hood,
-    argmin_hood,
-    max_hood,
-    mid,
-    min_hood,
-    mux,
-    nbr,
-    nbr_range,
-    nbr_vector,
-    reify_hood,
-    rep,
-    sum_hood,
-)
+from .hoods import all_hood, any_hood, argmin_hood, max_hood, min_hood, reify_hood, sum_hood
+from .primitives import mid, mux, nbr, nbr_range, nbr_vector, rep
 
 __all__ = [
     "hop_metric",

@@ -25,8 +25,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from scarlib.aggregate import AggregateEngine, Topology, knn
-from scarlib.aggregate.primitives import nbr, sense, sum_hood
+from scarlib.aggregate import AggregateEngine, Topology, knn, nbr, sense, sum_hood
 from scarlib.train.callbacks import TrainerCallback
 
 __all__ = ["Gossip", "gossip_program", "gossip_once", "consensus_distance"]

@@ -32,7 +32,8 @@ def test_docstring_examples(name):
     report: list[str] = []
     runner = doctest.DocTestRunner(optionflags=doctest.NORMALIZE_WHITESPACE)
     torch.manual_seed(0)
-    for test in doctest.DocTestFinder().find(module):  # the objects defined in this module, not its imports
+    globs = {**vars(scarlib.aggregate), **vars(module)}  # examples speak the package's vocabulary
+    for test in doctest.DocTestFinder().find(module, globs=globs):  # the objects defined in this module
         runner.run(test, out=report.append)
     assert runner.tries > 0, f"{name} has no examples"
     assert runner.failures == 0, "".join(report)
