@@ -163,9 +163,10 @@ def _brute_rows(positions: Tensor, rows: Tensor, k: int, chunk_elements: int | N
     return torch.cat(out) if out else torch.zeros(0, k, dtype=torch.long, device=positions.device)
 
 
-def _grid_knn_idx(positions: Tensor, k: int, chunk_elements: int | None) -> Tensor | None:
-    """Exact ``[B, N, k]`` neighbour indices by a uniform grid, or ``None`` when the layout is too clustered
-    for the grid to pay (the caller then uses the brute force)."""
+def _grid_runs(positions: Tensor) -> tuple[Tensor, ...] | None:
+    """The uniform grid of :func:`_grid_knn_idx`: devices in cell order, each device's three runs of candidate
+    cells (start, length), the widest run, and the squared distance within which a neighbour is surely inside
+    its 3x3 block; ``None`` when the layout is too degenerate or clustered for the grid to pay."""
     b, n, _ = positions.shape
     dev, dt = positions.device, positions.dtype
     p = b * n
@@ -219,6 +220,18 @@ def _grid_knn_idx(positions: Tensor, k: int, chunk_elements: int | None) -> Tens
     scale = torch.maximum(lo.abs().amax(1), hi.abs().amax(1))[env]
     r_safe = r_safe - 1e-3 * s - 64 * torch.finfo(dt).eps * scale
     r2 = torch.where(r_safe > 0, r_safe.clamp_min(0).square(), -1.0)
+    return order, run_start, run_len, torch.tensor(width), r2, x, y
+
+
+def _grid_knn_idx(positions: Tensor, k: int, chunk_elements: int | None) -> Tensor | None:
+    """Exact ``[B, N, k]`` neighbour indices by a uniform grid, or ``None`` when the layout is too clustered
+    for the grid to pay (the caller then uses the brute force)."""
+    runs = _grid_runs(positions)
+    if runs is None:
+        return None
+    order, run_start, run_len, w, r2, x, y = runs
+    b, n, _ = positions.shape
+    p, dev, width = b * n, positions.device, int(w)
     slot = torch.arange(width, device=dev)
     kk = min(k + 1, 3 * width)
     step = max(1, GRID_ELEMENTS // (3 * width))
