@@ -52,68 +52,45 @@ def plot_eval(result: Mapping[str, Any], mean_series: Mapping[str, Mapping[str, 
     own = [m for m in result.get("metrics", []) if m not in COMMON_METRICS and m not in ("reward_mean", "return")]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    delta = float(result["delta"])
     written: list[Path] = []
     for n, by_who in mean_series.items():
-        pol = by_who["policy"]
-        steps = np.arange(len(pol["nn_dist_mean"]["mean"]))
-        fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
-        for key, label, color in (
-            ("nn_dist_mean", "mean $d_i$", "tab:blue"),
-            ("nn_dist_min", "min $d_i$", "tab:orange"),
-        ):
-            _band(ax, steps, _arr(pol[key]["mean"]), _arr(pol[key]["std"]), f"policy: {label}", color=color)
-            for who, style in BASELINE_STYLES:
-                if who in by_who:
-                    ax.plot(
-                        steps,
-                        _arr(by_who[who][key]["mean"]),
-                        linestyle=style,
-                        color=color,
-                        alpha=0.6,
-                        linewidth=1,
-                        label=f"{who}: {label}",
-                    )
-        ax.axhline(delta, color="k", linestyle="-.", linewidth=1, label=f"δ = {delta:g}")
-        ax.axhline(2 * delta, color="grey", linestyle="-.", linewidth=0.8, label="2δ")
-        title = f"{result['task']} — N = {n} (mean ± std over {result.get('seeds', '?')} seeds)"
-        written.append(
-            _finish(
-                fig,
-                ax,
-                out_dir / f"nn_dist_n{n}.png",
-                "step",
-                "mean distance to the k nearest neighbours",
-                title,
-                {"fontsize": 7, "ncol": 2},
-            )
-        )
-        for metric in (m for m in own if m in pol):
-            fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
-            d = pol[metric]
-            _band(ax, steps, _arr(d["mean"]), _arr(d["std"]), "policy", color="tab:green")
-            for who, style in BASELINE_STYLES:
-                if who in by_who and metric in by_who[who]:
-                    ax.plot(
-                        steps,
-                        _arr(by_who[who][metric]["mean"]),
-                        linestyle=style,
-                        color="tab:green",
-                        alpha=0.6,
-                        label=who,
-                    )
-            written.append(
-                _finish(
-                    fig,
-                    ax,
-                    out_dir / f"{metric}_n{n}.png",
-                    "step",
-                    metric,
-                    f"{result['task']} — N = {n}",
-                    {"fontsize": 8},
-                )
-            )
+        written.append(_plot_nn_dist(result, n, by_who, out_dir))
+        written += [_plot_metric(result, n, by_who, metric, out_dir) for metric in own if metric in by_who["policy"]]
     return written
+
+
+def _baselines(ax: Any, steps: np.ndarray, by_who: Mapping[str, Any], key: str, color: str, label: str) -> None:
+    """The baselines' means of ``key``, thin and in ``color``, one line style each."""
+    for who, style in BASELINE_STYLES:
+        if who in by_who and key in by_who[who]:
+            mean = _arr(by_who[who][key]["mean"])
+            ax.plot(steps, mean, linestyle=style, color=color, alpha=0.6, linewidth=1, label=f"{who}{label}")
+
+
+def _plot_nn_dist(result: Mapping[str, Any], n: str, by_who: Mapping[str, Any], out_dir: Path) -> Path:
+    pol, delta = by_who["policy"], float(result["delta"])
+    steps = np.arange(len(pol["nn_dist_mean"]["mean"]))
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    for key, label, color in (("nn_dist_mean", "mean $d_i$", "tab:blue"), ("nn_dist_min", "min $d_i$", "tab:orange")):
+        _band(ax, steps, _arr(pol[key]["mean"]), _arr(pol[key]["std"]), f"policy: {label}", color=color)
+        _baselines(ax, steps, by_who, key, color, f": {label}")
+    ax.axhline(delta, color="k", linestyle="-.", linewidth=1, label=f"δ = {delta:g}")
+    ax.axhline(2 * delta, color="grey", linestyle="-.", linewidth=0.8, label="2δ")
+    title = f"{result['task']} — N = {n} (mean ± std over {result.get('seeds', '?')} seeds)"
+    path = out_dir / f"nn_dist_n{n}.png"
+    return _finish(
+        fig, ax, path, "step", "mean distance to the k nearest neighbours", title, {"fontsize": 7, "ncol": 2}
+    )
+
+
+def _plot_metric(result: Mapping[str, Any], n: str, by_who: Mapping[str, Any], metric: str, out_dir: Path) -> Path:
+    d = by_who["policy"][metric]
+    steps = np.arange(len(d["mean"]))
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    _band(ax, steps, _arr(d["mean"]), _arr(d["std"]), "policy", color="tab:green")
+    _baselines(ax, steps, by_who, metric, "tab:green", "")
+    path = out_dir / f"{metric}_n{n}.png"
+    return _finish(fig, ax, path, "step", metric, f"{result['task']} — N = {n}", {"fontsize": 8})
 
 
 def plot_learning_curve(
