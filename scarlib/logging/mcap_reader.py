@@ -49,11 +49,9 @@ class RecordingFormatError(ValueError):
 
 
 def _format_version(info: dict[str, str] | None) -> str:
-    """The file's format version: its ``format`` key; files of version 2 written before the key carry the end
-    record key; anything else (no ``scarlib.recording`` record or no end record: the JSON-scene recorders) is 1."""
-    if info is not None and FORMAT_KEY in info:
-        return info[FORMAT_KEY]
-    return FORMAT_VERSION if info is not None and info.get(END_RECORD_KEY) == "true" else "1"
+    """The file's format version: its ``scarlib.recording`` record's ``format`` key; a file without one is of the
+    first format (the JSON-scene recorders)."""
+    return info[FORMAT_KEY] if info is not None and FORMAT_KEY in info else "1"
 
 
 @dataclass

@@ -18,7 +18,7 @@ from typing import Any
 from scarlib.report import aggregate as agg
 from scarlib.report import iqm, sections, tables
 from scarlib.report.collect import Collection, Run, collect
-from scarlib.report.markdown import as_found, fmt
+from scarlib.report.markdown import fmt
 from scarlib.report.marl_eval import to_marl_eval
 from scarlib.report.safety import OutputDir
 
@@ -36,7 +36,6 @@ __all__ = ["build_report", "collect_groups", "aggregate", "write_markdown", "fmt
 left_out = tables.left_out
 skipped_files = tables.skipped_files
 cpu_model = tables.cpu_model
-_as_found = as_found  # its old name
 
 
 @dataclass

@@ -224,13 +224,13 @@ def test_recordings_of_another_format_version_are_refused_in_one_line(
 
 
 def test_the_current_recorder_writes_the_read_format(tmp_path: Path) -> None:
-    from scarlib.logging.mcap_reader import FORMAT_VERSION, _format_version
+    from scarlib.logging.mcap_reader import FORMAT_KEY, FORMAT_VERSION
 
     with McapRecorder(tmp_path / "now.mcap", delta=0.5) as rec:
         rec.add_step(0, np.zeros((1, 3, 2), np.float32))
     with open(tmp_path / "now.mcap", "rb") as f:
         info = dict(next(m for m in make_reader(f).iter_metadata() if m.name == "scarlib.recording").metadata)
-    assert _format_version(info) == FORMAT_VERSION and read_recording(tmp_path / "now.mcap").complete
+    assert info[FORMAT_KEY] == FORMAT_VERSION and read_recording(tmp_path / "now.mcap").complete
 
 
 def test_truncated_file_reads_complete_prefix(tmp_path: Path) -> None:

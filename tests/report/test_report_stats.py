@@ -444,15 +444,15 @@ def test_marl_eval_made_consistent(configs, tmp_path):
     assert all(out["checks"]["scarlib"].values())
 
 
-def test_eval_command_names_the_run_as_found(tmp_path, monkeypatch):
+def test_eval_command_names_the_runas_found(tmp_path, monkeypatch):
     """scarlib-eval records run_dir as an absolute path; a report made from a relative path= repeats the
     command with the run directory as it found it (no machine's folders in a committed report)."""
-    from scarlib.report.write import _as_found
+    from scarlib.report.markdown import as_found
 
     run = tmp_path / "multirun" / "0_run"
     run.mkdir(parents=True)
     monkeypatch.chdir(tmp_path)
     command = f"scarlib-eval run_dir={run} 'n_agents=[50,100]' seeds=16"
     expected = "scarlib-eval run_dir=multirun/0_run 'n_agents=[50,100]' seeds=16"
-    assert _as_found(command, Path("multirun/0_run")) == expected
-    assert _as_found(command, Path("elsewhere")) == command
+    assert as_found(command, Path("multirun/0_run")) == expected
+    assert as_found(command, Path("elsewhere")) == command
