@@ -126,6 +126,11 @@ class RunDirectoryGuard(Callback):
                     config.hydra.run.dir = str(run_dir)  # the run's own directory ...
                     config.hydra.output_subdir = None  # ... whose .hydra/ keeps the original config
                 return
+            t = config.trainer
+            if t.collector_backend == "ray" and t.ray_address is None and not os.environ.get("RAY_ADDRESS"):
+                from scarlib.train.loopback_ray import prepare_loopback_ray
+
+                prepare_loopback_ray()  # process-wide, before anything imports ray
             validate_config(_task_config(config))
             run_dir = Path(str(config.hydra.run.dir))
             ownership = Ownership.before(run_dir)
@@ -171,7 +176,8 @@ class _Job:
         self.overrides = list(hc.overrides.task)
         self.run_dir = Path(hc.runtime.output_dir)
         self.sweep = hc.mode == RunMode.MULTIRUN
-        self.num, self.log_name = hc.job.num, f"{hc.job.name}.log"
+        self.num = hc.job.num if self.sweep else None  # set in sweeps only
+        self.log_name = f"{hc.job.name}.log"
         self.command = command_line(self.overrides)
 
     def failed(self, err: BaseException, code: int, written_by_trainer: bool) -> None:

@@ -16,8 +16,10 @@ as many workers exactly (tested).
 from __future__ import annotations
 
 import functools
+import os
 import random
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,6 +30,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase, ExplorationType
 
 from scarlib.config.build import build_env
+from scarlib.train.loopback_ray import LOOPBACK_DIR_ENV, LoopbackRayCluster
 
 
 def seed_everything(seed: int) -> None:
@@ -48,8 +51,9 @@ class RayCollection:
     """TorchRL's ``RayCollector`` (synchronous: every actor collects its share each iteration) whose batches are
     laid out as the other backends': ``[W, B/W, T]`` concatenated to ``[B, T]``.
 
-    The Ray runtime is started only when none is running in this process; TorchRL's collector then shuts it
-    down with itself, and one that was running (a cluster the user connected to) stays up.
+    With no address, ``scarlib-train`` has prepared a private single-node cluster on 127.0.0.1 (token auth on):
+    it is started here and stopped at :meth:`shutdown`. Elsewhere (the Python API, a sweep) Ray starts its own
+    runtime, whose services listen on every interface; a cluster the user names stays up.
 
     Example::
 
@@ -60,6 +64,13 @@ class RayCollection:
 
     def __init__(self, makers: list, policy: TensorDictModuleBase, address: str | None, **collector: Any) -> None:
         from torchrl.collectors.distributed import RayCollector  # validate_config names the extra if Ray is missing
+
+        self.cluster: LoopbackRayCluster | None = None
+        if address is None and os.environ.get(LOOPBACK_DIR_ENV) and not os.environ.get("RAY_ADDRESS"):
+            # scarlib-train prepared a private cluster on 127.0.0.1 (prepare_loopback_ray): start it, join it
+            self.cluster = LoopbackRayCluster(Path(os.environ[LOOPBACK_DIR_ENV]), num_cpus=len(makers))
+            self.cluster.start()
+            address = self.cluster.address
 
         self.collector = RayCollector(
             makers,
@@ -85,7 +96,12 @@ class RayCollection:
         self.collector.update_policy_weights_()
 
     def shutdown(self) -> None:
-        self.collector.shutdown()
+        try:
+            self.collector.shutdown()
+        finally:
+            if self.cluster is not None:
+                self.cluster.stop()
+                self.cluster = None
 
 
 def build_collector(

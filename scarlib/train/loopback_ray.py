@@ -40,6 +40,32 @@ def loopback_ray_env(tmp: Path) -> dict[str, str]:
     }
 
 
+#: Set by :func:`prepare_loopback_ray`: the directory of the loopback cluster a run starts for itself.
+LOOPBACK_DIR_ENV = "SCARLIB_LOOPBACK_RAY"
+
+
+def prepare_loopback_ray() -> bool:
+    """For a run that starts its own Ray (``collector_backend=ray``, no address): set, before ``ray`` is imported
+    (Ray reads them then), the environment of a private loopback cluster, which the run's collection starts
+    (:class:`~scarlib.train.collection.RayCollection`). A process-wide setting, for entry points only; returns
+    False (nothing set) once ``ray`` is imported.
+
+    Example::
+
+        prepare_loopback_ray()   # in scarlib-train, before the trainer is imported
+    """
+    if "ray" in sys.modules:
+        return False
+    import tempfile
+
+    tmp = Path(tempfile.mkdtemp(prefix="scarlib-ray-"))  # short: Ray's socket paths must stay under ~107 chars
+    env = loopback_ray_env(tmp)
+    for key in ("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "RAY_USAGE_STATS_ENABLED", "RAY_AUTH_TOKEN_PATH"):
+        os.environ[key] = env[key]
+    os.environ[LOOPBACK_DIR_ENV] = str(tmp)
+    return True
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))

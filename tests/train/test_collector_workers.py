@@ -121,3 +121,42 @@ def test_ray_actors_repeat_the_multiprocessing_run(tmp_path, local_ray_cluster, 
             timeout=120,
         ).stdout
     assert "0.0/2.0 CPU" in status, status[-2000:]
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("ray")
+def test_the_runs_own_ray_listens_on_loopback_only(tmp_path):
+    """collector_backend=ray with no address: the run's own cluster (127.0.0.1, token auth on) listens on loopback
+    only, and it is gone when the run ends."""
+    import os
+
+    import psutil
+
+    if importlib.util.find_spec("ray") is None:
+        pytest.skip("ray not installed (pip install 'scarlib[distributed]')")
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    ray = ["trainer.collector_backend=ray", "trainer.num_envs=4", "trainer.frames_per_batch=40"]
+    args = [*TINY, *ray, "trainer.iterations=40", "trainer.record_eval=false", f"hydra.run.dir={tmp_path}/r"]
+    cmd = [str(Path(sys.executable).with_name("scarlib-train")), *args]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen: set[tuple[str, str]] = set()
+    try:
+        deadline = time.monotonic() + 240
+        while proc.poll() is None and time.monotonic() < deadline:
+            ours = {p.pid for p in psutil.Process(proc.pid).children(recursive=True)} | {proc.pid}
+            for c in psutil.net_connections("inet"):
+                if c.status == psutil.CONN_LISTEN and c.pid in ours:
+                    seen.add((c.laddr.ip, psutil.Process(c.pid).name()))
+            time.sleep(0.5)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err[-3000:]
+    assert seen, "no Ray service was seen listening"
+    outside = {(ip, name) for ip, name in seen if ip not in ("127.0.0.1", "::ffff:127.0.0.1", "::1")}
+    # known and not scarlib's to bind: TorchRL's weight sync serves a torch.distributed TCPStore from the trainer's
+    # own process on every interface; every Ray service (GCS, raylet, agents, actors) is on loopback
+    assert {name for _, name in outside} <= {"scarlib-train"}, outside
+    time.sleep(2)
+    left = [p.pid for p in psutil.process_iter(["cmdline"]) if "scarlib-ray-" in " ".join(p.info["cmdline"] or [])]
+    assert left == [], left
