@@ -18,6 +18,7 @@ from __future__ import annotations
 import functools
 import os
 import random
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -101,6 +102,7 @@ class RayCollection:
         finally:
             if self.cluster is not None:
                 self.cluster.stop()
+                shutil.rmtree(self.cluster.tmp, ignore_errors=True)  # its session files and token
                 self.cluster = None
 
 
