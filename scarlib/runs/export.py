@@ -83,8 +83,8 @@ def _greedy(out: torch.Tensor, head: str) -> torch.Tensor:
         from scarlib.algorithms.layers import dueling_q_values
 
         return torch.argmax(dueling_q_values(out), dim=-1)
-    if head == "categorical_mode":  # scarlib.algorithms.distributions.Categorical(logits=out).mode, op for op
-        return F.softmax(F.log_softmax(out, dim=-1), dim=-1).argmax(dim=-1)
+    if head == "categorical_mode":  # torch's Categorical(logits=out).mode, op for op (the same ties)
+        return F.softmax(out - out.logsumexp(-1, keepdim=True), dim=-1).argmax(dim=-1)
     return torch.argmax(out, dim=-1)  # torchrl QValueModule, categorical action space
 
 
@@ -228,7 +228,7 @@ def _greedy_head(policy: nn.Module) -> str:
     if not stochastic:
         return "argmax"
     dist = stochastic[0].distribution_class
-    if not issubclass(dist, torch.distributions.Categorical):  # scarlib's Categorical is one
+    if not issubclass(dist, torch.distributions.Categorical):
         raise TypeError(
             f"cannot export the greedy action of a {dist.__module__}.{dist.__qualname__} actor "
             "(only torch.distributions.Categorical and its subclasses)"

@@ -57,6 +57,14 @@ def test_greedy_policy_checks_its_arguments():
     assert GreedyPolicy([torch.zeros(3, 8, 10)], [torch.zeros(3, 8)]).n_agents == 3
 
 
+def test_the_categorical_head_is_torchs_mode_even_on_near_ties():
+    """A one-layer program whose logits are its input: its greedy action is torch's Categorical(logits).mode, tie
+    for tie, on logits of 1e-6 where rounding decides (an earlier log_softmax formula picked another action)."""
+    policy = GreedyPolicy([torch.eye(8)], [torch.zeros(8)], greedy="categorical_mode")
+    logits = 1e-6 * torch.randn(64, 50, 8, generator=torch.Generator().manual_seed(0)).round(decimals=1)
+    assert torch.equal(policy(logits), torch.distributions.Categorical(logits=logits).mode)
+
+
 @pytest.mark.parametrize(("algorithm", "mode"), [("ppo", "ctde"), ("dqn", "dtde"), ("dqn-dueling", "ctde")])
 def test_export_reproduces_the_policy_in_process(tmp_path, algorithm, mode):
     algorithm, dueling = algorithm.removesuffix("-dueling"), algorithm.endswith("-dueling")
