@@ -1,8 +1,8 @@
 """Typed config fields with a domain (a range or a closed choice), and the checks that enforce them at load.
 
-Every config schema (a dataclass beside the class it configures: a task's in its task module, an algorithm's in
-its algorithm module) declares its fields with :func:`ranged`, :func:`positive` or :func:`one_of`; the YAML files
-set the values. :func:`check_domains` names the first key outside its domain before any work starts.
+Every config schema (the dataclasses of :mod:`scarlib.config.schema`, and a user's own task schema) declares its
+fields with :func:`ranged`, :func:`positive`, :func:`one_of` or :func:`identifier`; the YAML files set the
+values. :func:`check_domains` names the first key outside its domain before any work starts.
 
 Example::
 

@@ -94,7 +94,7 @@ class Coverage(Task):
 
     Example::
 
-        task = make_task("coverage", comm_range=0.6)   # scarlib.envs.make_task: the YAML's values
+        task = make_task("coverage", comm_range=0.6)   # scarlib.make_task: the YAML's values
         state = task.spawn(2, torch.Generator().manual_seed(0))
         state.extras["connected_count"]        # [2, 51]: 50.0 on every device while all are linked to the base
     """

@@ -13,7 +13,7 @@ class Flocking(Task):
 
     Example::
 
-        task = make_task("flocking", delta=0.2)     # scarlib.envs.make_task: the YAML's values
+        task = make_task("flocking", delta=0.2)     # scarlib.make_task: the YAML's values
         state = task.spawn(2, torch.Generator().manual_seed(0))
         r = task.rewards(state, task.topology(state))   # {"cohesion": [2, 50], "collision": [2, 50]}
     """

@@ -16,7 +16,7 @@ class FollowTheLeader(Task):
 
     Example::
 
-        task = make_task("leader")               # scarlib.envs.make_task: the YAML's values
+        task = make_task("leader")               # scarlib.make_task: the YAML's values
         state = task.spawn(1, torch.Generator().manual_seed(0))
         task.sensors(state)["leader"].sum()      # tensor(1): only the leader device senses it
     """

@@ -169,7 +169,7 @@ class Teams(Task):
 
     Example::
 
-        task = make_task("teams", grain=2.0)         # scarlib.envs.make_task: the YAML's values
+        task = make_task("teams", grain=2.0)         # scarlib.make_task: the YAML's values
         state = task.spawn(4, torch.Generator().manual_seed(0))
         task.sensors(state)["leader"].sum(-1)      # number of teams in each env
         task.own_leader(state)                     # [4, 50] id of each device's leader
