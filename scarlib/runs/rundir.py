@@ -85,6 +85,34 @@ def write_failure(run_dir: Path, error: BaseException, iteration: int, kept: str
         pass
 
 
+def keep_failure(run_dir: Path, iteration: int) -> Path | None:
+    """A resumed run's earlier ``failure.json`` renamed ``failure.iter<iteration>.json`` (the stop it continues
+    from; a new name if that one is taken, never overwritten), so that the run is not read as failed once it
+    finishes. Returns the new path, or None when there was no failure.
+
+    Example::
+
+        keep_failure(Path("outputs/runs/x"), 12)   # failure.json -> failure.iter000012.json
+    """
+    src = Path(run_dir) / "failure.json"
+    if not src.exists():
+        return None
+    for n in range(1000):
+        dst = src.with_name(f"failure.iter{iteration:06d}{f'.{n}' if n else ''}.json")
+        try:
+            os.link(src, dst)  # fails if dst exists: nothing is overwritten
+        except FileExistsError:
+            continue
+        except OSError:  # no hard links on this file system
+            if dst.exists():
+                continue
+            os.rename(src, dst)
+            return dst
+        src.unlink()
+        return dst
+    return None
+
+
 class RunLock:
     """Hold ``<run_dir>/.scarlib.lock`` exclusively, or fail naming the process that holds it.
 

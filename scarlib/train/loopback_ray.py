@@ -11,8 +11,10 @@ Example::
 
 from __future__ import annotations
 
+import atexit
 import os
 import secrets
+import shutil
 import signal
 import socket
 import subprocess
@@ -59,6 +61,7 @@ def prepare_loopback_ray() -> bool:
     import tempfile
 
     tmp = Path(tempfile.mkdtemp(prefix="scarlib-ray-"))  # short: Ray's socket paths must stay under ~107 chars
+    atexit.register(shutil.rmtree, tmp, ignore_errors=True)  # this invocation's, whether or not the run starts
     env = loopback_ray_env(tmp)
     for key in ("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "RAY_USAGE_STATS_ENABLED", "RAY_AUTH_TOKEN_PATH"):
         os.environ[key] = env[key]

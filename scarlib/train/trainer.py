@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import random
 import sys
 import time
@@ -35,7 +34,7 @@ from scarlib.runs.checkpoint import (
 )
 from scarlib.runs.export import export_policy
 from scarlib.runs.provenance import git_commit, versions
-from scarlib.runs.rundir import RunLock, command_line, write_failure
+from scarlib.runs.rundir import RunLock, command_line, keep_failure, write_failure
 from scarlib.stopping import stop_point, stops_deferred
 from scarlib.train.callbacks import TrainerCallback, builtin_callbacks
 from scarlib.train.collection import RayCollection, build_collector, seed_everything
@@ -315,8 +314,8 @@ class Trainer:
         )
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.resume_after = start if state else (0 if self._restart else None)
-        if self.resume_after is not None and (self.run_dir / "failure.json").exists():  # the stop it continues from
-            os.replace(self.run_dir / "failure.json", self.run_dir / "failure.resumed.json")
+        if self.resume_after is not None:
+            keep_failure(self.run_dir, start)
         config = cast(dict[str, Any], OmegaConf.to_container(self.cfg, resolve=True))
         self.sinks = make_sinks(self.cfg.logger, self.run_dir, self.columns, self.resume_after, config=config)
         started: list[TrainerCallback] = []

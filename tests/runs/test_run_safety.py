@@ -395,3 +395,15 @@ def test_threads_above_the_cores_warns():
             configure_cpu(4096)
     finally:
         torch.set_num_threads(n)
+
+
+def test_a_resume_keeps_earlier_failures_under_new_names_and_overwrites_none(tmp_path):
+    from scarlib.runs.rundir import keep_failure
+
+    (tmp_path / "failure.json").write_text("first")
+    assert keep_failure(tmp_path, 12) == tmp_path / "failure.iter000012.json"
+    (tmp_path / "failure.json").write_text("second")  # the resume from iteration 12 failed again
+    assert keep_failure(tmp_path, 12) == tmp_path / "failure.iter000012.1.json"
+    assert (tmp_path / "failure.iter000012.json").read_text() == "first"
+    assert (tmp_path / "failure.iter000012.1.json").read_text() == "second"
+    assert not (tmp_path / "failure.json").exists() and keep_failure(tmp_path, 12) is None

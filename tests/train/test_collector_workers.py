@@ -160,3 +160,17 @@ def test_the_runs_own_ray_listens_on_loopback_only(tmp_path):
     time.sleep(2)
     left = [p.pid for p in psutil.process_iter(["cmdline"]) if "scarlib-ray-" in " ".join(p.info["cmdline"] or [])]
     assert left == [], left
+
+
+def test_a_prepared_loopback_ray_leaves_nothing_behind_when_no_run_starts(tmp_path):
+    """scarlib-train prepares the run's Ray before validation; a command refused after that removes the directory
+    (and its token) it made."""
+    code = (
+        "import os; from scarlib.train.loopback_ray import LOOPBACK_DIR_ENV, prepare_loopback_ray; "
+        "assert prepare_loopback_ray(); d = os.environ[LOOPBACK_DIR_ENV]; "
+        "assert os.path.isfile(os.environ['RAY_AUTH_TOKEN_PATH']); print(d)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    made = Path(out.stdout.strip())
+    assert made.name.startswith("scarlib-ray-") and not made.exists()
