@@ -345,9 +345,7 @@ class Trainer:
         with workers_watched(self, collector):  # TorchRL waits for every worker's acknowledgement
             collector.update_policy_weights_()
         row = self._row(batch, losses)
-        t1 = time.perf_counter()
-        self._evaluate_if_due(row)
-        eval_s = time.perf_counter() - t1 if self._eval_due() else 0.0
+        eval_s = self._evaluate_if_due(row)
         check_finite(row, self.iteration, self.kept())
         wall = collect_s + train_s + eval_s
         self.wall_s += wall
@@ -404,14 +402,13 @@ class Trainer:
             cb.on_iteration_end(self, row)
         return row
 
-    def _eval_due(self) -> bool:
+    def _evaluate_if_due(self, row: dict[str, Any]) -> float:
+        """The periodic evaluation (and its recording, rendered for the sinks that take media) into ``row``; its
+        seconds (0 when none is due)."""
         t = self.cfg.trainer
-        return bool(t.eval_every) and (self.iteration % t.eval_every == 0 or self.iteration == t.iterations)
-
-    def _evaluate_if_due(self, row: dict[str, Any]) -> None:
-        """The periodic evaluation (and its recording, rendered for the sinks that take media) into ``row``."""
-        if not self._eval_due():
-            return
+        if not t.eval_every or (self.iteration % t.eval_every and self.iteration != t.iterations):
+            return 0.0
+        start = time.perf_counter()
         self.last_eval = self.evaluate()
         if self.cfg.trainer.record_eval:
             recording = self.run_dir / "recordings" / f"eval_iter{self.iteration:06d}.mcap"
@@ -420,6 +417,7 @@ class Trainer:
         for cb in self.callbacks:
             cb.on_evaluation(self, self.last_eval)
         log.info("iteration %d: %s", self.iteration, " ".join(f"{k}={v:.4g}" for k, v in self.last_eval.items()))
+        return time.perf_counter() - start
 
     def _finish(self) -> dict[str, Any]:
         """policy.pt2 and summary.json of a run that reached ``trainer.iterations``."""

@@ -8,7 +8,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -175,7 +174,7 @@ def test_federated_with_collector_workers_is_refused_at_load(tmp_path):
 def test_sigterm_during_set_up_ends_at_once(tmp_path):
     """A signal that comes while the run is still being built (a long set-up) stops it within seconds."""
     run = tmp_path / "run"
-    proc = _train(*TINY, "task.n_agents=60000", "trainer.num_envs=2", f"hydra.run.dir={run}", cwd=tmp_path)
+    proc = _train(*TINY, "task.n_agents=200000", "trainer.num_envs=2", f"hydra.run.dir={run}", cwd=tmp_path)
     try:
         _wait_for(lambda: (run / ".hydra").exists() or proc.poll() is not None)
         time.sleep(1.0)
@@ -186,4 +185,5 @@ def test_sigterm_during_set_up_ends_at_once(tmp_path):
         proc.kill()
     assert proc.returncode == 143, stderr[-2000:]
     assert time.monotonic() - started < 20
-    assert sys.platform != "win32"
+    # stopped in set-up, not at the training loop's first stop point: the metrics files were never opened
+    assert not (run / "metrics.csv").exists(), "the signal waited for the training loop"
