@@ -114,6 +114,7 @@ def evaluate_run(
         env_seed=env_seed,
         live=live,
         live_port=live_port,
+        live_max_clients=live_max_clients,
     )
     run_dir = Path(run_dir).resolve()
     cfg, algorithm, state = load_run(run_dir, device)

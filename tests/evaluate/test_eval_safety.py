@@ -233,3 +233,8 @@ def test_bad_heuristic_fails_before_any_work(evaluated, monkeypatch):
     with pytest.raises(EvalError, match="heuristic_actions returned dtype torch.float32; expected integer"):
         evaluate_run(evaluated, n_agents=[8], seeds=2, steps=2)
     assert snapshot(evaluated) == before
+
+
+def test_a_live_client_limit_below_one_is_refused_before_any_work(tmp_path):
+    with pytest.raises(EvalError, match=r"live_max_clients=0 is not valid; allowed range: \[1, inf\)"):
+        evaluate_run(tmp_path / "no-such-run", live=True, live_max_clients=0)
