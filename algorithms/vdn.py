@@ -5,9 +5,9 @@ Everything but the loss and what a stored frame holds comes from :class:`~scarli
 
 Two mixers (``algorithm.mixer``):
 
-- ``team`` (``algorithm=vdn``, the textbook method): ``Q_team = Σ_i Q(o_i, a_i)`` over the whole swarm, trained
-  on the team reward ``Σ_i r_i`` with TorchRL's ``VDNMixer``.
-- ``neighbourhood`` (``algorithm=vdn_local``): one VDN sum per agent over its aggregate neighbourhood,
+- ``team`` (``algorithm.mixer=team``, the textbook method): ``Q_team = Σ_i Q(o_i, a_i)`` over the whole swarm,
+  trained on the team reward ``Σ_i r_i`` with TorchRL's ``VDNMixer``.
+- ``neighbourhood`` (``algorithm=vdn``, the default): one VDN sum per agent over its aggregate neighbourhood,
   ``Q_i^loc = Q(o_i, a_i) + Σ_{j ∈ M(i)} Q(o_j, a_j)`` against ``Σ_{j ∈ {i} ∪ M(i)} r_j + γ Σ_j max_a Q'(o'_j, a)``
   over the same agents, where ``M(i)`` are i's *mutual* k-nearest neighbours at time t (j is among i's k
   nearest and i among j's). The team sum hands every agent the same TD error of N summed agents (its own

@@ -50,8 +50,11 @@ END = "<!-- results:end -->"
 EVAL_N = (50, 100, 200)
 EVAL_SEEDS = 16
 EVAL_STEPS = 100
-#: The flocking bar of the README ("Results"): mean d_i <= 2 delta (the thesis), aim <= 1.8 delta; min >= 0.8 delta.
-BAR_MEAN, AIM_MEAN, BAR_MIN = 2.0, 1.8, 0.8
+#: The bar (issue 36): flocking mean d_i <= 1.8 delta (the thesis: 2), min >= 0.8 delta, means over N within 20%;
+#: every task: collisions <= 1% (episode mean of collision_fraction).
+AIM_MEAN, BAR_MIN, BAR_SPREAD, BAR_COLL = 1.8, 0.8, 0.20, 0.01
+#: The original's leader-distance cut per N (SEED-NOTES: 4.36 -> 2.58, 8.12 -> 6.17 at N=98, 11.70 -> 9.68).
+ORIGINAL_LEADER_CUT = {50: 1 - 2.58 / 4.36, 98: 1 - 6.17 / 8.12, 200: 1 - 9.68 / 11.70}
 TIMED = ("train", "collect", "eval")  # timings.csv columns summed into the training time
 
 _print_lock = threading.Lock()
@@ -399,20 +402,46 @@ def _leader(fig: Figures | None) -> str:
     return f"{fig.leader_start:.2f} → {fig.leader_end:.2f} ({100 * change:+.0f}%)"
 
 
-def bar(figs: dict[str, Figures], delta: float, task: str) -> str:
-    """The README's flocking bar over every N: thesis mean <= 2 delta and min >= 0.8 delta; aim mean <= 1.8 delta."""
-    if task != "flocking" or not figs or any(f.mean is None for f in figs.values()):
+def _cut(fig: Figures) -> float | None:
+    """The share by which the leader distance fell from step 0 to the last step (0.6 = cut by 60%)."""
+    if fig.leader_end is None or not fig.leader_start:
+        return None
+    return (fig.leader_start - fig.leader_end) / fig.leader_start
+
+
+def bar(figs: dict[str, Figures], delta: float, task: str, heuristic: dict[str, Figures] | None = None) -> str:
+    """The bar of issue 36 over every N evaluated: ``met`` or ``**missed**: <what>``.
+
+    Every task: collisions (episode mean of ``collision_fraction``) <= 1%. Flocking: mean <= 1.8 delta,
+    min >= 0.8 delta, and the means over N within 20% of each other. Leader: the distance cut by at least the
+    original's share (:data:`ORIGINAL_LEADER_CUT`, at the nearest N it reports) and the heuristic's, same layouts.
+    """
+    if not figs or any(f.mean is None for f in figs.values()):
         return "—"
-    means = [f.mean / delta for f in figs.values()]
-    mins = [f.min / delta for f in figs.values()]
-    if max(means) <= AIM_MEAN and min(mins) >= BAR_MIN:
-        return "aim (≤ 1.8δ)"
-    if max(means) <= BAR_MEAN and min(mins) >= BAR_MIN:
-        return "thesis (≤ 2δ)"
-    return "**missed**"
+    misses = [f"collisions {_pct(f.collisions)} at N={n}" for n, f in figs.items() if (f.collisions or 0) > BAR_COLL]
+    if task == "flocking":
+        means = {n: f.mean / delta for n, f in figs.items()}
+        misses += [f"mean {m:.2f}δ at N={n}" for n, m in means.items() if m > AIM_MEAN]
+        misses += [f"min {f.min / delta:.2f}δ at N={n}" for n, f in figs.items() if f.min / delta < BAR_MIN]
+        spread = max(means.values()) / min(means.values()) - 1
+        if spread > BAR_SPREAD:
+            misses.append(f"spread over N {100 * spread:.0f}%")
+    elif task.startswith("leader"):
+        for n, f in figs.items():
+            cut = _cut(f)
+            orig = ORIGINAL_LEADER_CUT[min(ORIGINAL_LEADER_CUT, key=lambda m: abs(m - int(n)))]
+            heur = _cut(heuristic[n]) if heuristic and n in heuristic else None
+            need = max(orig, heur if heur is not None else orig)
+            if cut is None or cut < need:
+                misses.append(f"cut {_f(None if cut is None else 100 * cut, 0)}% < {100 * need:.0f}% at N={n}")
+    else:
+        return "—" if not misses else "**missed**: " + ", ".join(misses)
+    return "met" if not misses else "**missed**: " + ", ".join(misses)
 
 
-def _cells(figs: dict[str, Figures] | None, delta: float, task: str) -> list[str]:
+def _cells(
+    figs: dict[str, Figures] | None, delta: float, task: str, heuristic: dict[str, Figures] | None = None
+) -> list[str]:
     figs = figs or {}
     ns = [str(n) for n in EVAL_N] if all(str(n) in figs for n in EVAL_N) or not figs else sorted(figs, key=int)
     d_cells = [_d(figs.get(n), delta) for n in ns[:3]] + ["—"] * (3 - len(ns[:3]))
@@ -420,7 +449,7 @@ def _cells(figs: dict[str, Figures] | None, delta: float, task: str) -> list[str
         d_cells = [f"{_d(figs[ns[0]], delta)} (N={ns[0]})", "—", "—"]
     coll = " / ".join(_pct(figs[n].collisions) for n in ns) if figs else "—"
     lead = " / ".join(_leader(figs[n]) for n in ns) if figs and task.startswith("leader") else "—"
-    return [*d_cells, coll, lead, bar(figs, delta, task)]
+    return [*d_cells, coll, lead, bar(figs, delta, task, heuristic)]
 
 
 def _row(cells: Sequence[str]) -> str:
@@ -446,8 +475,9 @@ def summary_row(
     per_seed: Sequence[dict[str, Figures]],
     delta: float,
     task: str,
+    heuristics: Sequence[dict[str, Figures] | None] = (),
 ) -> str:
-    """One line of the summary block: ranges over seeds of the per-N figures."""
+    """One line of the summary block: ranges over seeds of the per-N figures; the bar met, or the seeds missing it."""
     ns = sorted({n for f in per_seed for n in f}, key=int)
     means = " / ".join(_range([f[n].mean / delta for f in per_seed if n in f]) for n in ns) or "—"
     if ns and ns != [str(n) for n in EVAL_N]:
@@ -465,10 +495,17 @@ def summary_row(
             ]
 
         cut = " / ".join(_range(cuts(n), 0) + "%" for n in ns)
-    bars = sorted({bar(f, delta, task) for f in per_seed})
+    verdicts = [bar(f, delta, task, heuristics[i] if i < len(heuristics) else None) for i, f in enumerate(per_seed)]
+    missed = [s for s, v in zip(seeds, verdicts, strict=False) if v.startswith("**missed")]
+    if all(v == "—" for v in verdicts):
+        verdict = "—"
+    elif missed or any(v.startswith("**missed") for v in verdicts):
+        verdict = f"**missed** (seed {', '.join(missed)})" if missed else "**missed**"
+    else:
+        verdict = "met"
     cells = [label, ",".join(seeds) or "—", _range(ts, 1), means]
     cells += [f"{min(mins):.2f}δ" if mins else "—", f"{100 * max(colls):.2f}%" if colls else "—", cut]
-    return _row([*cells, " / ".join(bars) or "—"])
+    return _row([*cells, verdict])
 
 
 def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str, str]:
@@ -483,7 +520,7 @@ def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str
         "N=200",
         "collisions N=50 / 100 / 200",
         "leader distance step 0 → 100 (change), N=50 / 100 / 200",
-        "flocking bar",
+        "bar (issue 36)",
     ]
     rows = [_row(head), _row(["---"] * len(head))]
     block = [
@@ -506,6 +543,7 @@ def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str
         task = str(done[0].eval["task"]) if done else ""
         delta = float(done[0].eval["delta"]) if done else 1.0
         per_seed: list[dict[str, Figures]] = []
+        per_seed_heur: list[dict[str, Figures] | None] = []
         for run in preset_runs:
             problems += [f"`{run.path}`: {p}" for p in run.problems]
             t = "—" if run.training_s is None else f"{run.training_s:.1f} ({_f(run.wall_s, 1)})"
@@ -519,7 +557,9 @@ def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str
             commands.append(run.eval_command)
             figs = policy_figures(run.eval)
             per_seed.append(figs)
-            rows.append(_row([f"`{preset}`", str(run.seed), t, run.commit or "—", *_cells(figs, delta, task)]))
+            per_seed_heur.append(baseline_figures(run.eval, "heuristic"))
+            cells = _cells(figs, delta, task, per_seed_heur[-1])
+            rows.append(_row([f"`{preset}`", str(run.seed), t, run.commit or "—", *cells]))
         heur = None
         if done:
             heur = baseline_figures(done[0].eval, "heuristic")
@@ -536,7 +576,9 @@ def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str
                 rows.append(_row([label + note, "—", "—", "—", *_cells(heur, delta, task)]))
         if done:
             block.append(
-                summary_row(f"`{preset}`", [str(r.seed) for r in done], ts_of(preset_runs), per_seed, delta, task)
+                summary_row(
+                    f"`{preset}`", [str(r.seed) for r in done], ts_of(preset_runs), per_seed, delta, task, per_seed_heur
+                )
             )
             if heur is not None and len(heur) > heur_rows.get(task, (0, ""))[0]:  # the one at the most N
                 heur_rows[task] = (len(heur), summary_row(f"heuristic (`{task}`)", [], [], [heur], delta, task))
@@ -560,7 +602,9 @@ def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str
         "(`eval.json`'s `delta`). Collisions = `collision_fraction` (the fraction of agents whose nearest neighbour",
         "is closer than δ/2) averaged over the episode's steps 1..100 and the layouts. Leader task:",
         "`leader_distance_mean` (the followers' mean distance to the leader) at step 0 → step 100 and its relative",
-        "change. Flocking bar (README, Results): at every N mean ≤ 1.8δ (aim) or ≤ 2δ (thesis) and min ≥ 0.8δ.",
+        "change. The bar: collisions ≤ 1% at every N; flocking: mean ≤ 1.8δ and min ≥ 0.8δ at every N, the means",
+        "over N within 20%; leader: the distance cut at every N by at least the original's share (41% / 24% / 17%",
+        "at N = 50 / 98 / 200, thesis 6.2) and the heuristic's on the same layouts. A DTDE row has one N only.",
         "The heuristic row is the `heuristic` baseline of the task (`Task.heuristic_actions`) in the same",
         "`eval.json`, on the same layouts.",
         "Runs trained two at a time, one thread each (`threads=1`), on a 2-core machine shared with other jobs whose",

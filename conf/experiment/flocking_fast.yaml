@@ -2,7 +2,7 @@
 # Flocking to the bar in under a minute of training on 2 cores (docs/results.md).
 defaults:
   - override /task: flocking
-  - override /algorithm: vdn_local
+  - override /algorithm: vdn
   - override /mode: ctde
 algorithm:
   eps_anneal_iterations: 15

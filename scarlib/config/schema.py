@@ -153,7 +153,7 @@ class VDNConfig(DQNConfig):
     _target_: str = "scarlib.algorithms.vdn.VDN"
     name: str = identifier("vdn")
     double_dqn: bool = MISSING  # QMixerLoss has no double-Q variant
-    mixer: str = one_of(MISSING, "team", "neighbourhood")  # team: textbook Σ over all N; neighbourhood: vdn_local
+    mixer: str = one_of(MISSING, "team", "neighbourhood")  # team: textbook Σ over all N; neighbourhood: per agent
 
 
 @dataclass

@@ -97,7 +97,7 @@ def _built(*overrides: str):
 
 
 def test_vdn_loss_is_the_mixed_team_td_loss():
-    cfg, env, algo = _built("algorithm=vdn")
+    cfg, env, algo = _built("algorithm=vdn", "algorithm.mixer=team")
     batch = env.rollout(10, algo.collection_policy, break_when_any_done=False)
     algo.process(batch)
     sample = algo.buffer.sample()

@@ -1,4 +1,4 @@
-"""VDN's neighbourhood mixer (``algorithm=vdn_local``): mutual neighbours from the observation, the mixed value
+"""VDN's neighbourhood mixer (``algorithm=vdn``, the default mixer): mutual neighbours from the observation, the mixed value
 and the loss against hand computations."""
 
 from __future__ import annotations
@@ -40,11 +40,9 @@ def test_neighbourhood_sum_by_hand():
 
 
 def test_local_loss_is_the_neighbourhood_td_loss():
-    cfg = tiny_config(
-        "algorithm=vdn_local", "algorithm.loss_function=l2", "algorithm.minibatch_size=16", record_eval=False
-    )
+    cfg = tiny_config("algorithm=vdn", "algorithm.loss_function=l2", "algorithm.minibatch_size=16", record_eval=False)
     assert cfg.algorithm.mixer == "neighbourhood"
-    assert tiny_config("algorithm=vdn", record_eval=False).algorithm.mixer == "team"  # the textbook one stays
+    assert tiny_config("algorithm=vdn", "algorithm.mixer=team", record_eval=False).algorithm.mixer == "team"
     torch.manual_seed(0)
     env = build_env(cfg.task, cfg.observation, cfg.trainer.num_envs, seed=0)
     algo = build_algorithm(cfg, env)
@@ -89,4 +87,4 @@ def test_unknown_mixer_is_refused():
 def test_flocking_preset_uses_the_neighbourhood_mixer():
     cfg = compose_config(["experiment=flocking_ctde_vdn"])
     assert (cfg.algorithm.name, cfg.algorithm.mixer, cfg.algorithm.double_dqn) == ("vdn", "neighbourhood", False)
-    assert compose_config(["experiment=flocking_ctde_vdn", "algorithm=vdn"]).algorithm.mixer == "team"
+    assert compose_config(["experiment=flocking_ctde_vdn", "algorithm.mixer=team"]).algorithm.mixer == "team"
