@@ -9,6 +9,7 @@ Example:
     torch.Size([1, 20])
 """
 
+from .asynchrony import Channel, Clocks
 from .engine import AggregateEngine
 from .field import NbrField, NbrIndex
 from .hoods import *  # noqa: F403 - the fold-hoods too
@@ -18,4 +19,16 @@ from .primitives import __all__ as _PRIMITIVES
 from .run import run_program
 from .topology import Topology, knn, radius
 
-__all__ = ["AggregateEngine", "NbrField", "NbrIndex", "Topology", "knn", "radius", "run_program", *_PRIMITIVES, *_HOODS]
+__all__ = [
+    "AggregateEngine",
+    "Channel",
+    "Clocks",
+    "NbrField",
+    "NbrIndex",
+    "Topology",
+    "knn",
+    "radius",
+    "run_program",
+    *_PRIMITIVES,
+    *_HOODS,
+]

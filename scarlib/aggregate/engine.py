@@ -14,6 +14,17 @@ not on line numbers, bytecode offsets or file names: comments, blank lines and e
 alone, reordering calls changes them. Comprehension and generator-expression frames count as part of the
 function they appear in (Python 3.12 inlines comprehensions). Every call is a new step, so the same code
 reached twice (a loop, a helper called twice) gets distinct keys, and the two sides of a ``branch`` differ.
+
+Open populations and asynchrony (issue 37) are options of :meth:`AggregateEngine.step` and of the engine, not of
+programs: ``alive`` (bool ``[B, N]``) takes the dead devices out of the topology (:meth:`Topology.masked`, as
+source and as destination), drops their state (a device that rejoins starts from ``rep``'s ``init``) and keeps
+them from firing; ``fires`` (a bool ``[B, N]`` tensor or a :class:`~scarlib.aggregate.asynchrony.Clocks`) says
+who runs each round, the others keeping state and output; a
+:class:`~scarlib.aggregate.asynchrony.Channel` given to the engine routes ``nbr`` through lossy, delayed,
+expiring per-link mailboxes. Why there: the same program then runs lock-step or as a real swarm, and with none of
+them given a round takes exactly the lock-step path (the same tensors, no extra work). A dead device outputs
+what a lone device with fresh state computes (e.g. ``inf`` for ``distance_to`` off a source); a device fires in
+its first round alive whatever its clock says (it has no earlier output).
 """
 
 from __future__ import annotations
@@ -25,6 +36,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from .asynchrony import Channel, Clocks, Mailboxes, clone_output, merge_output, merge_state
 from .topology import Topology
 
 __all__ = ["AggregateEngine", "StateMismatchError", "current", "Entry", "STATE_FORMAT", "KEY_SCHEME"]
@@ -68,6 +80,7 @@ class _Round:
         "prev",
         "cur",
         "rejected",
+        "mail",
         "b",
         "n",
     )
@@ -86,6 +99,7 @@ class _Round:
         self.prev: dict[str, Entry] = {}
         self.cur: dict[str, Entry] = {}
         self.rejected: list[str] = []  # keys whose stored value did not fit the program (shape, arity)
+        self.mail: Mailboxes | None = None  # set for the rounds of an engine with a Channel
 
     def site(self, tag: str) -> str:
         """The alignment key of the primitive ``tag`` that called this, unique within the round."""
@@ -139,7 +153,8 @@ class _Round:
 
 class AggregateEngine:
     """Runs ``program`` (a zero-argument function over fields) in synchronous rounds for B environments × N
-    devices.
+    devices; with ``channel`` (a :class:`~scarlib.aggregate.asynchrony.Channel`) neighbours' values travel
+    through lossy, delayed mailboxes.
 
     Example:
         >>> import torch
@@ -153,12 +168,24 @@ class AggregateEngine:
         (torch.Size([4, 100]), True)
     """
 
-    def __init__(self, program: Callable[[], Any], num_envs: int, n: int, device: str | torch.device = "cpu"):
+    def __init__(
+        self,
+        program: Callable[[], Any],
+        num_envs: int,
+        n: int,
+        device: str | torch.device = "cpu",
+        channel: Channel | None = None,
+    ):
         self.program = program
         self.num_envs = int(num_envs)
         self.n = int(n)
         self.device = torch.device(device)
         self.round_count = 0
+        self.channel = channel
+        self._mail = None if channel is None else Mailboxes(channel, self.device)
+        # devices that have not fired since they started, were reset or rejoined (True: all, False: none)
+        self._fresh: Tensor | bool = True
+        self._last_out: Any = None  # the latest round's output, what a device that does not fire repeats
         self._ctx = _Round(self)
         self._names: dict[tuple[str, str, int], str] = {}  # (parent key, name, ordinal) -> key, reused
         self._expect: frozenset[str] | None = None  # keys of a loaded state, checked in the next round
@@ -179,19 +206,111 @@ class AggregateEngine:
 
     # ---- running -------------------------------------------------------------------------------------------
 
-    def step(self, topology: Topology, sensors: dict[str, Tensor] | None = None, rounds: int = 1) -> Any:
-        """Run ``rounds`` synchronous rounds on ``topology``; return the last round's value."""
+    def step(
+        self,
+        topology: Topology,
+        sensors: dict[str, Tensor] | None = None,
+        rounds: int = 1,
+        alive: Tensor | None = None,
+        fires: Tensor | Clocks | None = None,
+    ) -> Any:
+        """Run ``rounds`` rounds on ``topology``; return the last round's value.
+
+        ``alive`` (bool ``[B, N]``, ``None``: all) holds for these rounds: dead devices are nobody's neighbours,
+        do not fire, export nothing and lose their state. ``fires`` says who fires in each round: ``None``
+        (everyone), a bool ``[B, N]`` (the same every round) or ``[rounds, B, N]`` tensor, or a
+        :class:`~scarlib.aggregate.asynchrony.Clocks` (ticked once per round). With all three at their defaults
+        and no channel, the rounds are the lock-step ones, bit for bit.
+
+        Example:
+            >>> import torch
+            >>> from scarlib.aggregate import AggregateEngine, knn, rep
+            >>> eng = AggregateEngine(lambda: rep(0, lambda r: r + 1), num_envs=1, n=4)   # counts its firings
+            >>> topo = knn(torch.rand(1, 4, 2), k=2)
+            >>> eng.step(topo, rounds=3, fires=torch.tensor([[True, True, False, False]]))  # 2, 3 fire once (join)
+            tensor([[3, 3, 1, 1]])
+            >>> eng.step(topo, rounds=2, alive=torch.tensor([[True, False, True, True]]))   # 1 dies: alone, afresh
+            tensor([[5, 1, 3, 3]])
+            >>> eng.step(topo)                                                             # 1 rejoins from init
+            tensor([[6, 1, 4, 4]])
+        """
         if topology.idx.shape[:2] != (self.num_envs, self.n):
             raise ValueError(f"topology is [B={topology.num_envs}, N={topology.n}], engine [{self.num_envs}, {self.n}]")
         ctx = self._ctx
-        ctx.topology = topology
         ctx.sensors = {} if sensors is None else sensors
         out = None
-        for _ in range(rounds):
-            out = self._round(ctx)
+        if alive is None and fires is None and self._mail is None:  # lock-step: the plain path
+            ctx.topology = topology
+            for _ in range(rounds):
+                out = self._round(ctx)
+            if rounds > 0:
+                self._fresh, self._last_out = False, out
+            return out
+        shape = (self.num_envs, self.n)
+        if alive is not None:
+            if alive.shape != shape:
+                raise ValueError(f"alive must be [B={self.num_envs}, N={self.n}], got {tuple(alive.shape)}")
+            alive = alive.to(self.device).bool()
+            topology = topology.masked(alive)
+            self._forget(~alive)
+        if isinstance(fires, Tensor):
+            fires = fires.to(self.device).bool()
+            if fires.shape not in (shape, (rounds, *shape)):
+                raise ValueError(f"fires must be [B, N] or [rounds, B, N] {(rounds, *shape)}, got {tuple(fires.shape)}")
+        ctx.topology = topology
+        for r in range(rounds):
+            if fires is None or isinstance(fires, Tensor):
+                f = fires if fires is None or fires.dim() == 2 else fires[r]
+            else:
+                f = fires.tick().to(self.device)
+            out = self._async_round(ctx, f, alive)
         return out
 
+    def _async_round(self, ctx: _Round, fires: Tensor | None, alive: Tensor | None) -> Any:
+        """One round where only some devices fire (and/or messages go through the channel)."""
+        fresh = self._fresh
+        if fires is None or fresh is True:
+            fired = torch.ones(self.num_envs, self.n, dtype=torch.bool, device=self.device)
+        else:
+            fired = fires if fresh is False else fires | fresh
+        if alive is not None:
+            fired = fired & alive
+        mail = self._mail
+        topo = ctx.topology
+        assert topo is not None
+        if mail is not None:
+            mail.begin(topo)
+            ctx.mail = mail
+        try:
+            out = self._evaluate(ctx)
+        finally:
+            ctx.mail = None
+        fired_flat = fired.reshape(-1)
+        ctx.prev = merge_state(ctx.prev, ctx.cur, fired_flat, None if alive is None else alive.reshape(-1))
+        if self._last_out is not None:
+            out = merge_output(out, self._last_out, fired if alive is None else fired | ~alive)
+        self._last_out = out
+        self._fresh = False if alive is None else ~alive
+        if mail is not None:
+            mail.end(ctx.prev, fired_flat)
+        self.round_count += 1
+        return out
+
+    def _forget(self, dead: Tensor) -> None:
+        """Drop the state of the ``dead`` devices (bool ``[B, N]``); they are fresh when they come back."""
+        keep = ~dead.reshape(-1)
+        self._ctx.prev = {k: (v, keep if p is None else p & keep) for k, (v, p) in self._ctx.prev.items()}
+        fresh = self._fresh
+        self._fresh = fresh if fresh is True else dead if fresh is False else fresh | dead
+
     def _round(self, ctx: _Round) -> Any:
+        out = self._evaluate(ctx)
+        ctx.prev = ctx.cur
+        self.round_count += 1
+        return out
+
+    def _evaluate(self, ctx: _Round) -> Any:
+        """Run the program once: ``ctx.prev`` in, ``ctx.cur`` out."""
         ctx.domain = ctx.domain_flat = None
         ctx.cur = {}
         ctx.rejected = []
@@ -205,8 +324,6 @@ class AggregateEngine:
             ctx.frames.clear()
         if self._expect is not None:
             self._check_loaded(ctx)
-        ctx.prev = ctx.cur
-        self.round_count += 1
         return out
 
     def _check_loaded(self, ctx: _Round) -> None:
@@ -253,15 +370,26 @@ class AggregateEngine:
             tensor([[1, 1, 1],
                     [1, 1, 1]])
         """
+        if self._mail is not None:
+            self._mail.reset(env_mask, self.n)
         if env_mask is None:
             self._ctx.prev = {}
             self._expect = None
+            self._fresh, self._last_out = True, None
             return
-        keep = (~env_mask.to(self.device).bool()).repeat_interleave(self.n)
+        env_mask = env_mask.to(self.device).bool()
+        keep = (~env_mask).repeat_interleave(self.n)
         self._ctx.prev = {k: (v, keep if p is None else p & keep) for k, (v, p) in self._ctx.prev.items()}
+        if self._fresh is not True:
+            rows = env_mask[:, None].expand(self.num_envs, self.n)
+            self._fresh = rows if self._fresh is False else self._fresh | rows
 
     def state_dict(self) -> dict[str, Any]:
         """All state as plain tensors (and ints/strings), for checkpoints; restores bit-identically.
+
+        That includes the asynchronous runtime (who has not fired yet, the last output, the channel's mailboxes
+        and loss generator); a :class:`~scarlib.aggregate.asynchrony.Clocks` given to :meth:`step` has its own
+        ``state_dict``.
 
         The layout is versioned (``format``, ``key_scheme``): :meth:`load_state_dict` refuses any other.
 
@@ -287,6 +415,14 @@ class AggregateEngine:
             if present is not None:
                 entry["present"] = present.clone()
             state[key] = entry
+        fresh = self._fresh
+        runtime: dict[str, Any] = {
+            "fresh": fresh.clone() if isinstance(fresh, Tensor) else fresh,
+            "last_out": clone_output(self._last_out),
+        }
+        if self._mail is not None and self.channel is not None:
+            runtime["mail"] = self._mail.state_dict()
+            runtime["channel"] = self.channel.state_dict()
         return {
             "format": STATE_FORMAT,
             "key_scheme": KEY_SCHEME,
@@ -294,6 +430,7 @@ class AggregateEngine:
             "num_envs": self.num_envs,
             "n": self.n,
             "state": state,
+            "runtime": runtime,
         }
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
@@ -330,6 +467,19 @@ class AggregateEngine:
             )
         self.round_count = int(d["round_count"])
         self._ctx.prev = prev
+        runtime = d.get("runtime")
+        if runtime is None:  # saved before asynchrony: every device had fired in the latest round
+            self._fresh, self._last_out = not prev, None
+        else:
+            fresh = runtime["fresh"]
+            self._fresh = fresh.to(self.device).clone() if isinstance(fresh, Tensor) else bool(fresh)
+            self._last_out = clone_output(runtime["last_out"])
+            if self._mail is not None and self.channel is not None:
+                if "mail" in runtime:
+                    self._mail.load_state_dict(runtime["mail"])
+                    self.channel.load_state_dict(runtime["channel"])
+                else:
+                    self._mail.reset(None, self.n)
         self._ctx.rejected = []
         self._expect = frozenset(prev) if prev else None
 

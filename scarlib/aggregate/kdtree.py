@@ -26,9 +26,15 @@ def available() -> bool:
     return True
 
 
-def kdtree_knn_idx(positions: Tensor, k: int, brute_rows, chunk_elements: int | None = None) -> Tensor:
-    """Exact ``[B, N, k]`` neighbour indices (``1 <= k <= N-1``); ``brute_rows(positions, rows, k, chunk)``
-    recomputes the flat rows (``env * N + i``) the tree cannot settle.
+def kdtree_knn_idx(
+    positions: Tensor, k: int, brute_rows, chunk_elements: int | None = None, dead: Tensor | None = None
+) -> Tensor:
+    """Exact ``[B, N, k]`` neighbour indices (``1 <= k <= N-1``); ``brute_rows(positions, rows, k, chunk,
+    dead)`` recomputes the flat rows (``env * N + i``) the tree cannot settle.
+
+    With ``dead [B, N]`` each environment's tree holds its alive devices only, so the neighbours found are the
+    nearest alive ones; the rows of dead devices are left as they come (their device's own index: the caller
+    masks them), and an environment with too few alive devices for the tree goes to the brute force.
 
     Example::
 
@@ -43,8 +49,19 @@ def kdtree_knn_idx(positions: Tensor, k: int, brute_rows, chunk_elements: int | 
     pts = positions.detach().cpu().numpy().astype(np.float64)  # numpy, not torch: no OpenMP pool woken here
     cand = np.empty((b, n, kk + 1), dtype=np.int64)
     workers = max(1, torch.get_num_threads())
+    dead_np = None if dead is None else dead.detach().cpu().numpy()
+    forced = np.zeros((b, n), dtype=bool)  # rows sent to the brute force whatever the tree says
     for e in range(b):  # one tree per environment (a loop over environments, not agents)
-        _, cand[e] = cKDTree(pts[e]).query(pts[e], k=kk + 1, workers=workers)
+        if dead_np is None:
+            _, cand[e] = cKDTree(pts[e]).query(pts[e], k=kk + 1, workers=workers)
+            continue
+        keep = np.flatnonzero(~dead_np[e])
+        cand[e] = np.arange(n)[:, None]
+        if keep.size < kk + 1:
+            forced[e, keep] = True
+        elif keep.size:
+            _, sub = cKDTree(pts[e, keep]).query(pts[e, keep], k=kk + 1, workers=workers)
+            cand[e, keep] = keep[sub]
     cand_t = torch.from_numpy(cand).to(positions.device)
     rows = torch.arange(n, device=positions.device).view(1, n)
     env = torch.arange(b, device=positions.device).view(b, 1, 1)
@@ -64,8 +81,10 @@ def kdtree_knn_idx(positions: Tensor, k: int, brute_rows, chunk_elements: int | 
         eps, coord = torch.finfo(positions.dtype).eps, positions.abs().amax(dim=(1, 2)).view(b, 1)
         far = vals[..., k]
         ok &= far - vals[..., k - 1] > 32 * eps * (coord * far.sqrt() + far)
+    if dead is not None:
+        ok = (ok | dead.to(ok.device)) & ~torch.from_numpy(forced).to(ok.device)
     out = idx[..., :k].reshape(b * n, k).clone()
     bad = torch.nonzero(~ok.reshape(-1)).view(-1)
     if bad.numel():
-        out[bad] = brute_rows(positions, bad, k, chunk_elements)
+        out[bad] = brute_rows(positions, bad, k, chunk_elements, *(() if dead is None else (dead,)))
     return out.view(b, n, k)

@@ -180,7 +180,8 @@ def rep(init: Any, f: Callable[[Any], Any]) -> Any:
 
 
 def _gather(ctx: Any, key: str, e: Tensor) -> tuple[Tensor, Tensor]:
-    """Neighbours' previous-round exports at ``key`` (values [B,N,K,...], mask [B,N,K]), shaped like ``e``."""
+    """Neighbours' previous-round exports at ``key`` (values [B,N,K,...], mask [B,N,K]), shaped like ``e`` (with
+    a channel: the latest ones received)."""
     topo = ctx.topology
     b, n, k = ctx.b, ctx.n, topo.k
     prev = ctx.prev.get(key)
@@ -188,6 +189,8 @@ def _gather(ctx: Any, key: str, e: Tensor) -> tuple[Tensor, Tensor]:
     if prev is not None and (prev[0][0].shape[1:] != rest or prev[0][0].dtype != e.dtype):
         ctx.rejected.append(key)
         prev = None
+    if ctx.mail is not None:  # an imperfect channel: what each device last received from each neighbour
+        return ctx.mail.gather(key, e, topo)
     if prev is None:
         cache = topo._cache
         mask = cache.get("none")

@@ -15,6 +15,12 @@ sorted by distance ascending (ties broken by the lower device index), with a val
   candidates have distinct distances, the next candidate is strictly farther, and the ``k``-th is closer than
   any device outside the 3x3 block can be. Every other row is recomputed by the brute force. Memory and time
   grow as ``N`` for spread-out layouts.
+
+Open populations: ``knn(..., alive=mask)`` and ``radius(..., alive=mask)`` build the topology of the alive devices
+only (a dead device is no one's neighbour and has none; ``knn`` picks the ``k`` nearest *alive* others, in every
+search), and :meth:`Topology.masked` removes the dead devices from a topology already built, without replacing
+them. Why both: ``masked`` is what the engine applies to whatever topology it is given (so a dead device is never
+seen), ``alive=`` is what a world that knows who is alive uses to keep each device's ``k`` slots filled.
 """
 
 from __future__ import annotations
@@ -81,6 +87,31 @@ class Topology:
             self._flat_idx = (self.idx + offset).reshape(-1)
         return self._flat_idx
 
+    def masked(self, alive: Tensor) -> Topology:
+        """This topology without the dead devices (``alive`` bool ``[B, N]``): a slot stays valid only when both
+        its device and its neighbour are alive; the valid slots keep their order and move to the front, K is
+        unchanged. Dead neighbours are not replaced (``knn(..., alive=alive)`` picks the nearest alive ones).
+
+        Example:
+            >>> pos = torch.tensor([[[0.0, 0], [1, 0], [2, 0], [3, 0]]])     # 0 - 1 - 2 - 3
+            >>> t = radius(pos, 1.5).masked(torch.tensor([[True, True, False, True]]))
+            >>> t.idx.tolist(), t.mask.tolist()                              # 2 is gone: 1 and 3 lose a neighbour
+            ([[[1, 0], [0, 1], [2, 2], [3, 3]]], [[[True, False], [True, False], [False, False], [False, False]]])
+        """
+        b, n, k = self.idx.shape
+        if alive.shape != (b, n):
+            raise ValueError(f"alive must be [B={b}, N={n}], got {tuple(alive.shape)}")
+        alive = alive.to(self.idx.device).bool()
+        nb_alive = alive.reshape(-1).index_select(0, self.flat_idx).view(b, n, k)
+        mask = self.mask & nb_alive & alive[:, :, None]
+        order = (~mask).to(torch.uint8).argsort(dim=2, stable=True)  # valid slots first, in their order
+        mask = mask.gather(2, order)
+        own = torch.arange(n, device=self.idx.device).view(1, n, 1)
+        idx = torch.where(mask, self.idx.gather(2, order), own)
+        vec = torch.where(mask[..., None], self.vec.gather(2, order[..., None].expand(b, n, k, 2)), 0.0)
+        dist = torch.where(mask, self.dist.gather(2, order), 0.0)
+        return Topology(idx=idx, mask=mask, vec=vec, dist=dist)
+
     def to(self, device: torch.device | str) -> Topology:
         """Move to ``device``."""
         return Topology(self.idx.to(device), self.mask.to(device), self.vec.to(device), self.dist.to(device))
@@ -95,14 +126,17 @@ def _chunk_rows(b: int, n: int, chunk_elements: int | None) -> int:
     return max(1, min(n, budget // max(1, b * n)))
 
 
-def _candidate_distances(positions: Tensor, start: int, stop: int) -> Tensor:
-    """Squared distances ``[B, stop-start, N]`` from rows ``start:stop`` to all devices; +inf on self."""
+def _candidate_distances(positions: Tensor, start: int, stop: int, dead: Tensor | None = None) -> Tensor:
+    """Squared distances ``[B, stop-start, N]`` from rows ``start:stop`` to all devices; +inf on self (and on the
+    ``dead [B, N]`` devices)."""
     x, y = positions[..., 0], positions[..., 1]
     d2 = x[:, None, :] - x[:, start:stop, None]
     dy = y[:, None, :] - y[:, start:stop, None]
     d2.mul_(d2).add_(dy.mul_(dy))
     rows = torch.arange(start, stop, device=positions.device)
     d2[:, rows - start, rows] = float("inf")
+    if dead is not None:
+        d2.masked_fill_(dead[:, None, :], float("inf"))
     return d2
 
 
@@ -135,18 +169,23 @@ def _exact_smallest_ties(d2: Tensor, k: int) -> Tensor:
     return idx.gather(-1, order)
 
 
-def _brute_knn_idx(positions: Tensor, k: int, chunk_elements: int | None) -> Tensor:
-    """Exact ``[B, N, k]`` neighbour indices (``k <= N-1``) by the row-chunked brute force."""
+def _brute_knn_idx(positions: Tensor, k: int, chunk_elements: int | None, dead: Tensor | None = None) -> Tensor:
+    """Exact ``[B, N, k]`` neighbour indices (``k <= N-1``) by the row-chunked brute force (``dead`` devices
+    last, at +inf)."""
     b, n, _ = positions.shape
     rows = _chunk_rows(b, n, chunk_elements)
     parts = [
-        _exact_smallest(_candidate_distances(positions, start, min(n, start + rows)), k) for start in range(0, n, rows)
+        _exact_smallest(_candidate_distances(positions, start, min(n, start + rows), dead), k)
+        for start in range(0, n, rows)
     ]
     return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
 
-def _brute_rows(positions: Tensor, rows: Tensor, k: int, chunk_elements: int | None) -> Tensor:
-    """Exact neighbour indices ``[R, k]`` of the flat devices ``rows`` (``env * N + i``), brute force."""
+def _brute_rows(
+    positions: Tensor, rows: Tensor, k: int, chunk_elements: int | None, dead: Tensor | None = None
+) -> Tensor:
+    """Exact neighbour indices ``[R, k]`` of the flat devices ``rows`` (``env * N + i``), brute force (``dead
+    [B, N]`` devices last, at +inf)."""
     b, n, _ = positions.shape
     x, y = positions[..., 0], positions[..., 1]
     budget = CHUNK_ELEMENTS if chunk_elements is None else chunk_elements
@@ -159,6 +198,8 @@ def _brute_rows(positions: Tensor, rows: Tensor, k: int, chunk_elements: int | N
         dy = y[env] - y[env, i, None]
         d2.mul_(d2).add_(dy.mul_(dy))
         d2[torch.arange(r.numel(), device=r.device), i] = float("inf")
+        if dead is not None:
+            d2.masked_fill_(dead[env], float("inf"))
         out.append(_exact_smallest(d2[None], k)[0])
     return torch.cat(out) if out else torch.zeros(0, k, dtype=torch.long, device=positions.device)
 
@@ -223,15 +264,17 @@ def _grid_runs(positions: Tensor) -> tuple[Tensor, ...] | None:
     return order, run_start, run_len, torch.tensor(width), r2, x, y
 
 
-def _grid_knn_idx(positions: Tensor, k: int, chunk_elements: int | None) -> Tensor | None:
+def _grid_knn_idx(positions: Tensor, k: int, chunk_elements: int | None, dead: Tensor | None = None) -> Tensor | None:
     """Exact ``[B, N, k]`` neighbour indices by a uniform grid, or ``None`` when the layout is too clustered
-    for the grid to pay (the caller then uses the brute force)."""
+    for the grid to pay (the caller then uses the brute force). ``dead`` devices are no candidates: a row whose
+    block holds fewer than ``k + 1`` alive ones fails the exactness check and goes to the brute force."""
     runs = _grid_runs(positions)
     if runs is None:
         return None
     order, run_start, run_len, w, r2, x, y = runs
     b, n, _ = positions.shape
     p, dev, width = b * n, positions.device, int(w)
+    dead_flat = None if dead is None else dead.reshape(-1)
     slot = torch.arange(width, device=dev)
     kk = min(k + 1, 3 * width)
     step = max(1, GRID_ELEMENTS // (3 * width))
@@ -243,6 +286,8 @@ def _grid_knn_idx(positions: Tensor, k: int, chunk_elements: int | None) -> Tens
         cand = order[(rs[:, :, None] + slot).clamp_(max=p - 1)].reshape(m, 3 * width)
         invalid = (slot >= rl[:, :, None]).reshape(m, 3 * width)
         invalid |= cand == torch.arange(start, stop, device=dev)[:, None]
+        if dead_flat is not None:
+            invalid |= dead_flat[cand]
         d2 = x[cand] - x[start:stop, None]  # same arithmetic as _candidate_distances, so the same bits
         dy = y[cand] - y[start:stop, None]
         d2.mul_(d2).add_(dy.mul_(dy))
@@ -259,7 +304,7 @@ def _grid_knn_idx(positions: Tensor, k: int, chunk_elements: int | None) -> Tens
     ok = ok_parts[0] if len(ok_parts) == 1 else torch.cat(ok_parts)
     bad = torch.nonzero(~ok).view(-1)
     if bad.numel():
-        idx[bad] = _brute_rows(positions, bad, k, chunk_elements)
+        idx[bad] = _brute_rows(positions, bad, k, chunk_elements, *(() if dead is None else (dead,)))
     return idx.view(b, n, k)
 
 
@@ -315,8 +360,13 @@ def knn(
     symmetric: bool = False,
     chunk_elements: int | None = None,
     method: str = "auto",
+    alive: Tensor | None = None,
 ) -> Topology:
     """Each device's ``k`` nearest other devices (directed), per environment; masked padding when N-1 < k.
+
+    With ``alive`` (bool ``[B, N]``) only alive devices count: each alive device gets its ``k`` nearest *alive*
+    others (masked padding when fewer are alive), a dead device has none; the same result as ``knn`` on the
+    alive devices alone, for every ``method``.
 
     With ``symmetric=True`` the edge set is closed under reversal (i hears j if either is among the other's k
     nearest) and K grows to the maximum degree. ``chunk_elements`` bounds the brute force's memory (default:
@@ -327,6 +377,9 @@ def knn(
         >>> pos = torch.rand(4, 100, 2)
         >>> topo = knn(pos, k=5)                 # topo.idx[b, i] = the 5 nearest to device i of env b
         >>> topo_u = knn(pos, k=5, symmetric=True)
+        >>> line = torch.tensor([[[0.0, 0], [1, 0], [2, 0], [3, 0]]])
+        >>> knn(line, k=1, alive=torch.tensor([[True, False, True, True]])).idx[0, :, 0].tolist()  # 1 is dead
+        [2, 1, 3, 2]
     """
     if positions.dim() != 3 or positions.shape[-1] != 2:
         raise ValueError(f"positions must be [B, N, 2], got {tuple(positions.shape)}")
@@ -337,6 +390,9 @@ def knn(
     b, n, _ = positions.shape
     ke = min(k, n - 1)
     dev = positions.device
+    if alive is not None and alive.shape != (b, n):
+        raise ValueError(f"alive must be [B={b}, N={n}], got {tuple(alive.shape)}")
+    dead = None if alive is None else ~alive.to(dev).bool()
     idx: Tensor | None
     if ke <= 0:
         idx = torch.zeros(b, n, 0, dtype=torch.long, device=dev)
@@ -344,16 +400,18 @@ def knn(
         idx = None
         large = method == "auto" and n >= GRID_MIN_N
         if method == "kdtree" or (large and dev.type == "cpu" and kdtree.available()):
-            idx = kdtree.kdtree_knn_idx(positions, ke, _brute_rows, chunk_elements)
+            idx = kdtree.kdtree_knn_idx(positions, ke, _brute_rows, chunk_elements, dead)
         elif method == "grid" or large:
-            idx = _grid_knn_idx(positions, ke, chunk_elements)
+            idx = _grid_knn_idx(positions, ke, chunk_elements, dead)
         if idx is None:
-            idx = _brute_knn_idx(positions, ke, chunk_elements)
+            idx = _brute_knn_idx(positions, ke, chunk_elements, dead)
     mask = torch.ones(b, n, ke, dtype=torch.bool, device=dev)
     if ke < k:  # fewer devices than slots: pad with masked slots
         idx = torch.cat([idx, torch.zeros(b, n, k - ke, dtype=torch.long, device=dev)], dim=2)
         mask = torch.cat([mask, torch.zeros(b, n, k - ke, dtype=torch.bool, device=dev)], dim=2)
     topo = _finish(positions, idx, mask)
+    if dead is not None:  # too few alive others: the dead devices that filled the last slots go
+        topo = topo.masked(~dead)
     if not symmetric:
         return topo
     env = torch.arange(b, device=dev).view(b, 1, 1).expand(b, n, k)[topo.mask]
@@ -377,12 +435,17 @@ def _pair_d2(positions: Tensor, env: Tensor, a: Tensor, b: Tensor) -> Tensor:
 
 
 def radius(
-    positions: Tensor, r: float, max_neighbors: int | None = None, chunk_elements: int | None = None
+    positions: Tensor,
+    r: float,
+    max_neighbors: int | None = None,
+    chunk_elements: int | None = None,
+    alive: Tensor | None = None,
 ) -> Topology:
     """All other devices within range ``r`` (inclusive), nearest first; K = ``max_neighbors`` or the max
     degree.
 
-    With ``max_neighbors`` smaller than a device's degree, its nearest ``max_neighbors`` are kept.
+    With ``max_neighbors`` smaller than a device's degree, its nearest ``max_neighbors`` are kept. With ``alive``
+    (bool ``[B, N]``) only alive devices are linked (K: the alive devices' max degree).
 
     Example:
         >>> pos = torch.rand(2, 50, 2)
@@ -392,11 +455,17 @@ def radius(
     """
     b, n, _ = positions.shape
     rows = _chunk_rows(b, n, chunk_elements)
+    if alive is not None and alive.shape != (b, n):
+        raise ValueError(f"alive must be [B={b}, N={n}], got {tuple(alive.shape)}")
+    alive = None if alive is None else alive.to(positions.device).bool()
     envs, srcs, dsts, d2s = [], [], [], []
     for start in range(0, n, rows):
         stop = min(n, start + rows)
         d2 = _candidate_distances(positions, start, stop)
-        e, i, j = torch.nonzero(d2.sqrt() <= r, as_tuple=True)
+        near = d2.sqrt() <= r
+        if alive is not None:
+            near &= alive[:, None, :] & alive[:, start:stop, None]
+        e, i, j = torch.nonzero(near, as_tuple=True)
         envs.append(e)
         srcs.append(i + start)
         dsts.append(j)
