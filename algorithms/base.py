@@ -19,12 +19,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.data import ReplayBuffer, TensorSpec
 from torchrl.modules import MultiAgentMLP
 
+from scarlib.algorithms.comm import NEIGHBOUR_VECTORS, NEIGHBOURS, CommNet
 from scarlib.stopping import stop_point
 
 AGENTS = "agents"
@@ -92,6 +93,70 @@ def make_mlp(
         num_cells=list(model["hidden"]),
         activation_class=choose("model.activation", model["activation"], ACTIVATIONS),
     )
+
+
+#: ``model.name``'s values: a per-agent MLP (``model=mlp``, the default) or learned communication (``model=comm``).
+MODELS = ("mlp", "comm")
+
+
+def model_name(model: Mapping[str, Any]) -> str:
+    """``model.name`` (``mlp`` when the model config has none, as ``conf/model/mlp.yaml``)."""
+    return choose("model.name", str(model.get("name", "mlp")), MODELS)
+
+
+def graph_keys(model: Mapping[str, Any]) -> list[NestedKey]:
+    """The neighbour-graph keys (under ``agents``) that ``model``'s network reads besides the observation, so
+    that what an algorithm stores for learning keeps them: none for ``mlp``.
+
+    Example::
+
+        graph_keys({"name": "comm", "relative": True})  # [("agents", "neighbours"), ("agents", "neighbour_vectors")]
+    """
+    if model_name(model) != "comm":
+        return []
+    return [NEIGHBOURS, NEIGHBOUR_VECTORS] if model["relative"] else [NEIGHBOURS]
+
+
+def message_budget(model: Mapping[str, Any]) -> dict[str, float]:
+    """The metric columns of ``model``'s message budget: ``message_bytes_per_agent_step`` for ``comm`` (bytes
+    each agent sends its neighbours per env step, ``rounds × message_dim × 4``), none for ``mlp``."""
+    if model_name(model) != "comm":
+        return {}
+    return {"message_bytes_per_agent_step": float(int(model["rounds"]) * int(model["message_dim"]) * 4)}
+
+
+def make_network(
+    env: EnvInfo,
+    n_outputs: int,
+    model: Mapping[str, Any],
+    share_params: bool,
+    centralized: bool = False,
+) -> tuple[nn.Module, list[NestedKey]]:
+    """The network ``model`` names and the tensordict keys its ``forward`` reads, in order.
+
+    ``mlp``: :func:`make_mlp`, reading the observation; ``comm``: a :class:`~scarlib.algorithms.comm.CommNet`
+    (shared, or one parameter set per agent), reading the observation and the neighbour graph. A ``centralized``
+    network (MAPPO's critic) is always an MLP over all agents' observations.
+
+    Example::
+
+        net, in_keys = make_network(env, env.n_actions, {"name": "comm", ...}, share_params=True)
+        TensorDictModule(net, in_keys=in_keys, out_keys=[("agents", "action_value")])
+    """
+    if model_name(model) == "mlp" or centralized:
+        return make_mlp(env, n_outputs, model, share_params, centralized=centralized), [OBS]
+    net = CommNet(
+        obs_size=env.obs_size,
+        n_outputs=n_outputs,
+        hidden=list(model["hidden"]),
+        message_dim=int(model["message_dim"]),
+        rounds=int(model["rounds"]),
+        aggregate=str(model["aggregate"]),
+        relative=bool(model["relative"]),
+        activation=choose("model.activation", model["activation"], ACTIVATIONS),
+        n_agents=None if share_params else env.n_agents,
+    )
+    return net, [OBS, *graph_keys(model)]
 
 
 class Algorithm(ABC):

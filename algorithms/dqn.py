@@ -21,10 +21,13 @@ from scarlib.algorithms.base import (
     Algorithm,
     EnvInfo,
     choose,
+    graph_keys,
     load_replay_buffer_state,
-    make_mlp,
+    make_network,
+    message_budget,
     replay_buffer_state,
 )
+from scarlib.algorithms.comm import Then
 from scarlib.algorithms.layers import DuelingHead
 
 ACTION_VALUE = (AGENTS, "action_value")
@@ -55,6 +58,10 @@ class DQN(Algorithm):
     observation ``n_steps`` ahead, and its target bootstraps with ``γ^n_steps`` (TorchRL's ``MultiStep`` on the
     collected batch). A window stops where the episode ends and where the collected batch does (it then sums
     fewer rewards and bootstraps sooner, with the matching power of γ), so nothing is carried between batches.
+
+    ``model=comm``: the Q-network exchanges learned messages with the neighbours
+    (:class:`~scarlib.algorithms.comm.CommNet`); each stored frame then keeps its neighbour graph (now and next), so
+    the online and the target network see the graph the frame was collected on.
 
     ``dueling=True``: the Q-network's last layer gives a value and one advantage per action, ``Q = V + A - mean(A)``
     (:class:`~scarlib.algorithms.layers.DuelingHead`).
@@ -97,6 +104,12 @@ class DQN(Algorithm):
     ) -> None:
         super().__init__(**base)
         self.dueling = bool(dueling)
+        graph = graph_keys(self.model)
+        #: a frame's neighbour graph, now and next (model=comm; none for mlp)
+        self.graph_keys = [*graph, *(("next", *key) for key in graph)]
+        self.transition_keys = [*TRANSITION_KEYS, *self.graph_keys]
+        self.budget = message_budget(self.model)
+        self.diagnostic_keys = (*type(self).diagnostic_keys, *self.budget)
         self.updates_per_iteration = updates_per_iteration
         self.value_net = self._make_value_net(self.env)
         self.exploration_module = EGreedyModule(
@@ -132,9 +145,12 @@ class DQN(Algorithm):
     # -- modules --------------------------------------------------------------------------------
     def _make_value_net(self, env: EnvInfo) -> TensorDictSequential:
         outputs = env.n_actions + 1 if self.dueling else env.n_actions  # dueling: one advantage per action + V
-        net = make_mlp(env, outputs, self.model, share_params=self.mode["share_params"]).to(self.device)
-        body = nn.Sequential(net, DuelingHead()) if self.dueling else net
-        q = TensorDictModule(body, in_keys=[OBS], out_keys=[ACTION_VALUE])
+        net, in_keys = make_network(env, outputs, self.model, share_params=self.mode["share_params"])
+        net = net.to(self.device)
+        body: nn.Module = net
+        if self.dueling:
+            body = nn.Sequential(net, DuelingHead()) if in_keys == [OBS] else Then(net, DuelingHead())
+        q = TensorDictModule(body, in_keys=in_keys, out_keys=[ACTION_VALUE])
         greedy = QValueModule(
             action_value_key=ACTION_VALUE,
             out_keys=[ACTION, ACTION_VALUE, CHOSEN_VALUE],
@@ -169,7 +185,8 @@ class DQN(Algorithm):
         return multi_step
 
     def transitions(self, batch: TensorDictBase) -> TensorDictBase:
-        """The collected batch ``[B, T]`` as the frames to store: :data:`TRANSITION_KEYS` with
+        """The collected batch ``[B, T]`` as the frames to store: :data:`TRANSITION_KEYS` (and the neighbour
+        graph, for ``model=comm``) with
         :meth:`learning_reward` in place of the env's reward, and with ``n_steps`` > 1 the n-step sums, the
         observation reached and :data:`STEPS_TO_NEXT_OBS`.
 
@@ -177,7 +194,7 @@ class DQN(Algorithm):
 
             frames = algo.transitions(batch)     # [B, T]; algo.buffer.extend(frames.reshape(-1))
         """
-        frames = batch.select(*TRANSITION_KEYS)  # a new tree: setting in it leaves the batch as it was
+        frames = batch.select(*self.transition_keys)  # a new tree: setting in it leaves the batch as it was
         frames.set(("next", AGENTS, "reward"), self.learning_reward(batch))
         if self.multi_step is None:
             return frames
@@ -185,7 +202,7 @@ class DQN(Algorithm):
         frames = self.multi_step(frames)
         steps = frames.get("steps_to_next_obs")  # [B, T]
         frames.set(STEPS_TO_NEXT_OBS, steps[..., None, None].expand(frames.get(("next", AGENTS, "reward")).shape))
-        return frames.select(*TRANSITION_KEYS, STEPS_TO_NEXT_OBS)
+        return frames.select(*self.transition_keys, STEPS_TO_NEXT_OBS)
 
     @property
     def collection_policy(self) -> TensorDictSequential:
@@ -231,7 +248,7 @@ class DQN(Algorithm):
                     avg.lerp_(online, 1.0 / self.averaged)
 
     def diagnostics(self) -> dict[str, float]:
-        return {"epsilon": float(self.exploration_module.eps)}
+        return {"epsilon": float(self.exploration_module.eps), **self.budget}
 
     # -- checkpoints ----------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

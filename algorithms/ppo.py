@@ -25,7 +25,9 @@ from scarlib.algorithms.base import (
     Algorithm,
     EnvInfo,
     choose,
-    make_mlp,
+    graph_keys,
+    make_network,
+    message_budget,
 )
 
 LOGITS = (AGENTS, "logits")
@@ -44,8 +46,10 @@ class PPO(Algorithm):
     ``critic=local`` gives every agent a value of its own observation (IPPO); ``critic=centralized`` gives
     every agent a value of all agents' observations (MAPPO; training only, the actor stays decentralized).
     ctde shares one actor and one critic among the agents (the actor runs at any N); dtde gives each agent
-    its own. Each iteration runs ``epochs`` passes over the collected frames in minibatches of
-    ``minibatch_size`` frames (one frame = one env step, all N agents), clamped to the batch size.
+    its own. ``model=comm``: the actor, and a local critic, exchange learned messages with the neighbours
+    (:class:`~scarlib.algorithms.comm.CommNet`; a centralized critic stays an MLP over all observations), and each
+    minibatch frame keeps its neighbour graph. Each iteration runs ``epochs`` passes over the collected frames in
+    minibatches of ``minibatch_size`` frames (one frame = one env step, all N agents), clamped to the batch size.
 
     Example::
 
@@ -74,15 +78,18 @@ class PPO(Algorithm):
         super().__init__(**base)
         self.critic_kind = choose("algorithm.critic", critic, CRITICS)
         self.epochs, self.minibatch_size = epochs, minibatch_size
+        self.minibatch_keys = [*MINIBATCH_KEYS, *graph_keys(self.model)]  # model=comm: each frame's graph
+        self.budget = message_budget(self.model)
+        self.diagnostic_keys = (*type(self).diagnostic_keys, *self.budget)
         self.actor = self._make_actor(self.env)
-        critic_net = make_mlp(
+        critic_net, critic_keys = make_network(
             self.env,
             1,
             self.model,
             share_params=self.mode["share_params"],
             centralized=self.critic_kind == "centralized",
-        ).to(self.device)
-        self.critic = TensorDictModule(critic_net, in_keys=[OBS], out_keys=[VALUE])
+        )
+        self.critic = TensorDictModule(critic_net.to(self.device), in_keys=critic_keys, out_keys=[VALUE])
         self.loss = ClipPPOLoss(
             self.actor,
             self.critic,
@@ -118,9 +125,9 @@ class PPO(Algorithm):
 
     # -- modules --------------------------------------------------------------------------------
     def _make_actor(self, env: EnvInfo) -> ProbabilisticActor:
-        net = make_mlp(env, env.n_actions, self.model, share_params=self.mode["share_params"]).to(self.device)
+        net, in_keys = make_network(env, env.n_actions, self.model, share_params=self.mode["share_params"])
         return ProbabilisticActor(
-            TensorDictModule(net, in_keys=[OBS], out_keys=[LOGITS]),
+            TensorDictModule(net.to(self.device), in_keys=in_keys, out_keys=[LOGITS]),
             in_keys={"logits": LOGITS},
             out_keys=[ACTION],
             distribution_class=Categorical,
@@ -149,7 +156,7 @@ class PPO(Algorithm):
             self.loss.value_estimator(batch)
             # The behaviour policy's logits came with the batch: no second forward pass over every frame.
             self._entropy = float(Categorical(logits=batch.get(LOGITS)).entropy().mean())
-        frames = batch.select(*MINIBATCH_KEYS).reshape(-1).detach()
+        frames = batch.select(*self.minibatch_keys).reshape(-1).detach()
         if self.buffer is None or frames.numel() != self._frames:
             self._frames = frames.numel()
             self.buffer = ReplayBuffer(
@@ -180,7 +187,7 @@ class PPO(Algorithm):
 
     def diagnostics(self) -> dict[str, float]:
         """Mean entropy of the behaviour policy over the last collected batch (all agents, all steps)."""
-        return {"entropy": self._entropy}
+        return {"entropy": self._entropy, **self.budget}
 
     # -- checkpoints ----------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

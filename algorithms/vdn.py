@@ -105,6 +105,7 @@ class VDN(DQN):
     sum of the agents' rewards of that env step, so one stored frame is one team transition. Centralized by
     definition: only ``mode=ctde``. The trained per-agent net acts alone (greedy, any N).
     ``mixer="neighbourhood"`` sums over each agent's mutual neighbours instead (module docstring).
+    ``model=comm``: the per-agent Q-net communicates, and each stored frame keeps its neighbour graph (as DQN's).
 
     Example::
 
@@ -156,10 +157,10 @@ class VDN(DQN):
     def process(self, batch: TensorDictBase) -> None:
         rewards = self.learning_reward(batch)  # [B, T, N, 1]
         if self.mixer_kind == "team":
-            frames = batch.select(*TRANSITION_KEYS)
+            frames = batch.select(*TRANSITION_KEYS, *self.graph_keys)
             frames.set(TEAM_REWARD, rewards.sum(-2))  # [B, T, N, 1] -> [B, T, 1]
         else:
-            frames = batch.select(*LOCAL_TRANSITION_KEYS)
+            frames = batch.select(*LOCAL_TRANSITION_KEYS, *self.graph_keys)
             nbrs = mutual_neighbours(batch.get(OBS))  # [B, T, N, k]
             frames.set(NEIGHBOURS, nbrs)
             frames.set(("next", *NEIGHBOURS), nbrs)

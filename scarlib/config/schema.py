@@ -84,6 +84,17 @@ class ModelConfig:
 
 
 @dataclass
+class CommModelConfig(ModelConfig):
+    """``model=comm``: learned communication (scarlib.algorithms.comm.CommNet); ``hidden`` is the encoder's widths."""
+
+    name: str = one_of(MISSING, "comm")
+    message_dim: int = ranged(MISSING, 1)  # floats each agent sends its neighbours per round
+    rounds: int = ranged(MISSING, 1)  # message exchanges per env step
+    aggregate: str = one_of(MISSING, "mean", "max", "attention")  # the fold over the received messages
+    relative: bool = MISSING  # combine each received message with the vector to its sender
+
+
+@dataclass
 class ModeConfig:
     name: str = identifier(MISSING)
     share_params: bool = MISSING  # one homogeneous policy (ctde) or one parameter set per agent (dtde)
@@ -318,6 +329,7 @@ SCHEMAS.update(
         "schema_coverage": CoverageConfig,
         "schema_observation": ObservationConfig,  # for built-in and users' own observations (open too)
         "schema_model": ModelConfig,
+        "schema_comm": CommModelConfig,
         "schema_mode": ModeConfig,
         "schema_federated": FederatedModeConfig,
         "schema_dqn": DQNConfig,

@@ -2,7 +2,8 @@
 
 Keys follow TorchRL's multi-agent conventions: per-agent entries live under the ``agents`` group with
 batch shape ``[B, N]`` (observation, action, reward, done/terminated/truncated, reward components under
-``agents.info``); the root carries env-level done flags ``[B, 1]``.
+``agents.info``, and the neighbour graph: :data:`NEIGHBOURS`, :data:`NEIGHBOUR_VECTORS`); the root carries env-level
+done flags ``[B, 1]``.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from typing import cast
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from scarlib.aggregate import AggregateEngine, Topology
@@ -19,6 +20,12 @@ from scarlib.envs.observation import Observation
 from scarlib.envs.task import Task, WorldState
 
 AGENTS = "agents"
+#: The agents' neighbour graph of this step, for policies that exchange messages with their neighbours
+#: (``model=comm``): long ``[B, N, k]`` (``k`` = ``task.k``), the index of the agent in each of an agent's first k
+#: topology slots (nearest first), −1 where the slot is empty or holds a device that is not an agent.
+NEIGHBOURS = (AGENTS, "neighbours")
+#: Float ``[B, N, k, 2]``: the vector from an agent to the neighbour in each slot of :data:`NEIGHBOURS` (0 where −1).
+NEIGHBOUR_VECTORS = (AGENTS, "neighbour_vectors")
 
 # TensorDict's unchecked constructor (a private API of tensordict, used by TorchRL itself); the checked one
 # otherwise. The leaves passed are already of the right shape and device.
@@ -74,7 +81,7 @@ class SwarmEnv(EnvBase):
         return int(out.shape[-1])
 
     def _make_specs(self) -> None:
-        b, n = self.num_envs, self.n_agents
+        b, n, k = self.num_envs, self.n_agents, self.task.k
         agent_shape = (b, n)
         info = Composite(
             {c: Unbounded((b, n, 1), device=self.device) for c in self.task.reward_components},
@@ -85,6 +92,8 @@ class SwarmEnv(EnvBase):
                 AGENTS: Composite(
                     observation=Unbounded((b, n, self.obs_size), device=self.device),
                     info=info,
+                    neighbours=Bounded(-1, n - 1, (b, n, k), dtype=torch.int64, device=self.device),
+                    neighbour_vectors=Unbounded((b, n, k, 2), device=self.device),
                     shape=agent_shape,
                 )
             },
@@ -117,12 +126,29 @@ class SwarmEnv(EnvBase):
         positions were made), else built now from the positions."""
         return state.topology if state.topology is not None else self.task.topology(state)
 
-    def _observe(self) -> TensorDict:
-        """Advance the world's neighbour graph and run the observation program on it."""
+    def _observe(self) -> dict[str, torch.Tensor]:
+        """Advance the world's neighbour graph and run the observation program on it: the agents' observation
+        and their neighbour graph (:data:`NEIGHBOURS`, :data:`NEIGHBOUR_VECTORS`)."""
         assert self.state is not None  # set by _reset, _step or load_state_dict before this
         self.topology = self._graph(self.state)
         obs = self.engine.step(self.topology, self.task.sensors(self.state), rounds=self.observation.rounds_per_step)
-        return obs[:, : self.n_agents]
+        neighbours, vectors = self._agent_graph(self.topology)
+        return {"observation": obs[:, : self.n_agents], "neighbours": neighbours, "neighbour_vectors": vectors}
+
+    def _agent_graph(self, topology: Topology) -> tuple[torch.Tensor, torch.Tensor]:
+        """The first ``task.k`` slots of ``topology`` among the agents: indices ``[B, N, k]`` (−1: none) and
+        vectors ``[B, N, k, 2]`` (0 where −1)."""
+        n, k = self.n_agents, self.task.k
+        idx, mask, vec = topology.idx[:, :n, :k], topology.mask[:, :n, :k], topology.vec[:, :n, :k]
+        if topology.n == n and idx.shape[-1] == k and bool(mask.all()):  # k-nearest among agents only: as they are
+            return idx, vec
+        valid = mask & (idx < n)
+        idx = torch.where(valid, idx, -1)
+        vec = torch.where(valid[..., None], vec, 0.0)
+        if idx.shape[-1] < k:  # a graph with fewer slots than k (a radius graph): empty slots
+            idx = torch.nn.functional.pad(idx, (0, k - idx.shape[-1]), value=-1)
+            vec = torch.nn.functional.pad(vec, (0, 0, 0, k - vec.shape[-2]))
+        return idx, vec
 
     def _flags(self, truncated: torch.Tensor) -> dict:
         b, n = self.num_envs, self.n_agents
@@ -155,11 +181,11 @@ class SwarmEnv(EnvBase):
                 old = self.state.extras[key]
                 self.state.extras[key] = torch.where(mask.view(-1, *([1] * (value.dim() - 1))), value, old)
             self.engine.reset(mask)
-        obs = self._observe()
+        agents: dict = self._observe()
         assert self.topology is not None  # set by _observe
         # the components of the state reset to, c(s0): what a potential-based shaping reads for the first step
         components = self.task.rewards(self.state, self.topology)
-        agents = {"observation": obs, "info": {c: v.unsqueeze(-1) for c, v in components.items()}}
+        agents["info"] = {c: v.unsqueeze(-1) for c, v in components.items()}
         flags = self._flags(torch.zeros(self.num_envs, dtype=torch.bool, device=self.device))
         agents.update(flags.pop("agents"))
         return self._pack(agents, flags)
@@ -169,13 +195,13 @@ class SwarmEnv(EnvBase):
         if self.state is None:
             raise RuntimeError("SwarmEnv.step() before reset(): there is no world state to move")
         self.state = self.task.move(self.state, actions, self.generator)
-        obs = self._observe()
+        observed = self._observe()
         assert self.topology is not None  # set by _observe
         components = self.task.rewards(self.state, self.topology)
         reward = cast(torch.Tensor, sum(components.values()))  # one tensor per component, at least one
         flags = self._flags(self.state.step >= self.task.episode_length)
         agents = {
-            "observation": obs,
+            **observed,
             "reward": reward.unsqueeze(-1),
             "info": {c: v.unsqueeze(-1) for c, v in components.items()},
             **flags.pop("agents"),

@@ -1,0 +1,15 @@
+# Learned communication: each agent encodes its observation, then for `rounds` rounds per env step sends a learned
+# message to its k nearest neighbours (the task's topology) and folds the ones it receives (docs/learned-fields.md).
+# Trained end to end with the policy (DQN, VDN, PPO); ctde shares one network, dtde/federated have one per agent.
+defaults:
+  - /schema_comm@_here_
+  - _self_
+
+name: comm
+hidden: [64, 64]          # the encoder's layers; the last width is the hidden state exchanged rounds update
+activation: relu
+input_size: null
+message_dim: 16           # floats per message: each agent sends rounds x message_dim x 4 bytes per env step
+rounds: 1
+aggregate: mean           # mean | max | attention (softmax of learned scores over the neighbourhood)
+relative: true            # each received message is combined with the vector to its sender
