@@ -25,6 +25,18 @@ Files written next to each other (the run directory, at the end of a run):
     what is needed to rebuild the network with plain torch at any ``N`` (CTDE): ``obs_size``, ``n_actions``,
     ``hidden``, ``activation``, ``mode``, ``share_params``, ``n_agents``, ``greedy``.
 
+A policy that communicates (``model=comm``, :class:`GreedyCommPolicy`) exports its **per-swarm step**: the program
+takes ``(observation [B, N, obs_size] float32, neighbours [B, N, K] int64, neighbour_vectors [B, N, K, 2] float32)``
+and returns the actions ``[B, N]``. The exchange contract: ``neighbours[b, i, s]`` is the index (in ``0..N-1``, the
+same swarm ``b``) of the agent in agent i's neighbour slot ``s`` (nearest first; −1: an empty slot) and
+``neighbour_vectors[b, i, s]`` the vector from agent i to it (0 in empty slots) — what ``SwarmEnv`` writes under
+``("agents", "neighbours")`` and ``("agents", "neighbour_vectors")`` each step, the task's k slots. Inside the
+program every agent sends ``rounds`` messages of ``message_dim`` float32 to the agents that list it, i.e. a device
+runs the same program on its own row and needs its neighbours' messages of the previous round; ``policy.json``
+says ``rounds``, ``message_dim`` and ``message_bytes_per_agent_step``. An agent whose inputs are not finite, and
+every agent that hears it (within ``rounds`` hops), gets :data:`INVALID_ACTION`; the others act as if its
+observation were zeros. ``policy_weights.pt`` then holds the network's state dict (``net.*``).
+
 Example::
 
     from scarlib.runs.export import export_policy
@@ -53,8 +65,10 @@ import torch.nn.functional as F
 from torch import nn
 
 __all__ = [
+    "GreedyCommPolicy",
     "GreedyPolicy",
     "LoadedPolicy",
+    "check_graph",
     "check_observation",
     "export_policy",
     "load_policy",
@@ -72,6 +86,8 @@ FORMAT_VERSION = 1
 #: The action of an agent whose observation is not finite (NaN or inf): never a valid action index.
 INVALID_ACTION = -1
 
+#: Neighbour slots K of the example graph of a policy that communicates (the program's K is dynamic).
+EXAMPLE_SLOTS = 5
 #: Activation names of ``model.activation`` and the plain-torch function each stands for.
 ACTIVATION_FUNCTIONS = {name: getattr(F, name) for name in ("relu", "tanh", "elu", "gelu", "silu", "leaky_relu")}
 #: How the greedy action is read from the network's output.
@@ -182,6 +198,71 @@ def check_observation(observation: Any, obs_size: int, n_agents: int | None = No
     return observation
 
 
+class GreedyCommPolicy(nn.Module):
+    """The plain-torch greedy policy of ``model=comm``: one step of the whole swarm, messages exchanged inside.
+
+    ``forward(observation [B, N, obs_size], neighbours long [B, N, K], neighbour_vectors [B, N, K, 2])`` →
+    action indices ``[B, N]`` int64 (the exchange contract is in the module docstring). ``net`` is a
+    :class:`~scarlib.algorithms.comm.CommNet`; it is copied (to the CPU, frozen).
+
+    Example::
+
+        policy = GreedyCommPolicy(CommNet(10, 9, [64], message_dim=16), greedy="argmax")
+        policy(torch.randn(2, 50, 10), neighbours, vectors).shape     # torch.Size([2, 50])
+    """
+
+    def __init__(self, net: nn.Module, greedy: str = "argmax") -> None:
+        super().__init__()
+        if greedy not in GREEDY_HEADS:
+            raise ValueError(f"greedy={greedy!r} is not valid; allowed values: {list(GREEDY_HEADS)}")
+        self.net = copy.deepcopy(net).cpu().eval().requires_grad_(False)
+        self.greedy = greedy
+
+    @property
+    def n_agents(self) -> int | None:
+        """The fixed number of agents of per-agent parameters (``None``: shared, any ``N``)."""
+        n = getattr(self.net, "n_agents", None)
+        return None if n is None else int(n)
+
+    def forward(self, observation: torch.Tensor, neighbours: torch.Tensor, neighbour_vectors: torch.Tensor):
+        from scarlib.algorithms.comm import exchange
+
+        finite = torch.isfinite(observation).all(dim=-1)
+        if bool(getattr(self.net, "relative", False)):
+            finite = finite & torch.isfinite(neighbour_vectors).all(dim=-1).all(dim=-1)
+        obs = torch.where(finite.unsqueeze(-1), observation, torch.zeros_like(observation))
+        vectors = torch.where(torch.isfinite(neighbour_vectors), neighbour_vectors, torch.zeros_like(neighbour_vectors))
+        bad = ~finite
+        for _ in range(int(cast(Any, self.net).rounds)):  # a non-finite input reaches its hearers, round by round
+            heard = exchange(bad.unsqueeze(-1).to(obs.dtype), neighbours).values.squeeze(-1) > 0
+            bad = bad | heard.any(dim=-1)
+        actions = _greedy(self.net(obs, neighbours, vectors), self.greedy)
+        return actions.masked_fill(bad, INVALID_ACTION)
+
+
+def check_graph(neighbours: Any, neighbour_vectors: Any, observation: torch.Tensor) -> None:
+    """``ValueError`` naming the contract unless ``neighbours`` is int64 ``[B, N, K]`` with values in ``-1..N-1``
+    and ``neighbour_vectors`` finite float32 ``[B, N, K, 2]`` (``B, N`` of ``observation``). Uses torch only."""
+    b, n = observation.shape[:2]
+    if not isinstance(neighbours, torch.Tensor) or not isinstance(neighbour_vectors, torch.Tensor):
+        raise TypeError("neighbours and neighbour_vectors must be torch.Tensors (a policy that communicates)")
+    if neighbours.dim() != 3 or tuple(neighbours.shape[:2]) != (b, n) or neighbours.dtype != torch.int64:
+        raise ValueError(
+            f"neighbours must be [B, N, K] = [{b}, {n}, K] int64, got shape {list(neighbours.shape)} {neighbours.dtype}"
+        )
+    if neighbours.numel() and (int(neighbours.min()) < -1 or int(neighbours.max()) >= n):
+        raise ValueError(f"neighbours must hold agent indices 0..{n - 1} of the same swarm, or -1 for an empty slot")
+    k = neighbours.shape[2]
+    shape = [b, n, k, 2]
+    if list(neighbour_vectors.shape) != shape or neighbour_vectors.dtype != torch.float32:
+        raise ValueError(
+            f"neighbour_vectors must be {shape} float32, got shape {list(neighbour_vectors.shape)} "
+            f"{neighbour_vectors.dtype}"
+        )
+    if not bool(torch.isfinite(neighbour_vectors).all()):
+        raise ValueError("neighbour_vectors is not finite; the policy is defined for finite inputs only")
+
+
 class LoadedPolicy:
     """An exported program and its ``policy.json``; calling it checks the input (:func:`check_observation`)."""
 
@@ -191,9 +272,24 @@ class LoadedPolicy:
         self.n_agents = None if meta.get("share_params", True) else int(meta["n_agents"])
         self._module = program.module()
 
-    def __call__(self, observation: torch.Tensor) -> torch.Tensor:
-        """Action indices ``[B, N]`` int64 of a finite float32 ``observation [B, N, obs_size]``."""
-        return self._module(check_observation(observation, self.obs_size, self.n_agents))
+    @property
+    def communicates(self) -> bool:
+        """Whether the program also takes the neighbour graph (``model=comm``)."""
+        return "neighbours" in self.meta.get("inputs", ["observation"])
+
+    def __call__(
+        self,
+        observation: torch.Tensor,
+        neighbours: torch.Tensor | None = None,
+        neighbour_vectors: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Action indices ``[B, N]`` int64 of a finite float32 ``observation [B, N, obs_size]`` (and, for a policy
+        that communicates, its ``neighbours`` and ``neighbour_vectors``: :func:`check_graph`)."""
+        observation = check_observation(observation, self.obs_size, self.n_agents)
+        if not self.communicates:
+            return self._module(observation)
+        check_graph(neighbours, neighbour_vectors, observation)
+        return self._module(observation, neighbours, neighbour_vectors)
 
 
 def load_policy(path: str | Path) -> LoadedPolicy:
@@ -236,12 +332,16 @@ def _greedy_head(policy: nn.Module) -> str:
     return "categorical_mode"
 
 
-def policy_network(algorithm: Any, n_agents: int) -> tuple[GreedyPolicy, dict[str, Any]]:
-    """The plain-torch :class:`GreedyPolicy` equal to ``algorithm.policy_for(n_agents)`` and its metadata.
+def policy_network(algorithm: Any, n_agents: int) -> tuple[GreedyPolicy | GreedyCommPolicy, dict[str, Any]]:
+    """The plain-torch :class:`GreedyPolicy` (:class:`GreedyCommPolicy` for ``model=comm``) equal to
+    ``algorithm.policy_for(n_agents)`` and its metadata.
 
     The weights are copied to the CPU.
     """
     policy = algorithm.policy_for(n_agents)
+    comm = _comm_net(policy)
+    if comm is not None:
+        return _comm_policy_network(algorithm, policy, comm, n_agents)
     net = _multi_agent_mlp(policy)
     params = net.params
     layers = [params.get(k) for k in sorted(params.keys(), key=int)]  # "0", "2", ...: the Linear layers
@@ -268,31 +368,89 @@ def policy_network(algorithm: Any, n_agents: int) -> tuple[GreedyPolicy, dict[st
     return module, meta
 
 
+def _comm_net(policy: nn.Module) -> nn.Module | None:
+    from scarlib.algorithms.comm import CommNet
+
+    nets = [m for m in policy.modules() if isinstance(m, CommNet)]
+    return nets[0] if len(nets) == 1 else None
+
+
+def _comm_policy_network(
+    algorithm: Any, policy: nn.Module, net: nn.Module, n_agents: int
+) -> tuple[GreedyCommPolicy, dict[str, Any]]:
+    head = _greedy_head(policy)
+    module = GreedyCommPolicy(net, greedy=head)
+    model = dict(getattr(algorithm, "model", {}) or {})
+    mode = dict(getattr(algorithm, "mode", {}) or {})
+    comm = cast(Any, module.net)
+    n_out = int(comm.head.weight.shape[-2])
+    meta = {
+        "format": FORMAT_VERSION,
+        "model": "comm",
+        "obs_size": int(comm.encoder[0].weight.shape[-1]),
+        "n_actions": n_out - (head == "dueling_argmax"),
+        "hidden": [int(layer.weight.shape[-2]) for layer in comm.encoder],
+        "activation": str(model.get("activation", "relu")),
+        "message_dim": comm.message_dim,
+        "rounds": comm.rounds,
+        "aggregate": comm.how,
+        "relative": bool(comm.relative),
+        "message_bytes_per_agent_step": comm.message_bytes_per_agent_step,
+        "greedy": head,
+        "mode": str(mode.get("name", "ctde" if module.n_agents is None else "dtde")),
+        "share_params": module.n_agents is None,
+        "n_agents": int(n_agents),
+        "inputs": ["observation", "neighbours", "neighbour_vectors"],
+        "input": "observation [B, N, obs_size] float32, neighbours [B, N, K] int64 (-1: empty slot), "
+        "neighbour_vectors [B, N, K, 2] float32",
+        "output": f"action indices [B, N] int64 ({INVALID_ACTION} for an agent whose inputs, or whose neighbours' "
+        "within rounds hops, are not finite)",
+        "weights": "net.*: the state dict of scarlib.algorithms.comm.CommNet",
+    }
+    return module, meta
+
+
+def _example_graph(b: int, n: int, k: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random neighbour slots (some empty) and vectors: export examples and probes of a policy that communicates."""
+    idx = torch.randint(0, n, (b, n, k), generator=gen)
+    idx = torch.where(torch.rand(b, n, k, generator=gen) < 0.2, torch.full_like(idx, -1), idx)
+    vectors = torch.randn(b, n, k, 2, generator=gen) * (idx >= 0).unsqueeze(-1)
+    return idx, vectors
+
+
 def _policy_device(policy: nn.Module) -> torch.device:
     return next((p.device for p in policy.parameters()), torch.device("cpu"))
 
 
-def _reference_actions(algorithm: Any, n_agents: int, obs: torch.Tensor) -> torch.Tensor:
-    """``algorithm.policy_for(n_agents)``'s greedy actions on ``obs``, on the policy's device (returned on the CPU)."""
+def _reference_actions(
+    algorithm: Any, n_agents: int, obs: torch.Tensor, graph: Sequence[torch.Tensor] = ()
+) -> torch.Tensor:
+    """``algorithm.policy_for(n_agents)``'s greedy actions on ``obs`` (and ``graph``: the neighbours and their
+    vectors, for a policy that communicates), on the policy's device (returned on the CPU)."""
     from tensordict import TensorDict
     from torchrl.envs import ExplorationType, set_exploration_type
 
     policy = algorithm.policy_for(n_agents)
     b, n, _ = obs.shape
-    td = TensorDict(
-        {"agents": TensorDict({"observation": obs.to(_policy_device(policy))}, batch_size=[b, n])}, batch_size=[b]
-    )
+    device = _policy_device(policy)
+    agents = {"observation": obs.to(device)}
+    agents.update({k: v.to(device) for k, v in zip(("neighbours", "neighbour_vectors"), graph, strict=False)})
+    td = TensorDict({"agents": TensorDict(agents, batch_size=[b, n])}, batch_size=[b])
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         return policy(td).get(("agents", "action")).cpu()
 
 
-def _export(module: GreedyPolicy, example: torch.Tensor) -> torch.export.ExportedProgram:
+def _export(module: GreedyPolicy | GreedyCommPolicy, example: Sequence[torch.Tensor]) -> torch.export.ExportedProgram:
     batch = torch.export.Dim("batch", min=1)
     dims: dict[int, Any] = {0: batch}
-    if module.shared:
+    if module.n_agents is None:
         dims[1] = torch.export.Dim("n_agents", min=1)
+    shapes: dict[str, Any] = {"observation": dims}
+    if isinstance(module, GreedyCommPolicy):
+        slots = {**dims, 2: torch.export.Dim("slots", min=1)}
+        shapes.update(neighbours=slots, neighbour_vectors=slots)
     with torch.no_grad():
-        return torch.export.export(module, (example,), dynamic_shapes={"observation": dims}, strict=False)
+        return torch.export.export(module, tuple(example), dynamic_shapes=shapes, strict=False)
 
 
 def _replace(tmp: Path, dst: Path) -> None:
@@ -315,14 +473,19 @@ def export_policy(algorithm: Any, n_agents: int, path: str | Path) -> Path:
     directory = target.parent
     module, meta = policy_network(algorithm, n_agents)
     gen = torch.Generator().manual_seed(0)
-    example = torch.randn(2, n_agents, meta["obs_size"], generator=gen)
+    communicates = isinstance(module, GreedyCommPolicy)
+    example = [torch.randn(2, n_agents, meta["obs_size"], generator=gen)]
+    if communicates:
+        example += _example_graph(2, n_agents, EXAMPLE_SLOTS, gen)
     program = _export(module, example)
-    probe = torch.randn(3, n_agents, meta["obs_size"], generator=gen) * 3.0
+    probe = [torch.randn(3, n_agents, meta["obs_size"], generator=gen) * 3.0]
+    if communicates:
+        probe += _example_graph(3, n_agents, EXAMPLE_SLOTS, gen)
     device = _policy_device(algorithm.policy_for(n_agents))
-    expected = _reference_actions(algorithm, n_agents, probe)
+    expected = _reference_actions(algorithm, n_agents, probe[0], probe[1:])
     with torch.no_grad():  # the plain module on the policy's own device, the program (CPU) against it on the CPU
-        same_device = copy.deepcopy(module).to(device)(probe.to(device)).cpu()
-        got_module, got_program = module(probe), program.module()(probe)
+        same_device = copy.deepcopy(module).to(device)(*(p.to(device) for p in probe)).cpu()
+        got_module, got_program = module(*probe), program.module()(*probe)
     if not (torch.equal(same_device, expected) and torch.equal(got_program, got_module)):
         raise RuntimeError("the exported policy does not reproduce the algorithm's greedy actions; nothing written")
 
