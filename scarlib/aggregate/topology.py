@@ -409,8 +409,10 @@ def knn(
     if ke < k:  # fewer devices than slots: pad with masked slots
         idx = torch.cat([idx, torch.zeros(b, n, k - ke, dtype=torch.long, device=dev)], dim=2)
         mask = torch.cat([mask, torch.zeros(b, n, k - ke, dtype=torch.bool, device=dev)], dim=2)
+    if dead is not None:  # too few alive others: the +inf picks (dead devices, or itself) that filled slots go
+        mask = mask & (idx != torch.arange(n, device=dev).view(1, n, 1))
     topo = _finish(positions, idx, mask)
-    if dead is not None:  # too few alive others: the dead devices that filled the last slots go
+    if dead is not None:
         topo = topo.masked(~dead)
     if not symmetric:
         return topo
