@@ -8,3 +8,4 @@ spawn_half_side: 5.0    # half side of the spawn square at spawn_reference_n age
 spawn_reference_n: 50
 episode_length: 100
 collision_floor: -10.0  # lower bound of the 2·ln(d/δ) collision term
+contact_penalty: 0.0     # > 0: subtracted from the collision term while the nearest is closer than δ/2 (a collision)

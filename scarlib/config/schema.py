@@ -42,6 +42,7 @@ class TaskConfig:
     spawn_reference_n: int = ranged(MISSING, 1)
     episode_length: int = ranged(MISSING, 1)
     collision_floor: float = ranged(MISSING, -INF, 0, high_open=True)  # lower bound of the 2·ln(d/δ) collision term
+    contact_penalty: float = ranged(MISSING, 0)  # subtracted from the collision term while closer than δ/2
 
 
 @dataclass

@@ -79,6 +79,7 @@ class Task:
         spawn_reference_n: int,
         episode_length: int,
         collision_floor: float,
+        contact_penalty: float = 0.0,
         name: str | None = None,
     ) -> None:
         if name is not None and name != self.name:
@@ -91,6 +92,7 @@ class Task:
         self.spawn_reference_n = spawn_reference_n
         self.episode_length = episode_length
         self.collision_floor = collision_floor
+        self.contact_penalty = contact_penalty
         self.validate()
 
     # -- configuration checks -------------------------------------------------------------------
@@ -179,9 +181,14 @@ class Task:
 
     # -- rewards and metrics --------------------------------------------------------------------
     def collision(self, d_min: torch.Tensor) -> torch.Tensor:
-        """2·ln(d_min/δ) when closer than δ, else 0; floored so it never reaches -inf."""
+        """2·ln(d_min/δ) when closer than δ, else 0; floored so it never reaches -inf. With ``contact_penalty``
+        > 0, that much less while closer than δ/2: the event ``collision_fraction`` counts, so the collisions the
+        bar measures carry a fixed price cohesion cannot buy back (the log term is only -1.39 at δ/2)."""
         ratio = (d_min / self.delta).clamp_min(1e-12)
-        return torch.where(d_min < self.delta, 2 * torch.log(ratio), 0.0).clamp_min(self.collision_floor)
+        term = torch.where(d_min < self.delta, 2 * torch.log(ratio), 0.0).clamp_min(self.collision_floor)
+        if self.contact_penalty:
+            term = term - self.contact_penalty * (d_min < self.delta / 2).to(term.dtype)
+        return term
 
     def cohesion(self, d_max: torch.Tensor) -> torch.Tensor:
         """-(d_max - δ) when the farthest of the k neighbours is beyond δ, else 0."""

@@ -155,7 +155,7 @@ def test_values_missing_from_the_yaml_are_named(user_task):
     (user_task / "myconf" / "task" / "spread.yaml").write_text(SPREAD_YAML.replace("  - /task_common@_here_\n", ""))
     with pytest.raises(
         ValueError,
-        match=r"^task.collision_floor, task.delta, .*task.step_size: no value set; .*"
+        match=r"^task.collision_floor, task.contact_penalty, task.delta, .*task.step_size: no value set; .*"
         r"/task_common@_here_",
     ):
         validate_config(_compose(user_task))

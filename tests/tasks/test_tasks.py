@@ -137,6 +137,22 @@ def test_collision_log_floor_same_spot(floor):
     assert task.rewards(near, task.topology(near))["collision"][0, 0].item() == floor
 
 
+def test_contact_penalty_prices_exactly_the_collisions_the_metric_counts():
+    # nearest distances: 0.05 (agents 0, 1: below δ/2 = 0.1), 0.15 (2..5: between δ/2 and δ)
+    points = [(0.0, 0.0), (0.05, 0.0), (1.0, 0.0), (1.15, 0.0), (2.0, 0.0), (2.15, 0.0)]
+    plain = make_task("flocking", n_agents=6, collision_weight=2.0)
+    priced = make_task("flocking", n_agents=6, collision_weight=2.0, contact_penalty=3.0)
+    state = world(points)
+    base = plain.rewards(state, plain.topology(state))["collision"][0]
+    got = priced.rewards(state, priced.topology(state))["collision"][0]
+    expected = [2.0 * (2 * math.log(d / 0.2) - (3.0 if d < 0.1 else 0.0)) for d in (0.05, 0.05, *[0.15] * 4)]
+    assert got.tolist() == pytest.approx(expected, abs=1e-5)
+    assert base.tolist() == pytest.approx([2.0 * 2 * math.log(d / 0.2) for d in (0.05, 0.05, *[0.15] * 4)], abs=1e-5)
+    assert priced.metrics(state, priced.topology(state))["collision_fraction"].item() == pytest.approx(2 / 6)
+    with pytest.raises(ValueError, match="task.contact_penalty"):
+        make_task("flocking", n_agents=6, contact_penalty=-1.0)
+
+
 # -- leader rewards -----------------------------------------------------------------------------
 def test_leader_distance_and_collision():
     followers = [(0.1 * i, 0.0) for i in range(6)]
