@@ -1,0 +1,314 @@
+"""model=comm (learned communication): the exchange against a dense adjacency-matrix GNN written here, masking and
+permutation equivariance, the neighbour graph from the env to the learners' frames, training, and policy.pt2."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import pytest
+import torch
+from _cli import TINY_NO_RECORDING, run_cli, tiny_config
+from torch.nn import functional as F  # noqa: N812
+from torchrl.collectors import Collector
+
+from scarlib.algorithms.base import message_budget
+from scarlib.algorithms.comm import AgentLinear, CommNet, exchange
+from scarlib.config.build import build_algorithm, build_env, validate_config
+from scarlib.envs.swarm_env import NEIGHBOUR_VECTORS, NEIGHBOURS
+from scarlib.runs.export import _reference_actions, export_policy, load_policy
+
+AGGREGATES = ("mean", "max", "attention")
+
+
+# -- a random swarm graph ---------------------------------------------------------------------------------------
+def _graph(f: int, n: int, k: int, seed: int, dtype=torch.float64, empty: float = 0.25):
+    """Positions, distinct neighbours per agent (never itself; −1 in some slots) and the vectors to them."""
+    gen = torch.Generator().manual_seed(seed)
+    pos = torch.randn(f, n, 2, generator=gen, dtype=dtype)
+    idx = torch.empty(f, n, k, dtype=torch.long)
+    for b in range(f):
+        for i in range(n):
+            others = torch.tensor([j for j in range(n) if j != i])
+            idx[b, i] = others[torch.randperm(n - 1, generator=gen)[:k]]
+    idx = torch.where(torch.rand(f, n, k, generator=gen) < empty, torch.full_like(idx, -1), idx)
+    idx[0, 0] = -1  # one agent that hears nobody
+    safe = idx.clamp(min=0)
+    vec = torch.stack([pos[b][safe[b]] - pos[b][:, None, :] for b in range(f)])
+    vec = torch.where((idx >= 0).unsqueeze(-1), vec, torch.zeros_like(vec))
+    return pos, idx, vec
+
+
+def _net(aggregate: str, relative: bool, n_agents: int | None = None, rounds: int = 2, act=torch.nn.Tanh):
+    torch.manual_seed(0)
+    net = CommNet(6, 4, [7, 5], 3, rounds, aggregate, relative, activation=act, n_agents=n_agents)
+    return net.double()
+
+
+# -- the dense reference: an adjacency-matrix GNN -----------------------------------------------------------------
+def _linear(layer: AgentLinear, x: torch.Tensor) -> torch.Tensor:
+    """``x [F, N, ..., in]`` through a shared layer, or agent by agent through per-agent layers."""
+    w, b = layer.weight, layer.bias
+    if w.dim() == 2:
+        return x @ w.T + b
+    return torch.stack([x[:, i] @ w[i].T + b[i] for i in range(w.shape[0])], dim=1)
+
+
+def _dense(net: CommNet, obs: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """The same network with messages by matrix products over A [F, N, N] (A[i, j] = 1: i hears j)."""
+    f, n, _ = obs.shape
+    adj = torch.zeros(f, n, n, dtype=obs.dtype)
+    for b in range(f):
+        for i in range(n):
+            for j in idx[b, i].tolist():
+                if j >= 0:
+                    adj[b, i, j] = 1.0
+    deg = adj.sum(-1, keepdim=True)
+    vec = pos[:, None, :, :] - pos[:, :, None, :]  # V[i, j] = p_j - p_i
+    act = net.act
+    h = obs
+    for layer in net.encoder:
+        h = act(_linear(layer, h))
+    for r in range(net.rounds):
+        m = _linear(net.message[r], h)  # [F, N, M], sender j's message
+        if net.relative:  # every pair's edge value, [F, N(receiver), N(sender), M]
+            pairs = torch.cat([m[:, None, :, :].expand(f, n, n, -1), vec], dim=-1)
+            e = act(_linear(net.edge[r], pairs))
+        else:
+            e = m[:, None, :, :].expand(f, n, n, -1)
+        if net.how == "mean":
+            agg = (adj.unsqueeze(-1) * e).sum(2) / deg.clamp(min=1) if net.relative else (adj @ m) / deg.clamp(min=1)
+        elif net.how == "max":
+            top = torch.where(adj.unsqueeze(-1) > 0, e, torch.tensor(-math.inf, dtype=obs.dtype)).amax(2)
+            agg = torch.where(deg > 0, top, torch.zeros_like(top))
+        else:
+            q = _linear(net.query[r], h)  # [F, N, M]
+            s = torch.einsum("fim,fijm->fij", q, e) / math.sqrt(net.message_dim)
+            s = s.masked_fill(adj == 0, -math.inf)
+            w = torch.where(deg > 0, torch.softmax(s, dim=-1), torch.zeros_like(s)).nan_to_num(0.0)
+            agg = torch.einsum("fij,fijm->fim", w, e)
+        h = act(_linear(net.update[r], torch.cat([h, agg], dim=-1)))
+    return _linear(net.head, h)
+
+
+@pytest.mark.parametrize("aggregate", AGGREGATES)
+@pytest.mark.parametrize("relative", [True, False])
+@pytest.mark.parametrize("n_agents", [None, 6])
+def test_the_exchange_matches_a_dense_adjacency_gnn_in_outputs_and_gradients(aggregate, relative, n_agents):
+    pos, idx, vec = _graph(3, 6, 3, seed=1)
+    obs = torch.randn(3, 6, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(2), requires_grad=True)
+    posr = pos.clone().requires_grad_(True)
+    net = _net(aggregate, relative, n_agents, act=torch.nn.ReLU)
+    vec = torch.stack([posr[b][idx[b].clamp(min=0)] - posr[b][:, None, :] for b in range(3)])
+    vec = torch.where((idx >= 0).unsqueeze(-1), vec, torch.zeros_like(vec))
+    got = net(obs, idx, vec)
+    want = _dense(net, obs, posr, idx)
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
+    weights = torch.randn(got.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    params = [obs, posr, *net.parameters()]
+    g_got = torch.autograd.grad((got * weights).sum(), params, allow_unused=True)
+    g_want = torch.autograd.grad((want * weights).sum(), params, allow_unused=True)
+    for a, b in zip(g_got, g_want, strict=True):
+        if b is None:
+            assert a is None or bool((a == 0).all())
+        else:
+            torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-11)
+    assert (g_got[1] is not None and bool(g_got[1].abs().sum() > 0)) == relative  # the vectors matter when used
+    message = g_got[2 + [name for name, _ in net.named_parameters()].index("message.0.weight")]
+    assert bool(message.abs().sum() > 0)  # the outputs depend on what the neighbours sent
+
+
+@pytest.mark.parametrize("aggregate", AGGREGATES)
+def test_autograd_gradcheck_of_the_exchange(aggregate):
+    _, idx, vec = _graph(2, 5, 3, seed=4)
+    net = _net(aggregate, relative=True)
+    obs = torch.randn(2, 5, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(5), requires_grad=True)
+    vec = vec.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda o, v: net(o, idx, v), (obs, vec))
+    values = torch.randn(2, 5, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x: exchange(x, idx).values, (values,))
+
+
+def test_exchange_gathers_within_each_frame_only():
+    values = torch.arange(2 * 3, dtype=torch.float64).view(2, 3, 1)  # frame 1 holds 3, 4, 5
+    idx = torch.tensor([[[1, -1], [2, 0], [-1, -1]], [[1, -1], [2, 0], [-1, -1]]])
+    got = exchange(values, idx)
+    assert got.values[..., 0].tolist() == [[[1, 0], [2, 0], [0, 0]], [[4, 0], [5, 3], [0, 0]]]
+    assert got.mask.tolist() == (idx >= 0).tolist()
+
+
+# -- masking and symmetry ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("aggregate", AGGREGATES)
+def test_an_empty_slot_changes_nothing(aggregate):
+    _, idx, vec = _graph(2, 6, 3, seed=6)
+    net = _net(aggregate, relative=True)
+    obs = torch.randn(2, 6, 6, dtype=torch.float64)
+    base = net(obs, idx, vec)
+    # an extra −1 slot whose vector is garbage: the same outputs
+    more = torch.cat([idx, torch.full((2, 6, 1), -1)], dim=-1)
+    garbage = torch.cat([vec, 1e3 * torch.randn(2, 6, 1, 2, dtype=torch.float64)], dim=-2)
+    assert torch.equal(net(obs, more, garbage), base)
+    # an agent nobody hears (rounds = 2: nor its hearers) cannot change anyone else's output
+    lonely = idx.clone()
+    lonely[lonely == 5] = -1
+    before = net(obs, lonely, vec)
+    obs2 = obs.clone()
+    obs2[:, 5] += 10.0
+    after = net(obs2, lonely, vec)
+    assert torch.equal(after[:, :5], before[:, :5]) and not torch.equal(after[:, 5], before[:, 5])
+
+
+@pytest.mark.parametrize("aggregate", AGGREGATES)
+def test_permuting_the_agents_and_the_index_map_permutes_the_outputs(aggregate):
+    _, idx, vec = _graph(2, 7, 3, seed=7)
+    net = _net(aggregate, relative=True)
+    obs = torch.randn(2, 7, 6, dtype=torch.float64)
+    perm = torch.randperm(7, generator=torch.Generator().manual_seed(8))  # new agent a is old agent perm[a]
+    inverse = torch.empty_like(perm)
+    inverse[perm] = torch.arange(7)
+    new_idx = idx[:, perm]
+    new_idx = torch.where(new_idx >= 0, inverse[new_idx.clamp(min=0)], new_idx)
+    torch.testing.assert_close(net(obs[:, perm], new_idx, vec[:, perm]), net(obs, idx, vec)[:, perm])
+
+
+def test_leading_dims_are_frames_and_per_agent_layers_are_each_agents_own():
+    _, idx, vec = _graph(6, 5, 2, seed=9)
+    net = _net("mean", relative=True, n_agents=5)
+    obs = torch.randn(6, 5, 6, dtype=torch.float64)
+    flat = net(obs, idx, vec)
+    assert torch.equal(net(obs.view(2, 3, 5, 6), idx.view(2, 3, 5, 2), vec.view(2, 3, 5, 2, 2)), flat.view(2, 3, 5, 4))
+    layer = AgentLinear(3, 2, n_agents=4)
+    x = torch.randn(2, 4, 3)
+    want = torch.stack([F.linear(x[:, i], layer.weight[i], layer.bias[i]) for i in range(4)], dim=1)
+    torch.testing.assert_close(layer(x), want)
+
+
+def test_message_budget_is_rounds_times_message_dim_times_four():
+    net = CommNet(4, 2, [8], message_dim=5, rounds=3)
+    assert net.message_bytes_per_agent_step == 60
+    assert message_budget({"name": "comm", "rounds": 3, "message_dim": 5}) == {"message_bytes_per_agent_step": 60.0}
+    assert message_budget({"hidden": [64], "activation": "relu"}) == {}
+
+
+def test_comm_options_are_checked_at_load():
+    with pytest.raises(ValueError, match="model.aggregate"):
+        validate_config(tiny_config("model=comm", "model.aggregate=sum"))
+    with pytest.raises(ValueError, match="model.rounds"):
+        validate_config(tiny_config("model=comm", "model.rounds=0"))
+
+
+# -- the env's graph reaches the learners ------------------------------------------------------------------------
+def test_the_env_writes_each_agents_first_k_slots_among_agents_only():
+    cfg = tiny_config("task=leader")  # the leader is a scripted device after the agents
+    env = build_env(cfg.task, cfg.observation, 2, seed=0)
+    td = env.reset()
+    idx, vec = td.get(NEIGHBOURS), td.get(NEIGHBOUR_VECTORS)
+    n, k = env.n_agents, env.task.k
+    assert idx.shape == (2, n, k) and idx.dtype == torch.int64 and vec.shape == (2, n, k, 2)
+    topo = env.topology
+    want = torch.where(topo.mask[:, :n, :k] & (topo.idx[:, :n, :k] < n), topo.idx[:, :n, :k], -1)
+    assert torch.equal(idx, want) and int(idx.max()) < n
+    assert torch.equal(vec, torch.where((want >= 0).unsqueeze(-1), topo.vec[:, :n, :k], 0.0))
+    step = env.rand_step(td)
+    assert step.get(("next", *NEIGHBOURS)).shape == (2, n, k)
+
+
+def _collected(*overrides: str):
+    cfg = tiny_config("model=comm", *overrides, record_eval=False)
+    env = build_env(cfg.task, cfg.observation, cfg.trainer.num_envs, seed=0)
+    algo = build_algorithm(cfg, env)
+    collector = Collector(
+        env, algo.collection_policy, frames_per_batch=20, total_frames=-1, auto_register_policy_transforms=False
+    )
+    batch = next(iter(collector))
+    collector.shutdown()
+    return algo, batch
+
+
+@pytest.mark.parametrize("algorithm", ["dqn", "vdn"])
+def test_replay_frames_keep_their_own_graph_and_the_loss_reads_it(algorithm):
+    algo, batch = _collected(f"algorithm={algorithm}")
+    algo.process(batch)
+    stored = algo.buffer.storage[: len(algo.buffer)]
+    for key in (NEIGHBOURS, ("next", *NEIGHBOURS), NEIGHBOUR_VECTORS, ("next", *NEIGHBOUR_VECTORS)):
+        assert torch.equal(stored.get(key), batch.get(key).reshape(-1, *batch.get(key).shape[2:])), key
+    sample = stored[:8]
+    loss = algo.loss(sample.clone())["loss"]
+    cut = sample.clone()
+    cut.set(NEIGHBOURS, torch.full_like(cut.get(NEIGHBOURS), -1))
+    assert not torch.equal(algo.loss(cut)["loss"], loss)  # the online network listens to the stored graph
+    algo.loss.zero_grad()
+    loss.backward()
+    message = algo.value_net[0].module.message[0].weight
+    assert message.grad is not None and bool(message.grad.abs().sum() > 0)  # the gradient crosses the exchange
+    before = message.detach().clone()
+    algo.update()
+    assert not torch.equal(message, before)
+
+
+def test_ppo_minibatches_keep_the_graph_and_an_update_trains_the_messages():
+    algo, batch = _collected("algorithm=ppo")
+    algo.process(batch)
+    assert algo.buffer is not None
+    sample = algo.buffer.sample()
+    assert NEIGHBOURS in sample.keys(True) and NEIGHBOUR_VECTORS in sample.keys(True)
+    actor, critic = algo.actor.module[0].module, algo.critic.module
+    assert isinstance(actor, CommNet) and isinstance(critic, CommNet)  # critic=local: it communicates too
+    before = actor.message[0].weight.detach().clone()
+    losses = algo.update()
+    assert all(math.isfinite(v) for v in losses.values())
+    assert not torch.equal(actor.message[0].weight, before)
+
+
+def test_a_centralized_critic_stays_an_mlp_and_federated_mode_gets_per_agent_parameters():
+    algo, _ = _collected("algorithm=ppo", "algorithm.critic=centralized")
+    assert not isinstance(algo.critic.module, CommNet)
+    algo, _ = _collected("mode=federated")
+    params = algo.agent_parameters()
+    assert params and all(p.shape[0] == algo.env.n_agents for p in params)
+
+
+def test_tiny_training_reports_the_message_budget_and_exports_the_swarm_step(tmp_path):
+    from scarlib.train.trainer import Trainer
+
+    cfg = tiny_config("model=comm", "model.rounds=2", "model.aggregate=attention", record_eval=False)
+    trainer = Trainer(cfg, tmp_path)
+    trainer.run()
+    with open(tmp_path / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 3 and all(float(r["message_bytes_per_agent_step"]) == 2 * 16 * 4 for r in rows)
+    policy = load_policy(tmp_path)
+    assert policy.communicates and policy.meta["message_bytes_per_agent_step"] == 128
+    env = build_env(cfg.task, cfg.observation, 3, seed=5, n_agents=12)  # another N: the shared policy runs at any N
+    td = env.reset()
+    obs, idx, vec = td.get(("agents", "observation")), td.get(NEIGHBOURS), td.get(NEIGHBOUR_VECTORS)
+    algo = trainer.algorithm
+    assert torch.equal(policy(obs, idx, vec), _reference_actions(algo, 12, obs, (idx, vec)))
+    few = idx[..., :2], vec[..., :2, :]  # another K: the program's slots are dynamic too
+    assert torch.equal(policy(obs, *few), _reference_actions(algo, 12, obs, few))
+    with pytest.raises(ValueError, match="neighbours must hold agent indices"):
+        policy(obs, idx + 20, vec)
+
+
+def test_a_non_finite_input_reaches_its_hearers_as_no_action(tmp_path):
+    algo, batch = _collected("model.rounds=1")
+    export_policy(algo, algo.env.n_agents, tmp_path)
+    program = load_policy(tmp_path)._module
+    first = batch[:, 0]
+    obs, idx, vec = first.get(("agents", "observation")).clone(), first.get(NEIGHBOURS), first.get(NEIGHBOUR_VECTORS)
+    obs[0, 3, 0] = float("nan")
+    actions = program(obs, idx, vec)
+    hearers = (idx[0] == 3).any(-1)
+    assert actions[0, 3] == -1 and bool((actions[0][hearers] == -1).all())
+    others = ~hearers
+    others[3] = False
+    assert bool((actions[0][others] >= 0).all()) and bool((actions[1] >= 0).all())
+
+
+@pytest.mark.slow
+def test_scarlib_train_tiny_with_model_comm_finishes(tmp_path):
+    out = run_cli("scarlib-train", *TINY_NO_RECORDING, "model=comm", f"hydra.run.dir={tmp_path}")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert (tmp_path / "policy.pt2").is_file()
+    header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert "message_bytes_per_agent_step" in header
