@@ -312,3 +312,15 @@ def test_scarlib_train_tiny_with_model_comm_finishes(tmp_path):
     assert (tmp_path / "policy.pt2").is_file()
     header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
     assert "message_bytes_per_agent_step" in header
+
+
+@pytest.mark.parametrize("algorithm", ["dqn", "ppo"])
+def test_a_resumed_comm_run_matches_the_uninterrupted_one(tmp_path, algorithm):
+    from scarlib.train.trainer import Trainer
+
+    common = ["model=comm", f"algorithm={algorithm}", "trainer.eval_every=2", "trainer.checkpoint_every=2"]
+    full = tiny_config(*common, "trainer.iterations=4", record_eval=False)
+    Trainer(full, tmp_path / "full").run()
+    Trainer(tiny_config(*common, "trainer.iterations=2", record_eval=False), tmp_path / "cut").run()
+    Trainer(full, tmp_path / "cut").run(resume=str(tmp_path / "cut"))
+    assert (tmp_path / "cut" / "metrics.csv").read_bytes() == (tmp_path / "full" / "metrics.csv").read_bytes()
