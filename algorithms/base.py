@@ -262,6 +262,25 @@ class Algorithm(ABC):
             )
         return params
 
+    def start_from_one_model(self) -> None:
+        """Give every agent agent 0's parameters (its :meth:`agent_parameters`, then :meth:`copy_targets`).
+
+        Federated training starts from one common model, as FedAvg does: averaging independently initialised
+        networks mixes hidden units that do not correspond, and the average of N random layers is a smaller one.
+
+        Example::
+
+            algo.start_from_one_model()   # every p in algo.agent_parameters(): p[i] == p[0]
+        """
+        with torch.no_grad():
+            for p in self.agent_parameters():
+                p.copy_(p[:1].expand_as(p))
+        self.copy_targets()
+
+    def copy_targets(self) -> None:
+        """Set any target network to the online parameters (after they were set from outside); none by default."""
+        return None
+
     # -- learning -------------------------------------------------------------------------------
     def learning_reward(self, batch: TensorDictBase) -> torch.Tensor:
         """The per-agent reward ``[..., N, 1]`` the algorithm learns from: the env's, with each of

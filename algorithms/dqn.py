@@ -222,6 +222,10 @@ class DQN(Algorithm):
             greedy if greedy is not self.value_net and n_agents == self.env.n_agents else super().policy_for(n_agents)
         )
 
+    def copy_targets(self) -> None:
+        with torch.no_grad():
+            self.loss.target_value_network_params.data.copy_(self.loss.value_network_params.data)
+
     # -- learning -------------------------------------------------------------------------------
     def process(self, batch: TensorDictBase) -> None:
         self.buffer.extend(self.transitions(batch).reshape(-1))

@@ -11,3 +11,4 @@ gossip:
   every: 1
   mixing: 0.5
   k: null
+  common_init: true   # every agent starts from one model (agent 0's), as FedAvg

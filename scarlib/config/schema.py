@@ -108,6 +108,7 @@ class GossipConfig:
     every: int = ranged(MISSING, 0)  # training iterations between exchanges; 0 never gossips (= dtde)
     mixing: float = ranged(MISSING, 0, 1, low_open=True)  # step toward the neighbours' Metropolis average
     k: int | None = ranged(MISSING, 1)  # gossip graph's k (symmetrised k-NN of env 0); None: the task's k
+    common_init: bool = MISSING  # every agent starts from agent 0's parameters (one common model, as FedAvg)
 
 
 @dataclass

@@ -15,7 +15,9 @@ Design choices (documented in the README):
   environments are parallel experience), closed under reversal (``knn(..., symmetric=True)``) so that the
   Metropolis weights are symmetric and doubly stochastic. On a connected graph repeated gossip converges to the
   network average; on a disconnected one each component converges to its own average.
-- ``every=0`` never gossips: training is then exactly DTDE (bit-identical metrics).
+- **One common initial model** (``common_init``, as FedAvg): every agent starts from agent 0's parameters;
+  averaging independently initialised networks mixes hidden units that do not correspond.
+- ``every=0`` with ``common_init=false`` never communicates: training is then exactly DTDE (bit-identical).
 """
 
 from __future__ import annotations
@@ -82,11 +84,16 @@ class Gossip(TrainerCallback):
 
     columns = ("consensus_distance", "gossip_bytes_per_agent_step")
 
-    def __init__(self, every: int = 1, mixing: float = 0.5, k: int | None = None) -> None:
+    def __init__(self, every: int = 1, mixing: float = 0.5, k: int | None = None, common_init: bool = True) -> None:
         self.every = int(every)
+        self.common_init = bool(common_init)
         self.mixing = float(mixing)
         self.k = k
         self.exchanges = 0
+
+    def on_train_start(self, trainer: Any, start: int) -> None:
+        if self.common_init and start == 1:  # a resumed run has its own (mixed) parameters already
+            trainer.algorithm.start_from_one_model()
 
     def on_iteration_end(self, trainer: Any, row: dict[str, Any]) -> None:
         params = trainer.algorithm.agent_parameters()

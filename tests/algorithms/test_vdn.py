@@ -1,5 +1,5 @@
-"""VDN's neighbourhood mixer (``algorithm=vdn``, the default mixer): mutual neighbours from the observation, the mixed value
-and the loss against hand computations."""
+"""VDN's neighbourhood mixer (``algorithm=vdn``, the default mixer): mutual neighbours from the observation, the
+mixed value and the loss against hand computations."""
 
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ import torch
 from _cli import tiny_config
 
 from scarlib.aggregate import knn
-from scarlib.train.federated import consensus_distance, gossip_once
+from scarlib.train.federated import Gossip, consensus_distance, gossip_once
 from scarlib.train.trainer import Trainer
 
 
@@ -71,21 +71,42 @@ def _rows(path):
 
 def test_never_gossiping_is_exactly_dtde(tmp_path):
     Trainer(tiny_config("mode=dtde"), tmp_path / "dtde").run()
-    Trainer(tiny_config("mode=federated", "mode.gossip.every=0"), tmp_path / "fed").run()
+    Trainer(
+        tiny_config("mode=federated", "mode.gossip.every=0", "mode.gossip.common_init=false"), tmp_path / "fed"
+    ).run()
     dtde, fed = _rows(tmp_path / "dtde" / "metrics.csv"), _rows(tmp_path / "fed" / "metrics.csv")
     assert [{k: r[k] for k in d} for d, r in zip(dtde, fed, strict=True)] == dtde
     assert all(float(r["gossip_bytes_per_agent_step"]) == 0.0 for r in fed)
 
 
 def test_gossip_shrinks_the_consensus_distance(tmp_path):
-    Trainer(tiny_config("mode=federated", "mode.gossip.every=0"), tmp_path / "never").run()
-    Trainer(tiny_config("mode=federated", "mode.gossip.mixing=1.0"), tmp_path / "every").run()
+    separate = "mode.gossip.common_init=false"
+    Trainer(tiny_config("mode=federated", "mode.gossip.every=0", separate), tmp_path / "never").run()
+    Trainer(tiny_config("mode=federated", "mode.gossip.mixing=1.0", separate), tmp_path / "every").run()
     never, every = _rows(tmp_path / "never" / "metrics.csv"), _rows(tmp_path / "every" / "metrics.csv")
     assert float(every[-1]["consensus_distance"]) < float(never[-1]["consensus_distance"])
     # each agent broadcasts its parameters (MLP 10-64-64-8, float32) and its degree once per iteration
     params = (10 * 64 + 64) + (64 * 64 + 64) + (64 * 8 + 8)
     steps = 20 // 2  # frames_per_batch / num_envs
     assert float(every[0]["gossip_bytes_per_agent_step"]) == pytest.approx((params + 1) * 4 / steps)
+
+
+@pytest.mark.parametrize("algorithm", ["dqn", "ppo"])
+def test_federated_training_starts_from_one_common_model(tmp_path, algorithm):
+    trainer = Trainer(tiny_config("mode=federated", f"algorithm={algorithm}"), tmp_path / algorithm)
+    algo = trainer.algorithm
+    params = algo.agent_parameters()
+    assert consensus_distance(params) > 0  # independently initialised, one parameter set per agent
+    Gossip(common_init=True).on_train_start(trainer, 1)
+    for p in params:
+        assert torch.equal(p, p[:1].expand_as(p))
+    if algorithm == "dqn":  # the target network starts from the same model
+        online = algo.loss.value_network_params.flatten_keys()
+        target = algo.loss.target_value_network_params.flatten_keys()
+        assert all(torch.equal(target[k], online[k]) for k in online.keys())
+    before = [p.clone() for p in params]
+    Gossip(common_init=True).on_train_start(trainer, 3)  # a resumed run keeps its own parameters
+    assert all(torch.equal(a, b) for a, b in zip(before, params, strict=True))
 
 
 def test_federated_checkpoints_resume_byte_identically(tmp_path):
