@@ -99,6 +99,7 @@ class Coverage(Task):
         state.extras["connected_count"]        # [2, 51]: 50.0 on every device while all are linked to the base
     """
 
+    supports_churn = False  # the structure program runs on the whole graph (no alive mask yet)
     name = "coverage"
     n_actions = 9
     reward_components = ("spread", "connectivity")

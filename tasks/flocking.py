@@ -47,8 +47,7 @@ class Flocking(Task):
         return self.move_toward(wanted)
 
     def rewards(self, state: WorldState, topo: Topology) -> dict[str, torch.Tensor]:
-        dist = topo.dist[:, : self.n_agents, : self.k]
         return {
-            "cohesion": self.cohesion_weight * self.cohesion(dist[..., -1]),
-            "collision": self.collision_weight * self.collision(dist[..., 0]),
+            "cohesion": self.cohesion_weight * self.cohesion(self.farthest_distance(state, topo)),
+            "collision": self.collision_weight * self.collision(self.nearest_distance(state, topo)),
         }

@@ -88,9 +88,8 @@ class FollowTheLeader(Task):
         return (pos[:, : self.n_agents] - pos[:, self.n_agents : self.n_agents + 1]).norm(dim=-1)
 
     def rewards(self, state: WorldState, topo: Topology) -> dict[str, torch.Tensor]:
-        d_min = topo.dist[:, : self.n_agents, 0]
         return {
-            "collision": self.collision_weight * self.collision(d_min),
+            "collision": self.collision_weight * self.collision(self.nearest_distance(state, topo)),
             "distance_to_leader": -self.leader_distance_weight * self.leader_distance(state),
         }
 
@@ -115,8 +114,12 @@ class FollowTheLeader(Task):
 
     def metrics(self, state: WorldState, topo: Topology) -> dict[str, torch.Tensor]:
         out = super().metrics(state, topo)
-        out["leader_distance_mean"] = self.leader_distance(state).mean(-1)
+        out["leader_distance_mean"] = self.alive_mean(state, self.leader_distance(state))
         return out
+
+    def main_metric(self) -> str:
+        """``leader_distance_mean``: how close the (alive) followers are to the leader."""
+        return "leader_distance_mean"
 
 
 class LinkedFollowTheLeader(FollowTheLeader):

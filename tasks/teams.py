@@ -175,6 +175,7 @@ class Teams(Task):
         task.own_leader(state)                     # [4, 50] id of each device's leader
     """
 
+    supports_churn = False  # the structure program runs on the whole graph (no alive mask yet)
     name = "teams"
     n_actions = 9
     reward_components = ("collision", "distance_to_leader")

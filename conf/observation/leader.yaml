@@ -1,6 +1,7 @@
 # Neighbour vectors + the direction toward the leader along the aggregate gradient (2k + 2 numbers).
 defaults:
   - /schema_observation@_here_
+  - /observation_common@_here_
   - _self_
 
 name: leader

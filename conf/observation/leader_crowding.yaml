@@ -1,6 +1,7 @@
 # leader_scaled plus a crowding vector (away from neighbours closer than δ) before the leader vector: 2k + 4 numbers.
 defaults:
   - /schema_observation@_here_
+  - /observation_common@_here_
   - _self_
 
 name: leader_crowding

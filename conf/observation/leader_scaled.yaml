@@ -1,6 +1,7 @@
 # In units of δ: neighbour vectors / δ, the leader vector ln(1 + g/δ) long (g: gradient distance): 2k + 2 numbers.
 defaults:
   - /schema_observation@_here_
+  - /observation_common@_here_
   - _self_
 
 name: leader_scaled

@@ -43,6 +43,14 @@ class TaskConfig:
     episode_length: int = ranged(MISSING, 1)
     collision_floor: float = ranged(MISSING, -INF, 0, high_open=True)  # lower bound of the 2·ln(d/δ) collision term
     contact_penalty: float = ranged(MISSING, 0)  # subtracted from the collision term while closer than δ/2
+    # churn (open populations; scarlib.envs.task.Churn): n_agents is the maximum population, dead agents are slots
+    initial_alive_fraction: float = ranged(MISSING, 0, 1, low_open=True)  # share of the slots alive at spawn
+    fail_at_step: int | None = ranged(MISSING, 1)  # the step at which fail_fraction of the alive agents die
+    fail_fraction: float = ranged(MISSING, 0, 1, high_open=True)  # share of the alive agents dying at fail_at_step
+    fail_rate: float = ranged(MISSING, 0, 1, high_open=True)  # per alive agent and step: probability of dying
+    join_rate: float = ranged(MISSING, 0, 1)  # per dead slot and step: probability of coming back near the swarm
+    join_at_step: int | None = ranged(MISSING, 1)  # the step at which join_count dead slots come back
+    join_count: int = ranged(MISSING, 0)
 
 
 @dataclass
@@ -74,6 +82,13 @@ class ObservationConfig:
     program: str = MISSING  # dotted path of the aggregate program
     rounds_per_step: int = ranged(MISSING, 1)
     requires: list[str] = MISSING  # sensors the program reads
+    # the engine's runtime (docs/asynchrony.md; values in conf/observation_common.yaml, lock-step and perfect)
+    clock_period: int = ranged(MISSING, 1)  # engine rounds between a device's firings
+    clock_jitter: int = ranged(MISSING, 0)  # each interval is the period plus U{-jitter..jitter} (at least 1)
+    fire_prob: float = ranged(MISSING, 0, 1, low_open=True)  # probability that a device fires at its tick
+    message_loss: float = ranged(MISSING, 0, 1, high_open=True)  # probability that a link's message of a round is lost
+    message_delay: int = ranged(MISSING, 0)  # rounds a message is late
+    message_max_age: int | None = ranged(MISSING, 1)  # rounds a received value is used; null: until replaced
 
 
 # -- model / mode --------------------------------------------------------------------------------

@@ -75,12 +75,16 @@ def scaled_neighbour_vectors_crowding_and_leader() -> torch.Tensor:
 
 
 class Observation:
-    """An observation module: an aggregate program plus how many rounds it runs per env step.
+    """An observation module: an aggregate program, how many rounds it runs per env step, and how the engine runs
+    it (docs/asynchrony.md): per-device clocks (``clock_period`` rounds between firings, ``clock_jitter``,
+    ``fire_prob``) and the channel ``nbr`` values travel through (``message_loss``, ``message_delay``,
+    ``message_max_age``). The defaults are the lock-step engine over a perfect channel.
 
     Example::
 
         obs = Observation(program="scarlib.envs.observation.neighbour_vectors")
         obs.program()          # called inside an AggregateEngine round
+        Observation(program=obs.program, clock_period=2, message_loss=0.2).asynchronous   # True
     """
 
     def __init__(
@@ -89,6 +93,12 @@ class Observation:
         rounds_per_step: int = 1,
         requires: Sequence[str] = (),
         name: str = "custom",
+        clock_period: int = 1,
+        clock_jitter: int = 0,
+        fire_prob: float = 1.0,
+        message_loss: float = 0.0,
+        message_delay: int = 0,
+        message_max_age: int | None = None,
     ) -> None:
         if isinstance(program, str):
             from hydra.utils import get_method
@@ -98,6 +108,19 @@ class Observation:
         self.rounds_per_step = rounds_per_step
         self.requires = tuple(requires)
         self.name = name
+        self.clock_period, self.clock_jitter, self.fire_prob = int(clock_period), int(clock_jitter), float(fire_prob)
+        self.message_loss, self.message_delay = float(message_loss), int(message_delay)
+        self.message_max_age = None if message_max_age is None else int(message_max_age)
+
+    @property
+    def asynchronous(self) -> bool:
+        """Whether devices fire out of step (a clock other than every round for everyone)."""
+        return self.clock_period != 1 or self.clock_jitter != 0 or self.fire_prob < 1.0
+
+    @property
+    def lossy(self) -> bool:
+        """Whether ``nbr`` values go through an imperfect channel (loss, delay or a staleness limit)."""
+        return self.message_loss > 0 or self.message_delay > 0 or self.message_max_age is not None
 
     def check_task(self, task_name: str, provided: Sequence[str]) -> None:
         """Fail early when the program needs a sensor the task does not provide."""

@@ -15,7 +15,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from scarlib.aggregate import AggregateEngine, Topology
+from scarlib.aggregate import AggregateEngine, Channel, Clocks, Topology
 from scarlib.envs.observation import Observation
 from scarlib.envs.task import Task, WorldState
 
@@ -26,6 +26,14 @@ AGENTS = "agents"
 NEIGHBOURS = (AGENTS, "neighbours")
 #: Float ``[B, N, k, 2]``: the vector from an agent to the neighbour in each slot of :data:`NEIGHBOURS` (0 where −1).
 NEIGHBOUR_VECTORS = (AGENTS, "neighbour_vectors")
+#: Bool ``[B, N, 1]``, only in an open population (``task.open_population``): the agent is alive in this state. A
+#: dead agent's observation is zeros, its reward 0 and its action ignored; the learners treat ``alive`` → dead as
+#: the end of its episode and leave out every transition that starts dead (scarlib.algorithms.base.learning_mask).
+ALIVE = (AGENTS, "alive")
+#: Bool ``[B, N, 1]``, only with asynchronous clocks (``observation.asynchronous``): the agent's device fired in
+#: the rounds that made this observation, so the action taken from it is the agent's own; where False the env
+#: repeats the agent's previous action and writes that repeated action into the step's ``("agents", "action")``.
+DECIDES = (AGENTS, "decides")
 
 # TensorDict's unchecked constructor (a private API of tensordict, used by TorchRL itself); the checked one
 # otherwise. The leaves passed are already of the right shape and device.
@@ -62,7 +70,23 @@ class SwarmEnv(EnvBase):
         self.num_envs = num_envs
         self.n_agents = task.n_agents
         self.generator = torch.Generator()
-        self.engine = AggregateEngine(observation.program, num_envs, task.n_devices, device=device)
+        #: the lossy channel's draws and the clocks' come from the env's generator (reproducible with the seed)
+        channel = (
+            Channel(
+                observation.message_loss,
+                observation.message_delay,
+                observation.message_max_age,
+                generator=self.generator,
+            )
+            if observation.lossy
+            else None
+        )
+        self.engine = AggregateEngine(observation.program, num_envs, task.n_devices, device=device, channel=channel)
+        self.open_population = task.open_population
+        self.asynchronous = observation.asynchronous
+        self.clocks: Clocks | None = None  # made at every full reset (random phases), asynchronous only
+        self._decides: torch.Tensor | None = None  # [B, N]: the next action is the agent's own (asynchronous)
+        self._last_action: torch.Tensor | None = None  # [B, N]: what an agent that does not decide repeats
         self.state: WorldState | None = None
         self.topology: Topology | None = None
         self._set_seed(seed)
@@ -99,6 +123,11 @@ class SwarmEnv(EnvBase):
             },
             shape=(b,),
         )
+        flag = lambda shape: Categorical(2, shape=shape, dtype=torch.bool, device=self.device)  # noqa: E731
+        if self.open_population:
+            self.observation_spec[ALIVE] = flag((b, n, 1))
+        if self.asynchronous:
+            self.observation_spec[DECIDES] = flag((b, n, 1))
         self.action_spec = Composite(
             {AGENTS: Composite(action=Categorical(self.task.n_actions, shape=agent_shape), shape=agent_shape)},
             shape=(b,),
@@ -107,7 +136,6 @@ class SwarmEnv(EnvBase):
             {AGENTS: Composite(reward=Unbounded((b, n, 1), device=self.device), shape=agent_shape)},
             shape=(b,),
         )
-        flag = lambda shape: Categorical(2, shape=shape, dtype=torch.bool, device=self.device)  # noqa: E731
         self.done_spec = Composite(
             {
                 "done": flag((b, 1)),
@@ -126,14 +154,48 @@ class SwarmEnv(EnvBase):
         positions were made), else built now from the positions."""
         return state.topology if state.topology is not None else self.task.topology(state)
 
-    def _observe(self) -> dict[str, torch.Tensor]:
+    def _observe(self, fresh: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Advance the world's neighbour graph and run the observation program on it: the agents' observation
-        and their neighbour graph (:data:`NEIGHBOURS`, :data:`NEIGHBOUR_VECTORS`)."""
+        and their neighbour graph (:data:`NEIGHBOURS`, :data:`NEIGHBOUR_VECTORS`); in an open population
+        :data:`ALIVE` (a dead agent's observation is zeros), with clocks :data:`DECIDES`. ``fresh`` (bool
+        ``[B, N]``): agents that just started (reset, rejoined), which decide whatever their clocks say."""
         assert self.state is not None  # set by _reset, _step or load_state_dict before this
         self.topology = self._graph(self.state)
-        obs = self.engine.step(self.topology, self.task.sensors(self.state), rounds=self.observation.rounds_per_step)
+        rounds = self.observation.rounds_per_step
+        sensors = self.task.sensors(self.state)
+        if not self.open_population and not self.asynchronous:  # the lock-step, closed-population path
+            obs = self.engine.step(self.topology, sensors, rounds=rounds)
+            out = {"observation": obs[:, : self.n_agents]}
+        else:
+            alive = self.task.device_alive(self.state)
+            fires = None
+            if self.asynchronous:
+                assert self.clocks is not None  # made by _reset
+                fires = torch.stack([self.clocks.tick() for _ in range(rounds)])  # [rounds, B, D]
+                decides = fires[:, :, : self.n_agents].any(0)
+                self._decides = decides if fresh is None else decides | fresh
+            obs = self.engine.step(self.topology, sensors, rounds=rounds, alive=alive, fires=fires)[:, : self.n_agents]
+            out = {}
+            if self.state.alive is not None:
+                obs = torch.where(self.state.alive[..., None], obs, 0.0)
+                out["alive"] = self.state.alive.unsqueeze(-1)
+            if self._decides is not None:
+                out["decides"] = self._decides.unsqueeze(-1)
+            out["observation"] = obs
         neighbours, vectors = self._agent_graph(self.topology)
-        return {"observation": obs[:, : self.n_agents], "neighbours": neighbours, "neighbour_vectors": vectors}
+        return {**out, "neighbours": neighbours, "neighbour_vectors": vectors}
+
+    def _clocks(self) -> Clocks:
+        o = self.observation
+        return Clocks(
+            self.num_envs,
+            self.task.n_devices,
+            period=o.clock_period,
+            jitter=o.clock_jitter,
+            fire_prob=o.fire_prob,
+            generator=self.generator,
+            device=self.device,
+        )
 
     def _agent_graph(self, topology: Topology) -> tuple[torch.Tensor, torch.Tensor]:
         """The first ``task.k`` slots of ``topology`` among the agents: indices ``[B, N, k]`` (−1: none) and
@@ -170,9 +232,13 @@ class SwarmEnv(EnvBase):
             if mask is None and agent_mask is not None:
                 mask = agent_mask.flatten(1).any(-1)
         fresh = self.task.spawn(self.num_envs, self.generator, self.device)
+        started = torch.ones(self.num_envs, self.n_agents, dtype=torch.bool, device=self.device)
         if mask is None or self.state is None:
             self.state = fresh
             self.engine.reset()
+            if self.asynchronous:
+                self.clocks = self._clocks()
+                self._last_action = torch.zeros(self.num_envs, self.n_agents, dtype=torch.long, device=self.device)
         else:
             mask = mask.reshape(self.num_envs).to(self.device)
             self.state.positions = torch.where(mask[:, None, None], fresh.positions, self.state.positions)
@@ -180,11 +246,14 @@ class SwarmEnv(EnvBase):
             for key, value in fresh.extras.items():
                 old = self.state.extras[key]
                 self.state.extras[key] = torch.where(mask.view(-1, *([1] * (value.dim() - 1))), value, old)
+            if fresh.alive is not None and self.state.alive is not None:
+                self.state.alive = torch.where(mask[:, None], fresh.alive, self.state.alive)
             self.engine.reset(mask)
-        agents: dict = self._observe()
+            started = started & mask[:, None]
+        agents: dict = self._observe(started if self.asynchronous else None)
         assert self.topology is not None  # set by _observe
         # the components of the state reset to, c(s0): what a potential-based shaping reads for the first step
-        components = self.task.rewards(self.state, self.topology)
+        components = self.task.alive_rewards(self.state, self.task.rewards(self.state, self.topology))
         agents["info"] = {c: v.unsqueeze(-1) for c, v in components.items()}
         flags = self._flags(torch.zeros(self.num_envs, dtype=torch.bool, device=self.device))
         agents.update(flags.pop("agents"))
@@ -194,10 +263,21 @@ class SwarmEnv(EnvBase):
         actions = tensordict.get((AGENTS, "action"))
         if self.state is None:
             raise RuntimeError("SwarmEnv.step() before reset(): there is no world state to move")
+        if self.asynchronous:  # off its ticks an agent repeats its previous action; the step records what was done
+            assert self._decides is not None and self._last_action is not None
+            actions = torch.where(self._decides, actions, self._last_action)
+            tensordict.set((AGENTS, "action"), actions)
+            self._last_action = actions
         self.state = self.task.move(self.state, actions, self.generator)
-        observed = self._observe()
+        joined = None
+        if self.open_population:
+            before = self.state.alive
+            self.state = self.task.apply_churn(self.state, self.generator)
+            assert before is not None and self.state.alive is not None
+            joined = self.state.alive & ~before
+        observed = self._observe(joined)
         assert self.topology is not None  # set by _observe
-        components = self.task.rewards(self.state, self.topology)
+        components = self.task.alive_rewards(self.state, self.task.rewards(self.state, self.topology))
         reward = cast(torch.Tensor, sum(components.values()))  # one tensor per component, at least one
         flags = self._flags(self.state.step >= self.task.episode_length)
         agents = {
@@ -230,16 +310,29 @@ class SwarmEnv(EnvBase):
     def state_dict(self, *args, **kwargs) -> dict:
         """World, RNG and aggregate-engine state, so a checkpoint resumes bit-identically."""
         s = self.state
-        return {
+        out = {
             "generator": self.generator.get_state(),
             "engine": self.engine.state_dict(),
             "world": None if s is None else {"positions": s.positions, "step": s.step, "extras": dict(s.extras)},
         }
+        if s is not None and s.alive is not None:
+            out["world"]["alive"] = s.alive
+        if self.clocks is not None:
+            out["clocks"] = {**self.clocks.state_dict(), "decides": self._decides, "last_action": self._last_action}
+        return out
 
     def load_state_dict(self, state: dict, *args, **kwargs) -> None:
         self.generator.set_state(state["generator"])
         self.engine.load_state_dict(state["engine"])
         w = state["world"]
         if w is not None:
-            self.state = WorldState(w["positions"].clone(), w["step"].clone(), dict(w["extras"]))
+            alive = w.get("alive")
+            self.state = WorldState(
+                w["positions"].clone(), w["step"].clone(), dict(w["extras"]), None if alive is None else alive.clone()
+            )
             self.topology = self._graph(self.state)
+        if "clocks" in state:
+            clocks = state["clocks"]
+            self.clocks = self._clocks()
+            self.clocks.load_state_dict(clocks)
+            self._decides, self._last_action = clocks["decides"].clone(), clocks["last_action"].clone()
