@@ -31,6 +31,12 @@ from scarlib.stopping import stop_point
 AGENTS = "agents"
 OBS = (AGENTS, "observation")
 ACTION = (AGENTS, "action")
+#: The env's open-population mask (bool ``[..., N, 1]``, scarlib.envs.swarm_env.ALIVE): present only when agents can
+#: die; with asynchronous clocks DECIDES says the action was the agent's own (scarlib.envs.swarm_env.DECIDES).
+ALIVE = (AGENTS, "alive")
+DECIDES = (AGENTS, "decides")
+#: bool ``[..., N, 1]``: the per-agent transitions a loss learns from (DQN/VDN: its ``loss_mask_key``).
+LEARN = (AGENTS, "learn")
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {
     "relu": nn.ReLU,
@@ -57,15 +63,23 @@ class EnvInfo:
     n_actions: int
     action_spec: TensorSpec  # the per-agent action spec, shape [N] (unbatched over envs)
     reward_components: tuple[str, ...] = ()  # the task's named reward terms (under ("agents", "info"))
+    open_population: bool = False  # the env reports ALIVE (agents die and join)
 
     @classmethod
     def from_env(cls, env) -> EnvInfo:
         spec = env.full_action_spec[ACTION]
-        return cls(env.n_agents, env.obs_size, env.task.n_actions, spec[0].clone(), tuple(env.task.reward_components))
+        return cls(
+            env.n_agents,
+            env.obs_size,
+            env.task.n_actions,
+            spec[0].clone(),
+            tuple(env.task.reward_components),
+            bool(getattr(env, "open_population", False)),
+        )
 
     def with_agents(self, n_agents: int) -> EnvInfo:
         spec = self.action_spec[:1].expand(n_agents).clone()
-        return EnvInfo(n_agents, self.obs_size, self.n_actions, spec, self.reward_components)
+        return EnvInfo(n_agents, self.obs_size, self.n_actions, spec, self.reward_components, self.open_population)
 
 
 def choose(key: str, value: str, allowed: Mapping[str, Any] | Sequence[str]) -> Any:
@@ -327,6 +341,37 @@ class Algorithm(ABC):
 
     @abstractmethod
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+def learning_mask(batch: TensorDictBase, decided_only: bool = False) -> torch.Tensor | None:
+    """Bool ``[..., N, 1]``: the transitions to learn from, or None (all: a closed, lock-step population).
+
+    A transition that starts with the agent dead is its absorbing state (zero observation, reward 0) and is left
+    out; with ``decided_only`` also one whose action the agent did not choose (an off-tick step, the env repeated
+    its previous action). Example::
+
+        mask = learning_mask(batch)          # None, or batch["agents", "alive"]
+    """
+    keys = batch.keys(True)
+    mask = batch.get(ALIVE) if ALIVE in keys else None
+    if decided_only and DECIDES in keys:
+        decides = batch.get(DECIDES)
+        mask = decides if mask is None else mask & decides
+    return mask
+
+
+def mark_deaths(batch: TensorDictBase, keys: Sequence[NestedKey] = ((AGENTS, "done"), (AGENTS, "terminated"))) -> None:
+    """In place: each agent that dies in a step (alive, then dead in ``next``) gets ``next``'s ``keys`` set, the end
+    of its episode (BenchMARL #177: an absorbing state, reward 0). The env cannot raise them itself: TorchRL resets
+    an env on any done flag. Nothing happens without :data:`ALIVE`. Example::
+
+        frames = batch.select(*keys); mark_deaths(frames_with_alive)
+    """
+    if ALIVE not in batch.keys(True):
+        return
+    died = batch.get(ALIVE) & ~batch.get(("next", *ALIVE))
+    for key in keys:
+        batch.set(("next", *key), batch.get(("next", *key)) | died)
 
 
 def replay_buffer_state(buffer: ReplayBuffer) -> dict[str, Any]:

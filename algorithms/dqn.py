@@ -17,13 +17,17 @@ from torchrl.objectives import DQNLoss, HardUpdate, LossModule, SoftUpdate, Valu
 from scarlib.algorithms.base import (
     ACTION,
     AGENTS,
+    ALIVE,
+    LEARN,
     OBS,
     Algorithm,
     EnvInfo,
     choose,
     graph_keys,
+    learning_mask,
     load_replay_buffer_state,
     make_network,
+    mark_deaths,
     message_budget,
     replay_buffer_state,
 )
@@ -166,6 +170,7 @@ class DQN(Algorithm):
             double_dqn=double_dqn,
             action_space=self.env.action_spec,
         )
+        loss.loss_mask_key = LEARN  # open populations: dead agents' transitions leave the mean (absent: none do)
         loss.set_keys(
             action_value=ACTION_VALUE,
             action=ACTION,
@@ -196,6 +201,19 @@ class DQN(Algorithm):
         """
         frames = batch.select(*self.transition_keys)  # a new tree: setting in it leaves the batch as it was
         frames.set(("next", AGENTS, "reward"), self.learning_reward(batch))
+        learn = learning_mask(batch)
+        if learn is not None:  # an open population: a death ends the agent's episode, a dead start is not learnt
+            if self.multi_step is not None:
+                raise ValueError(
+                    f"algorithm.n_steps={self.multi_step.n_steps} with an open population (task churn keys): "
+                    "n-step windows would run past an agent's death; set algorithm.n_steps=1"
+                )
+            frames.set(ALIVE, batch.get(ALIVE))
+            frames.set(("next", *ALIVE), batch.get(("next", *ALIVE)))
+            mark_deaths(frames)
+            frames.set(LEARN, learn)
+            # off-tick steps (asynchronous clocks) stay: the env wrote the repeated action, the one taken
+            return frames.exclude(ALIVE, ("next", *ALIVE))
         if self.multi_step is None:
             return frames
         frames.update(batch.select(*(("next", key) for key in EPISODE_END_KEYS)))

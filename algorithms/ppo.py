@@ -26,7 +26,9 @@ from scarlib.algorithms.base import (
     EnvInfo,
     choose,
     graph_keys,
+    learning_mask,
     make_network,
+    mark_deaths,
     message_budget,
 )
 
@@ -37,6 +39,9 @@ ADVANTAGE = (AGENTS, "advantage")
 VALUE_TARGET = (AGENTS, "value_target")
 #: What a minibatch needs once the advantage is computed; the rest of the collected batch is not kept.
 MINIBATCH_KEYS = [OBS, ACTION, LOG_PROB, ADVANTAGE, VALUE_TARGET]
+#: TorchRL's validity mask of a minibatch: ClipPPOLoss leaves its False entries out of every loss term's mean (its
+#: ``loss_mask_key="auto"``) and out of the advantage standardisation. Set only in an open population or with clocks.
+VALID = "shifted_valid"
 CRITICS = ("local", "centralized")
 
 
@@ -152,11 +157,21 @@ class PPO(Algorithm):
             shaped = self.learning_reward(batch)
             batch = batch.clone(recurse=False)
             batch.set(("next", AGENTS, "reward"), shaped)
+        # Open populations: GAE stops at an agent's death (terminated), and its dead steps leave every loss term.
+        # Asynchronous clocks: an off-tick step's action was the env's repeat, not a sample of the policy (its
+        # log-prob would not match), so it leaves the loss too; its reward still reaches the deciding step by GAE.
+        valid = learning_mask(batch, decided_only=True)
+        if valid is not None:
+            batch = batch.clone(recurse=False)
+            mark_deaths(batch)
         with torch.no_grad():
             self.loss.value_estimator(batch)
+        if valid is not None:  # after GAE: the estimator would read it as its own (shifted) mask
+            batch.set(VALID, valid)
             # The behaviour policy's logits came with the batch: no second forward pass over every frame.
             self._entropy = float(Categorical(logits=batch.get(LOGITS)).entropy().mean())
-        frames = batch.select(*self.minibatch_keys).reshape(-1).detach()
+        keys = [*self.minibatch_keys, *([VALID] if valid is not None else [])]
+        frames = batch.select(*keys).reshape(-1).detach()
         if self.buffer is None or frames.numel() != self._frames:
             self._frames = frames.numel()
             self.buffer = ReplayBuffer(

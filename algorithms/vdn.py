@@ -29,7 +29,7 @@ from torchrl.modules import VDNMixer
 from torchrl.objectives import LossModule
 from torchrl.objectives.multiagent import QMixerLoss
 
-from scarlib.algorithms.base import ACTION, AGENTS, OBS, choose
+from scarlib.algorithms.base import ACTION, AGENTS, ALIVE, OBS, choose
 from scarlib.algorithms.dqn import ACTION_VALUE, CHOSEN_VALUE, DQN
 
 #: The team's (mixed) chosen-action value, at the root: ``[*B, 1]`` (team) or ``[*B, N, 1]`` (neighbourhood).
@@ -98,6 +98,18 @@ class NeighbourhoodVDNMixer(nn.Module):
         return neighbourhood_sum(chosen_value, neighbours)
 
 
+class AliveMixer(nn.Module):
+    """``mixer(chosen_value x alive, ...)``: dead agents (an open population) add nothing to a VDN sum, now or at the
+    target's next state, so their transitions train nothing."""
+
+    def __init__(self, mixer: nn.Module) -> None:
+        super().__init__()
+        self.mixer = mixer
+
+    def forward(self, chosen_value: torch.Tensor, alive: torch.Tensor, *rest: torch.Tensor) -> torch.Tensor:
+        return self.mixer(torch.where(alive, chosen_value, 0.0), *rest)
+
+
 class VDN(DQN):
     """Value-decomposition network: ``Q_team(s, a) = Σ_i Q(o_i, a_i)`` with one shared per-agent Q-net.
 
@@ -128,18 +140,16 @@ class VDN(DQN):
             )
         done: str | tuple[str, str]  # a key of the team or of each agent
         terminated: str | tuple[str, str]
+        mixer: nn.Module
         if self.mixer_kind == "team":
-            self.mixer = TensorDictModule(
-                VDNMixer(n_agents=self.env.n_agents, device=self.device),
-                in_keys=[CHOSEN_VALUE],
-                out_keys=[GLOBAL_VALUE],
-            )
+            mixer, in_keys = VDNMixer(n_agents=self.env.n_agents, device=self.device), [CHOSEN_VALUE]
             done, terminated, reward = "done", "terminated", "reward"
         else:
-            self.mixer = TensorDictModule(
-                NeighbourhoodVDNMixer(), in_keys=[CHOSEN_VALUE, NEIGHBOURS], out_keys=[GLOBAL_VALUE]
-            )
+            mixer, in_keys = NeighbourhoodVDNMixer(), [CHOSEN_VALUE, NEIGHBOURS]
             done, terminated, reward = (AGENTS, "done"), (AGENTS, "terminated"), "reward"
+        if self.env.open_population:  # frames then hold ALIVE now and next (see process)
+            mixer, in_keys = AliveMixer(mixer), [in_keys[0], ALIVE, *in_keys[1:]]
+        self.mixer = TensorDictModule(mixer, in_keys=in_keys, out_keys=[GLOBAL_VALUE])
         loss = QMixerLoss(
             self.value_net, self.mixer, loss_function=loss_function, delay_value=True, action_space=self.env.action_spec
         )
@@ -165,4 +175,7 @@ class VDN(DQN):
             frames.set(NEIGHBOURS, nbrs)
             frames.set(("next", *NEIGHBOURS), nbrs)
             frames.set(TEAM_REWARD, neighbourhood_sum(rewards.squeeze(-1), nbrs))  # [B, T, N, 1]
+        if self.env.open_population:  # dead agents leave the sums (AliveMixer); their rewards are 0 already
+            frames.set(ALIVE, batch.get(ALIVE))
+            frames.set(("next", *ALIVE), batch.get(("next", *ALIVE)))
         self.buffer.extend(frames.reshape(-1))
