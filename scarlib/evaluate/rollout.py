@@ -78,6 +78,7 @@ def rollout(
                 env.state.positions,
                 leader_mask=env.task.markers(env.state),
                 metrics={k: float(v.mean()) for k, v in metrics.items()},
+                **({"alive": env.task.device_alive(env.state)} if env.state.alive is not None else {}),
             )
 
     with set_exploration_type(ExplorationType.DETERMINISTIC), stops_deferred():

@@ -283,9 +283,10 @@ class LiveView:
         leader_mask: Any = None,
         metrics: Mapping[str, float] | None = None,
         neighbours: tuple[Any, Any] | None = None,
+        alive: Any = None,
     ) -> None:
         """Encode and send one step (the :meth:`McapRecorder.add_step` arguments), with no file."""
-        self.publish(self.encoder.encode(step, positions, leader_mask, metrics, neighbours)[1])
+        self.publish(self.encoder.encode(step, positions, leader_mask, metrics, neighbours, alive)[1])
 
     def close(self) -> None:
         """Stop the server (idempotent); returns within about ``2 * close_timeout`` s whatever clients do.

@@ -40,7 +40,11 @@ METADATA_NAME, RECORDING_INFO_NAME = "scarlib", "scarlib.recording"
 END_RECORD_NAME = "scarlib.end"  #: written by close(): {"complete": "true"|"false", "steps": ..., "reason": ...}
 END_RECORD_KEY = "end_record"  #: "scarlib.recording" key saying that the file ends with an end record
 FORMAT_KEY = "format"  #: "scarlib.recording" key naming the file's format version
-FORMAT_VERSION = "2"  #: the one format read: protobuf PointCloud on /swarm/points, JSON /metrics, an end record
+#: the format written: protobuf PointCloud on /swarm/points (3: with an optional ``alive`` field), JSON /metrics, an
+#: end record
+FORMAT_VERSION = "3"
+#: the formats read: 2 is 3 without the ``alive`` field
+READ_VERSIONS = ("2", "3")
 _NUMPY_TYPES = {1: "u1", 2: "i1", 3: "<u2", 4: "<i2", 5: "<u4", 6: "<i4", 7: "<f4", 8: "<f8"}  # PackedElementField
 
 
@@ -61,6 +65,7 @@ class Recording:
     Attributes:
         positions: ``[T, B, N, 2]`` float32.
         leader: ``[T, B, N]`` bool, or None when no leader was recorded.
+        alive: ``[T, B, N]`` bool, or None when no alive mask was recorded (a closed population: all alive).
         metrics: one dict per step (``{"step": int, ...}``), in step order.
         metadata: the ``"scarlib"`` metadata record (run config, seed, ...).
         steps: ``[T]`` int64 step indices.
@@ -75,6 +80,7 @@ class Recording:
     metadata: dict[str, str]
     steps: np.ndarray
     complete: bool = True
+    alive: np.ndarray | None = None
     info: dict[str, str] = field(default_factory=dict)
     status: str = "complete"
 
@@ -106,8 +112,8 @@ def message_class(name: str, data: bytes) -> Any:
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
 
 
-def _decode_points(cloud: Any) -> tuple[np.ndarray, np.ndarray | None]:
-    """A ``foxglove.PointCloud`` -> (positions [B, N, 2] float32, leader [B, N] or None), from its fields."""
+def _decode_points(cloud: Any) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """A ``foxglove.PointCloud`` -> (positions [B, N, 2] float32, leader [B, N] or None, alive [B, N] or None)."""
     fields = {f.name: f for f in cloud.fields}
     dtype = np.dtype(
         {
@@ -121,7 +127,8 @@ def _decode_points(cloud: Any) -> tuple[np.ndarray, np.ndarray | None]:
     env = points["env"].astype(np.int64) if "env" in fields else np.zeros(len(points), np.int64)
     points, b = points[np.argsort(env, kind="stable")], int(env.max()) + 1 if len(env) else 1
     pos = np.stack([points["x"], points["y"]], -1).astype(np.float32).reshape(b, -1, 2)
-    return pos, points["leader"].astype(bool).reshape(b, -1) if "leader" in fields else None
+    lead = points["leader"].astype(bool).reshape(b, -1) if "leader" in fields else None
+    return pos, lead, points["alive"].astype(bool).reshape(b, -1) if "alive" in fields else None
 
 
 def _completeness(footer: bool, info: dict[str, str], end: dict[str, str] | None, steps: int) -> tuple[bool, str]:
@@ -188,9 +195,10 @@ def _scan(path: str | Path, decode: bool) -> dict[str, Any]:
 
 def _check_format(path: str | Path, info: dict[str, str] | None) -> None:
     version = _format_version(info)
-    if version != FORMAT_VERSION:
+    if version not in READ_VERSIONS:
         raise RecordingFormatError(
-            f"{path}: recording format version {version}, this scarlib reads format version {FORMAT_VERSION} only"
+            f"{path}: recording format version {version}, this scarlib reads format versions "
+            f"{', '.join(READ_VERSIONS)} only"
             " (re-record the episode, or read it with the scarlib release that wrote it)"
         )
 
@@ -229,9 +237,15 @@ def read_recording(path: str | Path) -> Recording:
         leader = np.stack(
             [frames[s][1] if frames[s][1] is not None else np.zeros(frames[s][0].shape[:2], bool) for s in steps]
         )
+    alive = None
+    if any(frames[s][2] is not None for s in steps):
+        alive = np.stack(
+            [frames[s][2] if frames[s][2] is not None else np.ones(frames[s][0].shape[:2], bool) for s in steps]
+        )
     return Recording(
         positions=positions,
         leader=leader,
+        alive=alive,
         metrics=[metrics[s] for s in sorted(metrics)],
         metadata=scan["metadata"].get(METADATA_NAME, {}),
         steps=steps,

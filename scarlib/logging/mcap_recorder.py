@@ -1,9 +1,11 @@
 """Record swarm episodes as MCAP files on Foxglove's maintained schemas (``foxglove-sdk`` encodes and writes).
 
 - ``/swarm/points``: ``foxglove.PointCloud``, each step's agents as 16-byte points ``x, y, z`` float32 (z = 0),
-  ``leader`` uint8 (only with a leader mask), ``env`` uint16: compact at any N, what :func:`read_recording` reads.
+  ``leader`` uint8 (only with a leader mask), ``alive`` uint8 (only with an alive mask: an open population; format
+  3), ``env`` uint16: compact at any N, what :func:`read_recording` reads.
 - ``/swarm``: ``foxglove.SceneUpdate`` of the first ``scene_max_agents // N`` environments (entity ``env/<b>``,
-  a sphere of diameter δ per agent, leaders 2δ in red, links as a ``LINE_LIST``); ~4 µs a sphere, so kept small.
+  a sphere of diameter δ per agent, leaders 2δ in red, dead devices δ/2 in grey, links as a ``LINE_LIST``); ~4 µs
+  a sphere, so kept small.
 - ``/metrics``: ``scarlib.Metrics`` (JSON schema, JSON): ``{"step": int, ...}``, null for non-finite values.
 
 Metadata ``"scarlib"`` (run config, seed, ...), ``"scarlib.recording"`` (delta, dt, expected steps) and, from
@@ -68,26 +70,29 @@ METRICS_SCHEMA: dict[str, Any] = {
 }
 _POINT = np.dtype(
     {
-        "names": ["x", "y", "z", "leader", "env"],
-        "formats": ["<f4", "<f4", "<f4", "u1", "<u2"],
-        "offsets": [0, 4, 8, 12, 14],
+        "names": ["x", "y", "z", "leader", "alive", "env"],
+        "formats": ["<f4", "<f4", "<f4", "u1", "u1", "<u2"],
+        "offsets": [0, 4, 8, 12, 13, 14],
         "itemsize": 16,
     }
 )
 _T = fm.PackedElementFieldNumericType
 assert _POINT.fields is not None  # a structured dtype
+_KINDS = (("x", _T.Float32), ("y", _T.Float32), ("z", _T.Float32), ("leader", _T.Uint8), ("alive", _T.Uint8))
 _FIELDS = {
-    lead: [
+    (lead, alive): [
         fm.PackedElementField(name=n, offset=_POINT.fields[n][1], type=t)
-        for n, t in (("x", _T.Float32), ("y", _T.Float32), ("z", _T.Float32), ("leader", _T.Uint8), ("env", _T.Uint16))
-        if lead or n != "leader"
+        for n, t in (*_KINDS, ("env", _T.Uint16))
+        if (lead or n != "leader") and (alive or n != "alive")
     ]
     for lead in (True, False)
+    for alive in (True, False)
 }
 _IDENTITY = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
 _ORIGIN = fm.Pose(position=fm.Vector3(x=0.0, y=0.0, z=0.0), orientation=_IDENTITY)
 _AGENT, _LEADER = fm.Color(r=0.12, g=0.47, b=0.71, a=0.9), fm.Color(r=0.89, g=0.10, b=0.11, a=1.0)
 _LINK = fm.Color(r=0.5, g=0.5, b=0.5, a=0.6)
+_DEAD = fm.Color(r=0.6, g=0.6, b=0.6, a=0.5)
 
 
 def open_channel(topic: str, context: foxglove.Context) -> foxglove.Channel:
@@ -125,6 +130,7 @@ class StepEncoder:
         leader_mask: Any = None,
         metrics: Mapping[str, Any] | None = None,
         neighbours: tuple[Any, Any] | None = None,
+        alive: Any = None,
     ) -> tuple[int, list[tuple[str, bytes]]]:
         pos = _to_numpy(positions).astype(np.float32, copy=False)
         pos = pos[None] if pos.ndim == 2 else pos
@@ -132,6 +138,7 @@ class StepEncoder:
             raise ValueError(f"positions must be [B, N, 2] with B <= 65536, got {tuple(pos.shape)}")
         b, n = pos.shape[:2]
         lead = None if leader_mask is None else _to_numpy(leader_mask).astype(bool).reshape(b, n)
+        live = None if alive is None else _to_numpy(alive).astype(bool).reshape(b, n)
         if self.size is None:  # default agent size: 1/40 of the first frame's extent
             finite = pos[np.isfinite(pos).all(-1)]
             self.size = (float(np.ptp(finite, axis=0).max()) / 40.0 if finite.size else 0.0) or 0.1
@@ -141,42 +148,55 @@ class StepEncoder:
         points["x"], points["y"], points["env"] = pos[..., 0].ravel(), pos[..., 1].ravel(), np.repeat(np.arange(b), n)
         if lead is not None:
             points["leader"] = lead.ravel()
+        if live is not None:
+            points["alive"] = live.ravel()
         cloud = fm.PointCloud(
             timestamp=stamp,
             frame_id=FRAME_ID,
             pose=_ORIGIN,
             point_stride=_POINT.itemsize,
-            fields=_FIELDS[lead is not None],
+            fields=_FIELDS[lead is not None, live is not None],
             data=points.tobytes(),
         )
         out = []
         envs = min(b, self.scene_max_agents // max(n, 1))
         if envs:
             nbrs = [_to_numpy(a).reshape(b, n, -1) for a in neighbours] if neighbours and self.links else None
-            out.append((SWARM_TOPIC, self._scene(stamp, pos[:envs], lead, nbrs)))
+            out.append((SWARM_TOPIC, self._scene(stamp, pos[:envs], lead, nbrs, live)))
         values = {"step": int(step), **{str(k): _finite(v) for k, v in (metrics or {}).items()}}
         out.append((METRICS_TOPIC, json.dumps(values, separators=(",", ":"), allow_nan=False).encode()))
         out.append((POINTS_TOPIC, cloud.encode()))  # last: a step exists for the reader once its points are written
         return ns, out
 
     def _scene(
-        self, stamp: fm.Timestamp, pos: np.ndarray, lead: np.ndarray | None, nbrs: list[np.ndarray] | None
+        self,
+        stamp: fm.Timestamp,
+        pos: np.ndarray,
+        lead: np.ndarray | None,
+        nbrs: list[np.ndarray] | None,
+        live: np.ndarray | None = None,
     ) -> bytes:
         s = float(self.size or 0.1)
-        small, big = fm.Vector3(x=s, y=s, z=s), fm.Vector3(x=2 * s, y=2 * s, z=2 * s)
+        sizes = {"agent": fm.Vector3(x=s, y=s, z=s), "leader": fm.Vector3(x=2 * s, y=2 * s, z=2 * s)}
+        sizes["dead"] = fm.Vector3(x=s / 2, y=s / 2, z=s / 2)
+        colors = {"agent": _AGENT, "leader": _LEADER, "dead": _DEAD}
         entities = []
         for b, xy in enumerate(pos):
             is_lead = lead[b] if lead is not None else np.zeros(len(xy), bool)
+            is_dead = ~live[b] if live is not None else np.zeros(len(xy), bool)
+            kind = np.where(is_dead, "dead", np.where(is_lead, "leader", "agent"))
             ok = np.isfinite(xy).all(-1)  # non-finite agents are left out of the scene (kept in the cloud)
             spheres = [
                 fm.SpherePrimitive(
                     pose=fm.Pose(position=fm.Vector3(x=x, y=y, z=0.0), orientation=_IDENTITY),
-                    size=big if ld else small,
-                    color=_LEADER if ld else _AGENT,
+                    size=sizes[kd],
+                    color=colors[kd],
                 )
-                for (x, y), ld in zip(xy[ok].tolist(), is_lead[ok].tolist(), strict=True)
+                for (x, y), kd in zip(xy[ok].tolist(), kind[ok].tolist(), strict=True)
             ]
             meta = [fm.KeyValuePair(key="n_agents", value=str(len(xy)))]
+            if live is not None:
+                meta.append(fm.KeyValuePair(key="dead", value=json.dumps(np.flatnonzero(is_dead).tolist())))
             if lead is not None:
                 meta.append(fm.KeyValuePair(key="leaders", value=json.dumps(np.flatnonzero(lead[b]).tolist())))
             lines = []
@@ -303,12 +323,14 @@ class McapRecorder:
         leader_mask: Any = None,
         metrics: Mapping[str, float] | None = None,
         neighbours: tuple[Any, Any] | None = None,
+        alive: Any = None,
     ) -> None:
         """Record one step of all environments: ``positions [B, N, 2]`` (or ``[N, 2]``), torch or numpy;
-        ``leader_mask [B, N]`` bool or None; ``metrics`` scalars; ``neighbours = (idx, mask) [B, N, K]``."""
+        ``leader_mask [B, N]`` bool or None; ``metrics`` scalars; ``neighbours = (idx, mask) [B, N, K]``;
+        ``alive [B, N]`` bool or None (an open population: dead devices are recorded as such)."""
         if self.closed:
             raise RuntimeError(f"McapRecorder({self.path}) is closed")
-        ns, messages = self.encoder.encode(step, positions, leader_mask, metrics, neighbours)
+        ns, messages = self.encoder.encode(step, positions, leader_mask, metrics, neighbours, alive)
         for topic, data in messages:
             if topic not in self._channels:  # opened on first use: no /swarm channel for large swarms
                 self._channels[topic] = open_channel(topic, self._context)

@@ -205,7 +205,7 @@ def _other_version_file(path: Path, info: dict[str, str] | None) -> Path:
     [
         ({"delta": "0.5", "dt": "1.0"}, "1"),  # the JSON-scene recorder: no end record, no format key
         (None, "1"),  # no scarlib.recording record at all
-        ({"format": "3", "end_record": "true", "dt": "1.0"}, "3"),  # a newer marker
+        ({"format": "4", "end_record": "true", "dt": "1.0"}, "4"),  # a newer marker
     ],
 )
 def test_recordings_of_another_format_version_are_refused_in_one_line(
@@ -219,8 +219,8 @@ def test_recordings_of_another_format_version_are_refused_in_one_line(
             read(path)
         line = str(err.value)
         assert "\n" not in line and str(path) in line
-        assert f"format version {version}," in line and f"reads format version {FORMAT_VERSION} only" in line
-    assert FORMAT_VERSION == "2" and version != FORMAT_VERSION
+        assert f"format version {version}," in line and "reads format versions 2, 3 only" in line
+    assert FORMAT_VERSION == "3" and version != FORMAT_VERSION
 
 
 def test_the_current_recorder_writes_the_read_format(tmp_path: Path) -> None:
