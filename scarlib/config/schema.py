@@ -304,6 +304,14 @@ class EvalConfig:
     live: bool = False  # serve the recordings' channels to the Foxglove app while evaluating
     live_port: int = ranged(8765, 0, 65535)  # 0: any free port
     live_max_clients: int = ranged(8, 1)  # more are refused (HTTP 503)
+    # resilience (scarlib.evaluate.resilience): perturbations of the evaluation world; eval.json then reports the
+    # re-convergence of the task's main metric after kill_step (or add_step)
+    kill_fraction: float = ranged(0.0, 0, 1, high_open=True)  # share of the alive agents killed at kill_step
+    kill_step: int | None = ranged(None, 1)
+    add_agents: int = ranged(0, 0)  # agents that join at add_step (slots killed before, or left empty at spawn)
+    add_step: int | None = ranged(None, 1)  # None: kill_step (without a kill), else after it is required
+    message_loss: float | None = ranged(None, 0, 1, high_open=True)  # the channel's loss; None: as trained
+    clock_jitter: int | None = ranged(None, 0)  # the devices' clock jitter in rounds; None: as trained
 
 
 @dataclass

@@ -46,6 +46,7 @@ def eval_command(
     record: bool,
     baselines: bool,
     env_seed: int,
+    perturbation: dict[str, Any] | None = None,
 ) -> str:
     args = [
         f"run_dir={run_dir}",
@@ -56,6 +57,7 @@ def eval_command(
         f"record={str(record).lower()}",
         f"baselines={str(baselines).lower()}",
         f"env_seed={env_seed}",
+        *(f"{k}={'null' if v is None else v}" for k, v in (perturbation or {}).items()),
     ]
     return " ".join(["scarlib-eval", *(shlex.quote(a) for a in args)])
 
@@ -95,6 +97,9 @@ def validate_args(n_agents: Any = None, device: Any = "cpu", **options: Any) -> 
         check_domains(schema)
     except ValueError as err:
         raise EvalError(str(err)) from None
+    from scarlib.evaluate.resilience import OPTIONS, check_perturbation
+
+    check_perturbation({k: schema[k] for k in OPTIONS}, int(schema.steps))
     if n_agents is not None:
         values = list(n_agents) if isinstance(n_agents, (list, tuple)) else None
         if not values or not all(_is_int(n) and n >= 1 for n in values):

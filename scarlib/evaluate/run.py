@@ -16,6 +16,18 @@ Baselines (``baselines=true``):
   exactly: the spawn layout is kept unchanged for all steps (which is what standing still would produce;
   scripted devices do not move in such tasks), and the entry says so in its ``note``.
 
+Resilience (``kill_fraction`` + ``kill_step``, ``add_agents`` [+ ``add_step``], ``message_loss``,
+``clock_jitter``; :mod:`scarlib.evaluate.resilience`): the policy and the baselines run in the perturbed world, and
+``eval.json`` gains
+
+- ``perturbation``: the options that differ from none, ``step`` (the kill's, else the arrival's; null for only
+  loss / jitter) and ``main_metric`` (:meth:`Task.main_metric`: ``nn_dist_mean``, leader tasks
+  ``leader_distance_mean``);
+- with a ``step``, per ``results`` entry (N, seed) ``resilience``: ``{metric, step, before, reconvergence_steps
+  (int or null: never back within 10%), quality_after (metric at the end / before)}``, and per N
+  ``summary[N]["resilience"]``: ``{metric, reconverged, n_seeds, reconvergence_steps: {mean, std},
+  quality_after: {mean, std}}`` (means over the seeds that re-converged / have a quality).
+
 Every argument is checked before any work starts (:func:`validate_args`, then each N against the task and the
 mode). Outputs are written into a temporary directory ``<run_dir>/.eval-tmp-<pid>-<random>`` and moved into
 place only once the whole evaluation succeeded (:func:`_commit`): a failed or interrupted evaluation leaves the
@@ -42,6 +54,16 @@ import numpy as np
 from scarlib.config.build import build_env
 from scarlib.evaluate.args import check_n_agents, eval_command, load_run, validate_args
 from scarlib.evaluate.output import EvalCommitError, commit, json_float, listify, mean_std_series, write
+from scarlib.evaluate.resilience import (
+    OPTIONS as PERTURBATIONS,
+)
+from scarlib.evaluate.resilience import (
+    check_perturbation,
+    perturbation_step,
+    perturbed_configs,
+    resilience,
+    summarize_resilience,
+)
 from scarlib.evaluate.rollout import (
     baseline_rollouts,
     finals,
@@ -95,12 +117,34 @@ def evaluate_run(
     live: bool = False,
     live_port: int = 8765,
     live_max_clients: int = 8,
+    kill_fraction: float = 0.0,
+    kill_step: int | None = None,
+    add_agents: int = 0,
+    add_step: int | None = None,
+    message_loss: float | None = None,
+    clock_jitter: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate the run's greedy policy; write ``eval/eval.json`` + plots (and recordings) when ``write``.
 
     All arguments are checked first (:class:`EvalError`); outputs replace the previous evaluation only when
-    this one succeeded as a whole (see the module docstring).
+    this one succeeded as a whole (see the module docstring). The perturbations (``kill_fraction`` at
+    ``kill_step``, ``add_agents`` at ``add_step``, ``message_loss``, ``clock_jitter``;
+    :mod:`scarlib.evaluate.resilience`) change the world of the policy and of the baselines alike; with a kill or
+    an arrival, each ``results`` entry gets ``resilience`` and each N's summary ``resilience``.
+
+    Example::
+
+        out = evaluate_run(run_dir, n_agents=[50], seeds=8, steps=100, kill_fraction=0.2, kill_step=50)
+        out["results"][0]["resilience"]      # {"metric": "nn_dist_mean", "reconvergence_steps": 7, ...}
     """
+    perturbation = {
+        "kill_fraction": kill_fraction,
+        "kill_step": kill_step,
+        "add_agents": add_agents,
+        "add_step": add_step,
+        "message_loss": message_loss,
+        "clock_jitter": clock_jitter,
+    }
     if isinstance(n_agents, int) and not isinstance(n_agents, bool):
         n_agents = [n_agents]
     validate_args(
@@ -115,17 +159,20 @@ def evaluate_run(
         live=live,
         live_port=live_port,
         live_max_clients=live_max_clients,
+        **perturbation,
     )
     run_dir = Path(run_dir).resolve()
     cfg, algorithm, state = load_run(run_dir, device)
     notes: list[str] = []
     n_agents = _default_n(cfg, n_agents, notes)
+    check_perturbation(perturbation, steps, n_agents)
     policies = check_n_agents(cfg, algorithm, n_agents, device)
     probe = build_env(cfg.task, cfg.observation, 1, seed=0, device=device)
     heuristic = _heuristic(probe, notes) if baselines else None
     options = {"n_agents": n_agents, "seeds": seeds, "steps": steps, "render": render, "record": record}
-    options.update({"baselines": baselines, "env_seed": env_seed, "device": device})
-    command = eval_command(run_dir, n_agents, seeds, steps, render, record, baselines, env_seed)
+    options.update({"baselines": baselines, "env_seed": env_seed, "device": device, "perturbation": perturbation})
+    changed = {k: v for k, v in perturbation.items() if v != PERTURBATIONS[k]}
+    command = eval_command(run_dir, n_agents, seeds, steps, render, record, baselines, env_seed, changed)
     from contextlib import ExitStack
 
     with ExitStack() as stack:  # the live view (if asked for) serves every rollout below
@@ -204,24 +251,42 @@ def _evaluate(
     mean_series: dict[str, dict[str, Any]] = {}
     recordings: dict[str, str] = {}
 
+    perturbation = options["perturbation"]
+    at = perturbation_step(perturbation)
+    directions, main = probe.task.metric_directions(), probe.task.main_metric()
     for n in options["n_agents"]:
+        churn, observation_cfg = perturbed_configs(cfg.task, cfg.observation, perturbation, n)
 
-        def make_env(n: int = n):
+        def make_env(n: int = n, churn: dict[str, Any] = churn, observation_cfg: Any = observation_cfg):
             return build_env(
-                cfg.task, cfg.observation, seeds, seed=env_seed, device=options["device"], n_agents=n, **overrides
+                cfg.task,
+                observation_cfg,
+                seeds,
+                seed=env_seed,
+                device=options["device"],
+                n_agents=n,
+                **{**overrides, **churn},
             )
+
 
         rel = Path("recordings") / f"eval_n{n}.mcap"
         path = stage / rel if options["record"] and stage is not None else None
         meta = {"task": task_name, "n_agents": n, "seeds": seeds, "env_seed": env_seed, "steps": steps}
         meta.update({"run_dir": str(run_dir), "iteration": state["iteration"], "kind": "scarlib-eval"})
         with recorded(path, {**meta, "command": command}, delta=delta, steps=steps, live=live) as sink:
-            series = series_to_numpy(rollout(policies[n], make_env(), steps, sink))
+            env = make_env()
+            series = series_to_numpy(rollout(policies[n], env, steps, sink))
+        directions = env.task.metric_directions()  # a perturbed world also reports alive_fraction
         if path is not None:
             recordings[str(n)] = str(rel)
         last = finals(series)
-        results += _per_seed(n, last, series, seeds)
+        entries = _per_seed(n, last, series, seeds)
         summary[str(n)] = summarize(last)
+        if at is not None:  # re-convergence of the main metric after the kill / the arrival, per seed
+            for entry, s in zip(entries, range(seeds), strict=True):
+                entry["resilience"] = {"metric": main, "step": at, **resilience(series[main][:, s], at)}
+            summary[str(n)]["resilience"] = {"metric": main, **summarize_resilience([e["resilience"] for e in entries])}
+        results += entries
         mean_series[str(n)] = {"policy": mean_std_series(series)}
         if options["baselines"]:
             _add_baselines(base, mean_series[str(n)], n, baseline_rollouts(make_env, steps, heuristic))
@@ -229,7 +294,10 @@ def _evaluate(
     out: dict[str, Any] = {"task": task_name, "delta": delta, "steps": steps, "results": results, "summary": summary}
     if options["baselines"]:
         out["baselines"] = base
-    out.update(_about(cfg, state, probe, results, options, recordings, notes, command))
+    out.update(_about(cfg, state, directions, results, options, recordings, notes, command))
+    changed = {k: v for k, v in perturbation.items() if v != PERTURBATIONS[k]}
+    if changed:  # what the evaluation world was put through (resilience; absent: the world as trained)
+        out["perturbation"] = {**changed, "step": at, "main_metric": main}
     if stage is not None:
         write(stage, out, mean_series, render=options["render"], record=options["record"])
     return out
@@ -257,9 +325,8 @@ def _add_baselines(base: dict[str, Any], mean_series: dict[str, Any], n: int, ru
         entry["mean_series"][str(n)] = mean_series[name] = mean_std_series(ser)
 
 
-def _about(cfg, state, probe, results, options, recordings, notes, command) -> dict[str, Any]:
+def _about(cfg, state, directions, results, options, recordings, notes, command) -> dict[str, Any]:
     """What ``eval.json`` says of the evaluation itself: the run, the metrics and their directions, the command."""
-    directions = probe.task.metric_directions()
     return {
         "algorithm": str(cfg.algorithm.name),
         "mode": str(cfg.mode.name),
