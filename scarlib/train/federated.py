@@ -92,7 +92,7 @@ class Gossip(TrainerCallback):
         self.exchanges = 0
 
     def on_train_start(self, trainer: Any, start: int) -> None:
-        if self.common_init and start == 1:  # a resumed run has its own (mixed) parameters already
+        if self.common_init and start == 0:  # a resumed run has its own (mixed) parameters already
             trainer.algorithm.start_from_one_model()
 
     def on_iteration_end(self, trainer: Any, row: dict[str, Any]) -> None:

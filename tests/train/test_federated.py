@@ -97,7 +97,7 @@ def test_federated_training_starts_from_one_common_model(tmp_path, algorithm):
     algo = trainer.algorithm
     params = algo.agent_parameters()
     assert consensus_distance(params) > 0  # independently initialised, one parameter set per agent
-    Gossip(common_init=True).on_train_start(trainer, 1)
+    Gossip(common_init=True).on_train_start(trainer, 0)
     for p in params:
         assert torch.equal(p, p[:1].expand_as(p))
     if algorithm == "dqn":  # the target network starts from the same model
@@ -107,6 +107,16 @@ def test_federated_training_starts_from_one_common_model(tmp_path, algorithm):
     before = [p.clone() for p in params]
     Gossip(common_init=True).on_train_start(trainer, 3)  # a resumed run keeps its own parameters
     assert all(torch.equal(a, b) for a, b in zip(before, params, strict=True))
+
+
+def test_a_federated_run_starts_from_one_model_unless_told_otherwise(tmp_path):
+    # lr 1e-12: the parameters stay at their initial values, so the consensus distance shows the start
+    still = ["mode=federated", "mode.gossip.every=0", "algorithm.optimizer=sgd", "algorithm.lr=1e-12"]
+    Trainer(tiny_config(*still, "trainer.iterations=1"), tmp_path / "common").run()
+    Trainer(tiny_config(*still, "trainer.iterations=1", "mode.gossip.common_init=false"), tmp_path / "own").run()
+    common = float(_rows(tmp_path / "common" / "metrics.csv")[0]["consensus_distance"])
+    own = float(_rows(tmp_path / "own" / "metrics.csv")[0]["consensus_distance"])
+    assert common < 1e-9 < 1.0 < own
 
 
 def test_federated_checkpoints_resume_byte_identically(tmp_path):
