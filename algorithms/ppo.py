@@ -166,10 +166,10 @@ class PPO(Algorithm):
             mark_deaths(batch)
         with torch.no_grad():
             self.loss.value_estimator(batch)
-        if valid is not None:  # after GAE: the estimator would read it as its own (shifted) mask
-            batch.set(VALID, valid)
             # The behaviour policy's logits came with the batch: no second forward pass over every frame.
             self._entropy = float(Categorical(logits=batch.get(LOGITS)).entropy().mean())
+        if valid is not None:  # after GAE: the estimator would read it as its own (shifted) mask
+            batch.set(VALID, valid)
         keys = [*self.minibatch_keys, *([VALID] if valid is not None else [])]
         frames = batch.select(*keys).reshape(-1).detach()
         if self.buffer is None or frames.numel() != self._frames:

@@ -310,13 +310,10 @@ class SwarmEnv(EnvBase):
     def state_dict(self, *args, **kwargs) -> dict:
         """World, RNG and aggregate-engine state, so a checkpoint resumes bit-identically."""
         s = self.state
-        out = {
-            "generator": self.generator.get_state(),
-            "engine": self.engine.state_dict(),
-            "world": None if s is None else {"positions": s.positions, "step": s.step, "extras": dict(s.extras)},
-        }
-        if s is not None and s.alive is not None:
-            out["world"]["alive"] = s.alive
+        world: dict | None = None if s is None else {"positions": s.positions, "step": s.step, "extras": dict(s.extras)}
+        if s is not None and world is not None and s.alive is not None:
+            world["alive"] = s.alive
+        out = {"generator": self.generator.get_state(), "engine": self.engine.state_dict(), "world": world}
         if self.clocks is not None:
             out["clocks"] = {**self.clocks.state_dict(), "decides": self._decides, "last_action": self._last_action}
         return out

@@ -157,19 +157,37 @@ class Task:
         ]
         c = self.churn
         checks += [
-            ("fail_fraction", c.fail_at_step is None or c.fail_fraction > 0,
-             f"must be in (0, 1) when task.fail_at_step is set (got {c.fail_fraction})"),
-            ("fail_at_step", c.fail_at_step is not None or c.fail_fraction == 0,
-             f"must be a step >= 1 when task.fail_fraction > 0 (got null; fail_fraction={c.fail_fraction})"),
-            ("join_count", c.join_at_step is None or c.join_count > 0,
-             f"must be >= 1 when task.join_at_step is set (got {c.join_count})"),
-            ("join_at_step", c.join_at_step is not None or c.join_count == 0,
-             f"must be a step >= 1 when task.join_count > 0 (got null; join_count={c.join_count})"),
+            (
+                "fail_fraction",
+                c.fail_at_step is None or c.fail_fraction > 0,
+                f"must be in (0, 1) when task.fail_at_step is set (got {c.fail_fraction})",
+            ),
+            (
+                "fail_at_step",
+                c.fail_at_step is not None or c.fail_fraction == 0,
+                f"must be a step >= 1 when task.fail_fraction > 0 (got null; fail_fraction={c.fail_fraction})",
+            ),
+            (
+                "join_count",
+                c.join_at_step is None or c.join_count > 0,
+                f"must be >= 1 when task.join_at_step is set (got {c.join_count})",
+            ),
+            (
+                "join_at_step",
+                c.join_at_step is not None or c.join_count == 0,
+                f"must be a step >= 1 when task.join_count > 0 (got null; join_count={c.join_count})",
+            ),
         ]
         if not self.supports_churn and c.enabled:
-            checks.append(("fail_rate", False, f"and the other churn keys: task '{self.name}' runs a closed "
-                           "population only; allowed: initial_alive_fraction=1, fail_at_step=null, fail_rate=0, "
-                           "join_rate=0, join_at_step=null"))
+            checks.append(
+                (
+                    "fail_rate",
+                    False,
+                    f"and the other churn keys: task '{self.name}' runs a closed "
+                    "population only; allowed: initial_alive_fraction=1, fail_at_step=null, fail_rate=0, "
+                    "join_rate=0, join_at_step=null",
+                )
+            )
         for key, ok, msg in checks:
             if not ok:
                 raise ValueError(f"task.{key} {msg}")

@@ -107,8 +107,10 @@ def perturbed_configs(
     obs = observation_cfg
     changes = {k: o[k] for k in ("message_loss", "clock_jitter") if o[k] is not None}
     if changes:
-        obs = OmegaConf.merge(observation_cfg, changes)
-    return task, obs  # type: ignore[return-value]
+        merged = OmegaConf.merge(observation_cfg, changes)
+        assert isinstance(merged, DictConfig)  # a mapping merged into a mapping
+        obs = merged
+    return task, obs
 
 
 def resilience(series: np.ndarray, step: int, tolerance: float = TOLERANCE) -> dict[str, Any]:

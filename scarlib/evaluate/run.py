@@ -268,7 +268,6 @@ def _evaluate(
                 **{**overrides, **churn},
             )
 
-
         rel = Path("recordings") / f"eval_n{n}.mcap"
         path = stage / rel if options["record"] and stage is not None else None
         meta = {"task": task_name, "n_agents": n, "seeds": seeds, "env_seed": env_seed, "steps": steps}

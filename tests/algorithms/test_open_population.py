@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _cli import tiny_config
 from tensordict import TensorDictBase
 
 from scarlib.algorithms.base import ALIVE, LEARN, OBS, mark_deaths
 from scarlib.config.build import build_algorithm, build_env
-from _cli import tiny_config
 
 CHURN = ("task.fail_at_step=3", "task.fail_fraction=0.4", "task.join_rate=0.2", "task.fail_rate=0.05")
 

@@ -57,7 +57,7 @@ def test_rates_follow_their_draws_and_joins_land_near_the_swarm():
     assert np.array_equal(after.alive.numpy(), (alive & ~died) | joined)
     pos, new = state.positions.numpy(), after.positions.numpy()
     assert np.array_equal(new[~joined], pos[~joined])  # nobody else moves
-    survivors = (alive & ~died)
+    survivors = alive & ~died
     for b, i in zip(*np.nonzero(joined), strict=True):  # within δ per axis of an agent alive after the failures
         gap = np.abs(pos[b][survivors[b]] - new[b, i]).max(-1)
         assert gap.min() <= task.delta + 1e-6
