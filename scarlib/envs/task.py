@@ -7,6 +7,7 @@ that reads the task's sensors over the neighbour graph.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -147,6 +148,8 @@ class Task:
         self.churn = Churn(
             initial_alive_fraction, fail_at_step, fail_fraction, fail_rate, join_rate, join_at_step, join_count
         )
+        for key in dataclasses.asdict(self.churn):  # every config key is an attribute of the task, as the others
+            setattr(self, key, getattr(self.churn, key))
         self.validate()
 
     # -- configuration checks -------------------------------------------------------------------
