@@ -291,6 +291,10 @@ class Teams(Task):
         wanted = torch.where(crowded.unsqueeze(-1), -nearest, wanted)
         return self.move_toward(wanted)
 
+    def main_metric(self) -> str:
+        """``leader_distance_mean``: how close the agents are to their own team's leader."""
+        return "leader_distance_mean"
+
     def metric_directions(self) -> dict[str, int]:
         return {
             **super().metric_directions(),

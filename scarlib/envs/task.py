@@ -286,7 +286,13 @@ class Task:
         return pos
 
     def device_alive(self, state: WorldState) -> torch.Tensor | None:
-        """Alive mask of every device ``[B, D]`` (scripted devices always alive), or None in a closed population."""
+        """Alive mask of every device ``[B, D]`` (scripted devices always alive), or None in a closed population.
+
+        Example::
+
+            task = make_task("leader", fail_rate=0.1)
+            task.device_alive(task.spawn(2, gen)).shape     # torch.Size([2, 51]): 50 followers + the leader
+        """
         if state.alive is None:
             return None
         b, d = state.positions.shape[:2]
@@ -374,7 +380,12 @@ class Task:
 
     def main_metric(self) -> str:
         """The metric that says whether the task is done well, the one a resilience evaluation follows back to
-        its level before a perturbation (``nn_dist_mean``: the flock's spacing)."""
+        its level before a perturbation (``nn_dist_mean``: the flock's spacing). A task overrides it.
+
+        Example::
+
+            make_task("leader").main_metric()      # 'leader_distance_mean'
+        """
         return "nn_dist_mean"
 
     def metric_names(self) -> tuple[str, ...]:
