@@ -55,11 +55,26 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("scarlib.train")
 
-__all__ = ["Trainer", "TrainerCallback", "NumericError", "CollectorError", "RunFinished", "command_line"]
+__all__ = ["Trainer", "TrainerCallback", "agent_mean", "NumericError", "CollectorError", "RunFinished", "command_line"]
 
 
 #: Settings a resume may change (they do not change what the run computes up to its checkpoint).
 RESUMABLE_KEYS = ("trainer.iterations", "progress")
+
+
+def agent_mean(values: torch.Tensor, alive: torch.Tensor | None = None) -> float:
+    """The mean of a per-agent batch entry (``[..., N, 1]``, e.g. ``("next", "agents", "reward")``); in an open
+    population (``alive``: the ``("next", "agents", "alive")`` mask of the same shape) over the agents alive in the
+    state the value was computed on: a dead agent's 0 (its absorbing state) is not averaged in. 0 when none is.
+
+    Example::
+
+        agent_mean(torch.tensor([[1.0], [3.0], [0.0]]), torch.tensor([[True], [True], [False]]))   # 2.0
+    """
+    if alive is None:  # a closed population: the plain mean, as it always was
+        return float(values.mean())
+    mask = alive.expand_as(values)
+    return float(torch.where(mask, values, 0.0).sum() / mask.sum().clamp_min(1))
 
 
 class Trainer:
@@ -388,14 +403,15 @@ class Trainer:
     def _row(self, batch: Any, losses: dict[str, float]) -> dict[str, Any]:
         """The iteration's metrics row: counters, the batch's rewards, losses, diagnostics, callbacks' columns."""
         nxt = batch.get("next")
+        alive = nxt.get(("agents", "alive"), None)  # open populations only: the means are over the alive agents
         row: dict[str, Any] = {
             "iteration": self.iteration,
             "frames": self.frames,
             "agent_steps": self.frames * self.n_agents,
-            "reward_mean": float(nxt.get(("agents", "reward")).mean()),
+            "reward_mean": agent_mean(nxt.get(("agents", "reward")), alive),
         }
         for c in self.components:
-            row[f"{c}_mean"] = float(nxt.get(("agents", "info", c)).mean())
+            row[f"{c}_mean"] = agent_mean(nxt.get(("agents", "info", c)), alive)
         row.update(losses)
         row.update(self.algorithm.diagnostics())
         for cb in self.callbacks:
