@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import functools
+import math
 from collections.abc import Callable, Sequence
+from typing import Any, cast
 
 import torch
 
-from scarlib.aggregate import argmin_hood, nbr, nbr_vector, sense
+from scarlib.aggregate import NbrIndex, any_hood, argmin_hood, mux, nbr, nbr_range, nbr_vector, sense
 from scarlib.aggregate.engine import current
 from scarlib.aggregate.lib import direction_to, distance_to, sorted_neighbour_vectors
 
@@ -53,6 +56,27 @@ def scaled_neighbour_vectors_and_leader() -> torch.Tensor:
     size = torch.log1p(g.unsqueeze(-1).clamp_max(1e6) / delta)
     leader = torch.where(known, hop / length.clamp_min(1e-12) * size, torch.zeros_like(hop))
     return torch.cat([k_nearest_vectors() / delta, leader], dim=-1)
+
+
+def scaled_neighbour_vectors_and_local_leader(sensing_range: float | None = None) -> torch.Tensor:
+    """The k neighbour vectors and the leader as only its direct neighbours sense it, in units of the task's δ.
+
+    Neighbour vectors / δ (as :func:`scaled_neighbour_vectors_and_leader`), then the vector to the leader / δ
+    where the leader is a direct neighbour on the task's graph (in any of the device's topology slots, so with
+    symmetric links also where the device is among the leader's k nearest) and, with ``sensing_range``, at most
+    that far (world units); zeros elsewhere. Last, a flag: 1 where the device sees the leader, 0 elsewhere. No
+    gradient: whoever is not next to the leader knows nothing of it, so what it learns of the leader must come
+    from its neighbours (``model=comm``). Needs the task's ``leader`` and ``delta`` sensors; the leader's flag
+    is read through ``nbr``, so it holds from a step's second round on (``rounds_per_step: 2``). 2k + 3 numbers.
+    """
+    delta = sense("delta").unsqueeze(-1)
+    seen = nbr(sense("leader"))
+    if sensing_range is not None:
+        seen = seen & (nbr_range() <= sensing_range)
+    sees = any_hood(seen)
+    nearest = argmin_hood(mux(seen, nbr_range(), math.inf))
+    leader = nbr_vector()[NbrIndex(nearest.slot, nearest.valid & sees)]
+    return torch.cat([k_nearest_vectors() / delta, leader / delta, sees.unsqueeze(-1).to(leader.dtype)], dim=-1)
 
 
 def scaled_neighbour_vectors_crowding_and_leader() -> torch.Tensor:
@@ -130,3 +154,29 @@ class Observation:
                 f"observation '{self.name}' needs sensor(s) {missing} that task '{task_name}' does not "
                 f"provide (it provides: {list(provided) or 'no sensors'}); choose an observation for this task"
             )
+
+
+class LeaderLocalObservation(Observation):
+    """``observation=leader_local``: an :class:`Observation` whose program takes a ``sensing_range`` (world units;
+    ``None``: every direct neighbour of the leader senses it), as
+    :func:`scaled_neighbour_vectors_and_local_leader` does.
+
+    Example::
+
+        obs = LeaderLocalObservation(
+            program="scarlib.envs.observation.scaled_neighbour_vectors_and_local_leader",
+            rounds_per_step=2, requires=["leader", "delta"], sensing_range=0.5,
+        )
+    """
+
+    def __init__(self, sensing_range: float | None = None, **kwargs: Any) -> None:
+        if sensing_range is not None and (
+            isinstance(sensing_range, bool) or not isinstance(sensing_range, (int, float)) or not sensing_range > 0
+        ):
+            raise ValueError(
+                f"observation.sensing_range={sensing_range!r} is not valid; allowed values: null or a number > 0"
+            )
+        super().__init__(**kwargs)
+        self.sensing_range = None if sensing_range is None else float(sensing_range)
+        program = cast(Callable[..., torch.Tensor], self.program)  # takes the range; partial keeps it picklable
+        self.program = functools.partial(program, sensing_range=self.sensing_range)

@@ -1,0 +1,121 @@
+"""``observation=leader_local`` against numpy/networkx: who is linked to the leader (or within its sensing range),
+the vector each of them reads, and the zeros everyone else reads."""
+
+from __future__ import annotations
+
+import networkx as nx
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from scarlib.config.build import build_env, compose_config
+
+K = 5
+DELTA = 0.2
+
+
+def local_env(task: str, n_agents: int, num_envs: int = 3, seed: int = 0, *overrides: str):
+    cfg = compose_config([f"task={task}", "observation=leader_local", *overrides])
+    return build_env(cfg.task, cfg.observation, num_envs=num_envs, seed=seed, n_agents=n_agents)
+
+
+def k_nearest(pos: np.ndarray, i: int, k: int = K) -> np.ndarray:
+    d = np.linalg.norm(pos - pos[i], axis=1)
+    d[i] = np.inf
+    return np.argsort(d, kind="stable")[:k]
+
+
+def task_graph(pos: np.ndarray, symmetric: bool) -> nx.DiGraph:
+    """The k-nearest graph, brute force: i -> j when j is among i's k nearest (and j -> i too when symmetric)."""
+    g = nx.DiGraph()
+    g.add_nodes_from(range(len(pos)))
+    for i in range(len(pos)):
+        for j in k_nearest(pos, i):
+            g.add_edge(i, int(j))
+            if symmetric:
+                g.add_edge(int(j), i)
+    return g
+
+
+def reference(pos: np.ndarray, n_agents: int, symmetric: bool, sensing_range: float | None = None) -> np.ndarray:
+    """Per follower: its k nearest's vectors / δ, the vector to the leader / δ if the leader is a successor on the
+    graph (and within ``sensing_range``), else zeros, and the 1/0 flag: ``[N, 2k + 3]``."""
+    leader = n_agents
+    g = task_graph(pos, symmetric)
+    out = np.zeros((n_agents, 2 * K + 3))
+    for i in range(n_agents):
+        out[i, : 2 * K] = ((pos[k_nearest(pos, i)] - pos[i]) / DELTA).reshape(-1)
+        vec = pos[leader] - pos[i]
+        if g.has_edge(i, leader) and (sensing_range is None or np.linalg.norm(vec) <= sensing_range):
+            out[i, 2 * K : 2 * K + 2] = vec / DELTA
+            out[i, -1] = 1.0
+    return out
+
+
+def check(env, obs: torch.Tensor, symmetric: bool, sensing_range: float | None = None) -> int:
+    """Every env's observation equals the reference; returns how many followers saw the leader."""
+    seen = 0
+    for b in range(env.num_envs):
+        pos = env.state.positions[b].double().numpy()
+        want = reference(pos, env.n_agents, symmetric, sensing_range)
+        np.testing.assert_allclose(obs[b].double().numpy(), want, atol=1e-4)
+        seen += int(want[:, -1].sum())
+    return seen
+
+
+def random_step(env, td: TensorDict, seed: int) -> TensorDict:
+    gen = torch.Generator().manual_seed(seed)
+    actions = torch.randint(0, env.task.n_actions, (env.num_envs, env.n_agents), generator=gen)
+    td.set(("agents", "action"), actions)
+    return env.step(td)["next"]
+
+
+@pytest.mark.parametrize(("task", "symmetric"), [("leader_linked", True), ("leader", False)])
+def test_leader_local_is_the_leaders_direct_neighbours_vectors(task, symmetric):
+    env = local_env(task, n_agents=30, num_envs=3, seed=1)
+    assert env.obs_size == 2 * K + 3
+    td = env.reset()
+    seen = check(env, td["agents", "observation"], symmetric)  # right from the reset: rounds_per_step 2
+    for t in range(3):
+        td = random_step(env, td, seed=t)
+        seen += check(env, td["agents", "observation"], symmetric)
+    if symmetric:  # the leader's k nearest followers are linked to it, in every env and step
+        assert seen >= K * env.num_envs * 4
+    assert seen < 30 * env.num_envs * 4 // 2  # only a few see it: the point of the observation
+
+
+def test_a_sensing_range_keeps_only_the_linked_followers_that_near():
+    env = local_env("leader_linked", 30, 4, 2, "observation.sensing_range=0.6")
+    assert env.observation.sensing_range == pytest.approx(0.6)
+    td = env.reset()
+    for t in range(2):
+        td = random_step(env, td, seed=t)
+    seen = check(env, td["agents", "observation"], symmetric=True, sensing_range=0.6)
+    everyone = local_env("leader_linked", 30, 4, 2)
+    td_all = everyone.reset()
+    for t in range(2):
+        td_all = random_step(everyone, td_all, seed=t)
+    assert torch.equal(everyone.state.positions, env.state.positions)  # the same worlds, the same moves
+    assert 0 < seen < int(td_all["agents", "observation"][..., -1].sum())  # the range drops some, not all
+
+
+def test_leader_local_shares_leader_scaleds_neighbour_vectors_and_holds_no_gradient():
+    cfg = compose_config(["task=leader_linked", "observation=leader_scaled"])
+    scaled = build_env(cfg.task, cfg.observation, num_envs=2, seed=3, n_agents=40)
+    local = local_env("leader_linked", 40, 2, 3)
+    a, b = scaled.reset(), local.reset()
+    for t in range(10):  # the same worlds, the same moves; the gradient spreads 4 hops a step
+        a, b = random_step(scaled, a, seed=t), random_step(local, b, seed=t)
+    assert torch.equal(scaled.state.positions, local.state.positions)
+    a, b = a["agents", "observation"], b["agents", "observation"]
+    torch.testing.assert_close(a[..., : 2 * K], b[..., : 2 * K])
+    blind = b[..., -1] == 0
+    assert blind.any() and (b[..., 2 * K : 2 * K + 2][blind] == 0).all()  # the blind know nothing of the leader
+    assert (a[..., -2:][blind].norm(dim=-1) > 0).any()  # where the gradient observation does point somewhere
+
+
+@pytest.mark.parametrize("value", ["-1", "0", "true", "'far'"])
+def test_a_bad_sensing_range_fails_at_build(value):
+    with pytest.raises(ValueError, match="observation.sensing_range="):
+        local_env("leader_linked", 10, 1, 0, f"observation.sensing_range={value}")
