@@ -89,30 +89,75 @@ def bench_gradient(
     }
 
 
+#: The overrides ``scarlib-bench env`` takes (``overrides=[...]``): the env's own config groups.
+ENV_OVERRIDE_PREFIXES = ("task.", "observation.", "observation=")
+
+
+def _env_overrides(overrides: Sequence[str]) -> list[str]:
+    """``overrides``, checked to set only task / observation keys (the env bench builds nothing else)."""
+    out = [str(o) for o in overrides]
+    for o in out:
+        if not o.startswith(ENV_OVERRIDE_PREFIXES):
+            raise BenchArgumentError(
+                f"overrides: env takes task.<key>=..., observation.<key>=... or observation=<name> (got {o!r})"
+            )
+    return out
+
+
+def _make_env(task: str, n_agents: int, num_envs: int, seed: int, overrides: Sequence[str]) -> Any:
+    """``make_env(task, ...)`` with scarlib-train's ``task.`` / ``observation.`` overrides on top (checked at load)."""
+    from scarlib.config.build import build_env, compose_config
+    from scarlib.fields import check_domains
+
+    cfg = compose_config([f"task={task}", f"task.n_agents={n_agents}", *overrides])
+    check_domains(cfg)
+    return build_env(cfg.task, cfg.observation, num_envs=num_envs, seed=seed)
+
+
 def bench_env(
-    task: str = "flocking", n_agents: int = 50, num_envs: int = 64, steps: int = 200, warmup: int = 10, seed: int = 0
+    task: str = "flocking",
+    n_agents: int = 50,
+    num_envs: int = 64,
+    steps: int = 200,
+    warmup: int = 10,
+    seed: int = 0,
+    overrides: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """Random-action agent-steps/s of ``SwarmEnv.step`` (world + knn + observation program + reward)."""
+    """Random-action agent-steps/s of ``SwarmEnv.step`` (world + knn + observation program + reward).
+
+    ``overrides``: ``task.`` / ``observation.`` keys (churn, clocks, a lossy channel: docs/asynchrony.md); the
+    row then names them and says what the timed steps had: ``alive_fraction`` (open populations: the mean share
+    of alive agents) and ``decides_fraction`` (clocks: the mean share of agents that decided).
+
+    Example::
+
+        bench_env("flocking", 100, 16, overrides=["task.fail_at_step=50", "task.fail_fraction=0.2"])["alive_fraction"]
+    """
     from torchrl.envs.utils import step_mdp
 
-    from scarlib.config.registry import make_env
-
     try:
-        env = make_env(task, num_envs=num_envs, n_agents=n_agents, seed=seed)
+        env = _make_env(task, n_agents, num_envs, seed, _env_overrides(overrides))
+    except BenchArgumentError:
+        raise
     except Exception as err:  # noqa: BLE001 - an unknown task (Hydra) or a value the task refuses
         raise BenchArgumentError(_config_error(err)) from err
     gen = torch.Generator().manual_seed(seed)
     actions = torch.randint(0, env.task.n_actions, (steps + warmup, num_envs, n_agents), generator=gen)
+    seen = {"alive": torch.zeros(()), "decides": torch.zeros(())}  # summed over the timed steps (no sync per step)
     td = env.reset()
     for i in range(steps + warmup):
         if i == warmup:
             start = time.perf_counter()
         td.set(("agents", "action"), actions[i])
         td = step_mdp(env.step(td))
+        if i >= warmup:
+            for key in ("alive", "decides") if overrides else ():
+                if (flag := td.get(("agents", key), None)) is not None:
+                    seen[key] = seen[key] + flag.sum()
         if bool(td.get("done").any()):
             td = env.reset()
     elapsed = time.perf_counter() - start
-    return {
+    result: dict[str, Any] = {
         "bench": "env",
         "task": task,
         "n_agents": n_agents,
@@ -122,6 +167,13 @@ def bench_env(
         "step_ms": 1e3 * elapsed / steps,
         "peak_rss_mb": peak_rss_mb(),
     }
+    if overrides:
+        result["overrides"] = ",".join(overrides)
+        if env.open_population:
+            result["alive_fraction"] = float(seen["alive"]) / (steps * num_envs * n_agents)
+        if env.asynchronous:
+            result["decides_fraction"] = float(seen["decides"]) / (steps * num_envs * n_agents)
+    return result
 
 
 def _train_config(
@@ -239,10 +291,13 @@ def run(cfg: Any) -> int:
             _print(bench_gradient(n=cfg.n_agents, num_envs=cfg.num_envs, rounds=cfg.steps), cfg.json)
         elif cfg.what == "env":
             ns = list(cfg.sweep_n or [cfg.n_agents])
+            extra = _env_overrides(cfg.overrides)
             for n in ns:  # every N is checked before the first one is timed
-                _check_env(cfg.task, n, "sweep_n" if cfg.sweep_n else "n_agents")
-            for n in ns:
-                _print(bench_env(cfg.task, n, cfg.num_envs, cfg.steps), cfg.json)
+                _check_env(cfg.task, n, "sweep_n" if cfg.sweep_n else "n_agents", extra)
+            for n in ns:  # with overrides: the env without them, then with them, in the same run (their cost)
+                for variant in [[], extra] if extra else [[]]:
+                    row = bench_env(cfg.task, n, cfg.num_envs, cfg.steps, overrides=variant)
+                    _print({**row, "overrides": row.get("overrides", "none")} if extra else row, cfg.json)
         else:
             _print(
                 bench_train(
@@ -264,14 +319,18 @@ def run(cfg: Any) -> int:
     return 0
 
 
-def _check_env(task: str, n_agents: int, option: str) -> None:
-    """Build the task's env once at ``n_agents`` (one env): a bad task or N fails before any timing."""
-    from scarlib.config.registry import make_env
-
+def _check_env(task: str, n_agents: int, option: str, overrides: Sequence[str] = ()) -> None:
+    """Build the task's env once at ``n_agents`` (one env), then with ``overrides``: a bad task, N or override
+    fails before any timing."""
     try:
-        make_env(task, num_envs=1, n_agents=n_agents)
+        _make_env(task, n_agents, 1, 0, [])
     except Exception as err:  # noqa: BLE001 - an unknown task (Hydra) or a value the task refuses
         text = _config_error(err)
         if text.startswith("n_agents") and option != "n_agents":
             text = text.replace("n_agents", option, 1)
         raise BenchArgumentError(text) from err
+    if overrides:
+        try:
+            _make_env(task, n_agents, 1, 0, overrides)
+        except Exception as err:  # noqa: BLE001 - a key the schema lacks, a value out of its range
+            raise BenchArgumentError(f"overrides: {' '.join(str(err).split('Config search path')[0].split())}") from err
