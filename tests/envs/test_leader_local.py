@@ -119,3 +119,33 @@ def test_leader_local_shares_leader_scaleds_neighbour_vectors_and_holds_no_gradi
 def test_a_bad_sensing_range_fails_at_build(value):
     with pytest.raises(ValueError, match="observation.sensing_range="):
         local_env("leader_linked", 10, 1, 0, f"observation.sensing_range={value}")
+
+
+def _flat(node, prefix: str = "") -> dict:
+    out: dict = {}
+    for key, value in node.items():
+        out.update(_flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value})
+    return out
+
+
+def test_the_three_leader_presets_differ_only_in_observation_and_model():
+    """leader_ctde_dqn (hand-written gradient), leader_local_dqn (no exchange), leader_comm_dqn (learned messages)."""
+    from omegaconf import OmegaConf
+
+    flat = {
+        p: _flat(OmegaConf.to_container(compose_config([f"experiment={p}"]), resolve=True))
+        for p in ("leader_ctde_dqn", "leader_local_dqn", "leader_comm_dqn")
+    }
+    hand, local, comm = flat["leader_ctde_dqn"], flat["leader_local_dqn"], flat["leader_comm_dqn"]
+    differ = {k for k in hand.keys() | local.keys() | comm.keys() if not hand.get(k) == local.get(k) == comm.get(k)}
+    assert differ and all(k.startswith(("observation.", "model.")) for k in differ), sorted(differ)
+    assert (hand["observation.name"], local["observation.name"], comm["observation.name"]) == (
+        "leader_crowding",
+        "leader_local",
+        "leader_local",
+    )
+    assert "model.name" not in local and comm["model.name"] == "comm"
+    assert (comm["model.aggregate"], comm["model.rounds"]) == ("attention", 2)
+    assert comm["task._target_"].endswith("LinkedFollowTheLeader") and comm["task.train_leader_scale"] == 3.0
+    assert comm["algorithm.name"] == "dqn" and comm["mode.name"] == "ctde"
+    assert {k for k in differ if k.startswith("model.")} == {k for k in comm if k.startswith("model.")} - set(local)
