@@ -364,7 +364,7 @@ def report() -> None:
 
 
 def bench_main(argv: list[str] | None = None, setup: Any = None) -> int:
-    """``scarlib-bench [aggregate|env|train] [key=value ...]``; returns the exit code (``setup``: see _command)."""
+    """``scarlib-bench [aggregate|env|train|model] [key=value ...]``; returns the exit code (``setup``: _command)."""
 
     def run(cfg: DictConfig) -> int:  # imported once the options are checked: --help needs no torch
         from scarlib.commands.bench import run as bench
@@ -372,7 +372,7 @@ def bench_main(argv: list[str] | None = None, setup: Any = None) -> int:
         return bench(cfg)
 
     args = list(sys.argv[1:] if argv is None else argv)
-    if args and args[0] in ("aggregate", "env", "train"):  # the benchmark as a first word, like a subcommand
+    if args and args[0] in ("aggregate", "env", "train", "model"):  # the benchmark as a first word, like a subcommand
         args[0] = f"what={args[0]}"
     with _argv(args, "scarlib-bench"):
         return _command("bench", run, setup)

@@ -1,4 +1,5 @@
-"""``scarlib-bench``: throughput of the aggregate engine, the env and end-to-end training (every benchmark's home).
+"""``scarlib-bench``: throughput of the aggregate engine, the env and end-to-end training and evaluation, and the
+memory of a policy network's forward/backward (every benchmark's home).
 
 Each benchmark prints one line per measurement: ``key=value`` pairs, or one JSON object with ``json=true``.
 """
@@ -9,7 +10,7 @@ import json
 import resource
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -197,6 +198,7 @@ def _train_config(
         f"task.n_agents={n_agents}",
         f"trainer.num_envs={num_envs}",
         f"trainer.iterations={iterations}",
+        f"trainer.eval_envs={num_envs}",  # the timed greedy rollout runs the training batch
         "trainer.eval_every=0",
         "trainer.checkpoint_every=0",
         "logger=[csv]",
@@ -223,7 +225,15 @@ def bench_train(
     iterations: int = 5,
     extra: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """End-to-end training agent-steps/s with the collect/train split (no evaluation, no logging)."""
+    """End-to-end training agent-steps/s with the collect/train split (no evaluation, no logging), then the trained
+    greedy policy's evaluation agent-steps/s (``scarlib-eval``'s rollout over ``num_envs`` envs, one episode).
+
+    ``model`` is the network the run really built (``comm`` where the policy holds a
+    :class:`~scarlib.algorithms.comm.CommNet`, whose message exchange the timings then include), so
+    ``extra=["model=comm"]`` gives the row with learned messages.
+    """
+    from scarlib.algorithms.base import message_budget
+    from scarlib.evaluate.rollout import rollout
     from scarlib.train.trainer import Trainer
 
     cfg = _train_config(algorithm, mode, task, n_agents, num_envs, frames_per_batch, hidden, iterations, extra)
@@ -234,6 +244,12 @@ def bench_train(
         except ValueError as err:  # a setting the trainer refuses, before any work
             raise BenchArgumentError(_config_error(err)) from err
         trainer.run()
+        policy = trainer.algorithm.policy_for(n_agents)
+        eval_steps = trainer.eval_steps
+        rollout(policy, trainer.eval_env, min(5, eval_steps))  # untimed: one-off costs
+        start = time.perf_counter()
+        rollout(policy, trainer.eval_env, eval_steps)
+        eval_s = time.perf_counter() - start
     # The first iteration pays one-off costs (lazy buffer allocation, warm caches): report the rest.
     body = probe.timings[1:] or probe.timings
     timed_steps = trainer.algorithm.gradient_step.steps - (probe.first_steps if len(probe.timings) > 1 else 0)
@@ -251,14 +267,138 @@ def bench_train(
         "frames_per_batch": fpb,
         "iterations": iterations,
         "hidden": list(cfg.model.hidden),
+        "model": _network_kind(policy),
+        "message_bytes_per_agent_step": message_budget(cfg.model).get("message_bytes_per_agent_step", 0.0),
         "agent_steps_per_s": agent_steps / (collect_s + train_s),
         "collect_agent_steps_per_s": agent_steps / collect_s,
         "collect_s": collect_s,
         "train_s": train_s,
         "optimizer_steps_per_iteration": timed_steps / len(body),
+        "eval_agent_steps_per_s": eval_steps * num_envs * n_agents / eval_s,
+        "eval_steps": eval_steps,
         "peak_rss_mb": peak_rss_mb(),
     }
     return result
+
+
+def _network_kind(module: torch.nn.Module) -> str:
+    """``comm`` where ``module`` holds a :class:`~scarlib.algorithms.comm.CommNet` (it exchanges messages), else
+    ``mlp``."""
+    from scarlib.algorithms.comm import CommNet
+
+    return "comm" if any(isinstance(m, CommNet) for m in module.modules()) else "mlp"
+
+
+def _rss_mb(field: str) -> float | None:
+    """``VmRSS`` / ``VmHWM`` (the peak) of this process from ``/proc/self/status``, in MiB (None off Linux)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(f"{field}:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak_rss() -> bool:
+    """Reset this process's peak RSS (``VmHWM``) to its current RSS (Linux ``clear_refs``); whether it worked."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        return False
+    return True
+
+
+def saved_tensor_bytes(fn: Callable[[], Any], exclude: Iterable[torch.Tensor] = ()) -> tuple[Any, int]:
+    """``fn()`` and the bytes of the tensors autograd saved for its backward: each storage counted once, those of
+    ``exclude`` (parameters, which exist anyway) left out.
+
+    Example::
+
+        x = torch.ones(1000, requires_grad=True)
+        saved_tensor_bytes(lambda: x.exp())[1]    # 4000: exp saves its float32 result
+    """
+    skip = {t.untyped_storage().data_ptr() for t in exclude}
+    storages: dict[int, int] = {}
+
+    def pack(t: torch.Tensor) -> torch.Tensor:
+        storage = t.untyped_storage()
+        if storage.data_ptr() not in skip:
+            storages[storage.data_ptr()] = storage.nbytes()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        out = fn()
+    return out, sum(storages.values())
+
+
+def bench_model(
+    task: str = "flocking",
+    n_agents: int = 1000,
+    num_envs: int = 1,
+    hidden: Sequence[int] | None = None,
+    passes: int = 3,
+    mode: str = "ctde",
+    extra: Sequence[str] = (),
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Memory and time of one forward/backward of the policy network (``model=comm`` unless ``extra`` names
+    another) on ``num_envs`` swarms of ``n_agents``, on the env's own observations and neighbour graph.
+
+    ``saved_mib``: the tensors autograd keeps for the backward (each storage once, parameters left out), the
+    activation memory a training batch of these frames costs; ``rss_growth_mb``: how far the process's resident
+    memory rose above where it stood before the first pass (Linux; null elsewhere); ``ms``: a forward/backward,
+    the mean of ``passes - 1`` after an untimed one.
+
+    Example::
+
+        bench_model(n_agents=10_000, extra=["model.rounds=2", "model.aggregate=attention"])["saved_mib"]
+    """
+    from scarlib.algorithms.base import EnvInfo, make_network, message_budget
+    from scarlib.config.build import build_env, compose_config
+
+    overrides = [f"task={task}", f"mode={mode}", "model=comm", f"task.n_agents={n_agents}"]
+    if hidden:
+        overrides.append(f"model.hidden=[{','.join(str(h) for h in hidden)}]")
+    try:
+        cfg = compose_config([*overrides, *extra])
+        env = build_env(cfg.task, cfg.observation, num_envs=num_envs, seed=seed)
+        net, in_keys = make_network(EnvInfo.from_env(env), env.task.n_actions, cfg.model, cfg.mode.share_params)
+    except Exception as err:  # noqa: BLE001 - Hydra composition, a value the task or model refuses
+        raise BenchArgumentError(_config_error(err)) from err
+    td = env.reset()
+    inputs = [td.get(key) for key in in_keys]
+    rss_before = _rss_mb("VmRSS")
+    reset = _reset_peak_rss()
+    times, saved = [], 0
+    for i in range(max(passes, 2)):
+        net.zero_grad(set_to_none=True)
+        start = time.perf_counter()
+        out, saved = saved_tensor_bytes(lambda: net(*inputs), exclude=net.parameters())
+        out.square().mean().backward()
+        if i:
+            times.append(time.perf_counter() - start)
+    peak = _rss_mb("VmHWM")
+    growth = peak - rss_before if reset and peak is not None and rss_before is not None else None
+    return {
+        "bench": "model",
+        "task": task,
+        "mode": mode,
+        "model": _network_kind(net),
+        "n_agents": n_agents,
+        "num_envs": num_envs,
+        "hidden": list(cfg.model.hidden),
+        "rounds": int(cfg.model.get("rounds", 0)),
+        "aggregate": cfg.model.get("aggregate"),
+        "k": int(inputs[1].shape[-1]) if len(inputs) > 1 else None,
+        "message_bytes_per_agent_step": message_budget(cfg.model).get("message_bytes_per_agent_step", 0.0),
+        "parameters": sum(p.numel() for p in net.parameters()),
+        "ms": 1e3 * sum(times) / len(times),
+        "saved_mib": saved / 2**20,
+        "saved_bytes_per_agent": saved / (num_envs * n_agents),
+        "rss_growth_mb": growth,
+        "peak_rss_mb": peak if reset and peak is not None else peak_rss_mb(),
+    }
 
 
 class _TrainProbe(TrainerCallback):
@@ -298,6 +438,13 @@ def run(cfg: Any) -> int:
                 for variant in [[], extra] if extra else [[]]:
                     row = bench_env(cfg.task, n, cfg.num_envs, cfg.steps, overrides=variant)
                     _print({**row, "overrides": row.get("overrides", "none")} if extra else row, cfg.json)
+        elif cfg.what == "model":
+            ns = list(cfg.sweep_n or [cfg.n_agents])
+            for n in ns:  # every N is checked before the first one is timed
+                _check_env(cfg.task, n, "sweep_n" if cfg.sweep_n else "n_agents")
+            for n in ns:
+                row = bench_model(cfg.task, n, cfg.num_envs, cfg.hidden, cfg.iterations, cfg.mode, list(cfg.overrides))
+                _print(row, cfg.json)
         else:
             _print(
                 bench_train(

@@ -326,10 +326,10 @@ class ReportConfig:
 class BenchConfig:
     """``scarlib-bench``: throughput of the aggregate engine, the env, or end-to-end training."""
 
-    what: str = one_of("train", "aggregate", "env", "train")  # also the first argument: scarlib-bench env ...
+    what: str = one_of("train", "aggregate", "env", "model", "train")  # also the first argument: scarlib-bench env
     task: str = "flocking"  # env, train
     n_agents: int = ranged(50, 1)  # env, train (aggregate: devices)
-    sweep_n: list[int] | None = ranged(None, 1)  # env: one line per N
+    sweep_n: list[int] | None = ranged(None, 1)  # env, model: one line per N
     num_envs: int = ranged(8, 1)  # environments in the batch
     steps: int = ranged(200, 1)  # env steps / aggregate rounds, timed
     algorithm: str = "dqn"  # train

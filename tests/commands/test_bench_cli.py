@@ -15,6 +15,7 @@ def no_work(monkeypatch) -> list[str]:
     calls: list[str] = []
     monkeypatch.setattr(bench, "bench_gradient", lambda **kw: calls.append("aggregate") or {})
     monkeypatch.setattr(bench, "bench_env", lambda *a, **kw: calls.append("env") or {})
+    monkeypatch.setattr(bench, "bench_model", lambda *a, **kw: calls.append("model") or {})
     import scarlib.process as cpu
 
     monkeypatch.setattr(cpu, "configure_cpu", lambda *a: None)  # leave this process's threads alone
@@ -37,7 +38,9 @@ def no_work(monkeypatch) -> list[str]:
         (["train", "threads=-1"], "threads=-1 is not valid; allowed range: [0, inf)"),
         (["train", "algorithm=nope"], "algorithm: In 'config': Could not find 'algorithm/nope'"),
         (["train", "n_agents=3"], "n_agents: task.n_agents must be > k=5 (got 3)"),
-        (["what=nope"], "what='nope' is not valid; allowed values: ['aggregate', 'env', 'train']"),
+        (["model", "sweep_n=[1000,3]"], "sweep_n: task.n_agents must be > k=5 (got 3)"),
+        (["model", "task=nope"], "task: In 'config': Could not find 'task/nope'"),
+        (["what=nope"], "what='nope' is not valid; allowed values: ['aggregate', 'env', 'model', 'train']"),
     ],
 )
 def test_bad_option_exits_2_before_any_work(argv, message, no_work, capsys):
@@ -59,7 +62,8 @@ def test_types_and_keys_are_refused_by_hydra(no_work, capsys):
 def test_good_options_still_run(no_work, capsys):
     assert bench_main(["aggregate", "n_agents=10", "num_envs=1", "steps=1", "json=true"]) == 0
     assert bench_main(["env", "sweep_n=[8,9]", "json=true"]) == 0
-    assert no_work == ["aggregate", "env", "env"]
+    assert bench_main(["model", "sweep_n=[8,9]", "json=true"]) == 0
+    assert no_work == ["aggregate", "env", "env", "model", "model"]
 
 
 def test_the_mappo_preset_computes_benchmarls_loss():
