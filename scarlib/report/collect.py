@@ -223,12 +223,34 @@ def _check_eval(ev: Any) -> dict[str, Any]:
         isinstance(r, dict) and isinstance(r.get("n_agents"), int) and isinstance(r.get("seed"), int) for r in results
     ):
         raise FileProblem("'results' is not a list of objects with integer 'n_agents' and 'seed'")
+    perturbation = ev.get("perturbation", {})
+    if not isinstance(perturbation, dict):
+        raise FileProblem("'perturbation' is not an object of {option: value, step, main_metric}")
+    for r in results:
+        res = r.get("resilience")
+        if res is not None and not _is_resilience(res):
+            raise FileProblem(
+                f"results entry (n_agents={r['n_agents']}, seed={r['seed']}): 'resilience' is not an object of "
+                "{reconvergence_steps: integer >= 0 or null, quality_after: number or null, ...}"
+            )
     baselines = ev.get("baselines", {})
     if not isinstance(baselines, dict) or not all(
         isinstance(b, dict) and isinstance(b.get("summary", {}), dict) for b in baselines.values()
     ):
         raise FileProblem("'baselines' is not an object of {name: {summary: ...}}")
     return ev
+
+
+def _is_resilience(res: Any) -> bool:
+    """A results entry's ``resilience`` as scarlib-eval writes it (:mod:`scarlib.evaluate.resilience`)."""
+    if not isinstance(res, dict):
+        return False
+    steps, quality = res.get("reconvergence_steps"), res.get("quality_after")
+    steps_ok = steps is None or (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 0)
+    quality_ok = quality is None or (
+        isinstance(quality, (int, float)) and not isinstance(quality, bool) and math.isfinite(quality)
+    )
+    return steps_ok and quality_ok
 
 
 _ITER_FILE = re.compile(r"iter_(\d+)\.pt$")

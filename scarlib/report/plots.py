@@ -181,3 +181,49 @@ def plot_performance_profile(
         ax.fill_between(x, _arr(p["lo"]), _arr(p["hi"]), alpha=0.2, color=line.get_color(), linewidth=0, step="post")
     ax.set_ylim(-0.02, 1.02)
     return _finish(fig, ax, path, f"τ ({metric})", f"fraction of runs with {metric} > τ", title, {"fontsize": 7})
+
+
+#: The panels of :func:`plot_resilience`: key, axis label.
+RESILIENCE_PANELS = (
+    ("reconvergence_steps", "re-convergence (steps)"),
+    ("quality_after", "quality after (end / before)"),
+    ("final", "main metric at the end"),
+)
+
+
+def plot_resilience(values: Mapping[str, Mapping[str, Any]], path: Path, title: str) -> Path:
+    """One panel per :data:`RESILIENCE_PANELS` entry, one row per comparison: the mean over training seeds (bar),
+    its std (error bar) and each seed's value (dots); a missing value (None: never re-converged) is left out.
+
+    ``values[label][key] = [one value or None per training seed]``."""
+    import textwrap
+
+    labels = list(values)
+    shown = [textwrap.fill(label, 44) for label in labels]  # group labels name every key that varies: wrapped
+    height = 1.4 + sum(0.25 + 0.13 * s.count("\n") for s in shown)
+    fig, axes = plt.subplots(
+        1, len(RESILIENCE_PANELS), figsize=(3 + 3.4 * len(RESILIENCE_PANELS), height), dpi=100, layout="constrained"
+    )
+    for ax, (key, xlabel) in zip(axes, RESILIENCE_PANELS, strict=True):
+        for y, label in enumerate(labels):
+            v = _arr(values[label].get(key, []))
+            v = v[np.isfinite(v)]
+            if len(v) == 0:
+                continue
+            std = float(np.std(v, ddof=1)) if len(v) > 1 else 0.0
+            ax.barh([y], [float(np.mean(v))], xerr=[std], color=f"C{y % 10}", alpha=0.45, capsize=3)
+            ax.plot(v, np.full(len(v), y), "o", color=f"C{y % 10}", markersize=4)
+        ax.set_yticks(range(len(labels)))
+        ax.set_yticklabels(shown if ax is axes[0] else [""] * len(labels), fontsize=6)
+        ax.set_ylim(-0.6, len(labels) - 0.4)
+        ax.invert_yaxis()  # the first comparison on top, as in the tables
+        ax.set_xlabel(xlabel, fontsize=8)
+        ax.tick_params(axis="x", labelsize=7)
+        ax.grid(alpha=0.3, axis="x")
+    axes[1].axvline(1.0, color="grey", linestyle="--", linewidth=1)
+    fig.suptitle(title, fontsize=9)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from scarlib.report import aggregate as agg
-from scarlib.report import iqm, sections, tables
+from scarlib.report import iqm, resilience, sections, tables
 from scarlib.report.collect import Collection, Run, collect
 from scarlib.report.markdown import fmt
 from scarlib.report.marl_eval import to_marl_eval
@@ -69,6 +69,7 @@ def aggregate(c: Collected) -> dict[str, Any]:
         "left_out": tables.left_out(c.found),
         "skipped_files": tables.skipped_files(c.found),
         "duplicate_seeds": tables.duplicate_seeds(c.duplicates, c.root),
+        "resilience": resilience.compute(c.groups, c.root),
     }
 
 
@@ -81,6 +82,7 @@ def write_markdown(c: Collected, data: dict[str, Any], out: OutputDir) -> list[s
     md += sections.groups_section(c.groups, c.root) + sections.configuration_section(c.runs, c.root)
     md += sections.curves_section(tables.curves_by_column(c.groups, c.runs), out)
     md += sections.evaluation_section(c.groups, data["groups"], out)
+    md += resilience.section(data["resilience"], out)
     md += iqm.section(c.groups, tables.directions(c.groups, BASE_DIRECTIONS), data, out)
     md += sections.timings_section(data["groups"])
     env_rows = tables.environment(c.runs)
