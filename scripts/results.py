@@ -508,6 +508,24 @@ def summary_row(
     return _row([*cells, verdict])
 
 
+#: The presets' YAML files (this checkout's).
+EXPERIMENTS = Path(__file__).resolve().parent.parent / "conf" / "experiment"
+
+
+def preset_description(preset: str) -> str:
+    """The header comment of ``conf/experiment/PRESET.yaml`` (its ``#`` lines before the first key), one line."""
+    path = EXPERIMENTS / f"{preset}.yaml"
+    if not path.is_file():
+        return ""
+    lines = []
+    for line in path.read_text().splitlines():
+        if not line.startswith("#"):
+            break
+        if not line.startswith("# @package"):
+            lines.append(line.lstrip("#").strip())
+    return " ".join(lines)
+
+
 def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str, str]:
     """``(document, summary block)`` of the runs."""
     head = [
@@ -586,6 +604,9 @@ def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str
             block.append(_row([f"`{preset}`", "none", *["—"] * 6]))
     block += [row for _, row in heur_rows.values()]
     block.append(END)
+    described = [(preset, d) for preset in runs if (d := preset_description(preset))]
+    presets = ["What each preset is (its YAML's header comment):", ""] if described else []
+    presets += [f"- `{preset}`: {d}" for preset, d in described]
     fails = failures(root)
     doc = [
         "# Results: presets x training seeds (generated)",
@@ -613,6 +634,8 @@ def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str
         "## Summary",
         "",
         *block,
+        "",
+        *presets,
         "",
         "## Runs",
         "",
