@@ -178,5 +178,6 @@ class LeaderLocalObservation(Observation):
             )
         super().__init__(**kwargs)
         self.sensing_range = None if sensing_range is None else float(sensing_range)
-        program = cast(Callable[..., torch.Tensor], self.program)  # takes the range; partial keeps it picklable
-        self.program = functools.partial(program, sensing_range=self.sensing_range)
+        if self.sensing_range is not None:  # the program's default is None: bound only when set (picklable)
+            program = cast(Callable[..., torch.Tensor], self.program)
+            self.program = functools.partial(program, sensing_range=self.sensing_range)
