@@ -23,7 +23,7 @@ Two subcommands:
 
 Usage::
 
-    python scripts/results.py run flocking_fast flocking_ctde_dqn --seeds 0 1 2 --jobs 2 --root outputs/results
+    python scripts/results.py run flocking_ctde_vdn flocking_ctde_dqn --seeds 0 1 2 --jobs 2 --root outputs/results
     python scripts/results.py table --root outputs/results --out docs/results.md
     python scripts/results.py table --root outputs/results --out docs/results.md --readme README.md
 """

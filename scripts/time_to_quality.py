@@ -4,7 +4,7 @@ with the minimum ≥ 0.8δ; an evaluation under the minimum is drawn hollow).
 
 Usage (from a checkout with scarlib installed; runs trained with ``trainer.eval_every`` > 0)::
 
-    python scripts/time_to_quality.py --run "flocking_fast (VDN-local)=RUN_A,RUN_B" --run "PPO=RUN_C" \\
+    python scripts/time_to_quality.py --run "flocking_ctde_vdn (VDN)=RUN_A,RUN_B" --run "PPO=RUN_C" \\
         --out docs/figures/time_to_quality.png
 
 Prints one JSON line per run: the seconds of training at each periodic evaluation, the evaluated ``nn_dist_mean``
