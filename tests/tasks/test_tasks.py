@@ -483,7 +483,7 @@ def test_leader_presets_weight_the_distance_so_collisions_dominate(preset):
 
     cfg = compose_config([f"experiment={preset}"])
     assert cfg.algorithm.name == preset.split("_")[-1]
-    want_obs = {"leader_ctde_dqn": "leader_crowding", "leader_ctde_ppo": "leader_scaled"}[preset]
+    want_obs = "leader_crowding"  # both presets: the same task and observation
     assert cfg.observation.name == want_obs and cfg.task.leader_distance_weight == pytest.approx(0.1)
     env = build_env(cfg.task, cfg.observation, 1, seed=0, n_agents=10)
     assert isinstance(env.task, LinkedFollowTheLeader)
