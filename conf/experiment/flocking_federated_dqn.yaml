@@ -10,3 +10,7 @@ mode:
   gossip:
     every: 1
     mixing: 1.0
+trainer:
+  iterations: 200             # at 150 one seed of three stayed at 1.83δ
+algorithm:
+  average_from_iteration: 150
