@@ -124,16 +124,16 @@ class Task:
         spawn_reference_n: int,
         episode_length: int,
         collision_floor: float,
-        contact_penalty: float = 0.0,
+        contact_penalty: float,
+        initial_alive_fraction: float,
+        fail_at_step: int | None,
+        fail_fraction: float,
+        fail_rate: float,
+        join_rate: float,
+        join_at_step: int | None,
+        join_count: int,
         name: str | None = None,
-        initial_alive_fraction: float = 1.0,
-        fail_at_step: int | None = None,
-        fail_fraction: float = 0.0,
-        fail_rate: float = 0.0,
-        join_rate: float = 0.0,
-        join_at_step: int | None = None,
-        join_count: int = 0,
-    ) -> None:
+    ) -> None:  # every value comes from conf/task_common.yaml (make_task, the CLI): none is written here
         if name is not None and name != self.name:
             raise ValueError(f"task.name={name!r} does not match the task class {type(self).__name__} ({self.name!r})")
         self.n_agents = n_agents
