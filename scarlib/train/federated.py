@@ -84,7 +84,7 @@ class Gossip(TrainerCallback):
 
     columns = ("consensus_distance", "gossip_bytes_per_agent_step")
 
-    def __init__(self, every: int = 1, mixing: float = 0.5, k: int | None = None, common_init: bool = True) -> None:
+    def __init__(self, every: int, mixing: float, k: int | None, common_init: bool) -> None:  # conf/mode/federated.yaml
         self.every = int(every)
         self.common_init = bool(common_init)
         self.mixing = float(mixing)

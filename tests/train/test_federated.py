@@ -97,15 +97,15 @@ def test_federated_training_starts_from_one_common_model(tmp_path, algorithm):
     algo = trainer.algorithm
     params = algo.agent_parameters()
     assert consensus_distance(params) > 0  # independently initialised, one parameter set per agent
-    Gossip(common_init=True).on_train_start(trainer, 0)
+    Gossip(every=1, mixing=0.5, k=None, common_init=True).on_train_start(trainer, 0)
     for p in params:
         assert torch.equal(p, p[:1].expand_as(p))
     if algorithm == "dqn":  # the target network starts from the same model
         online = algo.loss.value_network_params.flatten_keys()
         target = algo.loss.target_value_network_params.flatten_keys()
         assert all(torch.equal(target[k], online[k]) for k in online.keys())
-    before = [p.clone() for p in params]
-    Gossip(common_init=True).on_train_start(trainer, 3)  # a resumed run keeps its own parameters
+    before = [p.clone() for p in params]  # a resumed run (start 3) keeps its own parameters
+    Gossip(every=1, mixing=0.5, k=None, common_init=True).on_train_start(trainer, 3)
     assert all(torch.equal(a, b) for a, b in zip(before, params, strict=True))
 
 
