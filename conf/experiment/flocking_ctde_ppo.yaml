@@ -10,7 +10,7 @@ defaults:
 task:
   contact_penalty: 5.0
 trainer:
-  iterations: 150
+  iterations: 200
   num_envs: 16
   frames_per_batch: 1600
   eval_every: 10

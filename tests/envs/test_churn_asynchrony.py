@@ -236,3 +236,20 @@ def test_churn_keys_that_do_nothing_alone_are_refused(overrides, words):
 def test_a_task_without_churn_support_refuses_churn():
     with pytest.raises(ValueError, match=r"task\.fail_rate.*teams.*closed population"):
         make_task("teams", fail_rate=0.1)
+
+
+def test_evaluation_reward_mean_leaves_the_dead_out_as_training_does():
+    from scarlib.evaluate.rollout import ConstantPolicy, rollout
+
+    env = _env("task.fail_at_step=2", "task.fail_fraction=0.5")
+    series = rollout(ConstantPolicy(1), env, steps=4)
+    env.set_seed(0)  # the layouts rollout saw (the env was built with seed 0)
+    td = env.reset()
+    for t in range(1, 5):
+        td.set(("agents", "action"), torch.ones(env.num_envs, env.n_agents, dtype=torch.long))
+        out = env.step(td)["next"]
+        r, alive = out["agents", "reward"][..., 0].numpy(), out["agents", "alive"][..., 0].numpy()
+        want = np.array([r[b][alive[b]].mean() for b in range(env.num_envs)])  # a plain mean over the alive
+        assert (alive.sum(1) < env.n_agents).all() == (t >= 2)
+        np.testing.assert_allclose(series["reward_mean"][t].numpy(), want, rtol=1e-6)
+        td = out

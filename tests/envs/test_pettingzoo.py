@@ -96,3 +96,20 @@ def test_missing_actions_rejected_and_batch_refused():
         penv.step({f"agent_{i}": 0 for i in range(5)})
     with pytest.raises(ValueError, match="num_envs=1"):
         SwarmParallelEnv(scarlib.make_env("flocking", num_envs=2, n_agents=6))
+
+
+def test_agents_that_die_leave_the_view_and_joins_are_refused():
+    n = 10
+    penv = fast_penv("flocking", n_agents=n, episode_length=20, fail_at_step=5, fail_fraction=0.5)
+    parallel_api_test(penv, num_cycles=30)  # PettingZoo's own rules for agents that terminate mid-episode
+    penv.reset(seed=2)
+    for t in range(1, 8):
+        acting = list(penv.agents)
+        o, rew, term, trunc, infos = penv.step(dict.fromkeys(acting, 1))
+        assert set(o) == set(rew) == set(term) == set(infos) == set(acting)
+        alive = penv.env.state.alive[0].tolist()  # the world's own mask
+        assert penv.agents == [a for i, a in enumerate(penv.possible_agents) if alive[i]]
+        dead_now = sorted(a for a in acting if term[a])
+        assert len(dead_now) == (n // 2 if t == 5 else 0)  # round(0.5 x 10) of the alive die at step 5
+    with pytest.raises(ValueError, match="task.join_rate=0.1"):
+        fast_penv("flocking", n_agents=n, fail_rate=0.1, join_rate=0.1)
