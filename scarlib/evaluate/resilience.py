@@ -7,14 +7,15 @@ with churn uses): ``kill_fraction`` at ``kill_step`` -> ``task.fail_at_step`` / 
 left empty at spawn when there is none); ``message_loss`` and ``clock_jitter`` -> the observation's keys.
 
 Re-convergence (per N and seed, on the main metric ``m`` of :meth:`Task.main_metric`, row ``t`` of the series =
-the state after step ``t``, ``p`` = the perturbation step): ``before`` = the mean of ``m`` over the (up to) 5 rows
-before ``p``; ``reconvergence_steps`` = the least ``τ >= 0`` such that ``m`` stays within ``tolerance`` (10%) of
-``before`` at every row from ``p + τ`` to the end, ``None`` if the last row is outside; ``quality_after`` =
-``m[end] / before`` (1: back to the level it had).
+the state after step ``t``, ``p`` = the perturbation step) is measured against ``r``, the same policy on the same
+layouts without the kill / arrival (a swarm still converging at ``p`` keeps converging, so its own level at ``p``
+is no target): ``reconvergence_steps`` = the least ``τ >= 0`` such that ``m`` stays within ``tolerance`` (10%) of
+``r`` at every row from ``p + τ`` to the end, ``None`` if the last row is outside; ``quality_after`` =
+``m[end] / r[end]`` (1: as if nothing happened); ``before`` = the mean of ``m`` over the (up to) 5 rows before ``p``.
 
 Example::
 
-    resilience(np.array([1.0, 1.0, 2.0, 1.5, 1.05, 1.0]), step=2)
+    resilience(np.array([1.0, 1.0, 2.0, 1.5, 1.05, 0.9]), np.array([1.0, 1.0, 1.0, 1.0, 1.0, 0.9]), step=2)
     # {'before': 1.0, 'reconvergence_steps': 2, 'quality_after': 1.0}
 """
 
@@ -41,6 +42,23 @@ OPTIONS: dict[str, Any] = {
     "message_loss": None,
     "clock_jitter": None,
 }
+
+
+#: the task's churn keys of a closed population: an evaluation world has only the churn its options ask for
+CLOSED: dict[str, Any] = {
+    "initial_alive_fraction": 1.0,
+    "fail_at_step": None,
+    "fail_fraction": 0.0,
+    "fail_rate": 0.0,
+    "join_rate": 0.0,
+    "join_at_step": None,
+    "join_count": 0,
+}
+
+
+def unperturbed(options: Mapping[str, Any]) -> dict[str, Any]:
+    """``options`` without the kill and the arrival (loss and jitter kept): the reference world of re-convergence."""
+    return {**options, "kill_fraction": 0.0, "kill_step": None, "add_agents": 0, "add_step": None}
 
 
 def perturbation_step(options: Mapping[str, Any]) -> int | None:
@@ -88,15 +106,17 @@ def check_perturbation(options: Mapping[str, Any], steps: int, n_agents: Sequenc
 def perturbed_configs(
     task_cfg: DictConfig, observation_cfg: DictConfig, options: Mapping[str, Any], n_agents: int
 ) -> tuple[dict[str, Any], DictConfig]:
-    """``(task overrides, observation config)`` of the perturbed evaluation world at ``n_agents`` (none: as it is).
+    """``(task overrides, observation config)`` of the evaluation world at ``n_agents``: a closed population (the
+    run's training churn does not carry over) plus the options' kill / arrival; the channel and clocks as trained
+    unless ``message_loss`` / ``clock_jitter`` are given.
 
     Example::
 
         overrides, obs_cfg = perturbed_configs(cfg.task, cfg.observation, {"kill_fraction": 0.2, "kill_step": 50}, 100)
-        overrides      # {'fail_at_step': 50, 'fail_fraction': 0.2}
+        overrides      # {**CLOSED, 'fail_at_step': 50, 'fail_fraction': 0.2}
     """
     o = {**OPTIONS, **options}
-    task: dict[str, Any] = {}
+    task: dict[str, Any] = dict(CLOSED)  # the training run's own churn does not carry over
     if o["kill_fraction"] > 0:
         task.update(fail_at_step=int(o["kill_step"]), fail_fraction=float(o["kill_fraction"]))
     if o["add_agents"] > 0:
@@ -113,22 +133,25 @@ def perturbed_configs(
     return task, obs
 
 
-def resilience(series: np.ndarray, step: int, tolerance: float = TOLERANCE) -> dict[str, Any]:
-    """Re-convergence of one metric series ``[steps + 1]`` after a perturbation at ``step`` (module docstring).
+def resilience(series: np.ndarray, reference: np.ndarray, step: int, tolerance: float = TOLERANCE) -> dict[str, Any]:
+    """Re-convergence of one metric series ``[steps + 1]`` perturbed at ``step`` against its unperturbed
+    ``reference`` (same length; module docstring).
 
     Example::
 
-        resilience(np.array([2.0, 2.0, 4.0, 2.1]), step=2)["reconvergence_steps"]   # 1
+        resilience(np.array([2.0, 2.0, 4.0, 2.1]), np.full(4, 2.0), step=2)["reconvergence_steps"]   # 1
     """
-    m = np.asarray(series, dtype=np.float64)
+    m, r = np.asarray(series, dtype=np.float64), np.asarray(reference, dtype=np.float64)
+    if m.shape != r.shape:
+        raise ValueError(f"series {m.shape} and reference {r.shape} differ in length")
     before = float(np.mean(m[max(0, step - BEFORE_WINDOW) : step]))
-    band = np.abs(m[step:] - before) <= tolerance * abs(before)
+    band = np.abs(m[step:] - r[step:]) <= tolerance * np.abs(r[step:])
     outside = np.flatnonzero(~band)
     if not band[-1]:
         steps_back: int | None = None
     else:
         steps_back = int(outside[-1] + 1) if len(outside) else 0
-    quality = float(m[-1] / before) if before != 0 else None
+    quality = float(m[-1] / r[-1]) if r[-1] != 0 else None
     return {"before": before, "reconvergence_steps": steps_back, "quality_after": quality}
 
 

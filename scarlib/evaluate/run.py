@@ -63,6 +63,7 @@ from scarlib.evaluate.resilience import (
     perturbed_configs,
     resilience,
     summarize_resilience,
+    unperturbed,
 )
 from scarlib.evaluate.rollout import (
     baseline_rollouts,
@@ -254,10 +255,11 @@ def _evaluate(
     perturbation = options["perturbation"]
     at = perturbation_step(perturbation)
     directions, main = probe.task.metric_directions(), probe.task.main_metric()
-    for n in options["n_agents"]:
-        churn, observation_cfg = perturbed_configs(cfg.task, cfg.observation, perturbation, n)
 
-        def make_env(n: int = n, churn: dict[str, Any] = churn, observation_cfg: Any = observation_cfg):
+    def world(n: int, pert: dict[str, Any]):  # the evaluation world at N under these perturbation options
+        churn, observation_cfg = perturbed_configs(cfg.task, cfg.observation, pert, n)
+
+        def make_env():
             return build_env(
                 cfg.task,
                 observation_cfg,
@@ -267,6 +269,11 @@ def _evaluate(
                 n_agents=n,
                 **{**overrides, **churn},
             )
+
+        return make_env
+
+    for n in options["n_agents"]:
+        make_env = world(n, perturbation)
 
         rel = Path("recordings") / f"eval_n{n}.mcap"
         path = stage / rel if options["record"] and stage is not None else None
@@ -282,8 +289,10 @@ def _evaluate(
         entries = _per_seed(n, last, series, seeds)
         summary[str(n)] = summarize(last)
         if at is not None:  # re-convergence of the main metric after the kill / the arrival, per seed
+            reference = series_to_numpy(rollout(policies[n], world(n, unperturbed(perturbation))(), steps))[main]
             for entry, s in zip(entries, range(seeds), strict=True):
-                entry["resilience"] = {"metric": main, "step": at, **resilience(series[main][:, s], at)}
+                found = resilience(series[main][:, s], reference[:, s], at)
+                entry["resilience"] = {"metric": main, "step": at, **found}
             summary[str(n)]["resilience"] = {"metric": main, **summarize_resilience([e["resilience"] for e in entries])}
         results += entries
         mean_series[str(n)] = {"policy": mean_std_series(series)}
@@ -297,6 +306,8 @@ def _evaluate(
     changed = {k: v for k, v in perturbation.items() if v != PERTURBATIONS[k]}
     if changed:  # what the evaluation world was put through (resilience; absent: the world as trained)
         out["perturbation"] = {**changed, "step": at, "main_metric": main}
+        if at is not None:
+            out["perturbation"]["reference"] = "the same policy and layouts without the kill / arrival"
     if stage is not None:
         write(stage, out, mean_series, render=options["render"], record=options["record"])
     return out

@@ -6,8 +6,8 @@ Per run (one training seed) and N, from eval.json's ``results`` entries at that 
 
 - ``layouts``: how many entries; ``reconverged``: how many have a ``reconvergence_steps`` (not null);
 - ``reconvergence_steps``: its mean over the layouts that re-converged (None: none did, or only loss / jitter);
-- ``quality_after``: the mean of ``quality_after`` (the main metric at the end over its level before) over the
-  layouts that have one;
+- ``quality_after``: the mean of ``quality_after`` (the main metric at the end over the unperturbed episode's) over
+  the layouts that have one;
 - ``final``: the mean of the main metric (``perturbation.main_metric``) at the end over the layouts.
 
 Per group, perturbation and N: mean ± std (ddof=1) over the group's runs of each of these, ``reconverged`` as
@@ -131,8 +131,9 @@ def section(data: dict[str, list[dict[str, Any]]], out: OutputDir) -> list[str]:
         "",
         "From each run's eval/eval.json written under a perturbation (scarlib-eval kill_fraction / add_agents / "
         "message_loss / clock_jitter). Re-convergence: steps after the perturbation until the task's main metric "
-        "stays within 10% of its level before it (mean over the evaluation layouts that re-converged); quality: "
-        "the metric at the end over that level (1: back where it was); final: the metric at the end. Per group: "
+        "stays within 10% of the same policy's on the same layouts without it (mean over the evaluation layouts that "
+        "re-converged); quality: the metric at the end over the unperturbed one's (1: as if nothing happened); "
+        "final: the metric at the end. Per group: "
         "mean ± std over training seeds (n: the seeds that have the number).",
         "",
     ]
