@@ -3,6 +3,7 @@ work starts (:func:`validate_args`, then each N against the task and the mode: :
 
 from __future__ import annotations
 
+import json
 import shlex
 from collections.abc import Sequence
 from pathlib import Path
@@ -14,6 +15,7 @@ from omegaconf import OmegaConf
 from scarlib.config.build import build_algorithm, build_env
 from scarlib.evaluate.rollout import EvalError
 from scarlib.runs.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
+from scarlib.runs.provenance import git_commit
 
 
 def load_run(run_dir: str | Path, device: str = "cpu"):
@@ -31,10 +33,26 @@ def load_run(run_dir: str | Path, device: str = "cpu"):
     state = load_checkpoint(run_dir)
     cfg = OmegaConf.create(state["config"])
     cfg.device = device
-    env = build_env(cfg.task, cfg.observation, 1, seed=0, device=device)
-    algorithm = build_algorithm(cfg, env)
+    try:
+        env = build_env(cfg.task, cfg.observation, 1, seed=0, device=device)
+        algorithm = build_algorithm(cfg, env)
+    except (TypeError, ValueError) as err:  # keys this version needs that the run's saved config lacks, or the reverse
+        then, now = _trained_at(run_dir), git_commit()
+        where = "" if now.startswith(then) else f" (trained by scarlib at commit {then}; this is {now[:12]})"
+        raise CheckpointError(
+            f"run_dir={run_dir}: its saved config does not build here{where}: {err}; evaluate it with the commit "
+            "that trained it, or train it again"
+        ) from err
     algorithm.load_state_dict(state["algorithm"])
     return cfg, algorithm, state
+
+
+def _trained_at(run_dir: Path) -> str:
+    """The git commit the run's ``summary.json`` records, else ``"unknown"``."""
+    try:
+        return str(json.loads((run_dir / "summary.json").read_text())["git_commit"])[:12]
+    except (OSError, ValueError, KeyError, TypeError):
+        return "unknown"
 
 
 def eval_command(

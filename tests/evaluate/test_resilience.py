@@ -148,3 +148,24 @@ def test_the_training_runs_churn_does_not_carry_into_the_evaluation_world(tmp_pa
     killed = evaluate_run(run, n_agents=[8], seeds=2, steps=6, kill_fraction=0.25, kill_step=4, baselines=False)
     alive = np.array(killed["results"][0]["series"]["alive_fraction"])
     assert np.all(alive[:4] == 1.0) and np.allclose(alive[4:], 6 / 8)  # only the option's kill, not training's
+
+
+def test_a_run_whose_saved_config_lacks_a_key_of_this_version_is_refused_in_one_line(run_dir, tmp_path):
+    import shutil
+
+    import torch
+
+    from scarlib.runs.checkpoint import CheckpointError
+
+    old = tmp_path / "old"
+    shutil.copytree(run_dir, old)
+    ckpt = old / "checkpoints" / "last.pt"
+    state = torch.load(ckpt, weights_only=False)
+    del state["config"]["task"]["contact_penalty"]  # as a run trained before the key existed
+    torch.save(state, ckpt)
+    summary = json.loads((old / "summary.json").read_text())
+    (old / "summary.json").write_text(json.dumps({**summary, "git_commit": "0123456789abcdef"}))
+    with pytest.raises(CheckpointError) as err:
+        evaluate_run(old, n_agents=[8], seeds=1, steps=2, baselines=False, write=False)
+    msg = str(err.value)
+    assert "commit 0123456789ab" in msg and "contact_penalty" in msg and "\n" not in msg, msg
