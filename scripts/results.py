@@ -526,6 +526,13 @@ def preset_description(preset: str) -> str:
     return " ".join(lines)
 
 
+def _world(doc: dict[str, Any] | None) -> str:
+    """`` under kill_fraction=0.2 kill_step=50`` where the evaluation world was perturbed (scarlib-eval options)."""
+    pert = (doc or {}).get("perturbation") or {}
+    shown = [f"{k}={v}" for k, v in pert.items() if k not in ("step", "main_metric", "reference")]
+    return f" under {' '.join(shown)}" if shown else ""
+
+
 def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str, str]:
     """``(document, summary block)`` of the runs."""
     head = [
@@ -575,7 +582,7 @@ def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str
             per_seed.append(figs)
             per_seed_heur.append(baseline_figures(run.eval, "heuristic"))
             cells = _cells(figs, delta, task, per_seed_heur[-1])
-            rows.append(_row([f"`{preset}`", str(run.seed), t, run.commit or "—", *cells]))
+            rows.append(_row([f"`{preset}`{_world(run.eval)}", str(run.seed), t, run.commit or "—", *cells]))
         heur = None
         if done:
             heur = baseline_figures(done[0].eval, "heuristic")
@@ -593,11 +600,18 @@ def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str
         if done:
             block.append(
                 summary_row(
-                    f"`{preset}`", [str(r.seed) for r in done], ts_of(preset_runs), per_seed, delta, task, per_seed_heur
+                    f"`{preset}`{_world(done[0].eval)}",
+                    [str(r.seed) for r in done],
+                    ts_of(preset_runs),
+                    per_seed,
+                    delta,
+                    task,
+                    per_seed_heur,
                 )
             )
             if heur is not None and len(heur) > heur_rows.get(task, (0, ""))[0]:  # the one at the most N
-                heur_rows[task] = (len(heur), summary_row(f"heuristic (`{task}`)", [], [], [heur], delta, task))
+                label = f"heuristic (`{task}`){_world(done[0].eval)}"
+                heur_rows[task] = (len(heur), summary_row(label, [], [], [heur], delta, task))
         else:
             block.append(_row([f"`{preset}`", "none", *["—"] * 6]))
     block += [row for _, row in heur_rows.values()]
@@ -646,15 +660,21 @@ def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str
         doc += ["## Failures and missing runs", ""]
         doc += [f"- {p}" for p in fails + problems]
         doc.append("")
+    if all((EXPERIMENTS / f"{preset}.yaml").is_file() for preset in runs):
+        again = [
+            "Regenerate everything (training skips run directories that have `summary.json`):",
+            "",
+            "```sh",
+            f"python scripts/results.py run {' '.join(runs)} --seeds 0 1 2 --jobs 2 --root {root}",
+            argv_table,
+            "```",
+        ]
+    else:  # directories named for a variant, not a preset: their own commands below train them
+        again = ["Train and evaluate each run with its own commands below, then:", "", "```sh", argv_table, "```"]
     doc += [
         "## Commands",
         "",
-        "Regenerate everything (training skips run directories that have `summary.json`):",
-        "",
-        "```sh",
-        f"python scripts/results.py run {' '.join(runs)} --seeds 0 1 2 --jobs 2 --root {root}",
-        argv_table,
-        "```",
+        *again,
         "",
         "Each run's own commands (`summary.json`'s and `eval.json`'s `command`):",
         "",
