@@ -202,25 +202,25 @@ class DQN(Algorithm):
         frames = batch.select(*self.transition_keys)  # a new tree: setting in it leaves the batch as it was
         frames.set(("next", AGENTS, "reward"), self.learning_reward(batch))
         learn = learning_mask(batch)
+        died = None
         if learn is not None:  # an open population: a death ends the agent's episode, a dead start is not learnt
-            if self.multi_step is not None:
-                raise ValueError(
-                    f"algorithm.n_steps={self.multi_step.n_steps} with an open population (task churn keys): "
-                    "n-step windows would run past an agent's death; set algorithm.n_steps=1"
-                )
             frames.set(ALIVE, batch.get(ALIVE))
             frames.set(("next", *ALIVE), batch.get(("next", *ALIVE)))
             mark_deaths(frames)
             frames.set(LEARN, learn)
+            died = (batch.get(ALIVE) & ~batch.get(("next", *ALIVE))).any(-2)  # [B, T, 1]: someone died in the step
             # off-tick steps (asynchronous clocks) stay: the env wrote the repeated action, the one taken
-            return frames.exclude(ALIVE, ("next", *ALIVE))
+            frames = frames.exclude(ALIVE, ("next", *ALIVE))
         if self.multi_step is None:
             return frames
         frames.update(batch.select(*(("next", key) for key in EPISODE_END_KEYS)))
+        if died is not None:  # every window of the world ends at a death, so none runs past one (the dying agent's
+            # own done/terminated, read at the window's last step, stops its target there)
+            frames.set(("next", "done"), frames.get(("next", "done")) | died)
         frames = self.multi_step(frames)
         steps = frames.get("steps_to_next_obs")  # [B, T]
         frames.set(STEPS_TO_NEXT_OBS, steps[..., None, None].expand(frames.get(("next", AGENTS, "reward")).shape))
-        return frames.select(*self.transition_keys, STEPS_TO_NEXT_OBS)
+        return frames.select(*self.transition_keys, STEPS_TO_NEXT_OBS, *([LEARN] if died is not None else []))
 
     @property
     def collection_policy(self) -> TensorDictSequential:

@@ -7,6 +7,7 @@ observation) gives the same numbers; a control overwrites one alive entry and mu
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from _cli import tiny_config
@@ -57,9 +58,9 @@ def test_the_batch_has_dead_starts_and_deaths():
     assert bool((~alive).any()) and bool((alive & ~after).any())  # the tests below are not vacuous
 
 
-@pytest.mark.parametrize("mode", ["ctde", "dtde"])
-def test_dead_transitions_do_not_change_the_dqn_loss(mode):
-    _, algo, batch = _built("algorithm=dqn", f"mode={mode}")
+@pytest.mark.parametrize("mode, n_steps", [("ctde", 1), ("dtde", 1), ("ctde", 3)])
+def test_dead_transitions_do_not_change_the_dqn_loss(mode, n_steps):
+    _, algo, batch = _built("algorithm=dqn", f"mode={mode}", f"algorithm.n_steps={n_steps}")
     frames = algo.transitions(batch).reshape(-1)
     assert torch.equal(frames.get(LEARN), batch.get(ALIVE).reshape(frames.get(LEARN).shape))
 
@@ -137,3 +138,33 @@ def test_mark_deaths_terminates_exactly_the_dying_agents_on_a_copy():
     mark_deaths(b)
     assert torch.equal(b.get(("next", "agents", "terminated")), died)
     assert not bool(batch.get(("next", "agents", "terminated")).any())  # the batch itself is left as it was
+
+
+def test_n_step_windows_end_at_any_death_of_their_world_as_a_plain_loop_computes():
+    _, algo, batch = _built("algorithm=dqn", "algorithm.n_steps=3", "algorithm.gamma=0.5")
+    frames = algo.transitions(batch)
+    reward = algo.learning_reward(batch)[..., 0].numpy()  # [B, T, N]
+    alive, after = batch.get(ALIVE)[..., 0].numpy(), batch.get(("next", *ALIVE))[..., 0].numpy()
+    died = alive & ~after
+    env_done = batch.get(("next", "done"))[..., 0].numpy()
+    term = batch.get(("next", "agents", "terminated"))[..., 0].numpy() | died
+    nobs = batch.get(("next", *OBS)).numpy()
+    b_, t_, n_ = reward.shape
+    want_r, want_steps = np.zeros_like(reward), np.zeros(reward.shape, dtype=np.int64)
+    want_term, want_obs = np.zeros_like(term), np.zeros_like(nobs)
+    for b in range(b_):
+        for t in range(t_):
+            m = 0
+            while m < 3 and t + m < t_:  # a window ends after the step of an episode's end or of any death
+                m += 1
+                if env_done[b, t + m - 1] or died[b, t + m - 1].any():
+                    break
+            last = t + m - 1
+            want_r[b, t] = sum(0.5**k * reward[b, t + k] for k in range(m))
+            want_steps[b, t], want_term[b, t], want_obs[b, t] = m, term[b, last], nobs[b, last]
+    assert bool(died.any()) and bool((want_steps < 3).any()) and bool((want_steps == 3).any())  # not vacuous
+    np.testing.assert_allclose(frames.get(("next", "agents", "reward"))[..., 0].numpy(), want_r, rtol=1e-6)
+    np.testing.assert_array_equal(frames.get(("agents", "steps_to_next_obs"))[..., 0].numpy(), want_steps)
+    np.testing.assert_array_equal(frames.get(("next", "agents", "terminated"))[..., 0].numpy(), want_term)
+    np.testing.assert_array_equal(frames.get(("next", *OBS)).numpy(), want_obs)
+    assert torch.equal(frames.get(LEARN), batch.get(ALIVE))  # a window that starts dead is not learnt

@@ -1,5 +1,4 @@
-"""The issue-37 presets compose to their base preset plus the perturbation only, and pass the trainer's checks
-(DQN refuses n_steps > 1 in an open population: flocking_churn_dqn sets 1)."""
+"""The issue-37 presets compose to their base preset plus the perturbation only, and pass the trainer's checks."""
 
 from __future__ import annotations
 
@@ -28,7 +27,6 @@ def test_flocking_churn_dqn_is_flocking_ctde_dqn_with_churn():
         "task.fail_at_step": (None, 50),
         "task.fail_fraction": (0.0, 0.2),
         "task.join_rate": (0.0, 0.01),
-        "algorithm.n_steps": (3, 1),
     }
     validate_config(cfg)
     env = build_env(cfg.task, cfg.observation, 1, seed=0)
