@@ -32,11 +32,11 @@ class SwarmParallelEnv(ParallelEnv):
     def __init__(self, env: SwarmEnv) -> None:
         if env.num_envs != 1:
             raise ValueError(f"a PettingZoo view needs num_envs=1 (got {env.num_envs})")
-        task = env.task
-        if task.join_rate > 0 or (task.join_at_step is not None and task.join_count > 0):
+        churn = env.task.churn
+        if churn.join_rate > 0 or (churn.join_at_step is not None and churn.join_count > 0):
             raise ValueError(
-                f"a PettingZoo view cannot revive an agent (task.join_rate={task.join_rate}, "
-                f"task.join_at_step={task.join_at_step}, task.join_count={task.join_count}); allowed: join_rate=0 "
+                f"a PettingZoo view cannot revive an agent (task.join_rate={churn.join_rate}, "
+                f"task.join_at_step={churn.join_at_step}, task.join_count={churn.join_count}); allowed: join_rate=0 "
                 "and no join_at_step (failures and initial_alive_fraction are allowed)"
             )
         self.env = env
