@@ -36,7 +36,9 @@ def load_run(run_dir: str | Path, device: str = "cpu"):
     try:
         env = build_env(cfg.task, cfg.observation, 1, seed=0, device=device)
         algorithm = build_algorithm(cfg, env)
-    except (TypeError, ValueError) as err:  # keys this version needs that the run's saved config lacks, or the reverse
+    except (TypeError, ValueError) as err:
+        if not _signature_mismatch(err):  # a value or an import the run's own config fails on: its own message
+            raise
         then, now = _trained_at(run_dir), git_commit()
         where = "" if now.startswith(then) else f" (trained by scarlib at commit {then}; this is {now[:12]})"
         raise CheckpointError(
@@ -45,6 +47,12 @@ def load_run(run_dir: str | Path, device: str = "cpu"):
         ) from err
     algorithm.load_state_dict(state["algorithm"])
     return cfg, algorithm, state
+
+
+def _signature_mismatch(err: Exception) -> bool:
+    """Whether building failed on keys this version's classes need that the saved config lacks, or the reverse."""
+    text = str(err)
+    return "required positional argument" in text or "unexpected keyword argument" in text
 
 
 def _trained_at(run_dir: Path) -> str:
