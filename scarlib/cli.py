@@ -213,10 +213,12 @@ def _train(cfg: DictConfig) -> float | None:
     _plain_logging()  # here, once Hydra has composed the config: --help, --cfg and a typo need no torchrl
     from scarlib.process import configure_cpu
     from scarlib.runs.checkpoint import CheckpointError
+    from scarlib.stopping import exits_at_once
 
     job = _Job()
     try:
-        trainer = _make_trainer(cfg, job)
+        with exits_at_once(lambda why: f"{why} while building the run; start it with resume={job.run_dir}"):
+            trainer = _make_trainer(cfg, job)  # no worker process yet: a signal ends it at once, no unwinding
     except (ValueError, CheckpointError) as err:
         job.failed(err, 2, written_by_trainer=False)
         return None
@@ -234,17 +236,24 @@ def _run(trainer: Any, job: _Job) -> float | None:
     """Train; every way it can end is one line (and failure.json, written by the trainer)."""
     from scarlib.runs.checkpoint import CheckpointError, StorageError
     from scarlib.runs.rundir import RunDirectoryError
-    from scarlib.stopping import interruption
+    from scarlib.stopping import exits_at_once, interruption
     from scarlib.train.collector_state import CollectorStateError
     from scarlib.train.trainer import CollectorError, NumericError, RunFinished
 
+    def stopped(why: str) -> str:
+        message = f"{why} after iteration {trainer.iteration}; {trainer.kept()}; continue with resume={job.run_dir}"
+        return f"job {job.num}: {message}; the sweep stops" if job.sweep else message
+
+    # outside the training loop's stop points a signal ends the process at once, with no unwinding through library
+    # code; not with collector workers or a Ray cluster of the run's own, which only the unwinding stops
     try:
-        summary = trainer.run()
+        with exits_at_once(stopped if trainer.cfg.trainer.collector_workers == 1 else None):
+            summary = trainer.run()
     except KeyboardInterrupt as err:  # Ctrl-C or SIGTERM: the run directory stays as the last checkpoint left it
         why, code = interruption(err)
         message = f"{why} after iteration {trainer.iteration}; {trainer.kept()}; continue with resume={job.run_dir}"
         if job.sweep:
-            print(f"error: job {job.num}: {message}; the sweep stops", file=sys.stderr)
+            print(f"error: {stopped(why)}", file=sys.stderr)
             raise
         _fail(message, code)
         return None

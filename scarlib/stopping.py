@@ -8,8 +8,11 @@ installed only by the command-line entry points (:func:`scarlib.process.terminat
 from __future__ import annotations
 
 import contextlib
+import logging
+import os
 import signal
-from collections.abc import Iterator
+import sys
+from collections.abc import Callable, Iterator
 from typing import Any
 
 
@@ -28,6 +31,7 @@ def interruption(err: KeyboardInterrupt) -> tuple[str, int]:
 
 _REQUESTED: list[int] = []  # signals received and not yet acted on
 _DEFERRING = [0]  # open stops_deferred() blocks; outside them a signal acts at once
+_AT_ONCE: list[Callable[[str], str] | None] = []  # open exits_at_once() blocks: the line each ends with (None: unwind)
 
 
 def _stop_now(signum: int) -> None:
@@ -38,11 +42,41 @@ def request_stop(signum: int, frame: Any) -> None:
     """The signal handler :func:`scarlib.process.terminate_as_interrupt` installs."""
     if not _DEFERRING[0]:  # set-up or shutdown: nothing to keep consistent, stop at once
         _REQUESTED.clear()
+        if _AT_ONCE and _AT_ONCE[-1] is not None:
+            _exit_now(signum, _AT_ONCE[-1])
         _stop_now(signum)
     if signum == signal.SIGINT and _REQUESTED:  # a second Ctrl-C: at once, wherever the program is
         _REQUESTED.clear()
         raise KeyboardInterrupt
     _REQUESTED.append(signum)
+
+
+def _exit_now(signum: int, message: Callable[[str], str]) -> None:
+    why, code = interruption(Terminated("terminated by SIGTERM") if signum == signal.SIGTERM else KeyboardInterrupt())
+    print(f"error: {message(why)}", file=sys.stderr, flush=True)
+    for handler in logging.getLogger().handlers:
+        handler.flush()
+    os._exit(code)  # no unwinding through whatever library call the signal landed in
+
+
+@contextlib.contextmanager
+def exits_at_once(message: Callable[[str], str] | None) -> Iterator[None]:
+    """Inside the block, a SIGTERM / Ctrl-C that comes outside :func:`stops_deferred` (set-up, shutdown) ends the
+    process at once with ``error: message(why)`` and exit code 143 / 130. An exception raised wherever the signal
+    lands (inside a library's set-up, an import) can leave that library inconsistent; seen as a segfault or a
+    second error on the way out. ``None``: raise as outside any block (worker processes that only the unwinding
+    stops). Entry points only.
+
+    Example::
+
+        with exits_at_once(lambda why: f"{why} during set-up; start it again"):
+            trainer.run()
+    """
+    _AT_ONCE.append(message)
+    try:
+        yield
+    finally:
+        _AT_ONCE.pop()
 
 
 @contextlib.contextmanager
