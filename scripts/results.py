@@ -558,7 +558,7 @@ def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str
         "|---|---|---|---|---|---|---|---|",
     ]
     commands: list[str] = []
-    heur_rows: dict[str, tuple[int, str]] = {}
+    heur_rows: dict[tuple[str, str], tuple[int, str]] = {}
     heuristics: dict[str, str] = {}
     problems: list[str] = []
     for preset, preset_runs in runs.items():
@@ -609,9 +609,10 @@ def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str
                     per_seed_heur,
                 )
             )
-            if heur is not None and len(heur) > heur_rows.get(task, (0, ""))[0]:  # the one at the most N
-                label = f"heuristic (`{task}`){_world(done[0].eval)}"
-                heur_rows[task] = (len(heur), summary_row(label, [], [], [heur], delta, task))
+            seen = (task, str(done[0].eval.get("observation", "")))  # the heuristic acts on the observation
+            if heur is not None and len(heur) > heur_rows.get(seen, (0, ""))[0]:  # the one at the most N
+                label = f"heuristic (`{task}`, observation `{seen[1]}`){_world(done[0].eval)}"
+                heur_rows[seen] = (len(heur), summary_row(label, [], [], [heur], delta, task))
         else:
             block.append(_row([f"`{preset}`", "none", *["—"] * 6]))
     block += [row for _, row in heur_rows.values()]
