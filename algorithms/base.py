@@ -360,18 +360,22 @@ def learning_mask(batch: TensorDictBase, decided_only: bool = False) -> torch.Te
     return mask
 
 
-def mark_deaths(batch: TensorDictBase, keys: Sequence[NestedKey] = ((AGENTS, "done"), (AGENTS, "terminated"))) -> None:
+def mark_deaths(
+    batch: TensorDictBase, keys: Sequence[NestedKey] = ((AGENTS, "done"), (AGENTS, "terminated"))
+) -> torch.Tensor | None:
     """In place: each agent that dies in a step (alive, then dead in ``next``) gets ``next``'s ``keys`` set, the end
     of its episode (BenchMARL #177: an absorbing state, reward 0). The env cannot raise them itself: TorchRL resets
-    an env on any done flag. Nothing happens without :data:`ALIVE`. Example::
+    an env on any done flag. Returns the deaths ``[..., N, 1]``; nothing happens without :data:`ALIVE` (None).
+    Example::
 
-        frames = batch.select(*keys); mark_deaths(frames_with_alive)
+        frames = batch.select(*keys); died = mark_deaths(frames_with_alive)
     """
     if ALIVE not in batch.keys(True):
-        return
+        return None
     died = batch.get(ALIVE) & ~batch.get(("next", *ALIVE))
     for key in keys:
         batch.set(("next", *key), batch.get(("next", *key)) | died)
+    return died
 
 
 def replay_buffer_state(buffer: ReplayBuffer) -> dict[str, Any]:

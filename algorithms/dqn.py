@@ -202,13 +202,14 @@ class DQN(Algorithm):
         frames = batch.select(*self.transition_keys)  # a new tree: setting in it leaves the batch as it was
         frames.set(("next", AGENTS, "reward"), self.learning_reward(batch))
         learn = learning_mask(batch)
-        died = None
+        died = None  # [B, T, 1]: someone died in the step (open populations)
         if learn is not None:  # an open population: a death ends the agent's episode, a dead start is not learnt
             frames.set(ALIVE, batch.get(ALIVE))
             frames.set(("next", *ALIVE), batch.get(("next", *ALIVE)))
-            mark_deaths(frames)
+            died = mark_deaths(frames)
+            assert died is not None  # frames hold ALIVE
+            died = died.any(-2)
             frames.set(LEARN, learn)
-            died = (batch.get(ALIVE) & ~batch.get(("next", *ALIVE))).any(-2)  # [B, T, 1]: someone died in the step
             # off-tick steps (asynchronous clocks) stay: the env wrote the repeated action, the one taken
             frames = frames.exclude(ALIVE, ("next", *ALIVE))
         if self.multi_step is None:

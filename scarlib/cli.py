@@ -240,9 +240,11 @@ def _run(trainer: Any, job: _Job) -> float | None:
     from scarlib.train.collector_state import CollectorStateError
     from scarlib.train.trainer import CollectorError, NumericError, RunFinished
 
+    def line(why: str) -> str:
+        return f"{why} after iteration {trainer.iteration}; {trainer.kept()}; continue with resume={job.run_dir}"
+
     def stopped(why: str) -> str:
-        message = f"{why} after iteration {trainer.iteration}; {trainer.kept()}; continue with resume={job.run_dir}"
-        return f"job {job.num}: {message}; the sweep stops" if job.sweep else message
+        return f"job {job.num}: {line(why)}; the sweep stops" if job.sweep else line(why)
 
     # outside the training loop's stop points a signal ends the process at once, with no unwinding through library
     # code; not with collector workers or a Ray cluster of the run's own, which only the unwinding stops
@@ -251,11 +253,10 @@ def _run(trainer: Any, job: _Job) -> float | None:
             summary = trainer.run()
     except KeyboardInterrupt as err:  # Ctrl-C or SIGTERM: the run directory stays as the last checkpoint left it
         why, code = interruption(err)
-        message = f"{why} after iteration {trainer.iteration}; {trainer.kept()}; continue with resume={job.run_dir}"
         if job.sweep:
             print(f"error: {stopped(why)}", file=sys.stderr)
             raise
-        _fail(message, code)
+        _fail(line(why), code)
         return None
     except RunFinished as done:
         print(str(done), file=sys.stderr)

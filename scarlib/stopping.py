@@ -34,8 +34,12 @@ _DEFERRING = [0]  # open stops_deferred() blocks; outside them a signal acts at 
 _AT_ONCE: list[Callable[[str], str] | None] = []  # open exits_at_once() blocks: the line each ends with (None: unwind)
 
 
+def _stop(signum: int) -> KeyboardInterrupt:
+    return Terminated("terminated by SIGTERM") if signum == signal.SIGTERM else KeyboardInterrupt()
+
+
 def _stop_now(signum: int) -> None:
-    raise Terminated("terminated by SIGTERM") if signum == signal.SIGTERM else KeyboardInterrupt()
+    raise _stop(signum)
 
 
 def request_stop(signum: int, frame: Any) -> None:
@@ -52,7 +56,7 @@ def request_stop(signum: int, frame: Any) -> None:
 
 
 def _exit_now(signum: int, message: Callable[[str], str]) -> None:
-    why, code = interruption(Terminated("terminated by SIGTERM") if signum == signal.SIGTERM else KeyboardInterrupt())
+    why, code = interruption(_stop(signum))
     print(f"error: {message(why)}", file=sys.stderr, flush=True)
     for handler in logging.getLogger().handlers:
         handler.flush()

@@ -4,8 +4,12 @@
 # Each line of CASES is a set of scarlib-train overrides on top of experiment=tiny.
 set -euo pipefail
 rev=${1:?usage: scripts/same_metrics.sh REV [OUT]}
-out=${2:-outputs/same_metrics}
+out=$(realpath -m "${2:-outputs/same_metrics}")
 root=$(pwd)
+if [ -e "$out" ] && [ -n "$(ls -A "$out")" ]; then  # its case directories would be refused, their old files compared
+  echo "error: OUT=$out is not empty; choose another" >&2
+  exit 2
+fi
 mkdir -p "$out"
 tmp=$(mktemp -d)
 trap 'git -C "$root" worktree remove --force "$tmp/tree" >/dev/null 2>&1 || true; rm -rf "$tmp"' EXIT
@@ -28,7 +32,7 @@ while read -r args; do
   i=$((i + 1))
   # shellcheck disable=SC2086  # each case is a list of overrides
   (cd "$tmp" && PYTHONPATH="$tmp/site:$tmp/tree" scarlib-train experiment=tiny $args seed=3 progress=false \
-    threads=1 hydra.run.dir="$root/$out/case$i.before" > "$root/$out/case$i.before.log" 2>&1)
+    threads=1 hydra.run.dir="$out/case$i.before" > "$out/case$i.before.log" 2>&1)
   # shellcheck disable=SC2086
   scarlib-train experiment=tiny $args seed=3 progress=false threads=1 hydra.run.dir="$out/case$i.now" \
     > "$out/case$i.now.log" 2>&1

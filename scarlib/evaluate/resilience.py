@@ -21,12 +21,14 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+from scarlib.envs.task import Churn
 from scarlib.evaluate.rollout import EvalError
 
 #: rows before the perturbation averaged into its ``before`` level
@@ -44,16 +46,9 @@ OPTIONS: dict[str, Any] = {
 }
 
 
-#: the task's churn keys of a closed population: an evaluation world has only the churn its options ask for
-CLOSED: dict[str, Any] = {
-    "initial_alive_fraction": 1.0,
-    "fail_at_step": None,
-    "fail_fraction": 0.0,
-    "fail_rate": 0.0,
-    "join_rate": 0.0,
-    "join_at_step": None,
-    "join_count": 0,
-}
+#: the task's churn keys of a closed population (:class:`Churn`'s defaults): an evaluation world has only the churn
+#: its options ask for
+CLOSED: dict[str, Any] = dataclasses.asdict(Churn())
 
 
 def unperturbed(options: Mapping[str, Any]) -> dict[str, Any]:

@@ -70,7 +70,7 @@ def rollout(
         if reward is None:
             metrics["reward_mean"] = torch.full_like(metrics["nn_dist_mean"], float("nan"))
         else:
-            metrics["reward_mean"] = _alive_mean(reward[..., 0], env.state.alive)
+            metrics["reward_mean"] = env.task.alive_mean(env.state, reward[..., 0])  # as training's reward_mean
         for key, value in metrics.items():
             series.setdefault(key, []).append(value.detach().cpu())
         if recorder is not None:
@@ -197,15 +197,6 @@ class ConstantPolicy:
         return td
 
 
-def _alive_mean(values: torch.Tensor, alive: torch.Tensor | None) -> torch.Tensor:
-    """Per env ``[B]``: the mean of ``values [B, N]`` over the alive agents (all, in a closed population), as
-    training's ``reward_mean`` (a dead agent's absorbing 0 left out)."""
-    if alive is None:
-        return values.mean(-1)
-    w = alive.to(values.dtype)
-    return (values * w).sum(-1) / w.sum(-1).clamp_min(1.0)
-
-
 @torch.no_grad()
 def frozen_rollout(env, steps: int) -> dict[str, torch.Tensor]:
     """The spawn layout unchanged for ``steps`` steps: metrics (and rewards) of a world that never moves."""
@@ -213,7 +204,7 @@ def frozen_rollout(env, steps: int) -> dict[str, torch.Tensor]:
     metrics = env.world_metrics()
     rewards = sum(env.task.alive_rewards(env.state, env.task.rewards(env.state, env.topology)).values())
     out = {k: v.detach().cpu()[None].expand(steps + 1, -1).clone() for k, v in metrics.items()}
-    reward = _alive_mean(rewards, env.state.alive).detach().cpu()[None].expand(steps + 1, -1).clone()
+    reward = env.task.alive_mean(env.state, rewards).detach().cpu()[None].expand(steps + 1, -1).clone()
     reward[0] = float("nan")
     out["reward_mean"] = reward
     return out
