@@ -25,7 +25,7 @@ from torch import nn
 from torchrl.data import ReplayBuffer, TensorSpec
 from torchrl.modules import MultiAgentMLP
 
-from scarlib.algorithms.comm import NEIGHBOUR_VECTORS, NEIGHBOURS, CommNet
+from scarlib.algorithms.comm import MEMORY, MEMORY_UPDATE, NEIGHBOUR_VECTORS, NEIGHBOURS, CommNet
 from scarlib.stopping import stop_point
 
 AGENTS = "agents"
@@ -119,8 +119,9 @@ def model_name(model: Mapping[str, Any]) -> str:
 
 
 def graph_keys(model: Mapping[str, Any]) -> list[NestedKey]:
-    """The neighbour-graph keys (under ``agents``) that ``model``'s network reads besides the observation, so
-    that what an algorithm stores for learning keeps them: none for ``mlp``.
+    """The keys (under ``agents``) that ``model``'s network reads besides the observation (the neighbour graph,
+    and the carried state of ``model.memory``), so that what an algorithm stores for learning keeps them: none
+    for ``mlp``.
 
     Example::
 
@@ -128,7 +129,14 @@ def graph_keys(model: Mapping[str, Any]) -> list[NestedKey]:
     """
     if model_name(model) != "comm":
         return []
+    if int(model.get("memory", 0) or 0):
+        return [NEIGHBOURS, NEIGHBOUR_VECTORS, MEMORY]  # CommNet.in_keys: positional, the vectors' place kept
     return [NEIGHBOURS, NEIGHBOUR_VECTORS] if model["relative"] else [NEIGHBOURS]
+
+
+def written_keys(model: Mapping[str, Any]) -> list[NestedKey]:
+    """The keys ``model``'s policy network writes after its output: the memory update (``model.memory`` > 0)."""
+    return [MEMORY_UPDATE] if model_name(model) == "comm" and int(model.get("memory", 0) or 0) else []
 
 
 def message_budget(model: Mapping[str, Any]) -> dict[str, float]:
@@ -145,11 +153,13 @@ def make_network(
     model: Mapping[str, Any],
     share_params: bool,
     centralized: bool = False,
+    emits_memory: bool = True,
 ) -> tuple[nn.Module, list[NestedKey]]:
     """The network ``model`` names and the tensordict keys its ``forward`` reads, in order.
 
     ``mlp``: :func:`make_mlp`, reading the observation; ``comm``: a :class:`~scarlib.algorithms.comm.CommNet`
-    (shared, or one parameter set per agent), reading the observation and the neighbour graph. A ``centralized``
+    (shared, or one parameter set per agent), reading the observation and the neighbour graph (with
+    ``model.memory``, also the carried state, and writing its update unless ``emits_memory`` is off). A ``centralized``
     network (MAPPO's critic) is always an MLP over all agents' observations.
 
     Example::
@@ -169,6 +179,8 @@ def make_network(
         relative=bool(model["relative"]),
         activation=choose("model.activation", model["activation"], ACTIVATIONS),
         n_agents=None if share_params else env.n_agents,
+        memory=int(model.get("memory", 0) or 0),
+        emits_memory=emits_memory,
     )
     return net, [OBS, *graph_keys(model)]
 

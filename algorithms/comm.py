@@ -11,6 +11,20 @@ Every agent (device) runs the same few steps, vectorised over all agents of all 
         h = update(h, a)
     output = head(h)                                  # Q-values, logits or a value
 
+With ``memory`` > 0 the program also keeps a learned ``rep``: a state ``s`` of ``memory`` floats per device,
+carried by the environment from one env step to the next (``("agents", "memory")``, zeros at a reset or when a
+device joins)::
+
+    h = encoder(observation, s)                       # what I see and what I remembered
+    ... the rounds, as above ...
+    s' = (1 - z) * s + z * tanh(remember(h))          # z = sigmoid(gate(h, s)): a gated update of the rep
+    output = head(h, s')                              # so the update is trained by this step's loss
+
+The policy writes ``s'`` under ``("agents", "memory_update")`` and the env hands it back as the next step's
+``("agents", "memory")``, so what one device heard keeps travelling ``rounds`` hops per step, step after step,
+like a hand-written gradient's ``rep``. Learners store ``s`` with each frame (and the next frame's), as they store
+the neighbour graph, and train on it as data (a stored-state recurrence, no backpropagation through time).
+
 ``nbr`` here is :func:`exchange`: a gather of the senders' values by the neighbour indices of each frame
 (``("agents", "neighbours")``, long ``[*B, N, K]``, −1 for an empty slot, which the environment writes at every
 reset and step), so each frame is a whole swarm with its own graph and nothing crosses frames. A round costs
@@ -42,12 +56,14 @@ import torch
 from torch import Tensor, nn
 
 from scarlib.aggregate import NbrField, max_hood, mean_hood, sum_hood
-from scarlib.envs.swarm_env import NEIGHBOUR_VECTORS, NEIGHBOURS
+from scarlib.envs.swarm_env import MEMORY, MEMORY_UPDATE, NEIGHBOUR_VECTORS, NEIGHBOURS
 
 __all__ = [
     "AGGREGATES",
     "AgentLinear",
     "CommNet",
+    "MEMORY",
+    "MEMORY_UPDATE",
     "NEIGHBOURS",
     "NEIGHBOUR_VECTORS",
     "Then",
@@ -151,10 +167,14 @@ class CommNet(nn.Module):
     ``hidden``: the encoder's layer widths (the last is the hidden state H); ``message_dim``: M, the floats a
     device sends per round; ``rounds``: exchanges per env step; ``aggregate``: :data:`AGGREGATES`;
     ``relative``: each received message is combined with the vector to its sender (``forward``'s
-    ``neighbour_vectors``); ``n_agents``: one parameter set per agent (``None``: shared).
+    ``neighbour_vectors``); ``n_agents``: one parameter set per agent (``None``: shared); ``memory``: floats of
+    the learned ``rep`` each device keeps between env steps (0: none); ``emits_memory``: return the updated
+    state too (a PPO critic reads the actor's state but does not hand one on).
 
-    ``forward(observation [*B, N, obs], neighbours long [*B, N, K], neighbour_vectors [*B, N, K, 2])`` gives
-    ``[*B, N, n_outputs]``; the leading dimensions are flattened into frames, and each frame is one swarm.
+    ``forward(observation [*B, N, obs], neighbours long [*B, N, K], neighbour_vectors [*B, N, K, 2] (read when
+    relative), memory [*B, N, memory] (when memory > 0))`` gives ``[*B, N, n_outputs]`` (with memory and
+    ``emits_memory``: that and the updated state); the leading dimensions are flattened into frames, and each
+    frame is one swarm.
 
     Example:
         >>> net = CommNet(obs_size=4, n_outputs=3, hidden=[8], message_dim=5, rounds=2, aggregate="max")
@@ -176,16 +196,21 @@ class CommNet(nn.Module):
         relative: bool = True,
         activation: type[nn.Module] = nn.ReLU,
         n_agents: int | None = None,
+        memory: int = 0,
+        emits_memory: bool = True,
     ) -> None:
         super().__init__()
         if aggregate not in AGGREGATES:
             raise ValueError(f"model.aggregate={aggregate!r} is not valid; allowed values: {list(AGGREGATES)}")
-        if not hidden or rounds < 1 or message_dim < 1:
-            raise ValueError("model.hidden needs a layer, model.rounds and model.message_dim must be >= 1")
+        if not hidden or rounds < 1 or message_dim < 1 or memory < 0:
+            raise ValueError(
+                "model.hidden needs a layer, model.rounds and model.message_dim must be >= 1, model.memory >= 0"
+            )
         self.n_agents = n_agents
         self.rounds, self.message_dim, self.how, self.relative = int(rounds), int(message_dim), aggregate, relative
         self.act = activation()
-        widths = [obs_size, *hidden]
+        self.memory_size, self.emits_memory = int(memory), bool(emits_memory)
+        widths = [obs_size + self.memory_size, *hidden]
         self.encoder = nn.ModuleList(AgentLinear(a, b, n_agents) for a, b in zip(widths[:-1], widths[1:], strict=True))
         h, m = widths[-1], self.message_dim
         self.message = nn.ModuleList(AgentLinear(h, m, n_agents) for _ in range(self.rounds))
@@ -193,7 +218,10 @@ class CommNet(nn.Module):
         scored = self.rounds if aggregate == "attention" else 0
         self.query = nn.ModuleList(AgentLinear(h, m, n_agents) for _ in range(scored))
         self.update = nn.ModuleList(AgentLinear(h + m, h, n_agents) for _ in range(self.rounds))
-        self.head = AgentLinear(h, n_outputs, n_agents)
+        s = self.memory_size
+        self.remember = nn.ModuleList(AgentLinear(h, s, n_agents) for _ in range(1 if s else 0))
+        self.gate = nn.ModuleList(AgentLinear(h + s, s, n_agents) for _ in range(1 if s else 0))
+        self.head = AgentLinear(h + s, n_outputs, n_agents)
 
     @property
     def message_bytes_per_agent_step(self) -> int:
@@ -204,9 +232,22 @@ class CommNet(nn.Module):
     def in_keys(self) -> list[tuple[str, str]]:
         """The tensordict keys ``forward`` reads, in its order."""
         keys = [("agents", "observation"), NEIGHBOURS]
+        if self.memory_size:  # positional: the vectors' place is kept (unused unless relative)
+            return [*keys, NEIGHBOUR_VECTORS, MEMORY]
         return [*keys, NEIGHBOUR_VECTORS] if self.relative else keys
 
-    def forward(self, observation: Tensor, neighbours: Tensor, neighbour_vectors: Tensor | None = None) -> Tensor:
+    @property
+    def out_keys(self) -> list[tuple[str, str]]:
+        """The tensordict keys ``forward`` writes after its output: the updated memory, if it hands one on."""
+        return [MEMORY_UPDATE] if self.memory_size and self.emits_memory else []
+
+    def forward(
+        self,
+        observation: Tensor,
+        neighbours: Tensor,
+        neighbour_vectors: Tensor | None = None,
+        memory: Tensor | None = None,
+    ) -> Tensor | tuple[Tensor, Tensor]:
         *batch, n, _ = observation.shape
         k = neighbours.shape[-1]
         h = observation.reshape(-1, n, observation.shape[-1])
@@ -216,6 +257,13 @@ class CommNet(nn.Module):
             if neighbour_vectors is None:
                 raise ValueError("model.relative=true: the network needs the neighbour vectors")
             vectors = neighbour_vectors.reshape(-1, n, k, 2).to(h.dtype)
+        state = None
+        if self.memory_size:
+            if memory is None:
+                raise ValueError(f"model.memory={self.memory_size}: the network needs the carried state {MEMORY}")
+            state = memory.reshape(-1, n, self.memory_size).to(h.dtype)
+        if state is not None:
+            h = torch.cat([h, state], dim=-1)
         for layer in self.encoder:
             h = self.act(layer(h))
         for r in range(self.rounds):
@@ -229,8 +277,13 @@ class CommNet(nn.Module):
                 scores = (received.values * query.unsqueeze(-2)).sum(-1) / math.sqrt(self.message_dim)
             folded = aggregate(received, self.how, scores)
             h = self.act(self.update[r](torch.cat([h, folded], dim=-1)))
-        out = self.head(h)
-        return out.reshape(*batch, n, out.shape[-1])
+        if state is None:
+            out = self.head(h)
+            return out.reshape(*batch, n, out.shape[-1])
+        z = torch.sigmoid(self.gate[0](torch.cat([h, state], dim=-1)))
+        state = (1 - z) * state + z * torch.tanh(self.remember[0](h))
+        out = self.head(torch.cat([h, state], dim=-1)).reshape(*batch, n, -1)
+        return (out, state.reshape(*batch, n, -1)) if self.emits_memory else out
 
 
 class Then(nn.Module):
@@ -245,5 +298,8 @@ class Then(nn.Module):
         super().__init__()
         self.first, self.second = first, second
 
-    def forward(self, *inputs: Tensor) -> Tensor:
-        return self.second(self.first(*inputs))
+    def forward(self, *inputs: Tensor) -> Tensor | tuple[Tensor, ...]:
+        out = self.first(*inputs)
+        if isinstance(out, tuple):  # a network that also hands on a state: the head reads the output only
+            return (self.second(out[0]), *out[1:])
+        return self.second(out)

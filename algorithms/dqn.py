@@ -30,6 +30,7 @@ from scarlib.algorithms.base import (
     mark_deaths,
     message_budget,
     replay_buffer_state,
+    written_keys,
 )
 from scarlib.algorithms.comm import Then
 from scarlib.algorithms.layers import DuelingHead
@@ -154,7 +155,7 @@ class DQN(Algorithm):
         body: nn.Module = net
         if self.dueling:
             body = nn.Sequential(net, DuelingHead()) if in_keys == [OBS] else Then(net, DuelingHead())
-        q = TensorDictModule(body, in_keys=in_keys, out_keys=[ACTION_VALUE])
+        q = TensorDictModule(body, in_keys=in_keys, out_keys=[ACTION_VALUE, *written_keys(self.model)])
         greedy = QValueModule(
             action_value_key=ACTION_VALUE,
             out_keys=[ACTION, ACTION_VALUE, CHOSEN_VALUE],

@@ -30,6 +30,7 @@ from scarlib.algorithms.base import (
     make_network,
     mark_deaths,
     message_budget,
+    written_keys,
 )
 
 LOGITS = (AGENTS, "logits")
@@ -93,6 +94,7 @@ class PPO(Algorithm):
             self.model,
             share_params=self.mode["share_params"],
             centralized=self.critic_kind == "centralized",
+            emits_memory=False,  # the critic reads the actor's carried state; only the actor hands one on
         )
         self.critic = TensorDictModule(critic_net.to(self.device), in_keys=critic_keys, out_keys=[VALUE])
         self.loss = ClipPPOLoss(
@@ -132,7 +134,7 @@ class PPO(Algorithm):
     def _make_actor(self, env: EnvInfo) -> ProbabilisticActor:
         net, in_keys = make_network(env, env.n_actions, self.model, share_params=self.mode["share_params"])
         return ProbabilisticActor(
-            TensorDictModule(net.to(self.device), in_keys=in_keys, out_keys=[LOGITS]),
+            TensorDictModule(net.to(self.device), in_keys=in_keys, out_keys=[LOGITS, *written_keys(self.model)]),
             in_keys={"logits": LOGITS},
             out_keys=[ACTION],
             distribution_class=Categorical,

@@ -13,3 +13,4 @@ message_dim: 16           # floats per message: each agent sends rounds x messag
 rounds: 1
 aggregate: mean           # mean | max | attention (softmax of learned scores over the neighbourhood)
 relative: true            # each received message is combined with the vector to its sender
+memory: 0                 # floats of learned state each agent carries to its next step (a learned rep); 0: none

@@ -71,15 +71,22 @@ def build_env(
     num_envs: int,
     seed: int,
     device: str = "cpu",
+    memory: int = 0,
     **task_overrides: Any,
 ):
-    """A :class:`~scarlib.envs.SwarmEnv` from the task and observation config nodes."""
+    """A :class:`~scarlib.envs.SwarmEnv` from the task and observation config nodes; ``memory``: the floats of
+    learned state per agent the env carries for the policy (:func:`memory_size` of the model config)."""
     from scarlib.envs.swarm_env import SwarmEnv
 
     task = build_task(task_cfg, **task_overrides)
     import_target(observation_cfg, "observation")
     observation = _instantiate(observation_cfg)
-    return SwarmEnv(task, observation, num_envs=num_envs, seed=seed, device=device)
+    return SwarmEnv(task, observation, num_envs=num_envs, seed=seed, device=device, memory=memory)
+
+
+def memory_size(model_cfg: Any) -> int:
+    """``model.memory`` of a model that keeps a learned state between env steps (``model=comm``), else 0."""
+    return int(model_cfg.get("memory", 0) or 0) if model_cfg is not None else 0
 
 
 def build_algorithm(cfg: DictConfig, env):

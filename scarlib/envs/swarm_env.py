@@ -34,12 +34,12 @@ ALIVE = (AGENTS, "alive")
 #: the rounds that made this observation, so the action taken from it is the agent's own; where False the env
 #: repeats the agent's previous action and writes that repeated action into the step's ``("agents", "action")``.
 DECIDES = (AGENTS, "decides")
-
-# TensorDict's unchecked constructor (a private API of tensordict, used by TorchRL itself); the checked one
-# otherwise. The leaves passed are already of the right shape and device.
-_new_td = getattr(TensorDict, "_new_unsafe", None) or (
-    lambda source, batch_size, device: TensorDict(source, batch_size=batch_size, device=device)
-)
+#: Float ``[B, N, memory]``, only with ``memory`` > 0 (``model.memory``): the learned state each agent carried into
+#: this step (zeros at a reset, for a device that just joined, and for a dead one). The policy writes its update
+#: under :data:`MEMORY_UPDATE`, and the env hands that back as the next step's :data:`MEMORY`; an agent that does
+#: not decide this step (asynchronous clocks) keeps its state.
+MEMORY = (AGENTS, "memory")
+MEMORY_UPDATE = (AGENTS, "memory_update")
 
 
 class SwarmEnv(EnvBase):
@@ -60,15 +60,19 @@ class SwarmEnv(EnvBase):
         num_envs: int = 1,
         seed: int = 0,
         device: str | torch.device = "cpu",
+        memory: int = 0,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1 (got {num_envs})")
+        if memory < 0:
+            raise ValueError(f"model.memory must be >= 0 (got {memory})")
         observation.check_task(task.name, task.sensors_provided)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.task = task
         self.observation = observation
         self.num_envs = num_envs
         self.n_agents = task.n_agents
+        self.memory = int(memory)  # floats of learned state per agent the env carries between steps (MEMORY)
         self.generator = torch.Generator()
         #: the lossy channel's draws and the clocks' come from the env's generator (reproducible with the seed)
         channel = (
@@ -128,6 +132,8 @@ class SwarmEnv(EnvBase):
             self.observation_spec[ALIVE] = flag((b, n, 1))
         if self.asynchronous:
             self.observation_spec[DECIDES] = flag((b, n, 1))
+        if self.memory:
+            self.observation_spec[MEMORY] = Unbounded((b, n, self.memory), device=self.device)
         self.action_spec = Composite(
             {AGENTS: Composite(action=Categorical(self.task.n_actions, shape=agent_shape), shape=agent_shape)},
             shape=(b,),
@@ -251,6 +257,10 @@ class SwarmEnv(EnvBase):
             self.engine.reset(mask)
             started = started & mask[:, None]
         agents: dict = self._observe(started if self.asynchronous else None)
+        if self.memory:
+            carried = None if tensordict is None or mask is None else tensordict.get(MEMORY, None)
+            zeros = torch.zeros(self.num_envs, self.n_agents, self.memory, device=self.device)
+            agents["memory"] = zeros if carried is None else torch.where(started[..., None], zeros, carried)
         assert self.topology is not None  # set by _observe
         # the components of the state reset to, c(s0): what a potential-based shaping reads for the first step
         components = self.task.alive_rewards(self.state, self.task.rewards(self.state, self.topology))
@@ -275,7 +285,10 @@ class SwarmEnv(EnvBase):
             self.state = self.task.apply_churn(self.state, self.generator)
             assert before is not None and self.state.alive is not None
             joined = self.state.alive & ~before
+        decided = self._decides
         observed = self._observe(joined)
+        if self.memory:
+            observed["memory"] = self._carry(tensordict, decided, joined)
         assert self.topology is not None  # set by _observe
         components = self.task.alive_rewards(self.state, self.task.rewards(self.state, self.topology))
         reward = cast(torch.Tensor, sum(components.values()))  # one tensor per component, at least one
@@ -288,14 +301,29 @@ class SwarmEnv(EnvBase):
         }
         return self._pack(agents, flags)
 
+    def _carry(
+        self, tensordict: TensorDictBase, decided: torch.Tensor | None, joined: torch.Tensor | None
+    ) -> torch.Tensor:
+        """The next step's :data:`MEMORY`: the policy's :data:`MEMORY_UPDATE` (zeros if it wrote none: a scripted
+        or random policy), the old state where an agent did not decide, zeros for the dead and the joined."""
+        new = tensordict.get(MEMORY_UPDATE, None)
+        old = tensordict.get(MEMORY, None)
+        state = torch.zeros(self.num_envs, self.n_agents, self.memory, device=self.device) if new is None else new
+        if decided is not None and old is not None:
+            state = torch.where(decided[..., None], state, old)
+        if self.state is not None and self.state.alive is not None:
+            keep = self.state.alive if joined is None else self.state.alive & ~joined
+            state = torch.where(keep[..., None], state, 0.0)
+        return state.detach()
+
     def _pack(self, agents: dict, root: dict) -> TensorDict:
         """The step/reset TensorDict from plain tensors (already on the env's device, of the specs' shapes),
-        built level by level without re-validating every leaf (the hot path of every env step)."""
+        built level by level."""
         agent_shape = torch.Size((self.num_envs, self.n_agents))
         agents = dict(agents)
-        agents["info"] = _new_td(agents["info"], agent_shape, self.device)
-        root = {AGENTS: _new_td(agents, agent_shape, self.device), **root}
-        return _new_td(root, self.batch_size, self.device)
+        agents["info"] = TensorDict(agents["info"], agent_shape, self.device)
+        root = {AGENTS: TensorDict(agents, agent_shape, self.device), **root}
+        return TensorDict(root, self.batch_size, self.device)
 
     def _set_seed(self, seed: int | None) -> None:
         self.generator.manual_seed(int(seed) if seed is not None else 0)

@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from scarlib.config.build import build_env
+from scarlib.config.build import build_env, memory_size
 from scarlib.evaluate.args import check_n_agents, eval_command, load_run, validate_args
 from scarlib.evaluate.output import EvalCommitError, commit, json_float, listify, mean_std_series, write
 from scarlib.evaluate.resilience import (
@@ -266,6 +266,7 @@ def _evaluate(
                 seeds,
                 seed=env_seed,
                 device=options["device"],
+                memory=memory_size(cfg.model),
                 n_agents=n,
                 **{**overrides, **churn},
             )

@@ -37,6 +37,10 @@ says ``rounds``, ``message_dim`` and ``message_bytes_per_agent_step``. An agent 
 every agent that hears it (within ``rounds`` hops), gets :data:`INVALID_ACTION`; the others act as if its
 observation were zeros. ``policy_weights.pt`` then holds the network's state dict (``net.*``).
 
+With ``model.memory`` > 0 (a learned ``rep``) the step also takes each agent's carried state ``memory [B, N, S]``
+float32 and returns ``(actions, memory')``: a deployment keeps ``memory'`` per device and passes it in at the next
+step (zeros at the start and for a device that joins), as ``SwarmEnv`` does; ``policy.json`` says ``memory`` (S).
+
 Example::
 
     from scarlib.runs.export import export_policy
@@ -224,20 +228,40 @@ class GreedyCommPolicy(nn.Module):
         n = getattr(self.net, "n_agents", None)
         return None if n is None else int(n)
 
-    def forward(self, observation: torch.Tensor, neighbours: torch.Tensor, neighbour_vectors: torch.Tensor):
+    @property
+    def memory_size(self) -> int:
+        """Floats of carried state per agent (``model.memory``; 0: the step takes and returns none)."""
+        return int(getattr(self.net, "memory_size", 0))
+
+    def forward(
+        self,
+        observation: torch.Tensor,
+        neighbours: torch.Tensor,
+        neighbour_vectors: torch.Tensor,
+        memory: torch.Tensor | None = None,
+    ):
         from scarlib.algorithms.comm import exchange
 
+        net = cast(Any, self.net)
         finite = torch.isfinite(observation).all(dim=-1)
-        if bool(getattr(self.net, "relative", False)):
+        if bool(net.relative):
             finite = finite & torch.isfinite(neighbour_vectors).all(dim=-1).all(dim=-1)
-        obs = torch.where(finite.unsqueeze(-1), observation, torch.zeros_like(observation))
-        vectors = torch.where(torch.isfinite(neighbour_vectors), neighbour_vectors, torch.zeros_like(neighbour_vectors))
+        vectors = torch.where(torch.isfinite(neighbour_vectors), neighbour_vectors, 0.0)
+        inputs = [torch.where(finite.unsqueeze(-1), observation, torch.zeros_like(observation)), neighbours, vectors]
+        if self.memory_size:
+            if memory is None:
+                raise ValueError(f"this policy carries memory [B, N, {self.memory_size}]: pass it (zeros at the start)")
+            finite = finite & torch.isfinite(memory).all(dim=-1)
+            inputs.append(torch.where(torch.isfinite(memory), memory, 0.0))
         bad = ~finite
-        for _ in range(int(cast(Any, self.net).rounds)):  # a non-finite input reaches its hearers, round by round
-            heard = exchange(bad.unsqueeze(-1).to(obs.dtype), neighbours).values.squeeze(-1) > 0
+        for _ in range(int(net.rounds)):  # a non-finite input reaches its hearers, round by round
+            heard = exchange(bad.unsqueeze(-1).to(observation.dtype), neighbours).values.squeeze(-1) > 0
             bad = bad | heard.any(dim=-1)
-        actions = _greedy(self.net(obs, neighbours, vectors), self.greedy)
-        return actions.masked_fill(bad, INVALID_ACTION)
+        out = self.net(*inputs)
+        if self.memory_size:
+            actions, state = _greedy(out[0], self.greedy), out[1]
+            return actions.masked_fill(bad, INVALID_ACTION), state
+        return _greedy(out, self.greedy).masked_fill(bad, INVALID_ACTION)
 
 
 def check_graph(neighbours: Any, neighbour_vectors: Any, observation: torch.Tensor) -> None:
@@ -282,14 +306,25 @@ class LoadedPolicy:
         observation: torch.Tensor,
         neighbours: torch.Tensor | None = None,
         neighbour_vectors: torch.Tensor | None = None,
-    ) -> torch.Tensor:
+        memory: torch.Tensor | None = None,
+    ) -> Any:
         """Action indices ``[B, N]`` int64 of a finite float32 ``observation [B, N, obs_size]`` (and, for a policy
-        that communicates, its ``neighbours`` and ``neighbour_vectors``: :func:`check_graph`)."""
+        that communicates, its ``neighbours`` and ``neighbour_vectors``: :func:`check_graph`; for one that carries
+        memory, also ``memory [B, N, S]``, and then ``(actions, memory')``)."""
         observation = check_observation(observation, self.obs_size, self.n_agents)
         if not self.communicates:
             return self._module(observation)
         check_graph(neighbours, neighbour_vectors, observation)
-        return self._module(observation, neighbours, neighbour_vectors)
+        size = int(self.meta.get("memory", 0))
+        if not size:
+            return self._module(observation, neighbours, neighbour_vectors)
+        shape = [*observation.shape[:2], size]
+        if not isinstance(memory, torch.Tensor) or list(memory.shape) != shape or memory.dtype != torch.float32:
+            got = list(memory.shape) if isinstance(memory, torch.Tensor) else type(memory).__name__
+            raise ValueError(f"memory must be {shape} float32 (zeros at the start), got {got}")
+        if not bool(torch.isfinite(memory).all()):
+            raise ValueError("memory is not finite; pass back the memory the previous step returned")
+        return self._module(observation, neighbours, neighbour_vectors, memory)
 
 
 def load_policy(path: str | Path) -> LoadedPolicy:
@@ -387,7 +422,7 @@ def _comm_policy_network(
     meta = {
         "format": FORMAT_VERSION,
         "model": "comm",
-        "obs_size": int(comm.encoder[0].weight.shape[-1]),
+        "obs_size": int(comm.encoder[0].weight.shape[-1]) - module.memory_size,  # the encoder reads both
         "n_actions": n_out - (head == "dueling_argmax"),
         "hidden": [int(layer.weight.shape[-2]) for layer in comm.encoder],
         "activation": str(model.get("activation", "relu")),
@@ -395,12 +430,13 @@ def _comm_policy_network(
         "rounds": comm.rounds,
         "aggregate": comm.how,
         "relative": bool(comm.relative),
+        "memory": module.memory_size,
         "message_bytes_per_agent_step": comm.message_bytes_per_agent_step,
         "greedy": head,
         "mode": str(mode.get("name", "ctde" if module.n_agents is None else "dtde")),
         "share_params": module.n_agents is None,
         "n_agents": int(n_agents),
-        "inputs": ["observation", "neighbours", "neighbour_vectors"],
+        "inputs": ["observation", "neighbours", "neighbour_vectors", *(["memory"] if module.memory_size else [])],
         "input": "observation [B, N, obs_size] float32, neighbours [B, N, K] int64 (-1: empty slot), "
         "neighbour_vectors [B, N, K, 2] float32",
         "output": f"action indices [B, N] int64 ({INVALID_ACTION} for an agent whose inputs, or whose neighbours' "
@@ -434,7 +470,8 @@ def _reference_actions(
     b, n, _ = obs.shape
     device = _policy_device(policy)
     agents = {"observation": obs.to(device)}
-    agents.update({k: v.to(device) for k, v in zip(("neighbours", "neighbour_vectors"), graph, strict=False)})
+    names = ("neighbours", "neighbour_vectors", "memory")
+    agents.update({k: v.to(device) for k, v in zip(names, graph, strict=False)})
     td = TensorDict({"agents": TensorDict(agents, batch_size=[b, n])}, batch_size=[b])
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         return policy(td).get(("agents", "action")).cpu()
@@ -449,6 +486,8 @@ def _export(module: GreedyPolicy | GreedyCommPolicy, example: Sequence[torch.Ten
     if isinstance(module, GreedyCommPolicy):
         slots = {**dims, 2: torch.export.Dim("slots", min=1)}
         shapes.update(neighbours=slots, neighbour_vectors=slots)
+        if module.memory_size:
+            shapes["memory"] = dims
     with torch.no_grad():
         return torch.export.export(module, tuple(example), dynamic_shapes=shapes, strict=False)
 
@@ -474,19 +513,26 @@ def export_policy(algorithm: Any, n_agents: int, path: str | Path) -> Path:
     module, meta = policy_network(algorithm, n_agents)
     gen = torch.Generator().manual_seed(0)
     communicates = isinstance(module, GreedyCommPolicy)
-    example = [torch.randn(2, n_agents, meta["obs_size"], generator=gen)]
-    if communicates:
-        example += _example_graph(2, n_agents, EXAMPLE_SLOTS, gen)
-    program = _export(module, example)
-    probe = [torch.randn(3, n_agents, meta["obs_size"], generator=gen) * 3.0]
-    if communicates:
-        probe += _example_graph(3, n_agents, EXAMPLE_SLOTS, gen)
+    memory = int(meta.get("memory", 0))
+
+    def inputs(b: int) -> list[torch.Tensor]:
+        out = [torch.randn(b, n_agents, meta["obs_size"], generator=gen) * (3.0 if b == 3 else 1.0)]
+        if communicates:
+            out += _example_graph(b, n_agents, EXAMPLE_SLOTS, gen)
+        if memory:
+            out.append(torch.rand(b, n_agents, memory, generator=gen) * 2 - 1)
+        return out
+
+    program = _export(module, inputs(2))
+    probe = inputs(3)
     device = _policy_device(algorithm.policy_for(n_agents))
     expected = _reference_actions(algorithm, n_agents, probe[0], probe[1:])
+    actions = (lambda out: out[0]) if memory else (lambda out: out)  # noqa: E731 (the memory is checked below)
     with torch.no_grad():  # the plain module on the policy's own device, the program (CPU) against it on the CPU
-        same_device = copy.deepcopy(module).to(device)(*(p.to(device) for p in probe)).cpu()
+        same_device = actions(copy.deepcopy(module).to(device)(*(p.to(device) for p in probe))).cpu()
         got_module, got_program = module(*probe), program.module()(*probe)
-    if not (torch.equal(same_device, expected) and torch.equal(got_program, got_module)):
+    same = torch.equal(got_program[0], got_module[0]) and torch.equal(got_program[1], got_module[1])
+    if not (torch.equal(same_device, expected) and (same if memory else torch.equal(got_program, got_module))):
         raise RuntimeError("the exported policy does not reproduce the algorithm's greedy actions; nothing written")
 
     directory.mkdir(parents=True, exist_ok=True)

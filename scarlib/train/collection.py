@@ -30,7 +30,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase, ExplorationType
 
-from scarlib.config.build import build_env
+from scarlib.config.build import build_env, memory_size
 from scarlib.train.loopback_ray import LOOPBACK_DIR_ENV, LoopbackRayCluster
 
 
@@ -41,11 +41,11 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def worker_env(task_cfg: Any, observation_cfg: Any, num_envs: int, seed: int, device: str) -> EnvBase:
+def worker_env(task_cfg: Any, observation_cfg: Any, num_envs: int, seed: int, device: str, memory: int = 0) -> EnvBase:
     """A collector worker's environments, built in the worker process, whose random generators (the policy's
     exploration draws from them) are seeded here: collection is reproducible run to run."""
     seed_everything(seed)
-    return build_env(task_cfg, observation_cfg, num_envs, seed=seed, device=device)
+    return build_env(task_cfg, observation_cfg, num_envs, seed=seed, device=device, memory=memory)
 
 
 class RayCollection:
@@ -125,7 +125,13 @@ def build_collector(
         return Collector(env, policy, auto_register_policy_transforms=False, **common)
     makers = [
         functools.partial(
-            worker_env, cfg.task, cfg.observation, t.num_envs // workers, int(cfg.seed) * 1000 + w, cfg.device
+            worker_env,
+            cfg.task,
+            cfg.observation,
+            t.num_envs // workers,
+            int(cfg.seed) * 1000 + w,
+            cfg.device,
+            memory_size(cfg.model),
         )
         for w in range(workers)
     ]

@@ -19,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.collectors import Collector, MultiSyncCollector
 
 from scarlib.algorithms.base import NumericError
-from scarlib.config.build import build_algorithm, build_env, validate_config
+from scarlib.config.build import build_algorithm, build_env, memory_size, validate_config
 from scarlib.evaluate.rollout import final_metrics, recorded, rollout
 from scarlib.logging.sinks import log_recording, make_sinks
 from scarlib.runs.checkpoint import (
@@ -99,7 +99,8 @@ class Trainer:
         self.command = command
         seed_everything(cfg.seed)
         t = cfg.trainer
-        self.env = build_env(cfg.task, cfg.observation, t.num_envs, seed=cfg.seed, device=cfg.device)
+        memory = memory_size(cfg.model)
+        self.env = build_env(cfg.task, cfg.observation, t.num_envs, seed=cfg.seed, device=cfg.device, memory=memory)
         self.algorithm = build_algorithm(cfg, self.env)
         self.eval_env = build_env(
             cfg.task,
@@ -107,6 +108,7 @@ class Trainer:
             t.eval_envs,
             seed=t.eval_seed,
             device=cfg.device,
+            memory=memory,
             **self.env.task.evaluation_overrides(),
         )
         self.eval_steps = t.eval_steps or self.env.task.episode_length

@@ -11,11 +11,13 @@ import torch
 from _cli import TINY_NO_RECORDING, run_cli, tiny_config
 from torch.nn import functional as F  # noqa: N812
 from torchrl.collectors import Collector
+from torchrl.envs import ExplorationType, set_exploration_type
+from torchrl.envs.utils import step_mdp
 
 from scarlib.algorithms.base import message_budget
 from scarlib.algorithms.comm import AgentLinear, CommNet, exchange
 from scarlib.config.build import build_algorithm, build_env, validate_config
-from scarlib.envs.swarm_env import NEIGHBOUR_VECTORS, NEIGHBOURS
+from scarlib.envs.swarm_env import MEMORY, MEMORY_UPDATE, NEIGHBOUR_VECTORS, NEIGHBOURS
 from scarlib.runs.export import _reference_actions, export_policy, load_policy
 
 AGGREGATES = ("mean", "max", "attention")
@@ -54,8 +56,9 @@ def _linear(layer: AgentLinear, x: torch.Tensor) -> torch.Tensor:
     return torch.stack([x[:, i] @ w[i].T + b[i] for i in range(w.shape[0])], dim=1)
 
 
-def _dense(net: CommNet, obs: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """The same network with messages by matrix products over A [F, N, N] (A[i, j] = 1: i hears j)."""
+def _dense(net: CommNet, obs: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor, state: torch.Tensor | None = None):
+    """The same network with messages by matrix products over A [F, N, N] (A[i, j] = 1: i hears j); with a carried
+    ``state`` (model.memory) the gated update written out, returning the output and the new state."""
     f, n, _ = obs.shape
     adj = torch.zeros(f, n, n, dtype=obs.dtype)
     for b in range(f):
@@ -66,7 +69,7 @@ def _dense(net: CommNet, obs: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor
     deg = adj.sum(-1, keepdim=True)
     vec = pos[:, None, :, :] - pos[:, :, None, :]  # V[i, j] = p_j - p_i
     act = net.act
-    h = obs
+    h = obs if state is None else torch.cat([obs, state], dim=-1)
     for layer in net.encoder:
         h = act(_linear(layer, h))
     for r in range(net.rounds):
@@ -88,7 +91,11 @@ def _dense(net: CommNet, obs: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor
             w = torch.where(deg > 0, torch.softmax(s, dim=-1), torch.zeros_like(s)).nan_to_num(0.0)
             agg = torch.einsum("fij,fijm->fim", w, e)
         h = act(_linear(net.update[r], torch.cat([h, agg], dim=-1)))
-    return _linear(net.head, h)
+    if state is None:
+        return _linear(net.head, h)
+    z = torch.sigmoid(_linear(net.gate[0], torch.cat([h, state], dim=-1)))
+    new = (1 - z) * state + z * torch.tanh(_linear(net.remember[0], h))
+    return _linear(net.head, torch.cat([h, new], dim=-1)), new
 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
@@ -319,6 +326,145 @@ def test_a_resumed_comm_run_matches_the_uninterrupted_one(tmp_path, algorithm):
     from scarlib.train.trainer import Trainer
 
     common = ["model=comm", f"algorithm={algorithm}", "trainer.eval_every=2", "trainer.checkpoint_every=2"]
+    full = tiny_config(*common, "trainer.iterations=4", record_eval=False)
+    Trainer(full, tmp_path / "full").run()
+    Trainer(tiny_config(*common, "trainer.iterations=2", record_eval=False), tmp_path / "cut").run()
+    Trainer(full, tmp_path / "cut").run(resume=str(tmp_path / "cut"))
+    assert (tmp_path / "cut" / "metrics.csv").read_bytes() == (tmp_path / "full" / "metrics.csv").read_bytes()
+
+
+# -- model.memory: a learned rep carried by the env ----------------------------------------------------------------
+@pytest.mark.parametrize("n_agents", [None, 6])
+def test_the_memory_update_matches_the_dense_reference_in_outputs_and_gradients(n_agents):
+    pos, idx, vec = _graph(3, 6, 3, seed=7)
+    gen = torch.Generator().manual_seed(8)
+    obs = torch.randn(3, 6, 6, dtype=torch.float64, generator=gen, requires_grad=True)
+    state = (torch.rand(3, 6, 4, dtype=torch.float64, generator=gen) * 2 - 1).requires_grad_(True)
+    torch.manual_seed(0)
+    net = CommNet(6, 4, [7, 5], 3, 2, "attention", True, n_agents=n_agents, memory=4).double()
+    out, new = net(obs, idx, vec, state)
+    want_out, want_new = _dense(net, obs, pos, idx, state)
+    torch.testing.assert_close(out, want_out, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(new, want_new, rtol=1e-10, atol=1e-12)
+    assert net.in_keys[-1] == ("agents", "memory") and net.out_keys == [("agents", "memory_update")]
+    head_only = torch.autograd.grad(out.sum(), [net.remember[0].weight, net.gate[0].weight, state], retain_graph=True)
+    assert all(bool(g.abs().sum() > 0) for g in head_only)  # this step's output trains the update and reads the state
+    params = [obs, state, *net.parameters()]
+    total = lambda o, s: (o * 1.3).sum() + (s * 0.7).sum()  # noqa: E731
+    g_got = torch.autograd.grad(total(out, new), params)
+    g_want = torch.autograd.grad(total(want_out, want_new), params)
+    for a, b in zip(g_got, g_want, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-11)
+
+
+def _memory_env(*overrides: str, n: int = 10):
+    cfg = tiny_config("model=comm", "model.memory=3", f"task.n_agents={n}", *overrides, record_eval=False)
+    return build_env(cfg.task, cfg.observation, 4, seed=3, memory=3)
+
+
+def test_the_env_hands_back_the_update_zeros_for_the_dead_and_the_joined_and_keeps_a_non_deciders_state():
+    env = _memory_env("task.fail_rate=0.2", "task.join_rate=0.3", "observation.clock_period=2")
+    td = env.reset()
+    assert torch.equal(td.get(MEMORY), torch.zeros(4, 10, 3))
+    gen = torch.Generator().manual_seed(1)
+    churned = torch.tensor(False)
+    for _ in range(12):
+        alive_before = env.state.alive.clone()
+        decides = td.get(("agents", "decides"))[..., 0]
+        old = td.get(MEMORY)
+        td.set(("agents", "action"), torch.randint(0, env.task.n_actions, (4, 10), generator=gen))
+        update = torch.rand(4, 10, 3, generator=gen) + 1.0  # never zero
+        td.set(MEMORY_UPDATE, update)
+        td = env.step(td)
+        nxt, alive = td.get(("next", *MEMORY)), env.state.alive
+        joined = alive & ~alive_before
+        want = torch.where(decides[..., None], update, old)  # off its tick an agent keeps its state
+        want = torch.where((alive & ~joined)[..., None], want, 0.0)
+        assert torch.equal(nxt, want)
+        churned = churned | joined.any() | (~alive).any()
+        td = step_mdp(td)
+    assert bool(churned)  # the case the zeros are for did occur
+    scripted = env.step(env.rand_action(env.reset()))  # a policy that writes no update: zeros
+    assert torch.equal(scripted.get(("next", *MEMORY)), torch.zeros(4, 10, 3))
+
+
+def test_a_partial_reset_zeros_only_the_worlds_it_resets():
+    env = _memory_env()
+    td = env.reset()
+    td.set(MEMORY, torch.ones(4, 10, 3))
+    td.set("_reset", torch.tensor([True, False, True, False]).unsqueeze(-1))
+    out = env.reset(td)
+    assert torch.equal(out.get(MEMORY)[[0, 2]], torch.zeros(2, 10, 3))
+    assert torch.equal(out.get(MEMORY)[[1, 3]], torch.ones(2, 10, 3))
+
+
+@pytest.mark.parametrize("algorithm", ["dqn", "vdn", "ppo"])
+def test_learners_store_the_carried_state_and_train_on_it(algorithm):
+    cfg = tiny_config("model=comm", "model.memory=4", f"algorithm={algorithm}", record_eval=False)
+    env = build_env(cfg.task, cfg.observation, cfg.trainer.num_envs, seed=0, memory=4)
+    algo = build_algorithm(cfg, env)
+    collector = Collector(
+        env, algo.collection_policy, frames_per_batch=20, total_frames=-1, auto_register_policy_transforms=False
+    )
+    batch = next(iter(collector))
+    collector.shutdown()
+    mem, nxt, update = batch.get(MEMORY), batch.get(("next", *MEMORY)), batch.get(MEMORY_UPDATE)
+    assert torch.equal(nxt, update) and torch.equal(mem[:, 1:], nxt[:, :-1])  # the policy's own state, handed on
+    assert bool(mem[:, 1:].abs().sum() > 0)
+    algo.process(batch)
+    if algorithm == "ppo":
+        assert algo.buffer is not None
+        sample = algo.buffer.sample()
+        assert MEMORY in sample.keys(True)
+        net = algo.actor.module[0].module
+        before = net.remember[0].weight.detach().clone()
+        algo.update()
+        assert not torch.equal(net.remember[0].weight, before)
+        return
+    stored = algo.buffer.storage[: len(algo.buffer)]
+    for key in (MEMORY, ("next", *MEMORY)):
+        assert torch.equal(stored.get(key), batch.get(key).reshape(-1, *batch.get(key).shape[2:])), key
+    sample = stored[:8]
+    loss = algo.loss(sample.clone())["loss"]
+    forgot = sample.clone()
+    forgot.set(MEMORY, torch.zeros_like(forgot.get(MEMORY)))
+    assert not torch.equal(algo.loss(forgot)["loss"], loss)  # the online network reads the stored state
+    algo.loss.zero_grad()
+    loss.backward()
+    (net,) = [m for m in algo.value_net.modules() if isinstance(m, CommNet)]
+    remember = net.remember[0].weight
+    assert remember.grad is not None and bool(remember.grad.abs().sum() > 0)
+
+
+def test_an_exported_memory_policy_steps_the_swarm_with_its_state(tmp_path):
+    from scarlib.train.trainer import Trainer
+
+    cfg = tiny_config("model=comm", "model.memory=5", "task=leader", record_eval=False)
+    trainer = Trainer(cfg, tmp_path)
+    trainer.run()
+    policy = load_policy(tmp_path)
+    assert policy.meta["memory"] == 5 and policy.meta["inputs"][-1] == "memory"
+    env = build_env(cfg.task, cfg.observation, 3, seed=5, n_agents=12, memory=5)
+    td = env.reset()
+    reference = trainer.algorithm.policy_for(12)
+    state = torch.zeros(3, 12, 5)
+    for _ in range(4):  # the program's (actions, memory) are the training policy's, step after step
+        obs, idx, vec = td.get(("agents", "observation")), td.get(NEIGHBOURS), td.get(NEIGHBOUR_VECTORS)
+        actions, state = policy(obs, idx, vec, state)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = reference(td)
+        assert torch.equal(actions, td.get(("agents", "action")))
+        assert torch.equal(state, td.get(MEMORY_UPDATE))
+        td = step_mdp(env.step(td))
+        assert torch.equal(td.get(MEMORY), state)
+    with pytest.raises(ValueError, match=r"memory must be \[3, 12, 5\] float32"):
+        policy(obs, idx, vec)
+
+
+def test_a_resumed_memory_run_matches_the_uninterrupted_one(tmp_path):
+    from scarlib.train.trainer import Trainer
+
+    common = ["model=comm", "model.memory=3", "trainer.eval_every=2", "trainer.checkpoint_every=2"]
     full = tiny_config(*common, "trainer.iterations=4", record_eval=False)
     Trainer(full, tmp_path / "full").run()
     Trainer(tiny_config(*common, "trainer.iterations=2", record_eval=False), tmp_path / "cut").run()
