@@ -355,14 +355,14 @@ def bench_model(
         bench_model(n_agents=10_000, extra=["model.rounds=2", "model.aggregate=attention"])["saved_mib"]
     """
     from scarlib.algorithms.base import EnvInfo, make_network, message_budget
-    from scarlib.config.build import build_env, compose_config
+    from scarlib.config.build import build_env, compose_config, memory_size
 
     overrides = [f"task={task}", f"mode={mode}", "model=comm", f"task.n_agents={n_agents}"]
     if hidden:
         overrides.append(f"model.hidden=[{','.join(str(h) for h in hidden)}]")
     try:
         cfg = compose_config([*overrides, *extra])
-        env = build_env(cfg.task, cfg.observation, num_envs=num_envs, seed=seed)
+        env = build_env(cfg.task, cfg.observation, num_envs=num_envs, seed=seed, memory=memory_size(cfg.model))
         net, in_keys = make_network(EnvInfo.from_env(env), env.task.n_actions, cfg.model, cfg.mode.share_params)
     except Exception as err:  # noqa: BLE001 - Hydra composition, a value the task or model refuses
         raise BenchArgumentError(_config_error(err)) from err
@@ -375,7 +375,8 @@ def bench_model(
         net.zero_grad(set_to_none=True)
         start = time.perf_counter()
         out, saved = saved_tensor_bytes(lambda: net(*inputs), exclude=net.parameters())
-        out.square().mean().backward()
+        outputs = out if isinstance(out, tuple) else (out,)  # model.memory: the output and the updated state
+        sum(o.square().mean() for o in outputs).backward()
         if i:
             times.append(time.perf_counter() - start)
     peak = _rss_mb("VmHWM")
@@ -390,6 +391,7 @@ def bench_model(
         "hidden": list(cfg.model.hidden),
         "rounds": int(cfg.model.get("rounds", 0)),
         "aggregate": cfg.model.get("aggregate"),
+        "memory": memory_size(cfg.model),
         "k": int(inputs[1].shape[-1]) if len(inputs) > 1 else None,
         "message_bytes_per_agent_step": message_budget(cfg.model).get("message_bytes_per_agent_step", 0.0),
         "parameters": sum(p.numel() for p in net.parameters()),
