@@ -138,6 +138,26 @@ def _constructor_parameters(target: Any) -> dict[str, inspect.Parameter] | None:
     return None
 
 
+def constructor_mismatch(node: DictConfig, key: str, injected: Sequence[str] = ()) -> str | None:
+    """What keeps ``node`` from building its ``_target_`` here, by the constructor's signature: the keys it has that
+    the constructor does not take and the required parameters it lacks (``injected``: those the caller passes);
+    ``None`` when they agree. A saved config from another version of scarlib is refused on this, before building.
+
+    Example::
+
+        constructor_mismatch(OmegaConf.create({"_target_": "scarlib.tasks.flocking.Flocking"}), "task")
+        # 'task: missing n_agents, k, ...'
+    """
+    params = _constructor_parameters(import_target(node, key))
+    if params is None:
+        return None
+    given = {str(name) for name in node if not str(name).startswith("_")} | set(injected)
+    unexpected = sorted(given - params.keys())
+    missing = [n for n, p in params.items() if p.default is p.empty and n not in given]
+    parts = [f"unknown {', '.join(unexpected)}"] * bool(unexpected) + [f"missing {', '.join(missing)}"] * bool(missing)
+    return f"{key}: {'; '.join(parts)}" if parts else None
+
+
 _SIMPLE_TYPES = {int: (int,), float: (int, float), bool: (bool,), str: (str,)}
 
 

@@ -12,7 +12,7 @@ from typing import Any
 import torch
 from omegaconf import OmegaConf
 
-from scarlib.config.build import build_algorithm, build_env
+from scarlib.config.build import build_algorithm, build_env, constructor_mismatch, memory_size
 from scarlib.evaluate.rollout import EvalError
 from scarlib.runs.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
 from scarlib.runs.provenance import git_commit
@@ -33,26 +33,23 @@ def load_run(run_dir: str | Path, device: str = "cpu"):
     state = load_checkpoint(run_dir)
     cfg = OmegaConf.create(state["config"])
     cfg.device = device
-    try:
-        env = build_env(cfg.task, cfg.observation, 1, seed=0, device=device)
-        algorithm = build_algorithm(cfg, env)
-    except (TypeError, ValueError) as err:
-        if not _signature_mismatch(err):  # a value or an import the run's own config fails on: its own message
-            raise
+    nodes = ((cfg.task, "task", ()), (cfg.observation, "observation", ()), (cfg.algorithm, "algorithm", INJECTED))
+    mismatch = [m for node, key, injected in nodes if (m := constructor_mismatch(node, key, injected))]
+    if mismatch:  # keys of another version of scarlib: refused before anything is built
         then, now = _trained_at(run_dir), git_commit()
         where = "" if now.startswith(then) else f" (trained by scarlib at commit {then}; this is {now[:12]})"
         raise CheckpointError(
-            f"run_dir={run_dir}: its saved config does not build here{where}: {err}; evaluate it with the commit "
-            "that trained it, or train it again"
-        ) from err
+            f"run_dir={run_dir}: its saved config does not build here{where}: {' | '.join(mismatch)}; evaluate it "
+            "with the commit that trained it, or train it again"
+        )
+    env = build_env(cfg.task, cfg.observation, 1, seed=0, device=device, memory=memory_size(cfg.model))
+    algorithm = build_algorithm(cfg, env)
     algorithm.load_state_dict(state["algorithm"])
     return cfg, algorithm, state
 
 
-def _signature_mismatch(err: Exception) -> bool:
-    """Whether building failed on keys this version's classes need that the saved config lacks, or the reverse."""
-    text = str(err)
-    return "required positional argument" in text or "unexpected keyword argument" in text
+#: The algorithm's constructor arguments that ``build_algorithm`` passes, not the config.
+INJECTED = ("env", "mode", "model", "device")
 
 
 def _trained_at(run_dir: Path) -> str:

@@ -149,3 +149,15 @@ def test_the_three_leader_presets_differ_only_in_observation_and_model():
     assert comm["task._target_"].endswith("LinkedFollowTheLeader") and comm["task.train_leader_scale"] == 3.0
     assert comm["algorithm.name"] == "dqn" and comm["mode.name"] == "ctde"
     assert {k for k in differ if k.startswith("model.")} == {k for k in comm if k.startswith("model.")} - set(local)
+
+
+def test_leader_memory_dqn_is_leader_comm_dqn_with_a_learned_rep_folded_by_max():
+    from omegaconf import OmegaConf
+
+    comm, memory = (
+        _flat(OmegaConf.to_container(compose_config([f"experiment={p}"]), resolve=True))
+        for p in ("leader_comm_dqn", "leader_memory_dqn")
+    )
+    differ = {k for k in comm.keys() | memory.keys() if comm.get(k) != memory.get(k)}
+    assert differ == {"model.memory", "model.aggregate"}, sorted(differ)
+    assert (memory["model.memory"], memory["model.aggregate"], comm["model.memory"]) == (16, "max", 0)

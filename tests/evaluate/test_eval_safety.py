@@ -238,3 +238,32 @@ def test_bad_heuristic_fails_before_any_work(evaluated, monkeypatch):
 def test_a_live_client_limit_below_one_is_refused_before_any_work(tmp_path):
     with pytest.raises(EvalError, match=r"live_max_clients=0 is not valid; allowed range: \[1, inf\)"):
         evaluate_run(tmp_path / "no-such-run", live=True, live_max_clients=0)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda c: c["task"].update(swarm_mood=1.0), "task: unknown swarm_mood"),
+        (lambda c: c["algorithm"].pop("gamma"), "algorithm: missing gamma"),
+    ],
+)
+def test_a_run_saved_by_another_version_is_refused_in_one_line_naming_the_keys(
+    evaluated, capsys, monkeypatch, edit, message
+):
+    """A checkpoint whose config holds a key this version's task does not take, or lacks one its algorithm needs
+    (what another version of scarlib writes), is refused by the constructors' signatures before anything is built,
+    naming both commits; the evaluation outputs stay as they were."""
+    from scarlib.evaluate import args as eval_args
+
+    last = evaluated / "checkpoints" / "last.pt"
+    state = torch.load(last, weights_only=False)
+    edit(state["config"])
+    torch.save(state, last)
+    (evaluated / "summary.json").write_text(json.dumps({"git_commit": "0123456789abcdef"}))
+    monkeypatch.setattr(eval_args, "git_commit", lambda: "fedcba9876543210")
+    before = snapshot(evaluated)
+    assert main([f"run_dir={evaluated}", "seeds=2", "steps=3"]) == 3  # a checkpoint error's exit code
+    err = capsys.readouterr().err
+    assert message in err and "trained by scarlib at commit 0123456789ab; this is fedcba987654" in err, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert snapshot(evaluated) == before
