@@ -45,6 +45,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 BEGIN = "<!-- results:begin -->"
 END = "<!-- results:end -->"
 EVAL_N = (50, 100, 200)
@@ -335,6 +337,15 @@ def _mean(values: Sequence[float | None]) -> float | None:
     return sum(vals) / len(vals) if vals else None
 
 
+def _rounds_per_step(run_dir: Path) -> int | None:
+    """``observation.rounds_per_step`` of the run's resolved config (``.hydra/config.yaml``), if it has one."""
+    path = run_dir / ".hydra" / "config.yaml"
+    if not path.is_file():
+        return None
+    rounds = (yaml.safe_load(path.read_text()) or {}).get("observation", {}).get("rounds_per_step")
+    return None if rounds is None else int(rounds)
+
+
 @dataclass
 class Figures:
     """Per N, the figures of one policy (the run's or a baseline's), in the task's own units."""
@@ -609,9 +620,11 @@ def render(root: Path, runs: dict[str, list[Run]], argv_table: str) -> tuple[str
                     per_seed_heur,
                 )
             )
-            seen = (task, str(done[0].eval.get("observation", "")))  # the heuristic acts on the observation
+            # the heuristic acts on the observation, as the program computes it (its rounds per step)
+            seen = (task, str(done[0].eval.get("observation", "")), _rounds_per_step(done[0].path))
             if heur is not None and len(heur) > heur_rows.get(seen, (0, ""))[0]:  # the one at the most N
-                label = f"heuristic (`{task}`, observation `{seen[1]}`){_world(done[0].eval)}"
+                rounds = f", {seen[2]} round{'s' * (seen[2] != 1)} per step" if seen[2] else ""
+                label = f"heuristic (`{task}`, observation `{seen[1]}`{rounds}){_world(done[0].eval)}"
                 heur_rows[seen] = (len(heur), summary_row(label, [], [], [heur], delta, task))
         else:
             block.append(_row([f"`{preset}`", "none", *["—"] * 6]))

@@ -33,9 +33,10 @@ def test_flocking_churn_dqn_is_flocking_ctde_dqn_with_churn():
     assert env.open_population and not env.asynchronous
 
 
-def test_leader_lossy_dqn_is_leader_ctde_dqn_with_loss_and_jitter():
-    cfg, base = compose_config(["experiment=leader_lossy_dqn"]), compose_config(["experiment=leader_ctde_dqn"])
+def test_leader_lossy_dqn_is_leader_robust_dqn_with_loss_and_jitter_and_that_is_leader_ctde_dqn_at_8_rounds():
+    cfg, base = compose_config(["experiment=leader_lossy_dqn"]), compose_config(["experiment=leader_robust_dqn"])
     assert _diff(base, cfg) == {"observation.message_loss": (0.0, 0.2), "observation.clock_jitter": (0, 1)}
+    assert _diff(compose_config(["experiment=leader_ctde_dqn"]), base) == {"observation.rounds_per_step": (4, 8)}
     validate_config(cfg)
     env = build_env(cfg.task, cfg.observation, 1, seed=0)
     assert env.asynchronous and env.engine.channel is not None and not env.open_population
