@@ -27,6 +27,7 @@ MODEL_KEYS = {
     "hidden",
     "rounds",
     "aggregate",
+    "memory",
     "k",
     "message_bytes_per_agent_step",
     "parameters",
@@ -78,3 +79,6 @@ def test_model_row_grows_with_rounds_and_without_the_exchange_is_smaller():
     assert (two["rounds"], two["aggregate"], two["message_bytes_per_agent_step"]) == (2, "attention", 128.0)
     assert two["saved_mib"] > one["saved_mib"] > mlp["saved_mib"] > 0
     assert mlp["model"] == "mlp" and mlp["message_bytes_per_agent_step"] == 0.0 and mlp["k"] is None
+    kept = bench.bench_model(n_agents=40, passes=2, extra=["model.memory=8"])
+    assert (kept["memory"], one["memory"]) == (8, 0) and kept["saved_mib"] > one["saved_mib"]  # the rep's gates
+    assert kept["message_bytes_per_agent_step"] == one["message_bytes_per_agent_step"]  # the state is not sent
