@@ -237,6 +237,7 @@ def _run(trainer: Any, job: _Job) -> float | None:
     from scarlib.runs.checkpoint import CheckpointError, StorageError
     from scarlib.runs.rundir import RunDirectoryError
     from scarlib.stopping import exits_at_once, interruption
+    from scarlib.train.collection import collects_in_process
     from scarlib.train.collector_state import CollectorStateError
     from scarlib.train.trainer import CollectorError, NumericError, RunFinished
 
@@ -249,7 +250,7 @@ def _run(trainer: Any, job: _Job) -> float | None:
     # outside the training loop's stop points a signal ends the process at once, with no unwinding through library
     # code; not with collector workers or a Ray cluster of the run's own, which only the unwinding stops
     try:
-        with exits_at_once(stopped if trainer.cfg.trainer.collector_workers == 1 else None):
+        with exits_at_once(stopped if collects_in_process(trainer.cfg.trainer) else None):
             summary = trainer.run()
     except KeyboardInterrupt as err:  # Ctrl-C or SIGTERM: the run directory stays as the last checkpoint left it
         why, code = interruption(err)

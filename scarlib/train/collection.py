@@ -106,6 +106,12 @@ class RayCollection:
                 self.cluster = None
 
 
+def collects_in_process(trainer_cfg: Any) -> bool:
+    """Whether the run collects in its own process (one worker, not through Ray): then nothing but the process
+    itself holds the collection, and a signal may end it without unwinding."""
+    return int(trainer_cfg.collector_workers) == 1 and trainer_cfg.collector_backend != "ray"
+
+
 def build_collector(
     cfg: Any, env: EnvBase, policy: TensorDictModuleBase, remaining_iterations: int
 ) -> Collector | MultiSyncCollector | RayCollection:
@@ -120,7 +126,7 @@ def build_collector(
         trust_policy=True,
     )
     workers = int(t.collector_workers)
-    if workers == 1 and t.collector_backend != "ray":
+    if collects_in_process(t):
         # feed-forward policies need no InitTracker
         return Collector(env, policy, auto_register_policy_transforms=False, **common)
     makers = [

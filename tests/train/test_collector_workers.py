@@ -174,3 +174,27 @@ def test_a_prepared_loopback_ray_leaves_nothing_behind_when_no_run_starts(tmp_pa
     assert out.returncode == 0, out.stderr[-2000:]
     made = Path(out.stdout.strip())
     assert made.name.startswith("scarlib-ray-") and not made.exists()
+
+
+@pytest.mark.parametrize(
+    ("workers", "backend", "in_process"),
+    [(1, "multiprocessing", True), (2, "multiprocessing", False), (1, "ray", False)],
+)
+def test_a_signal_may_end_the_run_at_once_only_when_no_worker_or_ray_holds_the_collection(workers, backend, in_process):
+    """The CLI's at-once exit and the collector choice read one predicate; a Ray collection with one worker still
+    has a Ray runtime to stop, so it must unwind."""
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    from scarlib.config.build import build_algorithm, build_env
+    from scarlib.train.collection import build_collector, collects_in_process
+
+    cfg = tiny_config(f"trainer.collector_workers={workers}", f"trainer.collector_backend={backend}")
+    assert collects_in_process(cfg.trainer) is in_process
+    if backend == "ray":
+        return  # building it would start Ray (its own tests above)
+    env = build_env(cfg.task, cfg.observation, cfg.trainer.num_envs, seed=0)
+    collector = build_collector(cfg, env, build_algorithm(cfg, env).collection_policy, 1)
+    try:
+        assert isinstance(collector, Collector if in_process else MultiSyncCollector)
+    finally:
+        collector.shutdown()
