@@ -25,7 +25,7 @@ from torch import nn
 from torchrl.data import ReplayBuffer, TensorSpec
 from torchrl.modules import MultiAgentMLP
 
-from scarlib.algorithms.comm import MEMORY, MEMORY_UPDATE, NEIGHBOUR_VECTORS, NEIGHBOURS, CommNet
+from scarlib.algorithms.comm import CommNet, input_keys, output_keys
 from scarlib.stopping import stop_point
 
 AGENTS = "agents"
@@ -129,14 +129,17 @@ def graph_keys(model: Mapping[str, Any]) -> list[NestedKey]:
     """
     if model_name(model) != "comm":
         return []
-    if int(model.get("memory", 0) or 0):
-        return [NEIGHBOURS, NEIGHBOUR_VECTORS, MEMORY]  # CommNet.in_keys: positional, the vectors' place kept
-    return [NEIGHBOURS, NEIGHBOUR_VECTORS] if model["relative"] else [NEIGHBOURS]
+    return list(input_keys(bool(model["relative"]), memory_size(model))[1:])
 
 
 def written_keys(model: Mapping[str, Any]) -> list[NestedKey]:
     """The keys ``model``'s policy network writes after its output: the memory update (``model.memory`` > 0)."""
-    return [MEMORY_UPDATE] if model_name(model) == "comm" and int(model.get("memory", 0) or 0) else []
+    return list(output_keys(memory_size(model))) if model_name(model) == "comm" else []
+
+
+def memory_size(model: Mapping[str, Any]) -> int:
+    """``model.memory``: the floats of learned state per agent the env carries for the policy (0 for ``mlp``)."""
+    return int(model.get("memory", 0)) if model_name(model) == "comm" else 0
 
 
 def message_budget(model: Mapping[str, Any]) -> dict[str, float]:
@@ -179,7 +182,7 @@ def make_network(
         relative=bool(model["relative"]),
         activation=choose("model.activation", model["activation"], ACTIVATIONS),
         n_agents=None if share_params else env.n_agents,
-        memory=int(model.get("memory", 0) or 0),
+        memory=memory_size(model),
         emits_memory=emits_memory,
     )
     return net, [OBS, *graph_keys(model)]

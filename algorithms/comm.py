@@ -69,6 +69,8 @@ __all__ = [
     "Then",
     "aggregate",
     "exchange",
+    "input_keys",
+    "output_keys",
 ]
 
 #: ``model.aggregate``'s values: how a device folds the messages it received.
@@ -128,6 +130,20 @@ def aggregate(received: NbrField, how: str, scores: Tensor | None = None) -> Ten
         weights = torch.softmax(torch.where(received.mask, scores, lowest), dim=-1) * received.mask
         return sum_hood(NbrField(received.values * weights.unsqueeze(-1), received.mask, received.self_value))
     raise ValueError(f"model.aggregate={how!r} is not valid; allowed values: {list(AGGREGATES)}")
+
+
+def input_keys(relative: bool, memory: int) -> list[tuple[str, str]]:
+    """The tensordict keys a :class:`CommNet` reads, in ``forward``'s order (positional: with memory the vectors'
+    place is kept, read only when ``relative``)."""
+    keys = [("agents", "observation"), NEIGHBOURS]
+    if memory:
+        return [*keys, NEIGHBOUR_VECTORS, MEMORY]
+    return [*keys, NEIGHBOUR_VECTORS] if relative else keys
+
+
+def output_keys(memory: int, emits_memory: bool = True) -> list[tuple[str, str]]:
+    """The tensordict keys a :class:`CommNet` writes after its output: the updated memory, if it hands one on."""
+    return [MEMORY_UPDATE] if memory and emits_memory else []
 
 
 class AgentLinear(nn.Module):
@@ -230,16 +246,13 @@ class CommNet(nn.Module):
 
     @property
     def in_keys(self) -> list[tuple[str, str]]:
-        """The tensordict keys ``forward`` reads, in its order."""
-        keys = [("agents", "observation"), NEIGHBOURS]
-        if self.memory_size:  # positional: the vectors' place is kept (unused unless relative)
-            return [*keys, NEIGHBOUR_VECTORS, MEMORY]
-        return [*keys, NEIGHBOUR_VECTORS] if self.relative else keys
+        """The tensordict keys ``forward`` reads, in its order (:func:`input_keys`)."""
+        return input_keys(self.relative, self.memory_size)
 
     @property
     def out_keys(self) -> list[tuple[str, str]]:
-        """The tensordict keys ``forward`` writes after its output: the updated memory, if it hands one on."""
-        return [MEMORY_UPDATE] if self.memory_size and self.emits_memory else []
+        """The tensordict keys ``forward`` writes after its output (:func:`output_keys`)."""
+        return output_keys(self.memory_size, self.emits_memory)
 
     def forward(
         self,
@@ -262,7 +275,6 @@ class CommNet(nn.Module):
             if memory is None:
                 raise ValueError(f"model.memory={self.memory_size}: the network needs the carried state {MEMORY}")
             state = memory.reshape(-1, n, self.memory_size).to(h.dtype)
-        if state is not None:
             h = torch.cat([h, state], dim=-1)
         for layer in self.encoder:
             h = self.act(layer(h))

@@ -354,8 +354,8 @@ def bench_model(
 
         bench_model(n_agents=10_000, extra=["model.rounds=2", "model.aggregate=attention"])["saved_mib"]
     """
-    from scarlib.algorithms.base import EnvInfo, make_network, message_budget
-    from scarlib.config.build import build_env, compose_config, memory_size
+    from scarlib.algorithms.base import EnvInfo, make_network, memory_size, message_budget
+    from scarlib.config.build import build_env, compose_config
 
     overrides = [f"task={task}", f"mode={mode}", "model=comm", f"task.n_agents={n_agents}"]
     if hidden:

@@ -75,7 +75,8 @@ def build_env(
     **task_overrides: Any,
 ):
     """A :class:`~scarlib.envs.SwarmEnv` from the task and observation config nodes; ``memory``: the floats of
-    learned state per agent the env carries for the policy (:func:`memory_size` of the model config)."""
+    learned state per agent the env carries for the policy
+    (:func:`scarlib.algorithms.base.memory_size` of the model config)."""
     from scarlib.envs.swarm_env import SwarmEnv
 
     task = build_task(task_cfg, **task_overrides)
@@ -84,9 +85,8 @@ def build_env(
     return SwarmEnv(task, observation, num_envs=num_envs, seed=seed, device=device, memory=memory)
 
 
-def memory_size(model_cfg: Any) -> int:
-    """``model.memory`` of a model that keeps a learned state between env steps (``model=comm``), else 0."""
-    return int(model_cfg.get("memory", 0) or 0) if model_cfg is not None else 0
+#: What :func:`build_algorithm` passes an algorithm's constructor besides its config node's keys.
+ALGORITHM_INJECTED = ("env", "mode", "model", "device")
 
 
 def build_algorithm(cfg: DictConfig, env):
@@ -102,7 +102,8 @@ def build_algorithm(cfg: DictConfig, env):
         )
     # Partial first: the env info holds specs, which are not config values.
     factory = _instantiate(cfg.algorithm, _partial_=True, _convert_="all")
-    return factory(env=info, mode=to_container(cfg.mode), model=to_container(cfg.model), device=cfg.device)
+    values = (info, to_container(cfg.mode), to_container(cfg.model), cfg.device)
+    return factory(**dict(zip(ALGORITHM_INJECTED, values, strict=True)))
 
 
 def import_target(node: DictConfig, key: str) -> Any:
@@ -156,6 +157,17 @@ def constructor_mismatch(node: DictConfig, key: str, injected: Sequence[str] = (
     missing = [n for n, p in params.items() if p.default is p.empty and n not in given]
     parts = [f"unknown {', '.join(unexpected)}"] * bool(unexpected) + [f"missing {', '.join(missing)}"] * bool(missing)
     return f"{key}: {'; '.join(parts)}" if parts else None
+
+
+def saved_config_mismatch(cfg: DictConfig) -> list[str]:
+    """:func:`constructor_mismatch` of the task, observation and algorithm nodes of a saved config: what keeps it
+    from building here (a config another version of scarlib wrote); empty when it builds."""
+    nodes = (
+        (cfg.task, "task", ()),
+        (cfg.observation, "observation", ()),
+        (cfg.algorithm, "algorithm", ALGORITHM_INJECTED),
+    )
+    return [m for node, key, injected in nodes if (m := constructor_mismatch(node, key, injected))]
 
 
 _SIMPLE_TYPES = {int: (int,), float: (int, float), bool: (bool,), str: (str,)}

@@ -12,7 +12,8 @@ from typing import Any
 import torch
 from omegaconf import OmegaConf
 
-from scarlib.config.build import build_algorithm, build_env, constructor_mismatch, memory_size
+from scarlib.algorithms.base import memory_size
+from scarlib.config.build import build_algorithm, build_env, saved_config_mismatch
 from scarlib.evaluate.rollout import EvalError
 from scarlib.runs.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
 from scarlib.runs.provenance import git_commit
@@ -33,8 +34,7 @@ def load_run(run_dir: str | Path, device: str = "cpu"):
     state = load_checkpoint(run_dir)
     cfg = OmegaConf.create(state["config"])
     cfg.device = device
-    nodes = ((cfg.task, "task", ()), (cfg.observation, "observation", ()), (cfg.algorithm, "algorithm", INJECTED))
-    mismatch = [m for node, key, injected in nodes if (m := constructor_mismatch(node, key, injected))]
+    mismatch = saved_config_mismatch(cfg)
     if mismatch:  # keys of another version of scarlib: refused before anything is built
         then, now = _trained_at(run_dir), git_commit()
         where = "" if now.startswith(then) else f" (trained by scarlib at commit {then}; this is {now[:12]})"
@@ -46,10 +46,6 @@ def load_run(run_dir: str | Path, device: str = "cpu"):
     algorithm = build_algorithm(cfg, env)
     algorithm.load_state_dict(state["algorithm"])
     return cfg, algorithm, state
-
-
-#: The algorithm's constructor arguments that ``build_algorithm`` passes, not the config.
-INJECTED = ("env", "mode", "model", "device")
 
 
 def _trained_at(run_dir: Path) -> str:

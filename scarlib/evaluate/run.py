@@ -51,7 +51,8 @@ from typing import Any
 
 import numpy as np
 
-from scarlib.config.build import build_env, memory_size
+from scarlib.algorithms.base import memory_size
+from scarlib.config.build import build_env
 from scarlib.evaluate.args import check_n_agents, eval_command, load_run, validate_args
 from scarlib.evaluate.output import EvalCommitError, commit, json_float, listify, mean_std_series, write
 from scarlib.evaluate.resilience import (

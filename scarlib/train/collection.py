@@ -30,7 +30,8 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase, ExplorationType
 
-from scarlib.config.build import build_env, memory_size
+from scarlib.algorithms.base import memory_size
+from scarlib.config.build import build_env
 from scarlib.train.loopback_ray import LOOPBACK_DIR_ENV, LoopbackRayCluster
 
 

@@ -18,8 +18,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.collectors import Collector, MultiSyncCollector
 
-from scarlib.algorithms.base import NumericError
-from scarlib.config.build import build_algorithm, build_env, memory_size, validate_config
+from scarlib.algorithms.base import NumericError, memory_size
+from scarlib.config.build import build_algorithm, build_env, validate_config
 from scarlib.evaluate.rollout import final_metrics, recorded, rollout
 from scarlib.logging.sinks import log_recording, make_sinks
 from scarlib.runs.checkpoint import (
