@@ -45,8 +45,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 BEGIN = "<!-- results:begin -->"
 END = "<!-- results:end -->"
 EVAL_N = (50, 100, 200)
@@ -339,10 +337,10 @@ def _mean(values: Sequence[float | None]) -> float | None:
 
 def _rounds_per_step(run_dir: Path) -> int | None:
     """``observation.rounds_per_step`` of the run's resolved config (``.hydra/config.yaml``), if it has one."""
+    from omegaconf import OmegaConf
+
     path = run_dir / ".hydra" / "config.yaml"
-    if not path.is_file():
-        return None
-    rounds = (yaml.safe_load(path.read_text()) or {}).get("observation", {}).get("rounds_per_step")
+    rounds = OmegaConf.load(path).get("observation", {}).get("rounds_per_step") if path.is_file() else None
     return None if rounds is None else int(rounds)
 
 
@@ -413,7 +411,7 @@ def _leader(fig: Figures | None) -> str:
     return f"{fig.leader_start:.2f} → {fig.leader_end:.2f} ({100 * change:+.0f}%)"
 
 
-def _cut(fig: Figures) -> float | None:
+def cut(fig: Figures) -> float | None:
     """The share by which the leader distance fell from step 0 to the last step (0.6 = cut by 60%)."""
     if fig.leader_end is None or not fig.leader_start:
         return None
@@ -439,12 +437,12 @@ def bar(figs: dict[str, Figures], delta: float, task: str, heuristic: dict[str, 
             misses.append(f"spread over N {100 * spread:.0f}%")
     elif task.startswith("leader"):
         for n, f in figs.items():
-            cut = _cut(f)
+            got = cut(f)
             orig = ORIGINAL_LEADER_CUT[min(ORIGINAL_LEADER_CUT, key=lambda m: abs(m - int(n)))]
-            heur = _cut(heuristic[n]) if heuristic and n in heuristic else None
+            heur = cut(heuristic[n]) if heuristic and n in heuristic else None
             need = max(orig, heur if heur is not None else orig)
-            if cut is None or cut < need:
-                misses.append(f"cut {_f(None if cut is None else 100 * cut, 0)}% < {100 * need:.0f}% at N={n}")
+            if got is None or got < need:
+                misses.append(f"cut {_f(None if got is None else 100 * got, 0)}% < {100 * need:.0f}% at N={n}")
     else:
         return "—" if not misses else "**missed**: " + ", ".join(misses)
     return "met" if not misses else "**missed**: " + ", ".join(misses)
@@ -495,17 +493,10 @@ def summary_row(
         means += f" (N={'/'.join(ns)} only)"
     mins = [f[n].min / delta for f in per_seed for n in f]
     colls = [f[n].collisions for f in per_seed for n in f if f[n].collisions is not None]
-    cut = "—"
+    cuts = "—"
     if task.startswith("leader"):
-
-        def cuts(n: str) -> list[float]:
-            return [
-                -100 * (f[n].leader_end - f[n].leader_start) / f[n].leader_start
-                for f in per_seed
-                if n in f and f[n].leader_end is not None and f[n].leader_start
-            ]
-
-        cut = " / ".join(_range(cuts(n), 0) + "%" for n in ns)
+        per_n = {n: [100 * c for f in per_seed if n in f and (c := cut(f[n])) is not None] for n in ns}
+        cuts = " / ".join(_range(per_n[n], 0) + "%" for n in ns)
     verdicts = [bar(f, delta, task, heuristics[i] if i < len(heuristics) else None) for i, f in enumerate(per_seed)]
     missed = [s for s, v in zip(seeds, verdicts, strict=False) if v.startswith("**missed")]
     if all(v == "—" for v in verdicts):
@@ -515,7 +506,7 @@ def summary_row(
     else:
         verdict = "met"
     cells = [label, ",".join(seeds) or "—", _range(ts, 1), means]
-    cells += [f"{min(mins):.2f}δ" if mins else "—", f"{100 * max(colls):.2f}%" if colls else "—", cut]
+    cells += [f"{min(mins):.2f}δ" if mins else "—", f"{100 * max(colls):.2f}%" if colls else "—", cuts]
     return _row([*cells, verdict])
 
 

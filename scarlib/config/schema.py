@@ -108,9 +108,7 @@ class CommModelConfig(ModelConfig):
     rounds: int = ranged(MISSING, 1)  # message exchanges per env step
     aggregate: str = one_of(MISSING, "mean", "max", "attention")  # the fold over the received messages
     relative: bool = MISSING  # combine each received message with the vector to its sender
-    memory: int = ranged(
-        MISSING, 0
-    )  # floats of learned state each agent keeps between env steps (a learned rep); 0: none
+    memory: int = ranged(MISSING, 0)  # floats of learned state each agent keeps between steps (a learned rep)
 
 
 @dataclass

@@ -65,7 +65,7 @@ class SwarmEnv(EnvBase):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1 (got {num_envs})")
         if memory < 0:
-            raise ValueError(f"model.memory must be >= 0 (got {memory})")
+            raise ValueError(f"memory must be >= 0 (got {memory})")
         observation.check_task(task.name, task.sensors_provided)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.task = task
@@ -311,8 +311,9 @@ class SwarmEnv(EnvBase):
         state = torch.zeros(self.num_envs, self.n_agents, self.memory, device=self.device) if new is None else new
         if decided is not None and old is not None:
             state = torch.where(decided[..., None], state, old)
-        if self.state is not None and self.state.alive is not None:
-            keep = self.state.alive if joined is None else self.state.alive & ~joined
+        alive = cast(WorldState, self.state).alive  # set: _step refuses a step before reset
+        if alive is not None:
+            keep = alive if joined is None else alive & ~joined
             state = torch.where(keep[..., None], state, 0.0)
         return state.detach()
 

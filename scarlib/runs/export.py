@@ -231,7 +231,7 @@ class GreedyCommPolicy(nn.Module):
     @property
     def memory_size(self) -> int:
         """Floats of carried state per agent (``model.memory``; 0: the step takes and returns none)."""
-        return int(getattr(self.net, "memory_size", 0))
+        return int(cast(Any, self.net).memory_size)
 
     def forward(
         self,
@@ -515,24 +515,26 @@ def export_policy(algorithm: Any, n_agents: int, path: str | Path) -> Path:
     communicates = isinstance(module, GreedyCommPolicy)
     memory = int(meta.get("memory", 0))
 
-    def inputs(b: int) -> list[torch.Tensor]:
-        out = [torch.randn(b, n_agents, meta["obs_size"], generator=gen) * (3.0 if b == 3 else 1.0)]
+    def inputs(b: int, scale: float) -> list[torch.Tensor]:
+        out = [torch.randn(b, n_agents, meta["obs_size"], generator=gen) * scale]
         if communicates:
             out += _example_graph(b, n_agents, EXAMPLE_SLOTS, gen)
         if memory:
             out.append(torch.rand(b, n_agents, memory, generator=gen) * 2 - 1)
         return out
 
-    program = _export(module, inputs(2))
-    probe = inputs(3)
+    def outputs(out: Any) -> tuple[torch.Tensor, ...]:  # the actions (and, with memory, the updated state)
+        return out if isinstance(out, tuple) else (out,)
+
+    program = _export(module, inputs(2, 1.0))
+    probe = inputs(3, 3.0)
     device = _policy_device(algorithm.policy_for(n_agents))
     expected = _reference_actions(algorithm, n_agents, probe[0], probe[1:])
-    actions = (lambda out: out[0]) if memory else (lambda out: out)  # noqa: E731 (the memory is checked below)
     with torch.no_grad():  # the plain module on the policy's own device, the program (CPU) against it on the CPU
-        same_device = actions(copy.deepcopy(module).to(device)(*(p.to(device) for p in probe))).cpu()
-        got_module, got_program = module(*probe), program.module()(*probe)
-    same = torch.equal(got_program[0], got_module[0]) and torch.equal(got_program[1], got_module[1])
-    if not (torch.equal(same_device, expected) and (same if memory else torch.equal(got_program, got_module))):
+        same_device = outputs(copy.deepcopy(module).to(device)(*(p.to(device) for p in probe)))[0].cpu()
+        got_module, got_program = outputs(module(*probe)), outputs(program.module()(*probe))
+    same = all(torch.equal(a, b) for a, b in zip(got_program, got_module, strict=True))
+    if not (torch.equal(same_device, expected) and same):
         raise RuntimeError("the exported policy does not reproduce the algorithm's greedy actions; nothing written")
 
     directory.mkdir(parents=True, exist_ok=True)
