@@ -523,7 +523,7 @@ def export_policy(algorithm: Any, n_agents: int, path: str | Path) -> Path:
             out.append(torch.rand(b, n_agents, memory, generator=gen) * 2 - 1)
         return out
 
-    def outputs(out: Any) -> tuple[torch.Tensor, ...]:  # the actions (and, with memory, the updated state)
+    def as_tuple(out: Any) -> tuple[torch.Tensor, ...]:  # the actions (and, with memory, the updated state)
         return out if isinstance(out, tuple) else (out,)
 
     program = _export(module, inputs(2, 1.0))
@@ -531,8 +531,8 @@ def export_policy(algorithm: Any, n_agents: int, path: str | Path) -> Path:
     device = _policy_device(algorithm.policy_for(n_agents))
     expected = _reference_actions(algorithm, n_agents, probe[0], probe[1:])
     with torch.no_grad():  # the plain module on the policy's own device, the program (CPU) against it on the CPU
-        same_device = outputs(copy.deepcopy(module).to(device)(*(p.to(device) for p in probe)))[0].cpu()
-        got_module, got_program = outputs(module(*probe)), outputs(program.module()(*probe))
+        same_device = as_tuple(copy.deepcopy(module).to(device)(*(p.to(device) for p in probe)))[0].cpu()
+        got_module, got_program = as_tuple(module(*probe)), as_tuple(program.module()(*probe))
     same = all(torch.equal(a, b) for a, b in zip(got_program, got_module, strict=True))
     if not (torch.equal(same_device, expected) and same):
         raise RuntimeError("the exported policy does not reproduce the algorithm's greedy actions; nothing written")
