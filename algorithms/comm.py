@@ -23,8 +23,7 @@ device joins)::
 The policy writes ``s'`` under ``("agents", "memory_update")`` and the env hands it back as the next step's
 ``("agents", "memory")``, so what one device heard keeps travelling ``rounds`` hops per step, step after step,
 like a hand-written gradient's ``rep``. Learners store ``s`` with each frame (and the next frame's), as they store
-the neighbour graph, and train on it as data (a stored-state recurrence); DQN and VDN can also replay windows of
-steps and backpropagate through time within them (``algorithm.sequence_length``).
+the neighbour graph, and train on it as data (a stored-state recurrence, no backpropagation through time).
 
 ``nbr`` here is :func:`exchange`: a gather of the senders' values by the neighbour indices of each frame
 (``("agents", "neighbours")``, long ``[*B, N, K]``, −1 for an empty slot, which the environment writes at every

@@ -28,12 +28,11 @@ from scarlib.algorithms.base import (
     load_replay_buffer_state,
     make_network,
     mark_deaths,
-    memory_size,
     message_budget,
     replay_buffer_state,
     written_keys,
 )
-from scarlib.algorithms.comm import MEMORY, MEMORY_UPDATE, Then
+from scarlib.algorithms.comm import Then
 from scarlib.algorithms.layers import DuelingHead
 
 ACTION_VALUE = (AGENTS, "action_value")
@@ -42,9 +41,6 @@ CHOSEN_VALUE = (AGENTS, "chosen_action_value")
 STEPS_TO_NEXT_OBS = (AGENTS, "steps_to_next_obs")
 #: The env-level end flags an n-step window stops at (one per env step, shared by its agents).
 EPISODE_END_KEYS = ("done", "terminated", "truncated")
-#: bool ``[..., N, 1]``: the env handed this step's memory update back as the next step's memory (no reset, death,
-#: join or off-tick step in between), so a stored sequence may recompute it (``sequence_length`` > 1).
-CARRIED = (AGENTS, "memory_carried")
 #: The keys a transition needs; the rest of the collected batch is not stored.
 TRANSITION_KEYS = [
     OBS,
@@ -71,12 +67,6 @@ class DQN(Algorithm):
     ``model=comm``: the Q-network exchanges learned messages with the neighbours
     (:class:`~scarlib.algorithms.comm.CommNet`); each stored frame then keeps its neighbour graph (now and next), so
     the online and the target network see the graph the frame was collected on.
-
-    ``sequence_length`` > 1 (``model.memory`` > 0): the buffer holds windows of that many consecutive frames of a
-    world, and each update backpropagates through time within them (R2D2's stored state: a window starts from the
-    memory stored with its first frame, then the online network recomputes each next step's memory, so a step's
-    loss reaches the steps whose messages and memory made it). The first ``burn_in`` steps of a window only
-    refresh the state (no gradient, no loss). ``minibatch_size`` and ``buffer_size`` still count frames.
 
     ``dueling=True``: the Q-network's last layer gives a value and one advantage per action, ``Q = V + A - mean(A)``
     (:class:`~scarlib.algorithms.layers.DuelingHead`).
@@ -115,14 +105,9 @@ class DQN(Algorithm):
         average_from_iteration: int | None,
         dueling: bool,
         n_steps: int,
-        sequence_length: int,
-        burn_in: int,
         **base: Any,
     ) -> None:
         super().__init__(**base)
-        self.sequence_length, self.burn_in = check_sequences(
-            sequence_length, burn_in, minibatch_size, memory_size(self.model)
-        )
         self.dueling = bool(dueling)
         graph = graph_keys(self.model)
         #: a frame's neighbour graph, now and next (model=comm; none for mlp)
@@ -153,9 +138,9 @@ class DQN(Algorithm):
         self.gradient_step = self.make_gradient_step(self.loss.parameters(), clip_mode=clip_mode, max_value=grad_clip)
         self.optimizer = self.gradient_step.optimizer
         self.buffer = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(max(1, buffer_size // self.sequence_length), device=self.device),
+            storage=LazyTensorStorage(buffer_size, device=self.device),
             sampler=RandomSampler(),
-            batch_size=minibatch_size // self.sequence_length,
+            batch_size=minibatch_size,
         )
         self.average_from = average_from_iteration or 0  # used only with an average_net
         self.iterations = 0  # iterations ended
@@ -263,50 +248,13 @@ class DQN(Algorithm):
 
     # -- learning -------------------------------------------------------------------------------
     def process(self, batch: TensorDictBase) -> None:
-        self.store(self.transitions(batch), batch)
-
-    def store(self, frames: TensorDictBase, batch: TensorDictBase) -> None:
-        """Put the frames ``[B, T]`` made from ``batch`` in the buffer: one by one, or (``sequence_length`` > 1) as
-        windows of consecutive frames, each with :data:`CARRIED`."""
-        if self.sequence_length == 1:
-            self.buffer.extend(frames.reshape(-1))
-            return
-        frames.set(CARRIED, carried(batch))
-        self.buffer.extend(windows(frames, self.sequence_length))
-
-    def unroll(self, sample: TensorDictBase) -> TensorDictBase:
-        """A sampled minibatch of windows ``[W, L]`` as frames ``[W·L]`` whose memory the online network recomputed
-        along each window (differentiably after the burn-in), where the env had carried it.
-
-        Example::
-
-            frames = algo.unroll(algo.buffer.sample())   # algo.loss(frames): gradients through time
-        """
-        q = self.value_net[0]  # writes the action values and MEMORY_UPDATE
-        stored, kept = sample.get(MEMORY), sample.get(CARRIED)
-        state, states = stored[:, 0], [stored[:, 0]]
-        for t in range(self.sequence_length - 1):
-            with torch.set_grad_enabled(t + 1 > self.burn_in):
-                step = sample[:, t].select(*q.in_keys)
-                step.set(MEMORY, state)
-                state = torch.where(kept[:, t], q(step).get(MEMORY_UPDATE), stored[:, t + 1])
-            states.append(state)
-        frames = sample.clone(False)
-        frames.set(MEMORY, torch.stack(states, 1))
-        if self.burn_in:
-            learn = frames.get(LEARN, None)
-            steps = torch.arange(self.sequence_length, device=self.device) >= self.burn_in
-            after = steps.view(1, -1, 1, 1).expand(*stored.shape[:-1], 1)
-            frames.set(LEARN, after if learn is None else learn & after)
-        return frames.reshape(-1)
+        self.buffer.extend(self.transitions(batch).reshape(-1))
 
     def update(self) -> dict[str, float]:
         total = torch.zeros((), device=self.device)
         steps = self.capped(self.updates_per_iteration)
         for _ in range(steps):
             sample = self.buffer.sample()
-            if self.sequence_length > 1:
-                sample = self.unroll(sample)
             loss = self.loss(sample)["loss"]
             self.gradient_step(loss)
             self.target_updater.step()
@@ -351,61 +299,3 @@ class DQN(Algorithm):
         self.iterations, self.averaged = average["iterations"], average["averaged"]
         if self.average_net is not None and average["weights"] is not None:
             self.average_net.load_state_dict(average["weights"])
-
-
-def check_sequences(sequence_length: int, burn_in: int, minibatch_size: int, memory: int) -> tuple[int, int]:
-    """``(sequence_length, burn_in)`` once they are known to fit: windows need a carried state (``model.memory``),
-    a whole number of them per minibatch, and a step after the burn-in."""
-    if sequence_length > 1 and memory == 0:
-        raise ValueError(
-            f"algorithm.sequence_length={sequence_length} trains a carried state through time; it needs "
-            "model=comm with model.memory > 0 (or algorithm.sequence_length=1)"
-        )
-    if minibatch_size % sequence_length:
-        raise ValueError(
-            f"algorithm.minibatch_size={minibatch_size} must be a multiple of "
-            f"algorithm.sequence_length={sequence_length} (a minibatch is a whole number of windows)"
-        )
-    if not 0 <= burn_in < sequence_length:
-        raise ValueError(
-            f"algorithm.burn_in={burn_in} is not valid; allowed range: [0, algorithm.sequence_length - 1 = "
-            f"{sequence_length - 1}]"
-        )
-    return sequence_length, burn_in
-
-
-def carried(batch: TensorDictBase) -> torch.Tensor:
-    """Bool ``[B, T, N, 1]``: where the env handed the policy's memory update on as the next step's memory, within
-    the same episode (it writes zeros at a reset, for the dead and the joined, and keeps an off-tick state)."""
-    handed = (batch.get(("next", MEMORY)) == batch.get(MEMORY_UPDATE)).all(-1, keepdim=True)
-    ended = batch.get(("next", "done")).unsqueeze(-2)  # [B, T, 1, 1]: the world resets before the next step
-    return handed & ~ended
-
-
-def windows(frames: TensorDictBase, length: int) -> TensorDictBase:
-    """The frames ``[B, T]`` as windows ``[B·W, length]`` of consecutive steps of a world: from steps 0, length,
-    2·length, ... and one ending at step T (it overlaps the one before when ``length`` does not divide T), so
-    every frame is in a window.
-
-    Example:
-        >>> from tensordict import TensorDict
-        >>> w = windows(TensorDict({"t": torch.arange(5).expand(2, 5)}, [2, 5]), 2)
-        >>> w["t"]
-        tensor([[0, 1],
-                [2, 3],
-                [3, 4],
-                [0, 1],
-                [2, 3],
-                [3, 4]])
-    """
-    steps = frames.shape[1]
-    if steps < length:
-        raise ValueError(
-            f"algorithm.sequence_length={length} is longer than the {steps} steps of a world in one collected "
-            "batch (trainer.frames_per_batch / trainer.num_envs)"
-        )
-    starts = list(range(0, steps - length + 1, length))
-    if starts[-1] + length < steps:
-        starts.append(steps - length)
-    index = torch.tensor(starts)[:, None] + torch.arange(length)  # [W, length]
-    return frames[:, index].reshape(-1, length)

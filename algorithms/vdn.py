@@ -178,4 +178,4 @@ class VDN(DQN):
         if self.env.open_population:  # dead agents leave the sums (AliveMixer); their rewards are 0 already
             frames.set(ALIVE, batch.get(ALIVE))
             frames.set(("next", *ALIVE), batch.get(("next", *ALIVE)))
-        self.store(frames, batch)
+        self.buffer.extend(frames.reshape(-1))

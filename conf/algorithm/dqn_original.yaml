@@ -28,5 +28,3 @@ max_updates_per_iteration: null   # a cap on optimizer steps per iteration, for 
 average_from_iteration: null   # from this iteration on, evaluate and export the average of the weights
 dueling: false               # true: Q = V + A - mean(A) (a value and one advantage per action)
 n_steps: 1                   # > 1: n-step targets (the discounted sum of n rewards, then gamma^n * max Q)
-sequence_length: 1           # > 1 (model.memory > 0): replay windows of this many steps, trained through time
-burn_in: 0                   # steps at a window's start that only refresh the carried state (no loss)

@@ -258,13 +258,6 @@ def validate_config(cfg: DictConfig) -> None:
         raise ValueError(
             f"trainer.frames_per_batch={t.frames_per_batch} must be a multiple of trainer.num_envs={t.num_envs}"
         )
-    length = int(cfg.algorithm.get("sequence_length", 1))  # replay windows lie within one collected batch
-    if length > t.frames_per_batch // t.num_envs:
-        raise ValueError(
-            f"algorithm.sequence_length={length} is longer than the {t.frames_per_batch // t.num_envs} steps each "
-            f"world makes per collected batch (trainer.frames_per_batch={t.frames_per_batch} / "
-            f"trainer.num_envs={t.num_envs})"
-        )
     if cfg.mode.get("gossip") is not None and t.collector_workers > 1:
         raise ValueError(
             f"mode={cfg.mode.name} gossips between the trainer's own environments, which do not step when "

@@ -175,8 +175,6 @@ class DQNConfig(AlgorithmConfig):
     average_from_iteration: int | None = ranged(MISSING, 1)
     dueling: bool = MISSING  # Q = V + A - mean(A) from a value and one advantage per action
     n_steps: int = ranged(MISSING, 1)  # rewards each target sums before it bootstraps (1: one-step Q-learning)
-    sequence_length: int = ranged(MISSING, 1)  # frames per replayed window, trained through time (model.memory)
-    burn_in: int = ranged(MISSING, 0)  # a window's first steps that only refresh the carried state
 
 
 @dataclass
