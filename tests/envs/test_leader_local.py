@@ -162,3 +162,16 @@ def test_leader_memory_dqn_is_leader_comm_dqn_with_a_learned_rep_folded_by_max_o
     assert differ == {"model.memory", "model.aggregate", "model.rounds"}, sorted(differ)
     assert (memory["model.memory"], memory["model.aggregate"], comm["model.memory"]) == (16, "max", 0)
     assert (memory["model.rounds"], comm["model.rounds"]) == (4, 2)  # the hand-written leader program's 4 rounds
+
+
+def test_leader_hybrid_dqn_is_leader_ctde_dqn_with_learned_messages_beside_the_hand_written_gradient():
+    from omegaconf import OmegaConf
+
+    hand, hybrid = (
+        _flat(OmegaConf.to_container(compose_config([f"experiment={p}"]), resolve=True))
+        for p in ("leader_ctde_dqn", "leader_hybrid_dqn")
+    )
+    differ = {k for k in hand.keys() | hybrid.keys() if hand.get(k) != hybrid.get(k)}
+    assert differ and all(k.startswith("model.") for k in differ), sorted(differ)
+    assert hybrid["observation.name"] == "leader_crowding" and hybrid["model.name"] == "comm"
+    assert (hybrid["model.aggregate"], hybrid["model.rounds"], hybrid["model.memory"]) == ("max", 2, 0)
