@@ -14,8 +14,18 @@ from pathlib import Path
 from results import cut, policy_figures
 
 if __name__ == "__main__":
+    missing = 0
     for arg in sys.argv[1:]:
-        figures = policy_figures(json.loads((Path(arg) / "eval" / "eval.json").read_text()))
+        path = Path(arg) / "eval" / "eval.json"
+        if not path.is_file():
+            print(f"{arg}  no {path}: evaluate it first (see the docstring)", file=sys.stderr)
+            missing += 1
+            continue
+        figures = policy_figures(json.loads(path.read_text()))
         for n, fig in sorted(figures.items(), key=lambda item: int(item[0])):
             share = cut(fig)
-            print(f"{arg}  N={n}  {fig.leader_start:.2f} -> {fig.leader_end:.2f}  cut {100 * (share or 0.0):.1f}%")
+            if share is None:  # not a leader task: there is no leader distance to cut
+                print(f"{arg}  N={n}  no leader distance in this evaluation")
+                continue
+            print(f"{arg}  N={n}  {fig.leader_start:.2f} -> {fig.leader_end:.2f}  cut {100 * share:.1f}%")
+    sys.exit(1 if missing else 0)
