@@ -27,11 +27,33 @@ def versions() -> dict[str, str]:
     }
 
 
-def git_commit() -> str:
-    """The commit of the scarlib checkout this runs from, or ``"unknown"`` (an installed wheel, no git)."""
-    here = Path(__file__).resolve().parent
+def _git(args: list[str], where: Path | None) -> str | None:
+    """``git ARGS``'s stdout in ``where`` (default: this package's directory), or ``None`` outside a checkout."""
+    here = where or Path(__file__).resolve().parent
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
-        return out.stdout.strip() or "unknown"
+        out = subprocess.run(["git", *args], cwd=here, capture_output=True, text=True, timeout=5)
     except (OSError, subprocess.SubprocessError):
-        return "unknown"
+        return None
+    return out.stdout if out.returncode == 0 else None
+
+
+def git_commit(where: Path | None = None) -> str:
+    """The commit of the scarlib checkout this runs from, or ``"unknown"`` (an installed wheel, no git).
+
+    Example:
+        >>> len(git_commit()) in (40, len("unknown"))
+        True
+    """
+    return (_git(["rev-parse", "HEAD"], where) or "").strip() or "unknown"
+
+
+def git_modified(where: Path | None = None) -> bool | None:
+    """Whether tracked files of the checkout differ from its commit (``None``: not a checkout), so a run made
+    from uncommitted code says so beside its ``git_commit``.
+
+    Example:
+        >>> git_modified() in (True, False, None)
+        True
+    """
+    status = _git(["status", "--porcelain", "--untracked-files=no"], where)
+    return None if status is None else bool(status.strip())

@@ -33,7 +33,7 @@ from scarlib.runs.checkpoint import (
     write_atomically,
 )
 from scarlib.runs.export import export_policy
-from scarlib.runs.provenance import git_commit, versions
+from scarlib.runs.provenance import git_commit, git_modified, versions
 from scarlib.runs.rundir import RunLock, command_line, keep_failure, write_failure
 from scarlib.stopping import stop_point, stops_deferred
 from scarlib.train.callbacks import TrainerCallback, builtin_callbacks
@@ -97,6 +97,8 @@ class Trainer:
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         self.command = command
+        # the code this process runs is the checkout as it starts: a later commit must not be credited with it
+        self.provenance = {"git_commit": git_commit(), "git_modified": git_modified()}
         seed_everything(cfg.seed)
         t = cfg.trainer
         memory = memory_size(cfg.model)
@@ -451,7 +453,7 @@ class Trainer:
             "eval": self.last_eval,
             "metric_directions": {**self.env.task.metric_directions(), "reward_mean": 1},
             "versions": versions(),
-            "git_commit": git_commit(),
+            **self.provenance,
             "command": self.command,
             "python_executable": sys.executable,
         }
