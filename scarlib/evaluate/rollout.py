@@ -218,17 +218,20 @@ class Baseline(NamedTuple):
     note: str | None = None
 
 
-def baseline_rollouts(make_env: Callable[[], Any], steps: int, heuristic: str | None) -> dict[str, Baseline]:
+def baseline_rollouts(
+    make_env: Callable[[], Any], steps: int, heuristic: str | None, seed: int = 0
+) -> dict[str, Baseline]:
     """The baselines of the task of ``make_env()`` (a fresh env each, same layouts as the policy's): ``random``,
     ``stand_still`` (the task's zero move, or, without one, the spawn layout kept unchanged) and, given its
-    description (see :func:`heuristic_of`), ``heuristic``: the task's scripted policy."""
+    description (see :func:`heuristic_of`), ``heuristic``: the task's scripted policy. ``seed`` seeds the random
+    actions, so the same arguments give the same ``random`` figures in any process."""
     env = make_env()
-    out = {
-        "random": Baseline(
-            rollout(RandomPolicy(env), env, steps),
-            "uniformly random actions (same layouts as the policy: same env_seed)",
-        )
-    }
+    device = torch.device(env.device)
+    # the action spec draws from torch's global generator, seeded afresh by each process: seed a fork of it
+    with torch.random.fork_rng(devices=[device.index or 0] if device.type == "cuda" else []):
+        torch.manual_seed(seed)
+        random_series = rollout(RandomPolicy(env), env, steps)
+    out = {"random": Baseline(random_series, "uniformly random actions (same layouts as the policy: same env_seed)")}
     env = make_env()
     stay = env.task.stay_action()
     if stay is not None:

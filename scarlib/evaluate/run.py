@@ -299,7 +299,7 @@ def _evaluate(
         results += entries
         mean_series[str(n)] = {"policy": mean_std_series(series)}
         if options["baselines"]:
-            _add_baselines(base, mean_series[str(n)], n, baseline_rollouts(make_env, steps, heuristic))
+            _add_baselines(base, mean_series[str(n)], n, baseline_rollouts(make_env, steps, heuristic, seed=env_seed))
 
     out: dict[str, Any] = {"task": task_name, "delta": delta, "steps": steps, "results": results, "summary": summary}
     if options["baselines"]:
