@@ -9,3 +9,7 @@ model:
   memory: 16
   aggregate: max
   rounds: 4
+trainer:
+  iterations: 200               # a learned relay keeps improving past the hand-written program's 120
+algorithm:
+  average_from_iteration: 150   # the greedy policy: the average of the last 50 iterations' weights

@@ -151,7 +151,7 @@ def test_the_three_leader_presets_differ_only_in_observation_and_model():
     assert {k for k in differ if k.startswith("model.")} == {k for k in comm if k.startswith("model.")} - set(local)
 
 
-def test_leader_memory_dqn_is_leader_comm_dqn_with_a_learned_rep_folded_by_max_over_four_rounds():
+def test_leader_memory_dqn_is_leader_comm_dqn_with_a_learned_rep_folded_by_max_over_four_rounds_trained_longer():
     from omegaconf import OmegaConf
 
     comm, memory = (
@@ -159,9 +159,17 @@ def test_leader_memory_dqn_is_leader_comm_dqn_with_a_learned_rep_folded_by_max_o
         for p in ("leader_comm_dqn", "leader_memory_dqn")
     )
     differ = {k for k in comm.keys() | memory.keys() if comm.get(k) != memory.get(k)}
-    assert differ == {"model.memory", "model.aggregate", "model.rounds"}, sorted(differ)
+    assert differ == {
+        "model.memory",
+        "model.aggregate",
+        "model.rounds",
+        "trainer.iterations",
+        "algorithm.average_from_iteration",
+    }, sorted(differ)
     assert (memory["model.memory"], memory["model.aggregate"], comm["model.memory"]) == (16, "max", 0)
     assert (memory["model.rounds"], comm["model.rounds"]) == (4, 2)  # the hand-written leader program's 4 rounds
+    assert (memory["trainer.iterations"], memory["algorithm.average_from_iteration"]) == (200, 150)
+    assert (comm["trainer.iterations"], comm["algorithm.average_from_iteration"]) == (120, 90)
 
 
 def test_leader_hybrid_dqn_is_leader_ctde_dqn_with_learned_messages_beside_the_hand_written_gradient():
