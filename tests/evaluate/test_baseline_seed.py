@@ -12,7 +12,8 @@ from scarlib.evaluate.rollout import baseline_rollouts
 def _random(seed: int, process_seed: int) -> dict[str, torch.Tensor]:
     cfg = tiny_config()
     torch.manual_seed(process_seed)  # what a fresh process's generator would hold: anything
-    runs = baseline_rollouts(lambda: build_env(cfg.task, cfg.observation, 3, seed=0), steps=8, heuristic=None, seed=seed)
+    make_env = lambda: build_env(cfg.task, cfg.observation, 3, seed=0)  # noqa: E731
+    runs = baseline_rollouts(make_env, steps=8, heuristic=None, seed=seed)
     return runs["random"].series
 
 
