@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 from pathlib import Path
 
@@ -11,12 +12,14 @@ from scarlib.train import trainer as trainer_module
 
 
 def _git(repo: Path, *args: str) -> str:
-    env = {"GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
+    who = {"GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
+    env = {**os.environ, **who}  # keep PATH and HOME: only the committer is the test's
     done = subprocess.run(["git", *args], cwd=repo, capture_output=True, text=True, check=True, env=env)
     return done.stdout.strip()
 
 
-def test_commit_and_modified_state_of_a_checkout(tmp_path):
+def test_commit_and_modified_state_of_a_checkout(tmp_path, monkeypatch):
+    monkeypatch.setenv("GIT_CEILING_DIRECTORIES", str(tmp_path))  # "plain" stays outside any checkout above it
     repo = tmp_path / "repo"
     repo.mkdir()
     _git(repo, "init", "-q")
