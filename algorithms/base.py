@@ -138,16 +138,20 @@ def written_keys(model: Mapping[str, Any]) -> list[NestedKey]:
 
 
 def memory_size(model: Mapping[str, Any]) -> int:
-    """``model.memory``: the floats of learned state per agent the env carries for the policy (0 for ``mlp``)."""
-    return int(model.get("memory", 0)) if model_name(model) == "comm" else 0
+    """The floats of learned state per agent the env carries for the policy: ``model.memory`` + ``model.gradients``
+    (the gated rep, then the learned gradients; 0 for ``mlp``)."""
+    if model_name(model) != "comm":
+        return 0
+    return int(model.get("memory", 0)) + int(model.get("gradients", 0))
 
 
 def message_budget(model: Mapping[str, Any]) -> dict[str, float]:
     """The metric columns of ``model``'s message budget: ``message_bytes_per_agent_step`` for ``comm`` (bytes
-    each agent sends its neighbours per env step, ``rounds × message_dim × 4``), none for ``mlp``."""
+    each agent sends its neighbours per env step, ``rounds × (message_dim + gradients) × 4``), none for ``mlp``."""
     if model_name(model) != "comm":
         return {}
-    return {"message_bytes_per_agent_step": float(int(model["rounds"]) * int(model["message_dim"]) * 4)}
+    floats = int(model["message_dim"]) + int(model.get("gradients", 0))
+    return {"message_bytes_per_agent_step": float(int(model["rounds"]) * floats * 4)}
 
 
 def make_network(
@@ -182,8 +186,9 @@ def make_network(
         relative=bool(model["relative"]),
         activation=choose("model.activation", model["activation"], ACTIVATIONS),
         n_agents=None if share_params else env.n_agents,
-        memory=memory_size(model),
+        memory=int(model.get("memory", 0)),
         emits_memory=emits_memory,
+        gradients=int(model.get("gradients", 0)),
     )
     return net, [OBS, *graph_keys(model)]
 

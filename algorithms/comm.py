@@ -20,6 +20,19 @@ device joins)::
     s' = (1 - z) * s + z * tanh(remember(h))          # z = sigmoid(gate(h, s)): a gated update of the rep
     output = head(h, s')                              # so the update is trained by this step's loss
 
+With ``gradients`` = G > 0 the program also keeps G **learned gradients**: ``distance_to`` with a learned source
+and a learned metric, relaxed over the neighbourhood each round and carried between steps after the gated state::
+
+    src = exp(source(observation))                    # each device's own value: small where it is a source
+    c = softplus(cost(nbr_vector(), |nbr_vector()|))  # a learned non-negative length of each link [F, N, K, G]
+    repeat rounds times:
+        d = min(src, min_hood(nbr(d) + c))            # min-plus relaxation, as distance_to's (Bellman-Ford)
+    h = fuse(h, log1p(d), unit vector to the argmin neighbour of each channel)
+
+``d`` travels as ``1 / (1 + d)`` in the last G floats of the carried state (so the env's zeros mean "no route
+known", as ``distance_to``'s +inf). The minimum and its argmin direction do not change with the hop count, so a
+learned gradient is as exact at N = 1,000 as at the N it was trained at; a learned message loses precision per hop.
+
 The policy writes ``s'`` under ``("agents", "memory_update")`` and the env hands it back as the next step's
 ``("agents", "memory")``, so what one device heard keeps travelling ``rounds`` hops per step, step after step,
 like a hand-written gradient's ``rep``. Learners store ``s`` with each frame (and the next frame's), as they store
@@ -60,6 +73,7 @@ from scarlib.envs.swarm_env import MEMORY, MEMORY_UPDATE, NEIGHBOUR_VECTORS, NEI
 
 __all__ = [
     "AGGREGATES",
+    "relax",
     "AgentLinear",
     "CommNet",
     "MEMORY",
@@ -75,6 +89,8 @@ __all__ = [
 
 #: ``model.aggregate``'s values: how a device folds the messages it received.
 AGGREGATES = ("mean", "max", "attention")
+#: A learned gradient source's initial log-value (``model.gradients``): at e^3 ≈ 20 links no device starts as one.
+SOURCE_BIAS = 3.0
 #: Bytes of one message entry (float32).
 BYTES_PER_FLOAT = 4
 
@@ -130,6 +146,31 @@ def aggregate(received: NbrField, how: str, scores: Tensor | None = None) -> Ten
         weights = torch.softmax(torch.where(received.mask, scores, lowest), dim=-1) * received.mask
         return sum_hood(NbrField(received.values * weights.unsqueeze(-1), received.mask, received.self_value))
     raise ValueError(f"model.aggregate={how!r} is not valid; allowed values: {list(AGGREGATES)}")
+
+
+def relax(distance: Tensor, source: Tensor, cost: Tensor, neighbours: Tensor, rounds: int) -> tuple[Tensor, Tensor]:
+    """``rounds`` min-plus relaxations of a gradient: ``d = min(source, min_hood(nbr(d) + cost))`` per channel.
+
+    ``distance`` and ``source`` are ``[F, N, G]`` (the start and each device's own value), ``cost`` ``[F, N, K, G]``
+    the length of each link, ``neighbours`` long ``[F, N, K]`` (−1: none). Each round reads the previous round's
+    values, as :func:`scarlib.aggregate.lib.distance_to`'s ``rep``. Returns the distances ``[F, N, G]`` and the
+    slot ``[F, N, G]`` each device's value came from in the last round (−1: its own source, or no neighbour).
+    Differentiable in ``source`` and ``cost``: a device's gradient reaches the source and the links of its route.
+
+    Example:
+        >>> nbrs = torch.tensor([[[1], [2], [-1]]])                 # a path: 0 hears 1, 1 hears 2
+        >>> src = torch.tensor([[[9.0], [9.0], [0.0]]])             # device 2 is the source
+        >>> d, slot = relax(src, src, torch.ones(1, 3, 1, 1), nbrs, rounds=2)
+        >>> d[..., 0], slot[..., 0]
+        (tensor([[2., 1., 0.]]), tensor([[ 0,  0, -1]]))
+    """
+    mask = (neighbours >= 0).unsqueeze(-1)
+    best = slot = distance
+    for _ in range(rounds):
+        heard = exchange(distance, neighbours).values + cost
+        best, slot = torch.where(mask, heard, torch.full_like(heard, math.inf)).min(dim=2)
+        distance = torch.minimum(source, best)
+    return distance, torch.where(best < source, slot, torch.full_like(slot, -1))
 
 
 def input_keys(relative: bool, memory: int) -> list[tuple[str, str]]:
@@ -214,19 +255,22 @@ class CommNet(nn.Module):
         n_agents: int | None = None,
         memory: int = 0,
         emits_memory: bool = True,
+        gradients: int = 0,
     ) -> None:
         super().__init__()
         if aggregate not in AGGREGATES:
             raise ValueError(f"model.aggregate={aggregate!r} is not valid; allowed values: {list(AGGREGATES)}")
-        if not hidden or rounds < 1 or message_dim < 1 or memory < 0:
+        if not hidden or rounds < 1 or message_dim < 1 or memory < 0 or gradients < 0:
             raise ValueError(
-                "model.hidden needs a layer, model.rounds and model.message_dim must be >= 1, model.memory >= 0"
+                "model.hidden needs a layer, model.rounds and model.message_dim must be >= 1, model.memory and "
+                "model.gradients >= 0"
             )
         self.n_agents = n_agents
         self.rounds, self.message_dim, self.how, self.relative = int(rounds), int(message_dim), aggregate, relative
         self.act = activation()
-        self.memory_size, self.emits_memory = int(memory), bool(emits_memory)
-        widths = [obs_size + self.memory_size, *hidden]
+        self.rep_size, self.gradients, self.emits_memory = int(memory), int(gradients), bool(emits_memory)
+        self.memory_size = self.rep_size + self.gradients  # the carried state: the gated rep, then the gradients
+        widths = [obs_size + self.rep_size, *hidden]
         self.encoder = nn.ModuleList(AgentLinear(a, b, n_agents) for a, b in zip(widths[:-1], widths[1:], strict=True))
         h, m = widths[-1], self.message_dim
         self.message = nn.ModuleList(AgentLinear(h, m, n_agents) for _ in range(self.rounds))
@@ -234,15 +278,24 @@ class CommNet(nn.Module):
         scored = self.rounds if aggregate == "attention" else 0
         self.query = nn.ModuleList(AgentLinear(h, m, n_agents) for _ in range(scored))
         self.update = nn.ModuleList(AgentLinear(h + m, h, n_agents) for _ in range(self.rounds))
-        s = self.memory_size
+        g = self.gradients
+        self.source = nn.ModuleList(AgentLinear(obs_size, g, n_agents) for _ in range(1 if g else 0))
+        self.cost = nn.ModuleList(AgentLinear(3, g, n_agents) for _ in range(1 if g else 0))
+        with torch.no_grad():
+            for layer in self.source:  # own values start near e^3 = 20 links: no device is a source until it learns to be
+                layer.bias.fill_(SOURCE_BIAS)
+            for layer in self.cost:  # links start near one unit each (softplus(ln(e - 1)) = 1): hop counts
+                layer.bias.fill_(math.log(math.e - 1))
+        self.fuse = nn.ModuleList(AgentLinear(h + 3 * g, h, n_agents) for _ in range(1 if g else 0))
+        s = self.rep_size
         self.remember = nn.ModuleList(AgentLinear(h, s, n_agents) for _ in range(1 if s else 0))
         self.gate = nn.ModuleList(AgentLinear(h + s, s, n_agents) for _ in range(1 if s else 0))
         self.head = AgentLinear(h + s, n_outputs, n_agents)
 
     @property
     def message_bytes_per_agent_step(self) -> int:
-        """Bytes each agent sends per env step: ``rounds × message_dim × 4`` (float32 messages)."""
-        return self.rounds * self.message_dim * BYTES_PER_FLOAT
+        """Bytes each agent sends per env step: ``rounds × (message_dim + gradients) × 4`` (float32 values)."""
+        return self.rounds * (self.message_dim + self.gradients) * BYTES_PER_FLOAT
 
     @property
     def in_keys(self) -> list[tuple[str, str]]:
@@ -263,24 +316,29 @@ class CommNet(nn.Module):
     ) -> Tensor | tuple[Tensor, Tensor]:
         *batch, n, _ = observation.shape
         k = neighbours.shape[-1]
-        h = observation.reshape(-1, n, observation.shape[-1])
+        h = sensed = observation.reshape(-1, n, observation.shape[-1])
         nbrs = neighbours.reshape(-1, n, k)
         vectors = None
-        if self.relative:
+        if self.relative or self.gradients:
             if neighbour_vectors is None:
-                raise ValueError("model.relative=true: the network needs the neighbour vectors")
+                raise ValueError("model.relative=true or model.gradients > 0: the network needs the neighbour vectors")
             vectors = neighbour_vectors.reshape(-1, n, k, 2).to(h.dtype)
-        state = None
+        state = carried = None
         if self.memory_size:
             if memory is None:
                 raise ValueError(f"model.memory={self.memory_size}: the network needs the carried state {MEMORY}")
-            state = memory.reshape(-1, n, self.memory_size).to(h.dtype)
-            h = torch.cat([h, state], dim=-1)
+            carried = memory.reshape(-1, n, self.memory_size).to(h.dtype)
+            if self.rep_size:
+                state = carried[..., : self.rep_size]
+                h = torch.cat([h, state], dim=-1)
         for layer in self.encoder:
             h = self.act(layer(h))
+        new_gradients = None
+        if self.gradients and vectors is not None and carried is not None:
+            h, new_gradients = self._gradients(h, sensed, carried[..., self.rep_size :], nbrs, vectors)
         for r in range(self.rounds):
             received = exchange(self.message[r](h), nbrs)  # [F, N, K, M]
-            if vectors is not None:
+            if self.relative and vectors is not None:
                 edges = self.act(self.edge[r](torch.cat([received.values, vectors], dim=-1)))
                 received = NbrField(edges, received.mask, received.self_value)
             scores = None
@@ -289,13 +347,36 @@ class CommNet(nn.Module):
                 scores = (received.values * query.unsqueeze(-2)).sum(-1) / math.sqrt(self.message_dim)
             folded = aggregate(received, self.how, scores)
             h = self.act(self.update[r](torch.cat([h, folded], dim=-1)))
-        if state is None:
+        if carried is None:
             out = self.head(h)
             return out.reshape(*batch, n, out.shape[-1])
-        z = torch.sigmoid(self.gate[0](torch.cat([h, state], dim=-1)))
-        state = (1 - z) * state + z * torch.tanh(self.remember[0](h))
-        out = self.head(torch.cat([h, state], dim=-1)).reshape(*batch, n, -1)
-        return (out, state.reshape(*batch, n, -1)) if self.emits_memory else out
+        parts = []
+        if state is not None:
+            z = torch.sigmoid(self.gate[0](torch.cat([h, state], dim=-1)))
+            state = (1 - z) * state + z * torch.tanh(self.remember[0](h))
+            parts.append(state)
+            h = torch.cat([h, state], dim=-1)
+        if new_gradients is not None:
+            parts.append(new_gradients)
+        out = self.head(h).reshape(*batch, n, -1)
+        new = torch.cat(parts, dim=-1).reshape(*batch, n, -1)
+        return (out, new) if self.emits_memory else out
+
+    def _gradients(
+        self, h: Tensor, sensed: Tensor, carried: Tensor, nbrs: Tensor, vectors: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """The learned gradients (module docstring): ``h`` fused with them, and their carried form ``1 / (1 + d)``.
+        A source is what a device senses (its observation), as ``distance_to``'s source is a sensor."""
+        start = 1 / carried.clamp(min=1e-6, max=1) - 1  # 0 (the env's reset value): far away, no route known
+        source = torch.exp(self.source[0](sensed).clamp(max=30))
+        length = vectors.norm(dim=-1, keepdim=True)
+        cost = nn.functional.softplus(self.cost[0](torch.cat([vectors, length], dim=-1)))  # [F, N, K, G]
+        distance, slot = relax(start, source, cost, nbrs, self.rounds)
+        hop = vectors.gather(2, slot.clamp(min=0).unsqueeze(-1).expand(*slot.shape, 2))  # [F, N, G, 2]
+        unit = hop / hop.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+        unit = torch.where((slot >= 0).unsqueeze(-1), unit, torch.zeros_like(unit))
+        fields = torch.cat([h, torch.log1p(distance), unit.flatten(-2)], dim=-1)
+        return self.act(self.fuse[0](fields)), 1 / (1 + distance)
 
 
 class Then(nn.Module):

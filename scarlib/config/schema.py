@@ -109,6 +109,7 @@ class CommModelConfig(ModelConfig):
     aggregate: str = one_of(MISSING, "mean", "max", "attention")  # the fold over the received messages
     relative: bool = MISSING  # combine each received message with the vector to its sender
     memory: int = ranged(MISSING, 0)  # floats of learned state each agent keeps between steps (a learned rep)
+    gradients: int = ranged(MISSING, 0)  # learned distance_to channels (learned source and link metric)
 
 
 @dataclass

@@ -422,7 +422,7 @@ def _comm_policy_network(
     meta = {
         "format": FORMAT_VERSION,
         "model": "comm",
-        "obs_size": int(comm.encoder[0].weight.shape[-1]) - module.memory_size,  # the encoder reads both
+        "obs_size": int(comm.encoder[0].weight.shape[-1]) - int(comm.rep_size),  # the encoder reads both
         "n_actions": n_out - (head == "dueling_argmax"),
         "hidden": [int(layer.weight.shape[-2]) for layer in comm.encoder],
         "activation": str(model.get("activation", "relu")),
@@ -431,6 +431,7 @@ def _comm_policy_network(
         "aggregate": comm.how,
         "relative": bool(comm.relative),
         "memory": module.memory_size,
+        "gradients": int(comm.gradients),
         "message_bytes_per_agent_step": comm.message_bytes_per_agent_step,
         "greedy": head,
         "mode": str(mode.get("name", "ctde" if module.n_agents is None else "dtde")),

@@ -69,9 +69,24 @@ def _dense(net: CommNet, obs: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor
     deg = adj.sum(-1, keepdim=True)
     vec = pos[:, None, :, :] - pos[:, :, None, :]  # V[i, j] = p_j - p_i
     act = net.act
-    h = obs if state is None else torch.cat([obs, state], dim=-1)
+    rep = None if state is None or not net.rep_size else state[..., : net.rep_size]
+    h = obs if rep is None else torch.cat([obs, rep], dim=-1)
     for layer in net.encoder:
         h = act(_linear(layer, h))
+    new_gradients = None
+    if net.gradients:  # Bellman-Ford over the dense matrix, every pair's link cost written out
+        d = 1 / state[..., net.rep_size :].clamp(1e-6, 1) - 1
+        src = torch.exp(_linear(net.source[0], obs).clamp(max=30))
+        pair = torch.cat([vec, vec.norm(dim=-1, keepdim=True)], dim=-1)
+        cost = F.softplus(_linear(net.cost[0], pair))  # [F, N(receiver), N(sender), G]
+        for _ in range(net.rounds):
+            heard = torch.where(adj.unsqueeze(-1) > 0, d[:, None, :, :] + cost, math.inf)
+            best, j = heard.min(dim=2)
+            d = torch.minimum(src, best)
+        hop = torch.stack([vec[b, torch.arange(n)[:, None], j[b]] for b in range(f)])  # [F, N, G, 2]
+        unit = torch.where((best < src).unsqueeze(-1), hop / hop.norm(dim=-1, keepdim=True).clamp(min=1e-12), 0.0)
+        h = act(_linear(net.fuse[0], torch.cat([h, torch.log1p(d), unit.flatten(-2)], dim=-1)))
+        new_gradients = 1 / (1 + d)
     for r in range(net.rounds):
         m = _linear(net.message[r], h)  # [F, N, M], sender j's message
         if net.relative:  # every pair's edge value, [F, N(receiver), N(sender), M]
@@ -93,9 +108,15 @@ def _dense(net: CommNet, obs: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor
         h = act(_linear(net.update[r], torch.cat([h, agg], dim=-1)))
     if state is None:
         return _linear(net.head, h)
-    z = torch.sigmoid(_linear(net.gate[0], torch.cat([h, state], dim=-1)))
-    new = (1 - z) * state + z * torch.tanh(_linear(net.remember[0], h))
-    return _linear(net.head, torch.cat([h, new], dim=-1)), new
+    parts = []
+    if rep is not None:
+        z = torch.sigmoid(_linear(net.gate[0], torch.cat([h, rep], dim=-1)))
+        rep = (1 - z) * rep + z * torch.tanh(_linear(net.remember[0], h))
+        parts.append(rep)
+        h = torch.cat([h, rep], dim=-1)
+    if new_gradients is not None:
+        parts.append(new_gradients)
+    return _linear(net.head, h), torch.cat(parts, dim=-1)
 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
@@ -470,3 +491,122 @@ def test_a_resumed_memory_run_matches_the_uninterrupted_one(tmp_path):
     Trainer(tiny_config(*common, "trainer.iterations=2", record_eval=False), tmp_path / "cut").run()
     Trainer(full, tmp_path / "cut").run(resume=str(tmp_path / "cut"))
     assert (tmp_path / "cut" / "metrics.csv").read_bytes() == (tmp_path / "full" / "metrics.csv").read_bytes()
+
+
+# -- learned gradients (model.gradients) --------------------------------------------------------------------------
+def _dijkstra(n: int, edges: dict[int, list[tuple[int, float]]], sources: list[int]) -> list[float]:
+    """Shortest distances from the nearest source, by Dijkstra over the reversed links (i hears j: j -> i)."""
+    import heapq
+
+    dist = [math.inf] * n
+    heap = [(0.0, s) for s in sources]
+    for s in sources:
+        dist[s] = 0.0
+    while heap:
+        d, j = heapq.heappop(heap)
+        if d > dist[j]:
+            continue
+        for i, w in edges.get(j, []):
+            if d + w < dist[i]:
+                dist[i] = d + w
+                heapq.heappush(heap, (d + w, i))
+    return dist
+
+
+def test_relax_with_link_lengths_and_zero_sources_is_dijkstra():
+    from scarlib.algorithms.comm import relax
+
+    f, n, k = 2, 30, 4
+    pos, idx, vec = _graph(f, n, k, seed=11)
+    length = vec.norm(dim=-1, keepdim=True)  # [F, N, K, 1]
+    sources = [[3, 17], [0]]
+    src = torch.full((f, n, 1), 1e9, dtype=torch.float64)
+    for b, ss in enumerate(sources):
+        src[b, ss] = 0.0
+    d, slot = relax(torch.full_like(src, 1e9), src, length, idx, rounds=n)
+    for b in range(f):
+        edges: dict[int, list[tuple[int, float]]] = {}
+        for i in range(n):
+            for s, j in enumerate(idx[b, i].tolist()):
+                if j >= 0:
+                    edges.setdefault(j, []).append((i, float(length[b, i, s, 0])))
+        want = _dijkstra(n, edges, sources[b])
+        got = [math.inf if v >= 1e9 else v for v in d[b, :, 0].tolist()]
+        assert got == pytest.approx(want, rel=1e-12)
+        for i in range(n):  # each device's slot is a neighbour on a shortest route (or -1 at a source / no route)
+            s = int(slot[b, i, 0])
+            if i in sources[b] or math.isinf(want[i]):
+                assert s == -1
+            else:
+                j = int(idx[b, i, s])
+                assert want[j] + float(length[b, i, s, 0]) == pytest.approx(want[i], rel=1e-12)
+
+
+@pytest.mark.parametrize("n_agents", [None, 6])
+@pytest.mark.parametrize("memory", [0, 3])
+def test_learned_gradients_match_the_dense_reference_in_outputs_and_gradients(n_agents, memory):
+    pos, idx, vec = _graph(3, 6, 3, seed=12)
+    gen = torch.Generator().manual_seed(13)
+    obs = torch.randn(3, 6, 6, dtype=torch.float64, generator=gen, requires_grad=True)
+    rep = torch.rand(3, 6, memory, dtype=torch.float64, generator=gen) * 2 - 1
+    carried = torch.rand(3, 6, 2, dtype=torch.float64, generator=gen)
+    carried[0, :2] = 0.0  # the env's reset value: no route known
+    state = torch.cat([rep, carried], dim=-1).requires_grad_(True)
+    torch.manual_seed(0)
+    net = CommNet(6, 4, [7, 5], 3, 3, "max", True, n_agents=n_agents, memory=memory, gradients=2).double()
+    with torch.no_grad():  # no device a source but the first two: the others take relayed values
+        net.source[0].bias -= 1.0
+    posr = pos.clone().requires_grad_(True)
+    vecr = torch.stack([posr[b][idx[b].clamp(min=0)] - posr[b][:, None, :] for b in range(3)])
+    vecr = torch.where((idx >= 0).unsqueeze(-1), vecr, torch.zeros_like(vecr))
+    out, new = net(obs, idx, vecr, state)
+    want_out, want_new = _dense(net, obs, posr, idx, state)
+    torch.testing.assert_close(out, want_out, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(new, want_new, rtol=1e-10, atol=1e-12)
+    assert new.shape == (3, 6, memory + 2) and net.memory_size == memory + 2
+    params = [obs, state, posr, *net.parameters()]
+    total = lambda o, s: (o * 1.3).sum() + (s * 0.7).sum()  # noqa: E731
+    g_got = torch.autograd.grad(total(out, new), params, allow_unused=True)
+    g_want = torch.autograd.grad(total(want_out, want_new), params, allow_unused=True)
+    for a, b in zip(g_got, g_want, strict=True):
+        if b is None:
+            assert a is None or bool((a == 0).all())
+        else:
+            torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-11)
+    names = [name for name, _ in net.named_parameters()]
+    for used in ("source.0.weight", "cost.0.weight", "fuse.0.weight"):  # the route's source and links are trained
+        assert bool(g_got[3 + names.index(used)].abs().sum() > 0), used
+
+
+def test_learned_gradients_set_the_carried_size_the_budget_and_are_checked_at_load():
+    from scarlib.algorithms.base import memory_size
+
+    model = {"name": "comm", "rounds": 4, "message_dim": 16, "memory": 16, "gradients": 4}
+    assert memory_size(model) == 20
+    assert message_budget(model) == {"message_bytes_per_agent_step": 4 * (16 + 4) * 4.0}
+    assert CommNet(4, 2, [8], 16, 4, memory=16, gradients=4).message_bytes_per_agent_step == 320
+    with pytest.raises(ValueError, match="model.gradients"):
+        validate_config(tiny_config("model=comm", "model.gradients=-1"))
+
+
+def test_an_exported_gradient_policy_steps_the_swarm_with_its_state(tmp_path):
+    from scarlib.train.trainer import Trainer
+
+    cfg = tiny_config("model=comm", "model.memory=2", "model.gradients=3", "task=leader", record_eval=False)
+    trainer = Trainer(cfg, tmp_path)
+    trainer.run()
+    policy = load_policy(tmp_path)
+    assert policy.meta["memory"] == 5 and policy.meta["gradients"] == 3
+    env = build_env(cfg.task, cfg.observation, 2, seed=6, n_agents=12, memory=5)
+    td = env.reset()
+    reference = trainer.algorithm.policy_for(12)
+    state = torch.zeros(2, 12, 5)
+    for _ in range(4):
+        obs, idx, vec = td.get(("agents", "observation")), td.get(NEIGHBOURS), td.get(NEIGHBOUR_VECTORS)
+        actions, state = policy(obs, idx, vec, state)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = reference(td)
+        assert torch.equal(actions, td.get(("agents", "action")))
+        assert torch.equal(state, td.get(MEMORY_UPDATE))
+        td = step_mdp(env.step(td))
+    assert bool((state[..., 2:] > 0).all() and (state[..., 2:] <= 1).all())  # carried as 1 / (1 + d)
