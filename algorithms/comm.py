@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -281,11 +282,10 @@ class CommNet(nn.Module):
         g = self.gradients
         self.source = nn.ModuleList(AgentLinear(obs_size, g, n_agents) for _ in range(1 if g else 0))
         self.cost = nn.ModuleList(AgentLinear(3, g, n_agents) for _ in range(1 if g else 0))
-        with torch.no_grad():
-            for layer in self.source:  # own values start near e^3 = 20 links: no device is a source until it learns to be
-                layer.bias.fill_(SOURCE_BIAS)
-            for layer in self.cost:  # links start near one unit each (softplus(ln(e - 1)) = 1): hop counts
-                layer.bias.fill_(math.log(math.e - 1))
+        for layer in self.source:  # own values start near e^3 = 20 links: no device is a source until it learns
+            nn.init.constant_(cast(AgentLinear, layer).bias, SOURCE_BIAS)
+        for layer in self.cost:  # links start near one unit each (softplus(ln(e - 1)) = 1): hop counts
+            nn.init.constant_(cast(AgentLinear, layer).bias, math.log(math.e - 1))
         self.fuse = nn.ModuleList(AgentLinear(h + 3 * g, h, n_agents) for _ in range(1 if g else 0))
         s = self.rep_size
         self.remember = nn.ModuleList(AgentLinear(h, s, n_agents) for _ in range(1 if s else 0))

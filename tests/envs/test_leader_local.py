@@ -172,6 +172,19 @@ def test_leader_memory_dqn_is_leader_comm_dqn_with_a_learned_rep_folded_by_max_o
     assert (comm["trainer.iterations"], comm["algorithm.average_from_iteration"]) == (120, 90)
 
 
+def test_leader_gradient_dqn_is_leader_memory_dqn_with_four_learned_gradients():
+    from omegaconf import OmegaConf
+
+    memory, gradient = (
+        _flat(OmegaConf.to_container(compose_config([f"experiment={p}"]), resolve=True))
+        for p in ("leader_memory_dqn", "leader_gradient_dqn")
+    )
+    differ = {k for k in memory.keys() | gradient.keys() if memory.get(k) != gradient.get(k)}
+    assert differ == {"model.gradients"}, sorted(differ)
+    assert (memory["model.gradients"], gradient["model.gradients"]) == (0, 4)
+    assert gradient["observation.name"] == "leader_local"  # no hand-written gradient in what the agents sense
+
+
 def test_leader_hybrid_dqn_is_leader_ctde_dqn_with_learned_messages_beside_the_hand_written_gradient():
     from omegaconf import OmegaConf
 
