@@ -610,3 +610,29 @@ def test_an_exported_gradient_policy_steps_the_swarm_with_its_state(tmp_path):
         assert torch.equal(state, td.get(MEMORY_UPDATE))
         td = step_mdp(env.step(td))
     assert bool((state[..., 2:] > 0).all() and (state[..., 2:] <= 1).all())  # carried as 1 / (1 + d)
+
+
+@pytest.mark.parametrize("algorithm", ["dqn", "vdn", "ppo"])
+def test_every_learner_trains_the_learned_gradients_source_and_links(algorithm):
+    cfg = tiny_config("model=comm", "model.gradients=2", "task=leader", f"algorithm={algorithm}", record_eval=False)
+    env = build_env(cfg.task, cfg.observation, cfg.trainer.num_envs, seed=0, memory=2)
+    algo = build_algorithm(cfg, env)
+    collector = Collector(
+        env, algo.collection_policy, frames_per_batch=40, total_frames=-1, auto_register_policy_transforms=False
+    )
+    batches = iter(collector)
+    batch = next(batches)
+    carried = batch.get(MEMORY_UPDATE)
+    assert bool(((carried > 0) & (carried <= 1)).all())  # 1 / (1 + d): every route has a finite length
+    trained = algo.actor.module[0].module if algorithm == "ppo" else None
+    if trained is None:
+        (trained,) = [m for m in algo.value_net.modules() if isinstance(m, CommNet)]
+    before = [p.detach().clone() for p in (trained.source[0].weight, trained.cost[0].weight)]
+    for _ in range(3):
+        algo.process(batch)
+        algo.update()
+        batch = next(batches)
+    collector.shutdown()
+    after = (trained.source[0].weight, trained.cost[0].weight)
+    assert not torch.equal(before[0], after[0]), "the sources were not trained"
+    assert not torch.equal(before[1], after[1]), "the link metric was not trained"
