@@ -26,12 +26,14 @@ and a learned metric, relaxed over the neighbourhood each round and carried betw
     src = exp(source(observation))                    # each device's own value: small where it is a source
     c = softplus(cost(nbr_vector(), |nbr_vector()|))  # a learned non-negative length of each link [F, N, K, G]
     repeat rounds times:
-        d = min(src, min_hood(nbr(d) + c))            # min-plus relaxation, as distance_to's (Bellman-Ford)
-    h = fuse(h, log1p(d), unit vector to the argmin neighbour of each channel)
+        d = softmin(src, nbr(d) + c)                  # a smooth min-plus relaxation, as distance_to's (Bellman-Ford)
+    h = fuse(h, log1p(d), Σ softmin weight × unit vector to each neighbour)     # how far, and which way
 
 ``d`` travels as ``1 / (1 + d)`` in the last G floats of the carried state (so the env's zeros mean "no route
-known", as ``distance_to``'s +inf). The minimum and its argmin direction do not change with the hop count, so a
-learned gradient is as exact at N = 1,000 as at the N it was trained at; a learned message loses precision per hop.
+known", as ``distance_to``'s +inf). The softmin (:func:`relax`, temperature :data:`TEMPERATURE`) gives every
+route a gradient, so the sources and links can be learned from the policy's loss (a hard minimum trains only the
+winning route, and its direction not at all). A minimum and its direction do not blur with the hop count, as a
+message relayed through a network at every hop does.
 
 The policy writes ``s'`` under ``("agents", "memory_update")`` and the env hands it back as the next step's
 ``("agents", "memory")``, so what one device heard keeps travelling ``rounds`` hops per step, step after step,
@@ -74,6 +76,7 @@ from scarlib.envs.swarm_env import MEMORY, MEMORY_UPDATE, NEIGHBOUR_VECTORS, NEI
 
 __all__ = [
     "AGGREGATES",
+    "TEMPERATURE",
     "relax",
     "AgentLinear",
     "CommNet",
@@ -92,6 +95,8 @@ __all__ = [
 AGGREGATES = ("mean", "max", "attention")
 #: A learned gradient source's initial log-value (``model.gradients``): at e^3 ≈ 20 links no device starts as one.
 SOURCE_BIAS = 3.0
+#: The learned gradients' softmin temperature, in the learned link lengths' units (which set the sharpness).
+TEMPERATURE = 1.0
 #: Bytes of one message entry (float32).
 BYTES_PER_FLOAT = 4
 
@@ -149,29 +154,48 @@ def aggregate(received: NbrField, how: str, scores: Tensor | None = None) -> Ten
     raise ValueError(f"model.aggregate={how!r} is not valid; allowed values: {list(AGGREGATES)}")
 
 
-def relax(distance: Tensor, source: Tensor, cost: Tensor, neighbours: Tensor, rounds: int) -> tuple[Tensor, Tensor]:
+def relax(
+    distance: Tensor,
+    source: Tensor,
+    cost: Tensor,
+    neighbours: Tensor,
+    rounds: int,
+    temperature: float | None = None,
+) -> tuple[Tensor, Tensor]:
     """``rounds`` min-plus relaxations of a gradient: ``d = min(source, min_hood(nbr(d) + cost))`` per channel.
 
     ``distance`` and ``source`` are ``[F, N, G]`` (the start and each device's own value), ``cost`` ``[F, N, K, G]``
     the length of each link, ``neighbours`` long ``[F, N, K]`` (−1: none). Each round reads the previous round's
-    values, as :func:`scarlib.aggregate.lib.distance_to`'s ``rep``. Returns the distances ``[F, N, G]`` and the
-    slot ``[F, N, G]`` each device's value came from in the last round (−1: its own source, or no neighbour).
-    Differentiable in ``source`` and ``cost``: a device's gradient reaches the source and the links of its route.
+    values, as :func:`scarlib.aggregate.lib.distance_to`'s ``rep``. Returns the distances ``[F, N, G]`` and each
+    neighbour slot's share of them in the last round ``[F, N, K, G]``: with ``temperature=None`` the exact minimum
+    (share 1 on the slot it came from, all 0 where the device's own source wins); with a temperature τ the
+    smooth minimum ``−τ·ln(mean(exp(−t/τ)))`` over the device's own source and its valid neighbours' values t
+    (never below the minimum, so never negative) and the softmin weights, so that every route within ``rounds``
+    hops gets a gradient, not only the shortest. Differentiable in ``source`` and ``cost``.
 
     Example:
         >>> nbrs = torch.tensor([[[1], [2], [-1]]])                 # a path: 0 hears 1, 1 hears 2
         >>> src = torch.tensor([[[9.0], [9.0], [0.0]]])             # device 2 is the source
-        >>> d, slot = relax(src, src, torch.ones(1, 3, 1, 1), nbrs, rounds=2)
-        >>> d[..., 0], slot[..., 0]
-        (tensor([[2., 1., 0.]]), tensor([[ 0,  0, -1]]))
+        >>> d, share = relax(src, src, torch.ones(1, 3, 1, 1), nbrs, rounds=2)
+        >>> d[..., 0], share[..., 0, 0]
+        (tensor([[2., 1., 0.]]), tensor([[1., 1., 0.]]))
     """
     mask = (neighbours >= 0).unsqueeze(-1)
-    best = slot = distance
+    share = torch.zeros_like(cost)
+    count = 1 + mask.sum(2).to(source.dtype)  # [F, N, 1]: the own source and the valid neighbours
     for _ in range(rounds):
         heard = exchange(distance, neighbours).values + cost
-        best, slot = torch.where(mask, heard, torch.full_like(heard, math.inf)).min(dim=2)
-        distance = torch.minimum(source, best)
-    return distance, torch.where(best < source, slot, torch.full_like(slot, -1))
+        heard = torch.where(mask, heard, torch.full_like(heard, math.inf))
+        if temperature is None:
+            best, slot = heard.min(dim=2)
+            distance = torch.minimum(source, best)
+            won = nn.functional.one_hot(slot, heard.shape[2]).movedim(-1, 2).to(cost.dtype)
+            share = won * (best < source).unsqueeze(2).to(cost.dtype)
+        else:
+            logits = -torch.cat([source.unsqueeze(2), heard], dim=2) / temperature
+            distance = -temperature * (torch.logsumexp(logits, dim=2) - torch.log(count))
+            share = torch.softmax(logits, dim=2)[:, :, 1:]
+    return distance, share
 
 
 def input_keys(relative: bool, memory: int) -> list[tuple[str, str]]:
@@ -371,11 +395,10 @@ class CommNet(nn.Module):
         source = torch.exp(self.source[0](sensed).clamp(max=30))
         length = vectors.norm(dim=-1, keepdim=True)
         cost = nn.functional.softplus(self.cost[0](torch.cat([vectors, length], dim=-1)))  # [F, N, K, G]
-        distance, slot = relax(start, source, cost, nbrs, self.rounds)
-        hop = vectors.gather(2, slot.clamp(min=0).unsqueeze(-1).expand(*slot.shape, 2))  # [F, N, G, 2]
-        unit = hop / hop.norm(dim=-1, keepdim=True).clamp(min=1e-12)
-        unit = torch.where((slot >= 0).unsqueeze(-1), unit, torch.zeros_like(unit))
-        fields = torch.cat([h, torch.log1p(distance), unit.flatten(-2)], dim=-1)
+        distance, share = relax(start, source, cost, nbrs, self.rounds, temperature=TEMPERATURE)
+        unit = vectors / length.clamp(min=1e-12)  # [F, N, K, 2]; 0 in an empty slot
+        heading = torch.einsum("fnkg,fnkc->fngc", share, unit)  # toward the neighbours the gradient came through
+        fields = torch.cat([h, torch.log1p(distance), heading.flatten(-2)], dim=-1)
         return self.act(self.fuse[0](fields)), 1 / (1 + distance)
 
 

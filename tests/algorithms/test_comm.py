@@ -15,7 +15,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import step_mdp
 
 from scarlib.algorithms.base import message_budget
-from scarlib.algorithms.comm import AgentLinear, CommNet, exchange
+from scarlib.algorithms.comm import TEMPERATURE, AgentLinear, CommNet, exchange
 from scarlib.config.build import build_algorithm, build_env, validate_config
 from scarlib.envs.swarm_env import MEMORY, MEMORY_UPDATE, NEIGHBOUR_VECTORS, NEIGHBOURS
 from scarlib.runs.export import _reference_actions, export_policy, load_policy
@@ -79,13 +79,16 @@ def _dense(net: CommNet, obs: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor
         src = torch.exp(_linear(net.source[0], obs).clamp(max=30))
         pair = torch.cat([vec, vec.norm(dim=-1, keepdim=True)], dim=-1)
         cost = F.softplus(_linear(net.cost[0], pair))  # [F, N(receiver), N(sender), G]
-        for _ in range(net.rounds):
+        tau, count = TEMPERATURE, 1 + adj.sum(-1, keepdim=True)
+        for _ in range(net.rounds):  # softmin over the own source and every sender i hears, as exp sums
             heard = torch.where(adj.unsqueeze(-1) > 0, d[:, None, :, :] + cost, math.inf)
-            best, j = heard.min(dim=2)
-            d = torch.minimum(src, best)
-        hop = torch.stack([vec[b, torch.arange(n)[:, None], j[b]] for b in range(f)])  # [F, N, G, 2]
-        unit = torch.where((best < src).unsqueeze(-1), hop / hop.norm(dim=-1, keepdim=True).clamp(min=1e-12), 0.0)
-        h = act(_linear(net.fuse[0], torch.cat([h, torch.log1p(d), unit.flatten(-2)], dim=-1)))
+            e_src, e_heard = torch.exp(-src / tau), torch.exp(-heard / tau)
+            total = e_src + e_heard.sum(2)
+            d = -tau * torch.log(total / count)
+            w = e_heard / total.unsqueeze(2)  # [F, N, N, G]
+        unit = vec / vec.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+        heading = torch.einsum("fijg,fijc->figc", w, unit)
+        h = act(_linear(net.fuse[0], torch.cat([h, torch.log1p(d), heading.flatten(-2)], dim=-1)))
         new_gradients = 1 / (1 + d)
     for r in range(net.rounds):
         m = _linear(net.message[r], h)  # [F, N, M], sender j's message
@@ -523,7 +526,7 @@ def test_relax_with_link_lengths_and_zero_sources_is_dijkstra():
     src = torch.full((f, n, 1), 1e9, dtype=torch.float64)
     for b, ss in enumerate(sources):
         src[b, ss] = 0.0
-    d, slot = relax(torch.full_like(src, 1e9), src, length, idx, rounds=n)
+    d, share = relax(torch.full_like(src, 1e9), src, length, idx, rounds=n)
     for b in range(f):
         edges: dict[int, list[tuple[int, float]]] = {}
         for i in range(n):
@@ -533,13 +536,31 @@ def test_relax_with_link_lengths_and_zero_sources_is_dijkstra():
         want = _dijkstra(n, edges, sources[b])
         got = [math.inf if v >= 1e9 else v for v in d[b, :, 0].tolist()]
         assert got == pytest.approx(want, rel=1e-12)
-        for i in range(n):  # each device's slot is a neighbour on a shortest route (or -1 at a source / no route)
-            s = int(slot[b, i, 0])
+        for i in range(n):  # all of a device's share on one neighbour of a shortest route (none at a source)
+            won = share[b, i, :, 0]
             if i in sources[b] or math.isinf(want[i]):
-                assert s == -1
+                assert bool((won == 0).all())
             else:
+                assert sorted(won.tolist()) == [0.0] * (k - 1) + [1.0]
+                s = int(won.argmax())
                 j = int(idx[b, i, s])
                 assert want[j] + float(length[b, i, s, 0]) == pytest.approx(want[i], rel=1e-12)
+
+
+def test_the_soft_relaxation_tends_to_the_exact_one_and_never_goes_below_it():
+    from scarlib.algorithms.comm import relax
+
+    _, idx, vec = _graph(2, 20, 4, seed=14)
+    length = vec.norm(dim=-1, keepdim=True) + 0.5
+    src = torch.full((2, 20, 1), 1e3, dtype=torch.float64)
+    src[:, 0] = 0.0
+    start = torch.full_like(src, 1e3)
+    exact, _ = relax(start, src, length, idx, rounds=20)
+    for tau in (1.0, 0.1, 1e-3):
+        soft, share = relax(start, src, length, idx, rounds=20, temperature=tau)
+        assert bool((soft >= exact - 1e-9).all())  # a mean of exponentials: never below the minimum
+        assert bool(((share >= 0) & (share <= 1)).all()) and bool((share.sum(2) <= 1 + 1e-12).all())
+    assert float((soft - exact).abs().max()) < 20 * 1e-3 * math.log(5) + 1e-9  # at most τ·ln(1 + K) per round
 
 
 @pytest.mark.parametrize("n_agents", [None, 6])
