@@ -251,7 +251,8 @@ class CommNet(nn.Module):
     ``relative``: each received message is combined with the vector to its sender (``forward``'s
     ``neighbour_vectors``); ``n_agents``: one parameter set per agent (``None``: shared); ``memory``: floats of
     the learned ``rep`` each device keeps between env steps (0: none); ``emits_memory``: return the updated
-    state too (a PPO critic reads the actor's state but does not hand one on).
+    state too (a PPO critic reads the actor's state but does not hand one on); ``gradients``: G learned gradients
+    (module docstring), carried in the state after the ``memory`` floats (so the state is ``memory + G`` wide).
 
     ``forward(observation [*B, N, obs], neighbours long [*B, N, K], neighbour_vectors [*B, N, K, 2] (read when
     relative), memory [*B, N, memory] (when memory > 0))`` gives ``[*B, N, n_outputs]`` (with memory and
