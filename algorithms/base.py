@@ -147,11 +147,15 @@ def memory_size(model: Mapping[str, Any]) -> int:
 
 def message_budget(model: Mapping[str, Any]) -> dict[str, float]:
     """The metric columns of ``model``'s message budget: ``message_bytes_per_agent_step`` for ``comm`` (bytes
-    each agent sends its neighbours per env step, ``rounds × (message_dim + gradients) × 4``), none for ``mlp``."""
+    each agent sends its neighbours per env step, ``(rounds × message_dim + gradient_rounds × gradients) × 4``),
+    none for ``mlp``."""
     if model_name(model) != "comm":
         return {}
-    floats = int(model["message_dim"]) + int(model.get("gradients", 0))
-    return {"message_bytes_per_agent_step": float(int(model["rounds"]) * floats * 4)}
+    rounds = int(model["rounds"])
+    gradient_rounds = model.get("gradient_rounds")
+    floats = rounds * int(model["message_dim"])
+    floats += (rounds if gradient_rounds is None else int(gradient_rounds)) * int(model.get("gradients", 0))
+    return {"message_bytes_per_agent_step": float(floats * 4)}
 
 
 def make_network(
@@ -189,6 +193,7 @@ def make_network(
         memory=int(model.get("memory", 0)),
         emits_memory=emits_memory,
         gradients=int(model.get("gradients", 0)),
+        gradient_rounds=None if model.get("gradient_rounds") is None else int(model["gradient_rounds"]),
     )
     return net, [OBS, *graph_keys(model)]
 

@@ -25,7 +25,7 @@ and a learned metric, relaxed over the neighbourhood each round and carried betw
 
     src = exp(source(observation))                    # each device's own value: small where it is a source
     c = softplus(cost(nbr_vector(), |nbr_vector()|))  # a learned non-negative length of each link [F, N, K, G]
-    repeat rounds times:
+    repeat gradient_rounds times:
         d = softmin(src, nbr(d) + c)                  # a smooth min-plus relaxation, as distance_to's (Bellman-Ford)
     h = fuse(h, log1p(d), Σ softmin weight × unit vector to each neighbour)     # how far, and which way
 
@@ -252,7 +252,8 @@ class CommNet(nn.Module):
     ``neighbour_vectors``); ``n_agents``: one parameter set per agent (``None``: shared); ``memory``: floats of
     the learned ``rep`` each device keeps between env steps (0: none); ``emits_memory``: return the updated
     state too (a PPO critic reads the actor's state but does not hand one on); ``gradients``: G learned gradients
-    (module docstring), carried in the state after the ``memory`` floats (so the state is ``memory + G`` wide).
+    (module docstring), carried in the state after the ``memory`` floats (so the state is ``memory + G`` wide),
+    relaxed ``gradient_rounds`` times per step (``None``: ``rounds``).
 
     ``forward(observation [*B, N, obs], neighbours long [*B, N, K], neighbour_vectors [*B, N, K, 2] (read when
     relative), memory [*B, N, memory] (when memory > 0))`` gives ``[*B, N, n_outputs]`` (with memory and
@@ -282,20 +283,22 @@ class CommNet(nn.Module):
         memory: int = 0,
         emits_memory: bool = True,
         gradients: int = 0,
+        gradient_rounds: int | None = None,
     ) -> None:
         super().__init__()
         if aggregate not in AGGREGATES:
             raise ValueError(f"model.aggregate={aggregate!r} is not valid; allowed values: {list(AGGREGATES)}")
-        if not hidden or rounds < 1 or message_dim < 1 or memory < 0 or gradients < 0:
+        if not hidden or rounds < 1 or message_dim < 1 or memory < 0 or gradients < 0 or (gradient_rounds or 1) < 1:
             raise ValueError(
-                "model.hidden needs a layer, model.rounds and model.message_dim must be >= 1, model.memory and "
-                "model.gradients >= 0"
+                "model.hidden needs a layer, model.rounds, model.message_dim and model.gradient_rounds must be >= 1, "
+                "model.memory and model.gradients >= 0"
             )
         self.n_agents = n_agents
         self.rounds, self.message_dim, self.how, self.relative = int(rounds), int(message_dim), aggregate, relative
         self.act = activation()
         self.rep_size, self.gradients, self.emits_memory = int(memory), int(gradients), bool(emits_memory)
         self.memory_size = self.rep_size + self.gradients  # the carried state: the gated rep, then the gradients
+        self.gradient_rounds = int(rounds if gradient_rounds is None else gradient_rounds)
         widths = [obs_size + self.rep_size, *hidden]
         self.encoder = nn.ModuleList(AgentLinear(a, b, n_agents) for a, b in zip(widths[:-1], widths[1:], strict=True))
         h, m = widths[-1], self.message_dim
@@ -319,8 +322,9 @@ class CommNet(nn.Module):
 
     @property
     def message_bytes_per_agent_step(self) -> int:
-        """Bytes each agent sends per env step: ``rounds × (message_dim + gradients) × 4`` (float32 values)."""
-        return self.rounds * (self.message_dim + self.gradients) * BYTES_PER_FLOAT
+        """Bytes each agent sends per env step: ``(rounds × message_dim + gradient_rounds × gradients) × 4``."""
+        floats = self.rounds * self.message_dim + self.gradient_rounds * self.gradients
+        return floats * BYTES_PER_FLOAT
 
     @property
     def in_keys(self) -> list[tuple[str, str]]:
@@ -396,7 +400,7 @@ class CommNet(nn.Module):
         source = torch.exp(self.source[0](sensed).clamp(max=30))
         length = vectors.norm(dim=-1, keepdim=True)
         cost = nn.functional.softplus(self.cost[0](torch.cat([vectors, length], dim=-1)))  # [F, N, K, G]
-        distance, share = relax(start, source, cost, nbrs, self.rounds, temperature=TEMPERATURE)
+        distance, share = relax(start, source, cost, nbrs, self.gradient_rounds, temperature=TEMPERATURE)
         unit = vectors / length.clamp(min=1e-12)  # [F, N, K, 2]; 0 in an empty slot
         heading = torch.einsum("fnkg,fnkc->fngc", share, unit)  # toward the neighbours the gradient came through
         fields = torch.cat([h, torch.log1p(distance), heading.flatten(-2)], dim=-1)

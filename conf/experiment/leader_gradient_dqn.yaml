@@ -1,8 +1,10 @@
 # @package _global_
 # leader_memory_dqn whose agents also keep 4 learned gradients (model.gradients): distance_to with a learned source
-# and a learned link metric, relaxed by min-plus folds every round, so the relay does not blur with the hop count.
+# and a learned link metric, relaxed by softmin folds 16 times per step, so that a follower's loss reaches the
+# sources and links of its whole route at N = 50 and the relay does not blur with the hop count (docs/learned-fields.md).
 defaults:
   - leader_memory_dqn
   - _self_
 model:
   gradients: 4
+  gradient_rounds: 16

@@ -15,3 +15,4 @@ aggregate: mean           # mean | max | attention (softmax of learned scores ov
 relative: true            # each received message is combined with the vector to its sender
 memory: 0                 # floats of learned state each agent carries to its next step (a learned rep); 0: none
 gradients: 0              # learned gradients: distance_to with a learned source and link metric, min-plus folds
+gradient_rounds: null     # their relaxations per env step (null: rounds); each sends gradients floats

@@ -110,6 +110,7 @@ class CommModelConfig(ModelConfig):
     relative: bool = MISSING  # combine each received message with the vector to its sender
     memory: int = ranged(MISSING, 0)  # floats of learned state each agent keeps between steps (a learned rep)
     gradients: int = ranged(MISSING, 0)  # learned distance_to channels (learned source and link metric)
+    gradient_rounds: int | None = ranged(MISSING, 1)  # relaxations of the learned gradients per step; None: rounds
 
 
 @dataclass

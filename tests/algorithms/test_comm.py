@@ -80,7 +80,7 @@ def _dense(net: CommNet, obs: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor
         pair = torch.cat([vec, vec.norm(dim=-1, keepdim=True)], dim=-1)
         cost = F.softplus(_linear(net.cost[0], pair))  # [F, N(receiver), N(sender), G]
         tau, count = TEMPERATURE, 1 + adj.sum(-1, keepdim=True)
-        for _ in range(net.rounds):  # softmin over the own source and every sender i hears, as exp sums
+        for _ in range(net.gradient_rounds):  # softmin over the own source and every sender i hears, as exp sums
             heard = torch.where(adj.unsqueeze(-1) > 0, d[:, None, :, :] + cost, math.inf)
             e_src, e_heard = torch.exp(-src / tau), torch.exp(-heard / tau)
             total = e_src + e_heard.sum(2)
@@ -574,7 +574,8 @@ def test_learned_gradients_match_the_dense_reference_in_outputs_and_gradients(n_
     carried[0, :2] = 0.0  # the env's reset value: no route known
     state = torch.cat([rep, carried], dim=-1).requires_grad_(True)
     torch.manual_seed(0)
-    net = CommNet(6, 4, [7, 5], 3, 3, "max", True, n_agents=n_agents, memory=memory, gradients=2).double()
+    net = CommNet(6, 4, [7, 5], 3, 2, "max", True, n_agents=n_agents, memory=memory, gradients=2, gradient_rounds=3)
+    net = net.double()
     with torch.no_grad():  # no device a source but the first two: the others take relayed values
         net.source[0].bias -= 1.0
     posr = pos.clone().requires_grad_(True)
@@ -606,18 +607,25 @@ def test_learned_gradients_set_the_carried_size_the_budget_and_are_checked_at_lo
     assert memory_size(model) == 20
     assert message_budget(model) == {"message_bytes_per_agent_step": 4 * (16 + 4) * 4.0}
     assert CommNet(4, 2, [8], 16, 4, memory=16, gradients=4).message_bytes_per_agent_step == 320
+    model["gradient_rounds"] = 16
+    assert message_budget(model) == {"message_bytes_per_agent_step": (4 * 16 + 16 * 4) * 4.0}
+    assert CommNet(4, 2, [8], 16, 4, memory=16, gradients=4, gradient_rounds=16).message_bytes_per_agent_step == 512
     with pytest.raises(ValueError, match="model.gradients"):
         validate_config(tiny_config("model=comm", "model.gradients=-1"))
+    with pytest.raises(ValueError, match="model.gradient_rounds"):
+        validate_config(tiny_config("model=comm", "model.gradients=2", "model.gradient_rounds=0"))
 
 
 def test_an_exported_gradient_policy_steps_the_swarm_with_its_state(tmp_path):
     from scarlib.train.trainer import Trainer
 
-    cfg = tiny_config("model=comm", "model.memory=2", "model.gradients=3", "task=leader", record_eval=False)
+    cfg = tiny_config(
+        "model=comm", "model.memory=2", "model.gradients=3", "model.gradient_rounds=5", "task=leader", record_eval=False
+    )
     trainer = Trainer(cfg, tmp_path)
     trainer.run()
     policy = load_policy(tmp_path)
-    assert policy.meta["memory"] == 5 and policy.meta["gradients"] == 3
+    assert (policy.meta["memory"], policy.meta["gradients"], policy.meta["gradient_rounds"]) == (5, 3, 5)
     env = build_env(cfg.task, cfg.observation, 2, seed=6, n_agents=12, memory=5)
     td = env.reset()
     reference = trainer.algorithm.policy_for(12)

@@ -148,7 +148,8 @@ def test_the_three_leader_presets_differ_only_in_observation_and_model():
     assert (comm["model.aggregate"], comm["model.rounds"]) == ("attention", 2)
     assert comm["task._target_"].endswith("LinkedFollowTheLeader") and comm["task.train_leader_scale"] == 3.0
     assert comm["algorithm.name"] == "dqn" and comm["mode.name"] == "ctde"
-    assert {k for k in differ if k.startswith("model.")} == {k for k in comm if k.startswith("model.")} - set(local)
+    comm_keys = {k for k, v in comm.items() if k.startswith("model.") and v is not None}  # null: as if absent
+    assert {k for k in differ if k.startswith("model.")} == comm_keys - set(local)
 
 
 def test_leader_memory_dqn_is_leader_comm_dqn_with_a_learned_rep_folded_by_max_over_four_rounds_trained_longer():
@@ -172,7 +173,7 @@ def test_leader_memory_dqn_is_leader_comm_dqn_with_a_learned_rep_folded_by_max_o
     assert (comm["trainer.iterations"], comm["algorithm.average_from_iteration"]) == (120, 90)
 
 
-def test_leader_gradient_dqn_is_leader_memory_dqn_with_four_learned_gradients():
+def test_leader_gradient_dqn_is_leader_memory_dqn_with_four_learned_gradients_relaxed_16_times_per_step():
     from omegaconf import OmegaConf
 
     memory, gradient = (
@@ -180,8 +181,9 @@ def test_leader_gradient_dqn_is_leader_memory_dqn_with_four_learned_gradients():
         for p in ("leader_memory_dqn", "leader_gradient_dqn")
     )
     differ = {k for k in memory.keys() | gradient.keys() if memory.get(k) != gradient.get(k)}
-    assert differ == {"model.gradients"}, sorted(differ)
+    assert differ == {"model.gradients", "model.gradient_rounds"}, sorted(differ)
     assert (memory["model.gradients"], gradient["model.gradients"]) == (0, 4)
+    assert (memory["model.gradient_rounds"], gradient["model.gradient_rounds"]) == (None, 16)
     assert gradient["observation.name"] == "leader_local"  # no hand-written gradient in what the agents sense
 
 
