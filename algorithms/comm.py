@@ -180,21 +180,28 @@ def relax(
         >>> d[..., 0], share[..., 0, 0]
         (tensor([[2., 1., 0.]]), tensor([[1., 1., 0.]]))
     """
+    f, n, k = neighbours.shape
     mask = (neighbours >= 0).unsqueeze(-1)
-    share = torch.zeros_like(cost)
-    count = 1 + mask.sum(2).to(source.dtype)  # [F, N, 1]: the own source and the valid neighbours
+    far = torch.finfo(cost.dtype).max / 4  # an empty slot is never heard; finite, so its gradient is 0, not NaN
+    link = torch.where(mask, cost, torch.full_like(cost, far))
+    offset = (torch.arange(f, device=neighbours.device) * n).view(f, 1, 1)
+    flat = (neighbours.clamp(min=0) + offset).reshape(-1)  # one gather per round (exchange's, without its mask)
+    log_count = torch.log(1 + mask.sum(2).to(source.dtype))  # [F, N, 1]: the own source and the valid neighbours
+    own = -source / (temperature or 1.0)
+    heard = spread = link
     for _ in range(rounds):
-        heard = exchange(distance, neighbours).values + cost
-        heard = torch.where(mask, heard, torch.full_like(heard, math.inf))
+        heard = distance.reshape(f * n, -1).index_select(0, flat).view(f, n, k, -1) + link
         if temperature is None:
-            best, slot = heard.min(dim=2)
-            distance = torch.minimum(source, best)
-            won = nn.functional.one_hot(slot, heard.shape[2]).movedim(-1, 2).to(cost.dtype)
-            share = won * (best < source).unsqueeze(2).to(cost.dtype)
+            distance = torch.minimum(source, heard.amin(dim=2))
         else:
-            logits = -torch.cat([source.unsqueeze(2), heard], dim=2) / temperature
-            distance = -temperature * (torch.logsumexp(logits, dim=2) - torch.log(count))
-            share = torch.softmax(logits, dim=2)[:, :, 1:]
+            spread = torch.logaddexp(own, torch.logsumexp(-heard / temperature, dim=2))
+            distance = -temperature * (spread - log_count)
+    if temperature is None:
+        best, slot = heard.min(dim=2)
+        won = nn.functional.one_hot(slot, k).movedim(-1, 2).to(cost.dtype)
+        share = won * (best < source).unsqueeze(2).to(cost.dtype)
+    else:
+        share = torch.exp(-heard / temperature - spread.unsqueeze(2))  # the softmin weights of the last round
     return distance, share
 
 

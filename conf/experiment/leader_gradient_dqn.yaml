@@ -8,3 +8,7 @@ defaults:
 model:
   gradients: 4
   gradient_rounds: 16
+trainer:
+  iterations: 120               # the hand-written program's training length (leader_memory_dqn's is 200)
+algorithm:
+  average_from_iteration: 90

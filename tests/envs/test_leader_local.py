@@ -173,7 +173,7 @@ def test_leader_memory_dqn_is_leader_comm_dqn_with_a_learned_rep_folded_by_max_o
     assert (comm["trainer.iterations"], comm["algorithm.average_from_iteration"]) == (120, 90)
 
 
-def test_leader_gradient_dqn_is_leader_memory_dqn_with_four_learned_gradients_relaxed_16_times_per_step():
+def test_leader_gradient_dqn_is_leader_memory_dqn_with_four_learned_gradients_relaxed_16_times_for_120_its():
     from omegaconf import OmegaConf
 
     memory, gradient = (
@@ -181,7 +181,13 @@ def test_leader_gradient_dqn_is_leader_memory_dqn_with_four_learned_gradients_re
         for p in ("leader_memory_dqn", "leader_gradient_dqn")
     )
     differ = {k for k in memory.keys() | gradient.keys() if memory.get(k) != gradient.get(k)}
-    assert differ == {"model.gradients", "model.gradient_rounds"}, sorted(differ)
+    assert differ == {
+        "model.gradients",
+        "model.gradient_rounds",
+        "trainer.iterations",
+        "algorithm.average_from_iteration",
+    }, sorted(differ)
+    assert (gradient["trainer.iterations"], gradient["algorithm.average_from_iteration"]) == (120, 90)
     assert (memory["model.gradients"], gradient["model.gradients"]) == (0, 4)
     assert (memory["model.gradient_rounds"], gradient["model.gradient_rounds"]) == (None, 16)
     assert gradient["observation.name"] == "leader_local"  # no hand-written gradient in what the agents sense
