@@ -194,6 +194,7 @@ def make_network(
         emits_memory=emits_memory,
         gradients=int(model.get("gradients", 0)),
         gradient_rounds=None if model.get("gradient_rounds") is None else int(model["gradient_rounds"]),
+        gradient_temperature=None if (t := model.get("gradient_temperature", 1.0)) is None else float(t),
     )
     return net, [OBS, *graph_keys(model)]
 

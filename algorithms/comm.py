@@ -30,7 +30,7 @@ and a learned metric, relaxed over the neighbourhood each round and carried betw
     h = fuse(h, log1p(d), Σ softmin weight × unit vector to each neighbour)     # how far, and which way
 
 ``d`` travels as ``1 / (1 + d)`` in the last G floats of the carried state (so the env's zeros mean "no route
-known", as ``distance_to``'s +inf). The softmin (:func:`relax`, temperature :data:`TEMPERATURE`) gives every
+known", as ``distance_to``'s +inf). The softmin (:func:`relax`, temperature ``gradient_temperature``) gives every
 route a gradient, so the sources and links can be learned from the policy's loss (a hard minimum trains only the
 winning route, and its direction not at all). A minimum and its direction do not blur with the hop count, as a
 message relayed through a network at every hop does.
@@ -76,7 +76,6 @@ from scarlib.envs.swarm_env import MEMORY, MEMORY_UPDATE, NEIGHBOUR_VECTORS, NEI
 
 __all__ = [
     "AGGREGATES",
-    "TEMPERATURE",
     "relax",
     "AgentLinear",
     "CommNet",
@@ -95,8 +94,6 @@ __all__ = [
 AGGREGATES = ("mean", "max", "attention")
 #: A learned gradient source's initial log-value (``model.gradients``): at e^3 ≈ 20 links no device starts as one.
 SOURCE_BIAS = 3.0
-#: The learned gradients' softmin temperature, in the learned link lengths' units (which set the sharpness).
-TEMPERATURE = 1.0
 #: Bytes of one message entry (float32).
 BYTES_PER_FLOAT = 4
 
@@ -260,7 +257,8 @@ class CommNet(nn.Module):
     the learned ``rep`` each device keeps between env steps (0: none); ``emits_memory``: return the updated
     state too (a PPO critic reads the actor's state but does not hand one on); ``gradients``: G learned gradients
     (module docstring), carried in the state after the ``memory`` floats (so the state is ``memory + G`` wide),
-    relaxed ``gradient_rounds`` times per step (``None``: ``rounds``).
+    relaxed ``gradient_rounds`` times per step (``None``: ``rounds``) by a softmin at ``gradient_temperature``
+    (``None``: the exact minimum, which trains only the winning route).
 
     ``forward(observation [*B, N, obs], neighbours long [*B, N, K], neighbour_vectors [*B, N, K, 2] (read when
     relative), memory [*B, N, memory] (when memory > 0))`` gives ``[*B, N, n_outputs]`` (with memory and
@@ -291,14 +289,16 @@ class CommNet(nn.Module):
         emits_memory: bool = True,
         gradients: int = 0,
         gradient_rounds: int | None = None,
+        gradient_temperature: float | None = 1.0,
     ) -> None:
         super().__init__()
         if aggregate not in AGGREGATES:
             raise ValueError(f"model.aggregate={aggregate!r} is not valid; allowed values: {list(AGGREGATES)}")
-        if not hidden or rounds < 1 or message_dim < 1 or memory < 0 or gradients < 0 or (gradient_rounds or 1) < 1:
+        bad_rounds = (gradient_rounds or 1) < 1 or not (gradient_temperature or 1.0) > 0
+        if not hidden or rounds < 1 or message_dim < 1 or memory < 0 or gradients < 0 or bad_rounds:
             raise ValueError(
                 "model.hidden needs a layer, model.rounds, model.message_dim and model.gradient_rounds must be >= 1, "
-                "model.memory and model.gradients >= 0"
+                "model.memory and model.gradients >= 0, model.gradient_temperature > 0"
             )
         self.n_agents = n_agents
         self.rounds, self.message_dim, self.how, self.relative = int(rounds), int(message_dim), aggregate, relative
@@ -306,6 +306,7 @@ class CommNet(nn.Module):
         self.rep_size, self.gradients, self.emits_memory = int(memory), int(gradients), bool(emits_memory)
         self.memory_size = self.rep_size + self.gradients  # the carried state: the gated rep, then the gradients
         self.gradient_rounds = int(rounds if gradient_rounds is None else gradient_rounds)
+        self.temperature = None if gradient_temperature is None else float(gradient_temperature)
         widths = [obs_size + self.rep_size, *hidden]
         self.encoder = nn.ModuleList(AgentLinear(a, b, n_agents) for a, b in zip(widths[:-1], widths[1:], strict=True))
         h, m = widths[-1], self.message_dim
@@ -407,7 +408,7 @@ class CommNet(nn.Module):
         source = torch.exp(self.source[0](sensed).clamp(max=30))
         length = vectors.norm(dim=-1, keepdim=True)
         cost = nn.functional.softplus(self.cost[0](torch.cat([vectors, length], dim=-1)))  # [F, N, K, G]
-        distance, share = relax(start, source, cost, nbrs, self.gradient_rounds, temperature=TEMPERATURE)
+        distance, share = relax(start, source, cost, nbrs, self.gradient_rounds, temperature=self.temperature)
         unit = vectors / length.clamp(min=1e-12)  # [F, N, K, 2]; 0 in an empty slot
         heading = torch.einsum("fnkg,fnkc->fngc", share, unit)  # toward the neighbours the gradient came through
         fields = torch.cat([h, torch.log1p(distance), heading.flatten(-2)], dim=-1)

@@ -16,3 +16,4 @@ relative: true            # each received message is combined with the vector to
 memory: 0                 # floats of learned state each agent carries to its next step (a learned rep); 0: none
 gradients: 0              # learned gradients: distance_to with a learned source and link metric, min-plus folds
 gradient_rounds: null     # their relaxations per env step (null: rounds); each sends gradients floats
+gradient_temperature: 1.0 # their softmin's temperature, in the learned link lengths' units; null: the exact min

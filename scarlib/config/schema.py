@@ -111,6 +111,7 @@ class CommModelConfig(ModelConfig):
     memory: int = ranged(MISSING, 0)  # floats of learned state each agent keeps between steps (a learned rep)
     gradients: int = ranged(MISSING, 0)  # learned distance_to channels (learned source and link metric)
     gradient_rounds: int | None = ranged(MISSING, 1)  # relaxations of the learned gradients per step; None: rounds
+    gradient_temperature: float | None = ranged(MISSING, 0, low_open=True)  # their softmin's; None: exact min
 
 
 @dataclass

@@ -433,6 +433,7 @@ def _comm_policy_network(
         "memory": module.memory_size,
         "gradients": int(comm.gradients),
         "gradient_rounds": int(comm.gradient_rounds),
+        "gradient_temperature": comm.temperature,
         "message_bytes_per_agent_step": comm.message_bytes_per_agent_step,
         "greedy": head,
         "mode": str(mode.get("name", "ctde" if module.n_agents is None else "dtde")),

@@ -15,7 +15,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import step_mdp
 
 from scarlib.algorithms.base import message_budget
-from scarlib.algorithms.comm import TEMPERATURE, AgentLinear, CommNet, exchange
+from scarlib.algorithms.comm import AgentLinear, CommNet, exchange
 from scarlib.config.build import build_algorithm, build_env, validate_config
 from scarlib.envs.swarm_env import MEMORY, MEMORY_UPDATE, NEIGHBOUR_VECTORS, NEIGHBOURS
 from scarlib.runs.export import _reference_actions, export_policy, load_policy
@@ -79,7 +79,7 @@ def _dense(net: CommNet, obs: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor
         src = torch.exp(_linear(net.source[0], obs).clamp(max=30))
         pair = torch.cat([vec, vec.norm(dim=-1, keepdim=True)], dim=-1)
         cost = F.softplus(_linear(net.cost[0], pair))  # [F, N(receiver), N(sender), G]
-        tau, count = TEMPERATURE, 1 + adj.sum(-1, keepdim=True)
+        tau, count = net.temperature, 1 + adj.sum(-1, keepdim=True)
         for _ in range(net.gradient_rounds):  # softmin over the own source and every sender i hears, as exp sums
             heard = torch.where(adj.unsqueeze(-1) > 0, d[:, None, :, :] + cost, math.inf)
             e_src, e_heard = torch.exp(-src / tau), torch.exp(-heard / tau)
@@ -574,7 +574,20 @@ def test_learned_gradients_match_the_dense_reference_in_outputs_and_gradients(n_
     carried[0, :2] = 0.0  # the env's reset value: no route known
     state = torch.cat([rep, carried], dim=-1).requires_grad_(True)
     torch.manual_seed(0)
-    net = CommNet(6, 4, [7, 5], 3, 2, "max", True, n_agents=n_agents, memory=memory, gradients=2, gradient_rounds=3)
+    net = CommNet(
+        6,
+        4,
+        [7, 5],
+        3,
+        2,
+        "max",
+        True,
+        n_agents=n_agents,
+        memory=memory,
+        gradients=2,
+        gradient_rounds=3,
+        gradient_temperature=0.7,
+    )
     net = net.double()
     with torch.no_grad():  # no device a source but the first two: the others take relayed values
         net.source[0].bias -= 1.0
@@ -614,6 +627,8 @@ def test_learned_gradients_set_the_carried_size_the_budget_and_are_checked_at_lo
         validate_config(tiny_config("model=comm", "model.gradients=-1"))
     with pytest.raises(ValueError, match="model.gradient_rounds"):
         validate_config(tiny_config("model=comm", "model.gradients=2", "model.gradient_rounds=0"))
+    with pytest.raises(ValueError, match="model.gradient_temperature"):
+        validate_config(tiny_config("model=comm", "model.gradients=2", "model.gradient_temperature=0"))
 
 
 def test_an_exported_gradient_policy_steps_the_swarm_with_its_state(tmp_path):
