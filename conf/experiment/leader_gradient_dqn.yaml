@@ -1,7 +1,7 @@
 # @package _global_
-# leader_memory_dqn whose agents also keep 4 learned gradients (model.gradients): distance_to with a learned source
-# and a learned link metric, relaxed by softmin folds 16 times per step, so that a follower's loss reaches the
-# sources and links of its whole route at N = 50 and the relay does not blur with the hop count (docs/learned-fields.md).
+# leader_memory_dqn whose agents also keep 4 learned gradients (model.gradients: distance_to with a learned source
+# and link metric, softmin folds, 16 per step), trained 120 iterations; under DQN they do not learn the way to the
+# leader (scripts/gradient_probe.py), so it trails leader_memory_dqn (docs/learned-fields.md).
 defaults:
   - leader_memory_dqn
   - _self_
