@@ -460,6 +460,21 @@ def test_learners_store_the_carried_state_and_train_on_it(algorithm):
     assert remember.grad is not None and bool(remember.grad.abs().sum() > 0)
 
 
+def _step_alongside(policy, reference, env, td, state, steps: int = 4):
+    """Step the exported program and the training policy side by side: the same actions and carried state, step
+    after step, and the env hands the state back. Returns the last state and the last inputs."""
+    for _ in range(steps):
+        obs, idx, vec = td.get(("agents", "observation")), td.get(NEIGHBOURS), td.get(NEIGHBOUR_VECTORS)
+        actions, state = policy(obs, idx, vec, state)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = reference(td)
+        assert torch.equal(actions, td.get(("agents", "action")))
+        assert torch.equal(state, td.get(MEMORY_UPDATE))
+        td = step_mdp(env.step(td))
+        assert torch.equal(td.get(MEMORY), state)
+    return state, (obs, idx, vec)
+
+
 def test_an_exported_memory_policy_steps_the_swarm_with_its_state(tmp_path):
     from scarlib.train.trainer import Trainer
 
@@ -472,15 +487,7 @@ def test_an_exported_memory_policy_steps_the_swarm_with_its_state(tmp_path):
     td = env.reset()
     reference = trainer.algorithm.policy_for(12)
     state = torch.zeros(3, 12, 5)
-    for _ in range(4):  # the program's (actions, memory) are the training policy's, step after step
-        obs, idx, vec = td.get(("agents", "observation")), td.get(NEIGHBOURS), td.get(NEIGHBOUR_VECTORS)
-        actions, state = policy(obs, idx, vec, state)
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            td = reference(td)
-        assert torch.equal(actions, td.get(("agents", "action")))
-        assert torch.equal(state, td.get(MEMORY_UPDATE))
-        td = step_mdp(env.step(td))
-        assert torch.equal(td.get(MEMORY), state)
+    state, (obs, idx, vec) = _step_alongside(policy, reference, env, td, state)
     with pytest.raises(ValueError, match=r"memory must be \[3, 12, 5\] float32"):
         policy(obs, idx, vec)
 
@@ -645,14 +652,7 @@ def test_an_exported_gradient_policy_steps_the_swarm_with_its_state(tmp_path):
     td = env.reset()
     reference = trainer.algorithm.policy_for(12)
     state = torch.zeros(2, 12, 5)
-    for _ in range(4):
-        obs, idx, vec = td.get(("agents", "observation")), td.get(NEIGHBOURS), td.get(NEIGHBOUR_VECTORS)
-        actions, state = policy(obs, idx, vec, state)
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            td = reference(td)
-        assert torch.equal(actions, td.get(("agents", "action")))
-        assert torch.equal(state, td.get(MEMORY_UPDATE))
-        td = step_mdp(env.step(td))
+    state, _ = _step_alongside(policy, reference, env, td, state)
     assert bool((state[..., 2:] > 0).all() and (state[..., 2:] <= 1).all())  # carried as 1 / (1 + d)
 
 
