@@ -25,7 +25,7 @@ from torch import nn
 from torchrl.data import ReplayBuffer, TensorSpec
 from torchrl.modules import MultiAgentMLP
 
-from scarlib.algorithms.comm import CommNet, input_keys, output_keys
+from scarlib.algorithms.comm import CommNet, input_keys, message_bytes, output_keys
 from scarlib.stopping import stop_point
 
 AGENTS = "agents"
@@ -137,6 +137,11 @@ def written_keys(model: Mapping[str, Any]) -> list[NestedKey]:
     return list(output_keys(memory_size(model))) if model_name(model) == "comm" else []
 
 
+#: ``model=comm`` keys added after the first runs were saved: ``CommNet``'s own defaults stand in where a saved
+#: config lacks one (a run's ``.hydra/config.yaml`` from before the key existed).
+COMM_OPTIONAL = ("memory", "gradients", "gradient_rounds", "gradient_temperature")
+
+
 def memory_size(model: Mapping[str, Any]) -> int:
     """The floats of learned state per agent the env carries for the policy: ``model.memory`` + ``model.gradients``
     (the gated rep, then the learned gradients; 0 for ``mlp``)."""
@@ -147,15 +152,18 @@ def memory_size(model: Mapping[str, Any]) -> int:
 
 def message_budget(model: Mapping[str, Any]) -> dict[str, float]:
     """The metric columns of ``model``'s message budget: ``message_bytes_per_agent_step`` for ``comm`` (bytes
-    each agent sends its neighbours per env step, ``(rounds × message_dim + gradient_rounds × gradients) × 4``),
-    none for ``mlp``."""
+    each agent sends its neighbours per env step, :func:`~scarlib.algorithms.comm.message_bytes`), none for
+    ``mlp``."""
     if model_name(model) != "comm":
         return {}
-    rounds = int(model["rounds"])
-    gradient_rounds = model.get("gradient_rounds")
-    floats = rounds * int(model["message_dim"])
-    floats += (rounds if gradient_rounds is None else int(gradient_rounds)) * int(model.get("gradients", 0))
-    return {"message_bytes_per_agent_step": float(floats * 4)}
+    relaxations = model.get("gradient_rounds")
+    sent = message_bytes(
+        int(model["rounds"]),
+        int(model["message_dim"]),
+        int(model.get("gradients", 0)),
+        None if relaxations is None else int(relaxations),
+    )
+    return {"message_bytes_per_agent_step": float(sent)}
 
 
 def make_network(
@@ -190,11 +198,8 @@ def make_network(
         relative=bool(model["relative"]),
         activation=choose("model.activation", model["activation"], ACTIVATIONS),
         n_agents=None if share_params else env.n_agents,
-        memory=int(model.get("memory", 0)),
         emits_memory=emits_memory,
-        gradients=int(model.get("gradients", 0)),
-        gradient_rounds=None if model.get("gradient_rounds") is None else int(model["gradient_rounds"]),
-        gradient_temperature=None if (t := model.get("gradient_temperature", 1.0)) is None else float(t),
+        **{key: model[key] for key in COMM_OPTIONAL if key in model},  # a run saved before a key: its default
     )
     return net, [OBS, *graph_keys(model)]
 

@@ -76,7 +76,9 @@ from scarlib.envs.swarm_env import MEMORY, MEMORY_UPDATE, NEIGHBOUR_VECTORS, NEI
 
 __all__ = [
     "AGGREGATES",
+    "message_bytes",
     "relax",
+    "senders",
     "AgentLinear",
     "CommNet",
     "MEMORY",
@@ -98,6 +100,31 @@ SOURCE_BIAS = 3.0
 BYTES_PER_FLOAT = 4
 
 
+def senders(neighbours: Tensor) -> Tensor:
+    """The flat index ``frame × N + sender`` of every slot of ``neighbours`` (long ``[F, N, K]``, −1: none), for
+    one ``index_select`` of ``[F × N, D]`` values; an empty slot points at its frame's device 0 (mask it).
+
+    Example:
+        >>> senders(torch.tensor([[[1], [-1]], [[1], [0]]]))
+        tensor([1, 0, 3, 2])
+    """
+    f, n, _ = neighbours.shape
+    offset = (torch.arange(f, device=neighbours.device) * n).view(f, 1, 1)
+    return (neighbours.clamp(min=0) + offset).reshape(-1)
+
+
+def message_bytes(rounds: int, message_dim: int, gradients: int = 0, gradient_rounds: int | None = None) -> int:
+    """Bytes each agent sends per env step: ``(rounds × message_dim + gradient_rounds × gradients) × 4``
+    (float32; ``gradient_rounds=None``: ``rounds``), for :class:`CommNet` and the ``comm`` config alike.
+
+    Example:
+        >>> message_bytes(4, 16), message_bytes(4, 16, gradients=4, gradient_rounds=16)
+        (256, 512)
+    """
+    relaxations = rounds if gradient_rounds is None else gradient_rounds
+    return (rounds * message_dim + relaxations * gradients) * BYTES_PER_FLOAT
+
+
 def exchange(values: Tensor, neighbours: Tensor) -> NbrField:
     """Each device's neighbours' ``values``, within its own frame: the ``nbr`` of a learned field.
 
@@ -117,9 +144,7 @@ def exchange(values: Tensor, neighbours: Tensor) -> NbrField:
     f, n, d = values.shape
     k = neighbours.shape[-1]
     mask = neighbours >= 0
-    offset = (torch.arange(f, device=values.device) * n).view(f, 1, 1)
-    flat = (neighbours.clamp(min=0) + offset).reshape(-1)
-    gathered = values.reshape(f * n, d).index_select(0, flat).view(f, n, k, d)
+    gathered = values.reshape(f * n, d).index_select(0, senders(neighbours)).view(f, n, k, d)
     gathered = torch.where(mask.unsqueeze(-1), gathered, torch.zeros_like(gathered))
     return NbrField(gathered, mask, values)
 
@@ -180,25 +205,22 @@ def relax(
     f, n, k = neighbours.shape
     mask = (neighbours >= 0).unsqueeze(-1)
     far = torch.finfo(cost.dtype).max / 4  # an empty slot is never heard; finite, so its gradient is 0, not NaN
-    link = torch.where(mask, cost, torch.full_like(cost, far))
-    offset = (torch.arange(f, device=neighbours.device) * n).view(f, 1, 1)
-    flat = (neighbours.clamp(min=0) + offset).reshape(-1)  # one gather per round (exchange's, without its mask)
+    link = torch.where(mask, cost, torch.full_like(cost, far))  # so the gather needs no mask of its own
+    flat = senders(neighbours)
     log_count = torch.log(1 + mask.sum(2).to(source.dtype))  # [F, N, 1]: the own source and the valid neighbours
-    own = -source / (temperature or 1.0)
-    heard = spread = link
+    share = torch.zeros_like(cost)
+    own = -source / (temperature or 1.0)  # the softmin's own-source term, once for every round
     for _ in range(rounds):
         heard = distance.reshape(f * n, -1).index_select(0, flat).view(f, n, k, -1) + link
         if temperature is None:
-            distance = torch.minimum(source, heard.amin(dim=2))
+            best, slot = heard.min(dim=2)
+            distance = torch.minimum(source, best)
+            won = nn.functional.one_hot(slot, k).movedim(-1, 2).to(cost.dtype)
+            share = won * (best < source).unsqueeze(2).to(cost.dtype)
         else:
             spread = torch.logaddexp(own, torch.logsumexp(-heard / temperature, dim=2))
             distance = -temperature * (spread - log_count)
-    if temperature is None:
-        best, slot = heard.min(dim=2)
-        won = nn.functional.one_hot(slot, k).movedim(-1, 2).to(cost.dtype)
-        share = won * (best < source).unsqueeze(2).to(cost.dtype)
-    else:
-        share = torch.exp(-heard / temperature - spread.unsqueeze(2))  # the softmin weights of the last round
+            share = torch.exp(-heard / temperature - spread.unsqueeze(2))  # the softmin weights
     return distance, share
 
 
@@ -294,7 +316,8 @@ class CommNet(nn.Module):
         super().__init__()
         if aggregate not in AGGREGATES:
             raise ValueError(f"model.aggregate={aggregate!r} is not valid; allowed values: {list(AGGREGATES)}")
-        bad_rounds = (gradient_rounds or 1) < 1 or not (gradient_temperature or 1.0) > 0
+        bad_rounds = gradient_rounds is not None and gradient_rounds < 1
+        bad_rounds |= gradient_temperature is not None and not gradient_temperature > 0
         if not hidden or rounds < 1 or message_dim < 1 or memory < 0 or gradients < 0 or bad_rounds:
             raise ValueError(
                 "model.hidden needs a layer, model.rounds, model.message_dim and model.gradient_rounds must be >= 1, "
@@ -330,9 +353,8 @@ class CommNet(nn.Module):
 
     @property
     def message_bytes_per_agent_step(self) -> int:
-        """Bytes each agent sends per env step: ``(rounds × message_dim + gradient_rounds × gradients) × 4``."""
-        floats = self.rounds * self.message_dim + self.gradient_rounds * self.gradients
-        return floats * BYTES_PER_FLOAT
+        """Bytes each agent sends per env step (:func:`message_bytes`)."""
+        return message_bytes(self.rounds, self.message_dim, self.gradients, self.gradient_rounds)
 
     @property
     def in_keys(self) -> list[tuple[str, str]]:

@@ -636,6 +636,9 @@ def test_learned_gradients_set_the_carried_size_the_budget_and_are_checked_at_lo
         validate_config(tiny_config("model=comm", "model.gradients=2", "model.gradient_rounds=0"))
     with pytest.raises(ValueError, match="model.gradient_temperature"):
         validate_config(tiny_config("model=comm", "model.gradients=2", "model.gradient_temperature=0"))
+    for bad in ({"gradient_rounds": 0}, {"gradient_temperature": 0.0}, {"gradients": -1}):  # the Python API too
+        with pytest.raises(ValueError, match="model.gradient"):
+            CommNet(4, 2, [8], 3, **{"gradients": 2, **bad})
 
 
 def test_an_exported_gradient_policy_steps_the_swarm_with_its_state(tmp_path):
