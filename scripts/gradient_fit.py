@@ -1,11 +1,12 @@
-"""Can a learned gradient learn the hop count when told it? ``python scripts/gradient_fit.py [TEMPERATURE|hard]``.
+"""Can a learned gradient learn the hop count when told it? ``python scripts/gradient_fit.py [T|hard] [SEED]``.
 
 A supervised check of ``model.gradients``' parametrisation, apart from RL: one learned gradient channel
 (:class:`scarlib.algorithms.comm.CommNet`, 16 relaxations per step, from a reset state) reads a 1/0 flag per agent
 and is fitted by Adam (600 steps, lr 0.01) so that ``log1p(d)`` matches ``log1p(hops)``: the exact hop count to
 the nearest flagged agent over random 5-nearest-neighbour graphs of 50 agents, 3 of them flagged (16 graphs a
 step). Prints the loss and the correlation of ``log1p(d)`` with the hops every 100 steps, then the median d per
-hop count on fresh graphs and the learned source values. ``hard``: the exact minimum (no temperature).
+hop count on fresh graphs and the learned source values. ``hard``: the exact minimum (no temperature); SEED (0)
+seeds the initial weights and the graphs.
 """
 
 from __future__ import annotations
@@ -29,10 +30,10 @@ def graphs(gen: torch.Generator, frames: int = 16, n: int = 50, k: int = 5) -> t
     return flag, idx, vec, hops
 
 
-def fit(temperature: float | None, steps: int = 600) -> None:
+def fit(temperature: float | None, seed: int = 0, steps: int = 600) -> None:
     """Fit and print (module docstring)."""
-    torch.manual_seed(0)
-    gen = torch.Generator().manual_seed(0)
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
     net = CommNet(1, 1, [8], 1, rounds=1, gradients=1, gradient_rounds=16, gradient_temperature=temperature)
     opt = torch.optim.Adam(net.parameters(), lr=0.01)
 
@@ -64,4 +65,4 @@ def fit(temperature: float | None, steps: int = 600) -> None:
 
 if __name__ == "__main__":
     arg = sys.argv[1] if len(sys.argv) > 1 else "1.0"
-    fit(None if arg == "hard" else float(arg))
+    fit(None if arg == "hard" else float(arg), int(sys.argv[2]) if len(sys.argv) > 2 else 0)
