@@ -128,6 +128,14 @@ def _flat(node, prefix: str = "") -> dict:
     return out
 
 
+def _preset_pair(base: str, preset: str) -> tuple[dict, dict, set]:
+    """Both presets' composed configs, flattened, and the keys whose values differ."""
+    from omegaconf import OmegaConf
+
+    a, b = (_flat(OmegaConf.to_container(compose_config([f"experiment={p}"]), resolve=True)) for p in (base, preset))
+    return a, b, {k for k in a.keys() | b.keys() if a.get(k) != b.get(k)}
+
+
 def test_the_three_leader_presets_differ_only_in_observation_and_model():
     """leader_ctde_dqn (hand-written gradient), leader_local_dqn (no exchange), leader_comm_dqn (learned messages)."""
     from omegaconf import OmegaConf
@@ -153,13 +161,7 @@ def test_the_three_leader_presets_differ_only_in_observation_and_model():
 
 
 def test_leader_memory_dqn_is_leader_comm_dqn_with_a_learned_rep_folded_by_max_over_four_rounds_trained_longer():
-    from omegaconf import OmegaConf
-
-    comm, memory = (
-        _flat(OmegaConf.to_container(compose_config([f"experiment={p}"]), resolve=True))
-        for p in ("leader_comm_dqn", "leader_memory_dqn")
-    )
-    differ = {k for k in comm.keys() | memory.keys() if comm.get(k) != memory.get(k)}
+    comm, memory, differ = _preset_pair("leader_comm_dqn", "leader_memory_dqn")
     assert differ == {
         "model.memory",
         "model.aggregate",
@@ -174,13 +176,7 @@ def test_leader_memory_dqn_is_leader_comm_dqn_with_a_learned_rep_folded_by_max_o
 
 
 def test_leader_gradient_dqn_is_leader_memory_dqn_with_four_learned_gradients_relaxed_16_times_for_120_its():
-    from omegaconf import OmegaConf
-
-    memory, gradient = (
-        _flat(OmegaConf.to_container(compose_config([f"experiment={p}"]), resolve=True))
-        for p in ("leader_memory_dqn", "leader_gradient_dqn")
-    )
-    differ = {k for k in memory.keys() | gradient.keys() if memory.get(k) != gradient.get(k)}
+    memory, gradient, differ = _preset_pair("leader_memory_dqn", "leader_gradient_dqn")
     assert differ == {
         "model.gradients",
         "model.gradient_rounds",
@@ -194,13 +190,7 @@ def test_leader_gradient_dqn_is_leader_memory_dqn_with_four_learned_gradients_re
 
 
 def test_leader_hybrid_dqn_is_leader_ctde_dqn_with_learned_messages_beside_the_hand_written_gradient():
-    from omegaconf import OmegaConf
-
-    hand, hybrid = (
-        _flat(OmegaConf.to_container(compose_config([f"experiment={p}"]), resolve=True))
-        for p in ("leader_ctde_dqn", "leader_hybrid_dqn")
-    )
-    differ = {k for k in hand.keys() | hybrid.keys() if hand.get(k) != hybrid.get(k)}
+    hand, hybrid, differ = _preset_pair("leader_ctde_dqn", "leader_hybrid_dqn")
     assert differ and all(k.startswith("model.") for k in differ), sorted(differ)
     assert hybrid["observation.name"] == "leader_crowding" and hybrid["model.name"] == "comm"
     assert (hybrid["model.aggregate"], hybrid["model.rounds"], hybrid["model.memory"]) == ("max", 2, 0)
