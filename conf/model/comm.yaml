@@ -14,6 +14,6 @@ rounds: 1
 aggregate: mean           # mean | max | attention (softmax of learned scores over the neighbourhood)
 relative: true            # each received message is combined with the vector to its sender
 memory: 0                 # floats of learned state each agent carries to its next step (a learned rep); 0: none
-gradients: 0              # learned gradients: distance_to with a learned source and link metric, min-plus folds
+gradients: 0              # learned gradients: distance_to with a learned source and link metric, softmin folds
 gradient_rounds: null     # their relaxations per env step (null: rounds); each sends gradients floats
 gradient_temperature: 1.0 # their softmin's temperature, in the learned link lengths' units; null: the exact min
