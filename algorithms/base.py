@@ -11,11 +11,12 @@ and then only calls the methods below, once per training iteration::
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -64,6 +65,8 @@ class EnvInfo:
     action_spec: TensorSpec  # the per-agent action spec, shape [N] (unbatched over envs)
     reward_components: tuple[str, ...] = ()  # the task's named reward terms (under ("agents", "info"))
     open_population: bool = False  # the env reports ALIVE (agents die and join)
+    #: the width of each privileged field the env writes (under ("agents", "privileged"); :func:`prediction_loss`)
+    privileged: Mapping[str, int] = field(default_factory=dict)
 
     @classmethod
     def from_env(cls, env) -> EnvInfo:
@@ -75,11 +78,11 @@ class EnvInfo:
             spec[0].clone(),
             tuple(env.task.reward_components),
             bool(getattr(env, "open_population", False)),
+            dict(getattr(env, "privileged", {})),
         )
 
     def with_agents(self, n_agents: int) -> EnvInfo:
-        spec = self.action_spec[:1].expand(n_agents).clone()
-        return EnvInfo(n_agents, self.obs_size, self.n_actions, spec, self.reward_components, self.open_population)
+        return dataclasses.replace(self, n_agents=n_agents, action_spec=self.action_spec[:1].expand(n_agents).clone())
 
 
 def choose(key: str, value: str, allowed: Mapping[str, Any] | Sequence[str]) -> Any:
@@ -142,6 +145,57 @@ def written_keys(model: Mapping[str, Any]) -> list[NestedKey]:
 COMM_OPTIONAL = ("memory", "gradients", "gradient_rounds", "gradient_temperature")
 
 
+def prediction_keys(model: Mapping[str, Any]) -> list[NestedKey]:
+    """The privileged fields ``model.predict`` names, as keys of a frame (``("agents", "privileged", name)``)."""
+    return [(AGENTS, "privileged", str(name)) for name in model.get("predict", ())]
+
+
+def check_prediction(model: Mapping[str, Any], env: EnvInfo) -> int:
+    """The width of what ``model.predict`` asks the network to predict (0: nothing); refuses names the task
+    does not provide."""
+    names = [str(name) for name in model.get("predict", ())]
+    unknown = [name for name in names if name not in env.privileged]
+    if unknown or len(set(names)) < len(names):
+        raise ValueError(
+            f"model.predict={names}: {unknown or 'a repeated name'} is not valid; allowed values (the task's "
+            f"privileged fields, each once): {list(env.privileged)}"
+        )
+    return sum(int(env.privileged[name]) for name in names)
+
+
+def prediction_loss(
+    module: nn.Module, frames: TensorDictBase, model: Mapping[str, Any], mask_key: NestedKey = LEARN
+) -> torch.Tensor | None:
+    """``model.predict_weight`` × the mean squared error of what ``module``'s communicating network predicted in
+    its last forward with gradients (:attr:`~scarlib.algorithms.comm.CommNet.prediction`) against the privileged
+    fields of ``frames`` (an auxiliary loss of centralised training: the task's knowledge trains what the agents
+    tell each other; no policy reads it). Agents that do not learn in a frame (``mask_key``, bool ``[..., N, 1]``;
+    absent: all learn) leave the mean.
+    ``None`` when nothing is predicted.
+
+    Example::
+
+        loss = dqn_loss(frames)["loss"]
+        extra = prediction_loss(value_net, frames, model)      # after the forward of dqn_loss
+    """
+    keys = prediction_keys(model)
+    if not keys:
+        return None
+    nets = [m for m in module.modules() if isinstance(m, CommNet) and m.predict]
+    predicted = [m.prediction for m in nets if m.prediction is not None]
+    if len(predicted) != 1:
+        raise RuntimeError(f"model.predict: expected one prediction from the last forward, found {len(predicted)}")
+    target = torch.cat([frames.get(key) for key in keys], dim=-1)
+    error = (predicted[0] - target.to(predicted[0].dtype)).pow(2).mean(-1)  # [..., N]
+    for net in nets:
+        net.prediction = None  # read once: a later forward without gradients must not leave this one behind
+    learn = frames.get(mask_key, None)
+    if learn is not None:
+        keep = learn[..., 0].to(error.dtype)
+        return float(model["predict_weight"]) * (error * keep).sum() / keep.sum().clamp_min(1.0)
+    return float(model["predict_weight"]) * error.mean()
+
+
 def memory_size(model: Mapping[str, Any]) -> int:
     """The floats of learned state per agent the env carries for the policy: ``model.memory`` + ``model.gradients``
     (the gated rep, then the learned gradients; 0 for ``mlp``)."""
@@ -188,6 +242,7 @@ def make_network(
     """
     if model_name(model) == "mlp" or centralized:
         return make_mlp(env, n_outputs, model, share_params, centralized=centralized), [OBS]
+    predict = check_prediction(model, env) if emits_memory else 0  # a critic (emits_memory off) predicts nothing
     net = CommNet(
         obs_size=env.obs_size,
         n_outputs=n_outputs,
@@ -199,6 +254,7 @@ def make_network(
         activation=choose("model.activation", model["activation"], ACTIVATIONS),
         n_agents=None if share_params else env.n_agents,
         emits_memory=emits_memory,
+        predict=predict,
         **{key: model[key] for key in COMM_OPTIONAL if key in model},  # a run saved before a key: its default
     )
     return net, [OBS, *graph_keys(model)]

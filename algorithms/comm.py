@@ -312,16 +312,17 @@ class CommNet(nn.Module):
         gradients: int = 0,
         gradient_rounds: int | None = None,
         gradient_temperature: float | None = 1.0,
+        predict: int = 0,
     ) -> None:
         super().__init__()
         if aggregate not in AGGREGATES:
             raise ValueError(f"model.aggregate={aggregate!r} is not valid; allowed values: {list(AGGREGATES)}")
         bad_rounds = gradient_rounds is not None and gradient_rounds < 1
         bad_rounds |= gradient_temperature is not None and not gradient_temperature > 0
-        if not hidden or rounds < 1 or message_dim < 1 or memory < 0 or gradients < 0 or bad_rounds:
+        if not hidden or rounds < 1 or message_dim < 1 or min(memory, gradients, predict) < 0 or bad_rounds:
             raise ValueError(
                 "model.hidden needs a layer, model.rounds, model.message_dim and model.gradient_rounds must be >= 1, "
-                "model.memory and model.gradients >= 0, model.gradient_temperature > 0"
+                "model.memory, model.gradients and the predicted width >= 0, model.gradient_temperature > 0"
             )
         self.n_agents = n_agents
         self.rounds, self.message_dim, self.how, self.relative = int(rounds), int(message_dim), aggregate, relative
@@ -350,6 +351,11 @@ class CommNet(nn.Module):
         self.remember = nn.ModuleList(AgentLinear(h, s, n_agents) for _ in range(1 if s else 0))
         self.gate = nn.ModuleList(AgentLinear(h + s, s, n_agents) for _ in range(1 if s else 0))
         self.head = AgentLinear(h + s, n_outputs, n_agents)
+        self.predict = int(predict)
+        self.predictor = nn.ModuleList(AgentLinear(h + s, self.predict, n_agents) for _ in range(1 if predict else 0))
+        #: the last forward's prediction of the privileged fields ``[*B, N, predict]``, kept only where it can be
+        #: trained (its graph needs gradients): the learner's auxiliary loss reads it after its own forward
+        self.prediction: Tensor | None = None
 
     @property
     def message_bytes_per_agent_step(self) -> int:
@@ -408,6 +414,7 @@ class CommNet(nn.Module):
             h = self.act(self.update[r](torch.cat([h, folded], dim=-1)))
         if carried is None:
             out = self.head(h)
+            self._predict(h, batch, n)
             return out.reshape(*batch, n, out.shape[-1])
         parts = []
         if state is not None:
@@ -418,8 +425,18 @@ class CommNet(nn.Module):
         if new_gradients is not None:
             parts.append(new_gradients)
         out = self.head(h).reshape(*batch, n, -1)
+        self._predict(h, batch, n)
         new = torch.cat(parts, dim=-1).reshape(*batch, n, -1)
         return (out, new) if self.emits_memory else out
+
+    def _predict(self, h: Tensor, batch: Sequence[int], n: int) -> None:
+        """Keep the prediction of the privileged fields from the head's input, where it carries gradients (a
+        learner's forward; not collection, evaluation or export, which run without)."""
+        if not self.predict:
+            return
+        prediction = self.predictor[0](h)
+        if prediction.requires_grad:  # a later forward without (double DQN's next actions) leaves it
+            self.prediction = prediction.reshape(*batch, n, -1)
 
     def _gradients(
         self, h: Tensor, sensed: Tensor, carried: Tensor, nbrs: Tensor, vectors: Tensor

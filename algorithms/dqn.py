@@ -29,6 +29,8 @@ from scarlib.algorithms.base import (
     make_network,
     mark_deaths,
     message_budget,
+    prediction_keys,
+    prediction_loss,
     replay_buffer_state,
     written_keys,
 )
@@ -112,7 +114,10 @@ class DQN(Algorithm):
         graph = graph_keys(self.model)
         #: a frame's neighbour graph, now and next (model=comm; none for mlp)
         self.graph_keys = [*graph, *(("next", *key) for key in graph)]
-        self.transition_keys = [*TRANSITION_KEYS, *self.graph_keys]
+        #: the privileged fields ``model.predict`` trains the messages on (none without it)
+        self.prediction_keys = prediction_keys(self.model)
+        self.transition_keys = [*TRANSITION_KEYS, *self.graph_keys, *self.prediction_keys]
+        self.loss_keys = (*type(self).loss_keys, *(("loss_prediction",) if self.prediction_keys else ()))
         self.budget = message_budget(self.model)
         self.diagnostic_keys = (*type(self).diagnostic_keys, *self.budget)
         self.updates_per_iteration = updates_per_iteration
@@ -252,14 +257,20 @@ class DQN(Algorithm):
 
     def update(self) -> dict[str, float]:
         total = torch.zeros((), device=self.device)
+        predicted = torch.zeros((), device=self.device)
         steps = self.capped(self.updates_per_iteration)
         for _ in range(steps):
             sample = self.buffer.sample()
             loss = self.loss(sample)["loss"]
+            total += loss.detach()
+            extra = prediction_loss(self.value_net, sample, self.model)  # the loss's forward left its prediction
+            if extra is not None:
+                loss = loss + extra
+                predicted += extra.detach()
             self.gradient_step(loss)
             self.target_updater.step()
-            total += loss.detach()
-        return {"loss_qvalue": float(total / steps)}
+        out = {"loss_qvalue": float(total / steps)}
+        return {**out, "loss_prediction": float(predicted / steps)} if self.prediction_keys else out
 
     def end_iteration(self) -> None:
         super().end_iteration()

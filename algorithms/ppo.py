@@ -30,6 +30,8 @@ from scarlib.algorithms.base import (
     make_network,
     mark_deaths,
     message_budget,
+    prediction_keys,
+    prediction_loss,
     written_keys,
 )
 
@@ -84,7 +86,9 @@ class PPO(Algorithm):
         super().__init__(**base)
         self.critic_kind = choose("algorithm.critic", critic, CRITICS)
         self.epochs, self.minibatch_size = epochs, minibatch_size
-        self.minibatch_keys = [*MINIBATCH_KEYS, *graph_keys(self.model)]  # model=comm: each frame's graph
+        # model=comm: each frame's graph, and the privileged fields model.predict trains the messages on
+        self.minibatch_keys = [*MINIBATCH_KEYS, *graph_keys(self.model), *prediction_keys(self.model)]
+        self.loss_keys = (*type(self).loss_keys, *(("loss_prediction",) if prediction_keys(self.model) else ()))
         self.budget = message_budget(self.model)
         self.diagnostic_keys = (*type(self).diagnostic_keys, *self.budget)
         self.actor = self._make_actor(self.env)
@@ -196,7 +200,11 @@ class PPO(Algorithm):
         # epochs x minibatches steps; the sampler (drop_last) gives each epoch a fresh permutation of the frames
         steps = self.capped(self.epochs * minibatches)
         for _ in range(steps):
-            out = self.loss(self.buffer.sample())
+            sample = self.buffer.sample()
+            out = self.loss(sample)
+            extra = prediction_loss(self.actor, sample, self.model, mask_key=VALID)  # the actor's forward in loss
+            if extra is not None:
+                out.set("loss_prediction", extra)
             self.gradient_step(sum(out[k] for k in self.loss_keys))
             totals = {k: totals[k] + out[k].detach() for k in self.loss_keys}
         self._fresh = False

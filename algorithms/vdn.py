@@ -167,10 +167,10 @@ class VDN(DQN):
     def process(self, batch: TensorDictBase) -> None:
         rewards = self.learning_reward(batch)  # [B, T, N, 1]
         if self.mixer_kind == "team":
-            frames = batch.select(*TRANSITION_KEYS, *self.graph_keys)
+            frames = batch.select(*TRANSITION_KEYS, *self.graph_keys, *self.prediction_keys)
             frames.set(TEAM_REWARD, rewards.sum(-2))  # [B, T, N, 1] -> [B, T, 1]
         else:
-            frames = batch.select(*LOCAL_TRANSITION_KEYS, *self.graph_keys)
+            frames = batch.select(*LOCAL_TRANSITION_KEYS, *self.graph_keys, *self.prediction_keys)
             nbrs = mutual_neighbours(batch.get(OBS))  # [B, T, N, k]
             frames.set(NEIGHBOURS, nbrs)
             frames.set(("next", *NEIGHBOURS), nbrs)

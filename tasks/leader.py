@@ -25,6 +25,7 @@ class FollowTheLeader(Task):
     n_actions = 9
     reward_components = ("collision", "distance_to_leader")
     sensors_provided = ("leader", "k_nearest", "delta")
+    privileged_provided = ("leader_direction",)
 
     def __init__(
         self,
@@ -86,6 +87,12 @@ class FollowTheLeader(Task):
         """Euclidean distance of each follower to the leader ``[B, N]``."""
         pos = state.positions
         return (pos[:, : self.n_agents] - pos[:, self.n_agents : self.n_agents + 1]).norm(dim=-1)
+
+    def privileged(self, state: WorldState) -> dict[str, torch.Tensor]:
+        """``leader_direction``: the unit vector from each follower to the leader ``[B, N, 2]`` (0 on it)."""
+        pos = state.positions
+        way = pos[:, self.n_agents : self.n_agents + 1] - pos[:, : self.n_agents]
+        return {"leader_direction": way / way.norm(dim=-1, keepdim=True).clamp_min(1e-9)}
 
     def rewards(self, state: WorldState, topo: Topology) -> dict[str, torch.Tensor]:
         return {

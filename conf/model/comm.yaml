@@ -17,3 +17,6 @@ memory: 0                 # floats of learned state each agent carries to its ne
 gradients: 0              # learned gradients: distance_to with a learned source and link metric, softmin folds
 gradient_rounds: null     # their relaxations per env step (null: rounds); each sends gradients floats
 gradient_temperature: 1.0 # their softmin's temperature, in the learned link lengths' units; null: the exact min
+predict: []               # privileged fields of the task (leader: [leader_direction]) an auxiliary loss trains the
+                          # agents to predict from what they heard (centralised training; no policy reads them)
+predict_weight: 1.0       # that loss's weight beside the algorithm's own

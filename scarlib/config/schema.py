@@ -112,6 +112,8 @@ class CommModelConfig(ModelConfig):
     gradients: int = ranged(MISSING, 0)  # learned distance_to channels (learned source and link metric)
     gradient_rounds: int | None = ranged(MISSING, 1)  # relaxations of the learned gradients per step; None: rounds
     gradient_temperature: float | None = ranged(MISSING, 0, low_open=True)  # their softmin's; None: exact min
+    predict: list[str] = MISSING  # the task's privileged fields the messages learn to predict
+    predict_weight: float = ranged(MISSING, 0, low_open=True)  # that auxiliary loss's weight
 
 
 @dataclass

@@ -95,6 +95,8 @@ class SwarmEnv(EnvBase):
         self.topology: Topology | None = None
         self._set_seed(seed)
         self.obs_size = self._probe_observation_size()
+        #: the widths of the task's privileged fields (``("agents", "privileged", name)``), written every step
+        self.privileged = self._probe_privileged()
         self._make_specs()
 
     # -- specs ----------------------------------------------------------------------------------
@@ -107,6 +109,15 @@ class SwarmEnv(EnvBase):
                 f"observation '{self.observation.name}' must return a [B, D, F] field, got shape {tuple(out.shape)}"
             )
         return int(out.shape[-1])
+
+    def _probe_privileged(self) -> dict[str, int]:
+        fields = self.task.privileged(self.task.spawn(1, torch.Generator().manual_seed(0), self.device))
+        if set(fields) != set(self.task.privileged_provided):
+            raise ValueError(
+                f"task {self.task.name}: privileged() gave {sorted(fields)}, privileged_provided says "
+                f"{sorted(self.task.privileged_provided)}"
+            )
+        return {name: int(value.shape[-1]) for name, value in fields.items()}
 
     def _make_specs(self) -> None:
         b, n, k = self.num_envs, self.n_agents, self.task.k
@@ -127,6 +138,11 @@ class SwarmEnv(EnvBase):
             },
             shape=(b,),
         )
+        if self.privileged:
+            self.observation_spec[AGENTS, "privileged"] = Composite(
+                {name: Unbounded((b, n, d), device=self.device) for name, d in self.privileged.items()},
+                shape=agent_shape,
+            )
         flag = lambda shape: Categorical(2, shape=shape, dtype=torch.bool, device=self.device)  # noqa: E731
         if self.open_population:
             self.observation_spec[ALIVE] = flag((b, n, 1))
@@ -265,6 +281,8 @@ class SwarmEnv(EnvBase):
         # the components of the state reset to, c(s0): what a potential-based shaping reads for the first step
         components = self.task.alive_rewards(self.state, self.task.rewards(self.state, self.topology))
         agents["info"] = {c: v.unsqueeze(-1) for c, v in components.items()}
+        if self.privileged:
+            agents["privileged"] = self.task.privileged(self.state)
         flags = self._flags(torch.zeros(self.num_envs, dtype=torch.bool, device=self.device))
         agents.update(flags.pop("agents"))
         return self._pack(agents, flags)
@@ -297,6 +315,7 @@ class SwarmEnv(EnvBase):
             **observed,
             "reward": reward.unsqueeze(-1),
             "info": {c: v.unsqueeze(-1) for c, v in components.items()},
+            **({"privileged": self.task.privileged(self.state)} if self.privileged else {}),
             **flags.pop("agents"),
         }
         return self._pack(agents, flags)
@@ -323,6 +342,8 @@ class SwarmEnv(EnvBase):
         agent_shape = torch.Size((self.num_envs, self.n_agents))
         agents = dict(agents)
         agents["info"] = TensorDict(agents["info"], agent_shape, self.device)
+        if "privileged" in agents:
+            agents["privileged"] = TensorDict(agents["privileged"], agent_shape, self.device)
         root = {AGENTS: TensorDict(agents, agent_shape, self.device), **root}
         return TensorDict(root, self.batch_size, self.device)
 

@@ -111,6 +111,9 @@ class Task:
     reward_components: tuple[str, ...] = ()
     #: Sensors the task offers to observation programs (besides positions).
     sensors_provided: tuple[str, ...] = ()
+    #: What the task knows of each agent that the agent does not sense (:meth:`privileged`): training may learn
+    #: to predict it (``model.predict``, centralised training), no policy reads it.
+    privileged_provided: tuple[str, ...] = ()
     #: Link i and j when either is among the other's k nearest (the k nearest stay the first k slots).
     symmetric_links: bool = False
 
@@ -312,6 +315,11 @@ class Task:
 
     def sensors(self, state: WorldState) -> dict[str, torch.Tensor]:
         """Sensor fields ``[B, D, ...]`` for the observation program."""
+        return {}
+
+    def privileged(self, state: WorldState) -> dict[str, torch.Tensor]:
+        """:attr:`privileged_provided`'s fields ``[B, N, D]`` of ``state`` (the env writes each under
+        ``("agents", "privileged", name)``); none by default."""
         return {}
 
     def evaluation_overrides(self) -> dict[str, object]:

@@ -434,6 +434,7 @@ def _comm_policy_network(
         "gradients": int(comm.gradients),
         "gradient_rounds": int(comm.gradient_rounds),
         "gradient_temperature": comm.temperature,
+        "predict": int(comm.predict),  # the width of a training-only head (model.predict): weights, no action
         "message_bytes_per_agent_step": comm.message_bytes_per_agent_step,
         "greedy": head,
         "mode": str(mode.get("name", "ctde" if module.n_agents is None else "dtde")),

@@ -683,3 +683,101 @@ def test_every_learner_trains_the_learned_gradients_source_and_links(algorithm):
     after = (trained.source[0].weight, trained.cost[0].weight)
     assert not torch.equal(before[0], after[0]), "the sources were not trained"
     assert not torch.equal(before[1], after[1]), "the link metric was not trained"
+
+
+# -- predicting the task's privileged fields (model.predict) ------------------------------------------------------
+PRIVILEGED = ("agents", "privileged", "leader_direction")
+
+
+def test_the_leader_env_writes_each_followers_unit_vector_to_the_leader():
+    env = build_env(tiny_config("task=leader").task, tiny_config("task=leader").observation, 3, seed=1)
+    td = env.reset()
+    for _ in range(3):
+        assert env.state is not None
+        pos = env.state.positions.double()  # [B, N + 1, 2]: the leader is device N
+        way = pos[:, -1:] - pos[:, :-1]
+        angle = torch.atan2(way[..., 1], way[..., 0])  # the unit vector from the angle: not the task's own division
+        expected = torch.stack([torch.cos(angle), torch.sin(angle)], dim=-1).float()
+        assert torch.allclose(td.get(PRIVILEGED), expected, atol=1e-5)
+        td = step_mdp(env.step(env.rand_action(td)))
+    flocking = tiny_config()
+    assert "privileged" not in build_env(flocking.task, flocking.observation, 1, seed=0).reset()["agents"].keys()
+
+
+def test_model_predict_is_checked_at_load_against_the_tasks_privileged_fields():
+    with pytest.raises(ValueError, match=r"model.predict=\['leader_direction'\].*allowed values.*\[\]"):
+        cfg = tiny_config("model=comm", "model.predict=[leader_direction]", record_eval=False)  # flocking: none
+        build_algorithm(cfg, build_env(cfg.task, cfg.observation, 1, seed=0))
+    cfg = tiny_config("model=comm", "task=leader", "model.predict=[heading]", record_eval=False)
+    with pytest.raises(ValueError, match=r"allowed values.*\['leader_direction'\]"):
+        build_algorithm(cfg, build_env(cfg.task, cfg.observation, 1, seed=0))
+    with pytest.raises(ValueError, match="model.predict_weight"):
+        validate_config(tiny_config("model=comm", "task=leader", "model.predict_weight=0"))
+
+
+def test_the_prediction_loss_is_the_masked_mean_squared_error_and_leaves_the_actions():
+    from tensordict import TensorDict
+
+    from scarlib.algorithms.base import LEARN, prediction_loss
+
+    torch.manual_seed(0)
+    _, idx, vec = _graph(2, 5, 3, seed=2, dtype=torch.float32)
+    obs = torch.randn(2, 5, 4)
+    plain, net = (CommNet(4, 3, [8], 3, rounds=2, aggregate="max", predict=p) for p in (0, 2))
+    net.load_state_dict({**plain.state_dict(), **{k: v for k, v in net.state_dict().items() if "predictor" in k}})
+    assert torch.equal(net(obs, idx, vec), plain(obs, idx, vec))  # the prediction adds an output, changes none
+    with torch.no_grad():
+        net.predictor[0].weight.zero_()
+        net.predictor[0].bias.copy_(torch.tensor([0.5, -1.0]))  # predicts (0.5, -1) everywhere
+    target = torch.tensor([1.0, 0.0]).expand(2, 5, 2).clone()  # squared errors 0.25 and 1: mean 0.625 per agent
+    learn = torch.ones(2, 5, 1, dtype=torch.bool)
+    learn[0, :3] = False
+    target[1, 4] = torch.tensor([0.5, -1.0])  # this agent's error is 0
+    frames = TensorDict({PRIVILEGED: target, LEARN: learn}, [2])
+    net(obs, idx, vec)
+    loss = prediction_loss(net, frames, {"predict": ["leader_direction"], "predict_weight": 2.0})
+    assert loss is not None and math.isclose(float(loss), 2.0 * (0.625 * 6) / 7, rel_tol=1e-6)  # 7 agents learn
+    assert net.prediction is None  # read once
+    with torch.no_grad():
+        net(obs, idx, vec)
+    with pytest.raises(RuntimeError, match="expected one prediction"):  # a forward without gradients keeps none
+        prediction_loss(net, frames, {"predict": ["leader_direction"], "predict_weight": 2.0})
+
+
+@pytest.mark.parametrize("algorithm", ["dqn", "vdn", "ppo"])
+def test_every_learner_trains_the_predictor_and_reports_its_loss(algorithm):
+    mixer = ["algorithm.mixer=team"] if algorithm == "vdn" else []
+    cfg = tiny_config(
+        "model=comm", "model.memory=2", "task=leader", f"algorithm={algorithm}", *mixer,
+        "model.predict=[leader_direction]", record_eval=False,
+    )  # fmt: skip
+    env = build_env(cfg.task, cfg.observation, cfg.trainer.num_envs, seed=0, memory=2)
+    algo = build_algorithm(cfg, env)
+    assert algo.loss_keys[-1] == "loss_prediction"
+    collector = Collector(
+        env, algo.collection_policy, frames_per_batch=40, total_frames=-1, auto_register_policy_transforms=False
+    )
+    batch = next(iter(collector))
+    collector.shutdown()
+    trained = algo.actor.module[0].module if algorithm == "ppo" else None
+    if trained is None:
+        (trained,) = [m for m in algo.value_net.modules() if isinstance(m, CommNet)]
+    before = trained.predictor[0].weight.detach().clone()  # nothing but the prediction loss reaches it
+    algo.process(batch)
+    losses = algo.update()
+    assert losses["loss_prediction"] > 0
+    assert not torch.equal(before, trained.predictor[0].weight), "the predictor was not trained"
+
+
+def test_an_exported_predicting_policy_steps_the_swarm_as_the_training_policy(tmp_path):
+    from scarlib.train.trainer import Trainer
+
+    predict = "model.predict=[leader_direction]"
+    cfg = tiny_config("model=comm", "model.memory=3", "task=leader", predict, record_eval=False)
+    trainer = Trainer(cfg, tmp_path)
+    trainer.run()
+    header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert "loss_prediction" in header
+    policy = load_policy(tmp_path)
+    env = build_env(cfg.task, cfg.observation, 2, seed=4, n_agents=11, memory=3)
+    _step_alongside(policy, trainer.algorithm.policy_for(11), env, env.reset(), torch.zeros(2, 11, 3))

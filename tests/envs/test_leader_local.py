@@ -194,3 +194,10 @@ def test_leader_hybrid_dqn_is_leader_ctde_dqn_with_learned_messages_beside_the_h
     assert differ and all(k.startswith("model.") for k in differ), sorted(differ)
     assert hybrid["observation.name"] == "leader_crowding" and hybrid["model.name"] == "comm"
     assert (hybrid["model.aggregate"], hybrid["model.rounds"], hybrid["model.memory"]) == ("max", 2, 0)
+
+
+def test_leader_predict_dqn_is_leader_memory_dqn_trained_to_predict_the_way_to_the_leader():
+    memory, predict, differ = _preset_pair("leader_memory_dqn", "leader_predict_dqn")
+    assert differ == {"model.predict"}, sorted(differ)
+    assert (memory["model.predict"], predict["model.predict"]) == ([], ["leader_direction"])
+    assert predict["observation.name"] == "leader_local"  # what the policy reads is leader_memory_dqn's
