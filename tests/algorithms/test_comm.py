@@ -736,7 +736,7 @@ def test_the_prediction_loss_is_the_masked_mean_squared_error_and_leaves_the_act
     frames = TensorDict({PRIVILEGED: target, LEARN: learn}, [2])
     net(obs, idx, vec)
     loss = prediction_loss(net, frames, {"predict": ["leader_direction"], "predict_weight": 2.0})
-    assert loss is not None and math.isclose(float(loss), 2.0 * (0.625 * 6) / 7, rel_tol=1e-6)  # 7 agents learn
+    assert loss is not None and math.isclose(loss.item(), 2.0 * (0.625 * 6) / 7, rel_tol=1e-6)  # 7 agents learn
     assert net.prediction is None  # read once
     with torch.no_grad():
         net(obs, idx, vec)
