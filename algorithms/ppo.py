@@ -87,8 +87,9 @@ class PPO(Algorithm):
         self.critic_kind = choose("algorithm.critic", critic, CRITICS)
         self.epochs, self.minibatch_size = epochs, minibatch_size
         # model=comm: each frame's graph, and the privileged fields model.predict trains the messages on
-        self.minibatch_keys = [*MINIBATCH_KEYS, *graph_keys(self.model), *prediction_keys(self.model)]
-        self.loss_keys = (*type(self).loss_keys, *(("loss_prediction",) if prediction_keys(self.model) else ()))
+        predicted = prediction_keys(self.model)
+        self.minibatch_keys = [*MINIBATCH_KEYS, *graph_keys(self.model), *predicted]
+        self.loss_keys = (*type(self).loss_keys, *(("loss_prediction",) if predicted else ()))
         self.budget = message_budget(self.model)
         self.diagnostic_keys = (*type(self).diagnostic_keys, *self.budget)
         self.actor = self._make_actor(self.env)

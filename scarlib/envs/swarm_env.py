@@ -94,15 +94,15 @@ class SwarmEnv(EnvBase):
         self.state: WorldState | None = None
         self.topology: Topology | None = None
         self._set_seed(seed)
-        self.obs_size = self._probe_observation_size()
+        probe = self.task.spawn(1, torch.Generator().manual_seed(0), self.device)  # one world sizes the specs
+        self.obs_size = self._probe_observation_size(probe)
         #: the widths of the task's privileged fields (``("agents", "privileged", name)``), written every step
-        self.privileged = self._probe_privileged()
+        self.privileged = self._probe_privileged(probe)
         self._make_specs()
 
     # -- specs ----------------------------------------------------------------------------------
-    def _probe_observation_size(self) -> int:
+    def _probe_observation_size(self, state: WorldState) -> int:
         probe = AggregateEngine(self.observation.program, 1, self.task.n_devices, device=self.device)
-        state = self.task.spawn(1, torch.Generator().manual_seed(0), self.device)
         out = probe.step(self._graph(state), self.task.sensors(state), rounds=1)
         if out.dim() != 3:
             raise ValueError(
@@ -110,8 +110,8 @@ class SwarmEnv(EnvBase):
             )
         return int(out.shape[-1])
 
-    def _probe_privileged(self) -> dict[str, int]:
-        fields = self.task.privileged(self.task.spawn(1, torch.Generator().manual_seed(0), self.device))
+    def _probe_privileged(self, state: WorldState) -> dict[str, int]:
+        fields = self.task.privileged(state)
         if set(fields) != set(self.task.privileged_provided):
             raise ValueError(
                 f"task {self.task.name}: privileged() gave {sorted(fields)}, privileged_provided says "
