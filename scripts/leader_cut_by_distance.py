@@ -36,15 +36,20 @@ def report(run_dir: str, n: int, still: bool, seeds: int = 16, steps: int = 100)
     probe = build_env(cfg.task, cfg.observation, 1, seed=0)
     overrides = {**probe.task.evaluation_overrides(), **({"leader_moves": False} if still else {})}
     env = build_env(cfg.task, cfg.observation, seeds, seed=0, memory=memory_size(cfg.model), n_agents=n, **overrides)
+    task = env.task
+    if "leader_direction" not in task.privileged_provided:  # the way to the leader is what the task knows of it
+        raise SystemExit(f"{run_dir}: task {task.name} has no leader (privileged fields: {task.privileged_provided})")
     policy = algorithm.policy_for(n)
     predicts = "leader_direction" in list(cfg.model.get("predict", []))
     (net,) = [m for m in policy.modules() if isinstance(m, CommNet)] if predicts else [None]
-    positions, predicted = [], {}
+    positions, distances, ways, predicted = [], [], [], {}
     td = env.reset()
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for t in range(steps + 1):
             assert env.state is not None
-            positions.append(env.state.positions.double().clone())  # [B, N + 1, 2]: the leader is device N
+            positions.append(env.state.positions[:, :n].double().clone())  # the agents come first: [B, N, 2]
+            distances.append(task.leader_distance(env.state).double())
+            ways.append(task.privileged(env.state)["leader_direction"].double())
             if net is not None and t in SHOWN:
                 with torch.enable_grad():  # the network keeps its prediction only where it could be trained
                     policy(td.clone())
@@ -57,9 +62,7 @@ def report(run_dir: str, n: int, still: bool, seeds: int = 16, steps: int = 100)
                 break
             with torch.no_grad():
                 td = step_mdp(env.step(policy(td)))
-    pos = torch.stack(positions)
-    lead = pos[:, :, n]  # [T + 1, B, 2]
-    dist = (pos[:, :, :n] - lead[:, :, None]).norm(dim=-1)  # [T + 1, B, N]
+    pos, dist = torch.stack(positions), torch.stack(distances)  # [T + 1, B, N, 2], [T + 1, B, N]
     start = dist[0]
     edges = torch.quantile(start.flatten(), torch.linspace(0, 1, 6, dtype=start.dtype))
     fifths = [(start >= lo) & (start <= hi) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
@@ -70,10 +73,9 @@ def report(run_dir: str, n: int, still: bool, seeds: int = 16, steps: int = 100)
         "  by starting distance: " + " | ".join(f"{lo:.1f}-{hi:.1f}: {cut(steps, s):.1f}%" for lo, hi, s in shown)
     )
     for t in SHOWN:
-        move = pos[t, :, :n] - pos[t - 1, :, :n]
-        way = lead[t - 1][:, None] - pos[t - 1, :, :n]
+        move = pos[t] - pos[t - 1]
         moved = move.norm(dim=-1) > 1e-9
-        cos = (move * way).sum(-1) / (move.norm(dim=-1) * way.norm(dim=-1)).clamp_min(1e-12)
+        cos = (move * ways[t - 1]).sum(-1) / move.norm(dim=-1).clamp_min(1e-12)  # the way is a unit vector
         parts = []
         for name, sel in (("nearest", fifths[0]), ("farthest", fifths[-1])):
             parts.append(f"{name} fifth cut {cut(t, sel):.1f}%, moved {moved[sel].double().mean():.2f}, "
