@@ -23,17 +23,19 @@ device joins)::
 With ``gradients`` = G > 0 the program also keeps G **learned gradients**: ``distance_to`` with a learned source
 and a learned metric, relaxed over the neighbourhood each round and carried between steps after the gated state::
 
-    src = exp(source(observation))                    # each device's own value: small where it is a source
+    src = FAR * (1 - sigmoid(source(observation)))    # each device's own value: 0 where it is a source
     c = softplus(cost(nbr_vector(), |nbr_vector()|))  # a learned non-negative length of each link [F, N, K, G]
     repeat gradient_rounds times:
         d = softmin(src, nbr(d) + c)                  # a smooth min-plus relaxation, as distance_to's (Bellman-Ford)
-    h = fuse(h, log1p(d), Σ softmin weight × unit vector to each neighbour)     # how far, and which way
+    h = fuse(h, 1 / (1 + d), Σ softmin weight × unit vector to each neighbour)  # how near, and which way
 
 ``d`` travels as ``1 / (1 + d)`` in the last G floats of the carried state (so the env's zeros mean "no route
-known", as ``distance_to``'s +inf). The softmin (:func:`relax`, temperature ``gradient_temperature``) gives every
-route a gradient, so the sources and links can be learned from the policy's loss (a hard minimum trains only the
-winning route, and its direction not at all). A minimum and its direction do not blur with the hop count, as a
-message relayed through a network at every hop does.
+known", as ``distance_to``'s +inf). A non-source's own value is FAR (:data:`SOURCE_FAR` links), above any route
+of a swarm, as ``distance_to``'s +inf, so the gradient does not stop at the distances of the swarms it was trained
+on; a device becomes a source by learning to sense it. The softmin (:func:`relax`, temperature
+``gradient_temperature``) gives every route a gradient, so the sources and links can be learned from the policy's
+loss (a hard minimum trains only the winning route, and its direction not at all). A minimum and its direction do
+not blur with the hop count, as a message relayed through a network at every hop does.
 
 The policy writes ``s'`` under ``("agents", "memory_update")`` and the env hands it back as the next step's
 ``("agents", "memory")``, so what one device heard keeps travelling ``rounds`` hops per step, step after step,
@@ -94,8 +96,10 @@ __all__ = [
 
 #: ``model.aggregate``'s values: how a device folds the messages it received.
 AGGREGATES = ("mean", "max", "attention")
-#: A learned gradient source's initial log-value (``model.gradients``): at e^3 ≈ 20 links no device starts as one.
-SOURCE_BIAS = 3.0
+#: A learned gradient's own value where a device is no source (``model.gradients``), in links: above any route.
+SOURCE_FAR = 1000.0
+#: Its source logit's initial bias: own value FAR × (1 − sigmoid(−4)) ≈ 982 links, no device starts as a source.
+SOURCE_LOGIT = -4.0
 #: Bytes of one message entry (float32).
 BYTES_PER_FLOAT = 4
 
@@ -342,8 +346,8 @@ class CommNet(nn.Module):
         g = self.gradients
         self.source = nn.ModuleList(AgentLinear(obs_size, g, n_agents) for _ in range(1 if g else 0))
         self.cost = nn.ModuleList(AgentLinear(3, g, n_agents) for _ in range(1 if g else 0))
-        for layer in self.source:  # own values start near e^3 = 20 links: no device is a source until it learns
-            nn.init.constant_(cast(AgentLinear, layer).bias, SOURCE_BIAS)
+        for layer in self.source:  # own values start near FAR: no device is a source until it learns
+            nn.init.constant_(cast(AgentLinear, layer).bias, SOURCE_LOGIT)
         for layer in self.cost:  # links start near one unit each (softplus(ln(e - 1)) = 1): hop counts
             nn.init.constant_(cast(AgentLinear, layer).bias, math.log(math.e - 1))
         self.fuse = nn.ModuleList(AgentLinear(h + 3 * g, h, n_agents) for _ in range(1 if g else 0))
@@ -352,7 +356,9 @@ class CommNet(nn.Module):
         self.gate = nn.ModuleList(AgentLinear(h + s, s, n_agents) for _ in range(1 if s else 0))
         self.head = AgentLinear(h + s, n_outputs, n_agents)
         self.predict = int(predict)
-        self.predictor = nn.ModuleList(AgentLinear(h + s, self.predict, n_agents) for _ in range(1 if predict else 0))
+        # it reads the head's input and the gradients' fields, so a loss on the way trains their sources directly
+        seen = h + s + 3 * g
+        self.predictor = nn.ModuleList(AgentLinear(seen, self.predict, n_agents) for _ in range(1 if predict else 0))
         #: the last forward's prediction of the privileged fields ``[*B, N, predict]``, kept only where it can be
         #: trained (its graph needs gradients): the learner's auxiliary loss reads it after its own forward
         self.prediction: Tensor | None = None
@@ -398,9 +404,9 @@ class CommNet(nn.Module):
                 h = torch.cat([h, state], dim=-1)
         for layer in self.encoder:
             h = self.act(layer(h))
-        new_gradients = None
+        new_gradients = fields = None
         if self.gradients and vectors is not None and carried is not None:
-            h, new_gradients = self._gradients(h, sensed, carried[..., self.rep_size :], nbrs, vectors)
+            h, new_gradients, fields = self._gradients(h, sensed, carried[..., self.rep_size :], nbrs, vectors)
         for r in range(self.rounds):
             received = exchange(self.message[r](h), nbrs)  # [F, N, K, M]
             if self.relative and vectors is not None:
@@ -425,13 +431,13 @@ class CommNet(nn.Module):
         if new_gradients is not None:
             parts.append(new_gradients)
         out = self.head(h).reshape(*batch, n, -1)
-        self._predict(h, batch, n)
+        self._predict(h if fields is None else torch.cat([h, fields], dim=-1), batch, n)
         new = torch.cat(parts, dim=-1).reshape(*batch, n, -1)
         return (out, new) if self.emits_memory else out
 
     def _predict(self, h: Tensor, batch: Sequence[int], n: int) -> None:
-        """Keep the prediction of the privileged fields from the head's input, where it carries gradients (a
-        learner's forward; not collection, evaluation or export, which run without)."""
+        """Keep the prediction of the privileged fields from the head's input (and the learned gradients' fields),
+        where it carries gradients (a learner's forward; not collection, evaluation or export, which run without)."""
         if not self.predict:
             return
         prediction = self.predictor[0](h)
@@ -440,18 +446,20 @@ class CommNet(nn.Module):
 
     def _gradients(
         self, h: Tensor, sensed: Tensor, carried: Tensor, nbrs: Tensor, vectors: Tensor
-    ) -> tuple[Tensor, Tensor]:
-        """The learned gradients (module docstring): ``h`` fused with them, and their carried form ``1 / (1 + d)``.
-        A source is what a device senses (its observation), as ``distance_to``'s source is a sensor."""
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """The learned gradients (module docstring): ``h`` fused with them, their carried form ``1 / (1 + d)`` and
+        their fields ``(1 / (1 + d), heading)`` ``[F, N, 3G]``. A source is what a device senses (its observation),
+        as ``distance_to``'s source is a sensor."""
         start = 1 / carried.clamp(min=1e-6, max=1) - 1  # 0 (the env's reset value): far away, no route known
-        source = torch.exp(self.source[0](sensed).clamp(max=30))
+        source = SOURCE_FAR * torch.sigmoid(-self.source[0](sensed))
         length = vectors.norm(dim=-1, keepdim=True)
         cost = nn.functional.softplus(self.cost[0](torch.cat([vectors, length], dim=-1)))  # [F, N, K, G]
         distance, share = relax(start, source, cost, nbrs, self.gradient_rounds, temperature=self.temperature)
         unit = vectors / length.clamp(min=1e-12)  # [F, N, K, 2]; 0 in an empty slot
         heading = torch.einsum("fnkg,fnkc->fngc", share, unit)  # toward the neighbours the gradient came through
-        fields = torch.cat([h, torch.log1p(distance), heading.flatten(-2)], dim=-1)
-        return self.act(self.fuse[0](fields)), 1 / (1 + distance)
+        near = 1 / (1 + distance)  # bounded, so a swarm wider than the training ones gives no unseen input
+        fields = torch.cat([near, heading.flatten(-2)], dim=-1)
+        return self.act(self.fuse[0](torch.cat([h, fields], dim=-1))), near, fields
 
 
 class Then(nn.Module):

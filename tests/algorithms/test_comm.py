@@ -15,7 +15,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import step_mdp
 
 from scarlib.algorithms.base import message_budget
-from scarlib.algorithms.comm import AgentLinear, CommNet, exchange
+from scarlib.algorithms.comm import SOURCE_FAR, AgentLinear, CommNet, exchange
 from scarlib.config.build import build_algorithm, build_env, validate_config
 from scarlib.envs.swarm_env import MEMORY, MEMORY_UPDATE, NEIGHBOUR_VECTORS, NEIGHBOURS
 from scarlib.runs.export import _reference_actions, export_policy, load_policy
@@ -76,7 +76,7 @@ def _dense(net: CommNet, obs: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor
     new_gradients = None
     if net.gradients:  # Bellman-Ford over the dense matrix, every pair's link cost written out
         d = 1 / state[..., net.rep_size :].clamp(1e-6, 1) - 1
-        src = torch.exp(_linear(net.source[0], obs).clamp(max=30))
+        src = SOURCE_FAR * (1 - torch.sigmoid(_linear(net.source[0], obs)))
         pair = torch.cat([vec, vec.norm(dim=-1, keepdim=True)], dim=-1)
         cost = F.softplus(_linear(net.cost[0], pair))  # [F, N(receiver), N(sender), G]
         tau, count = net.temperature, 1 + adj.sum(-1, keepdim=True)
@@ -88,7 +88,7 @@ def _dense(net: CommNet, obs: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor
             w = e_heard / total.unsqueeze(2)  # [F, N, N, G]
         unit = vec / vec.norm(dim=-1, keepdim=True).clamp(min=1e-12)
         heading = torch.einsum("fijg,fijc->figc", w, unit)
-        h = act(_linear(net.fuse[0], torch.cat([h, torch.log1p(d), heading.flatten(-2)], dim=-1)))
+        h = act(_linear(net.fuse[0], torch.cat([h, 1 / (1 + d), heading.flatten(-2)], dim=-1)))
         new_gradients = 1 / (1 + d)
     for r in range(net.rounds):
         m = _linear(net.message[r], h)  # [F, N, M], sender j's message
@@ -596,8 +596,8 @@ def test_learned_gradients_match_the_dense_reference_in_outputs_and_gradients(n_
         gradient_temperature=0.7,
     )
     net = net.double()
-    with torch.no_grad():  # no device a source but the first two: the others take relayed values
-        net.source[0].bias -= 1.0
+    with torch.no_grad():  # own values of a few links (not FAR), competing with the relayed ones: both get gradients
+        net.source[0].bias += 10.0
     posr = pos.clone().requires_grad_(True)
     vecr = torch.stack([posr[b][idx[b].clamp(min=0)] - posr[b][:, None, :] for b in range(3)])
     vecr = torch.where((idx >= 0).unsqueeze(-1), vecr, torch.zeros_like(vecr))
@@ -618,6 +618,44 @@ def test_learned_gradients_match_the_dense_reference_in_outputs_and_gradients(n_
     names = [name for name, _ in net.named_parameters()]
     for used in ("source.0.weight", "cost.0.weight", "fuse.0.weight"):  # the route's source and links are trained
         assert bool(g_got[3 + names.index(used)].abs().sum() > 0), used
+
+
+def _path(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A path of n devices 0.1 apart on the x axis (i hears i - 1 and i + 1), device 0 flagged: obs, nbrs, vectors."""
+    i = torch.arange(n)
+    idx = torch.stack([i - 1, torch.where(i + 1 < n, i + 1, -1)], dim=-1).unsqueeze(0)  # [1, N, 2]; -1: none
+    step = torch.tensor([[-0.1, 0.0], [0.1, 0.0]]).expand(1, n, 2, 2)
+    vec = torch.where((idx >= 0).unsqueeze(-1), step, torch.zeros_like(step))
+    return (i == 0).float().view(1, n, 1), idx, vec
+
+
+def test_a_learned_gradient_has_no_range_a_swarm_could_exceed():
+    n, per_step = 400, 8
+    flag, idx, vec = _path(n)
+    net = CommNet(1, 2, [4], 2, rounds=1, gradients=1, gradient_rounds=per_step, gradient_temperature=None)
+    with torch.no_grad():  # learned: the flagged device a source (logit +30); links one unit (the initial metric)
+        net.source[0].weight.fill_(34.0)
+        net.cost[0].weight.zero_()  # softplus(ln(e - 1)) = 1
+    state = torch.zeros(1, n, 1)  # the env's reset value
+    for _ in range(math.ceil(n / per_step)):  # carried step to step, per_step hops each
+        _, state = net(flag, idx, vec, state)
+    hops = torch.arange(n, dtype=torch.float32)  # the BFS distance on a path: the index
+    torch.testing.assert_close((1 / state[0, :, 0] - 1), hops, rtol=1e-4, atol=1e-4)  # 399 hops, far past 20
+    d = 1 / state - 1
+    assert float(d.max()) < SOURCE_FAR  # the reset's "no route" is gone everywhere
+
+
+def test_the_prediction_reads_the_learned_gradients_fields_directly():
+    flag, idx, vec = _path(6)
+    net = CommNet(1, 2, [4], 2, rounds=1, gradients=1, gradient_rounds=3, predict=2)
+    assert net.predictor[0].weight.shape == (2, 4 + 3)  # the head's input and (1 / (1 + d), heading)
+    with torch.no_grad():  # the fields reach the hidden state no longer: the prediction's own path is left
+        net.fuse[0].weight[:, 4:].zero_()
+    net(flag, idx, vec, torch.rand(1, 6, 1) * 0.5)
+    assert net.prediction is not None
+    net.prediction.sum().backward()
+    assert net.source[0].weight.grad is not None and bool(net.source[0].weight.grad.abs().sum() > 0)
+    assert net.cost[0].weight.grad is not None and bool(net.cost[0].weight.grad.abs().sum() > 0)
 
 
 def test_learned_gradients_set_the_carried_size_the_budget_and_are_checked_at_load():
