@@ -651,6 +651,7 @@ def test_the_prediction_reads_the_learned_gradients_fields_directly():
     assert net.predictor[0].weight.shape == (2, 4 + 3)  # the head's input and (1 / (1 + d), heading)
     with torch.no_grad():  # the fields reach the hidden state no longer: the prediction's own path is left
         net.fuse[0].weight[:, 4:].zero_()
+        net.source[0].weight.fill_(8.0)  # device 0's own value 1000 x sigmoid(-4) = 18 links: it competes
     net(flag, idx, vec, torch.rand(1, 6, 1) * 0.5)
     assert net.prediction is not None
     net.prediction.sum().backward()

@@ -175,17 +175,12 @@ def test_leader_memory_dqn_is_leader_comm_dqn_with_a_learned_rep_folded_by_max_o
     assert (comm["trainer.iterations"], comm["algorithm.average_from_iteration"]) == (120, 90)
 
 
-def test_leader_gradient_dqn_is_leader_memory_dqn_with_four_learned_gradients_relaxed_16_times_for_120_its():
+def test_leader_gradient_dqn_is_leader_memory_dqn_with_two_learned_gradients_told_the_way_to_the_leader():
     memory, gradient, differ = _preset_pair("leader_memory_dqn", "leader_gradient_dqn")
-    assert differ == {
-        "model.gradients",
-        "model.gradient_rounds",
-        "trainer.iterations",
-        "algorithm.average_from_iteration",
-    }, sorted(differ)
-    assert (gradient["trainer.iterations"], gradient["algorithm.average_from_iteration"]) == (120, 90)
-    assert (memory["model.gradients"], gradient["model.gradients"]) == (0, 4)
-    assert (memory["model.gradient_rounds"], gradient["model.gradient_rounds"]) == (None, 16)
+    assert differ == {"model.gradients", "model.gradient_rounds", "model.predict"}, sorted(differ)
+    assert (memory["model.gradients"], gradient["model.gradients"]) == (0, 2)
+    assert (memory["model.gradient_rounds"], gradient["model.gradient_rounds"]) == (None, 4)
+    assert (memory["model.predict"], gradient["model.predict"]) == ([], ["leader_direction"])
     assert gradient["observation.name"] == "leader_local"  # no hand-written gradient in what the agents sense
 
 
