@@ -81,6 +81,7 @@ __all__ = [
     "message_bytes",
     "relax",
     "senders",
+    "source_value",
     "AgentLinear",
     "CommNet",
     "MEMORY",
@@ -115,6 +116,17 @@ def senders(neighbours: Tensor) -> Tensor:
     f, n, _ = neighbours.shape
     offset = (torch.arange(f, device=neighbours.device) * n).view(f, 1, 1)
     return (neighbours.clamp(min=0) + offset).reshape(-1)
+
+
+def source_value(logits: Tensor) -> Tensor:
+    """A learned gradient's own value from its source logits: ``SOURCE_FAR × (1 − sigmoid(logits))`` links, 0 at a
+    source, near FAR (above any route) at a device that is none.
+
+    Example:
+        >>> source_value(torch.tensor([30.0, -4.0])).round()
+        tensor([  0., 982.])
+    """
+    return SOURCE_FAR * torch.sigmoid(-logits)
 
 
 def message_bytes(rounds: int, message_dim: int, gradients: int = 0, gradient_rounds: int | None = None) -> int:
@@ -451,7 +463,7 @@ class CommNet(nn.Module):
         their fields ``(1 / (1 + d), heading)`` ``[F, N, 3G]``. A source is what a device senses (its observation),
         as ``distance_to``'s source is a sensor."""
         start = 1 / carried.clamp(min=1e-6, max=1) - 1  # 0 (the env's reset value): far away, no route known
-        source = SOURCE_FAR * torch.sigmoid(-self.source[0](sensed))
+        source = source_value(self.source[0](sensed))
         length = vectors.norm(dim=-1, keepdim=True)
         cost = nn.functional.softplus(self.cost[0](torch.cat([vectors, length], dim=-1)))  # [F, N, K, G]
         distance, share = relax(start, source, cost, nbrs, self.gradient_rounds, temperature=self.temperature)

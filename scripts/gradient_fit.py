@@ -15,7 +15,7 @@ import sys
 
 import torch
 
-from scarlib.algorithms.comm import SOURCE_FAR, CommNet, relax
+from scarlib.algorithms.comm import CommNet, relax, source_value
 
 
 def graphs(gen: torch.Generator, frames: int = 16, n: int = 50, k: int = 5) -> tuple[torch.Tensor, ...]:
@@ -56,7 +56,7 @@ def fit(temperature: float | None, seed: int = 0, steps: int = 600) -> None:
         d = distance(flag, idx, vec)
         medians = [f"{h}: {d[hops == h].median().item():.2f}" for h in range(10) if bool((hops == h).any())]
         print("median d per hop count:", ", ".join(medians))
-        own = [SOURCE_FAR * (1 - torch.sigmoid(net.source[0](torch.full((1,), v)))).item() for v in (1.0, 0.0)]
+        own = [source_value(net.source[0](torch.full((1,), v))).item() for v in (1.0, 0.0)]
         print(f"source where flagged {own[0]:.2f}, elsewhere {own[1]:.2f}")
 
 
