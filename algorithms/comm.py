@@ -23,7 +23,7 @@ device joins)::
 With ``gradients`` = G > 0 the program also keeps G **learned gradients**: ``distance_to`` with a learned source
 and a learned metric, relaxed over the neighbourhood each round and carried between steps after the gated state::
 
-    src = FAR * sigmoid(4 - 10 * source(observation))  # each device's own value: 0 where it is a source
+    src = FAR * (1 - sigmoid(source(observation)))    # each device's own value: 0 where it is a source
     c = softplus(cost(nbr_vector(), |nbr_vector()|))  # a learned non-negative length of each link [F, N, K, G]
     repeat gradient_rounds times:
         d = softmin(src, nbr(d) + c)                  # a smooth min-plus relaxation, as distance_to's (Bellman-Ford)
@@ -32,11 +32,10 @@ and a learned metric, relaxed over the neighbourhood each round and carried betw
 ``d`` travels as ``1 / (1 + d)`` in the last G floats of the carried state (so the env's zeros mean "no route
 known", as ``distance_to``'s +inf). A non-source's own value is FAR (:data:`SOURCE_FAR` links), above any route
 of a swarm, as ``distance_to``'s +inf, so the gradient does not stop at the distances of the swarms it was trained
-on; a device becomes a source by learning to sense it (the source layer starts at zero, and its output counts
-:data:`SOURCE_GAIN` times in the logit, so Adam can make a source in about a thousand updates). The softmin
-(:func:`relax`, temperature ``gradient_temperature``) gives every route a gradient, so the sources and links can be
-learned from the policy's loss (a hard minimum trains only the winning route, and its direction not at all). A
-minimum and its direction do not blur with the hop count, as a message relayed through a network at every hop does.
+on; a device becomes a source by learning to sense it. The softmin (:func:`relax`, temperature
+``gradient_temperature``) gives every route a gradient, so the sources and links can be learned from the policy's
+loss (a hard minimum trains only the winning route, and its direction not at all). A minimum and its direction do
+not blur with the hop count, as a message relayed through a network at every hop does.
 
 The policy writes ``s'`` under ``("agents", "memory_update")`` and the env hands it back as the next step's
 ``("agents", "memory")``, so what one device heard keeps travelling ``rounds`` hops per step, step after step,
@@ -100,11 +99,8 @@ __all__ = [
 AGGREGATES = ("mean", "max", "attention")
 #: A learned gradient's own value where a device is no source (``model.gradients``), in links: above any route.
 SOURCE_FAR = 1000.0
-#: Its source logit where the (zero-initialised) source layer says 0: own value FAR × sigmoid(−4) ≈ 982 links.
+#: Its source logit's initial bias: own value FAR × (1 − sigmoid(−4)) ≈ 982 links, no device starts as a source.
 SOURCE_LOGIT = -4.0
-#: The source logit per unit of the source layer's output: Adam moves a weight about lr per update, and a device
-#: goes from no source (−4) to one (+7) in about a thousand updates at lr 1e-3, not ten thousand.
-SOURCE_GAIN = 10.0
 #: Bytes of one message entry (float32).
 BYTES_PER_FLOAT = 4
 
@@ -122,15 +118,15 @@ def senders(neighbours: Tensor) -> Tensor:
     return (neighbours.clamp(min=0) + offset).reshape(-1)
 
 
-def source_value(x: Tensor) -> Tensor:
-    """A learned gradient's own value from its source layer's output x: ``SOURCE_FAR × sigmoid(−logit)`` links with
-    ``logit = SOURCE_LOGIT + SOURCE_GAIN × x``; 0 at a source, near FAR (above any route) at a device that is none.
+def source_value(logits: Tensor) -> Tensor:
+    """A learned gradient's own value from its source logits: ``SOURCE_FAR × (1 − sigmoid(logits))`` links, 0 at a
+    source, near FAR (above any route) at a device that is none.
 
     Example:
-        >>> source_value(torch.tensor([3.0, 0.0, 0.8])).round()
-        tensor([  0., 982.,  18.])
+        >>> source_value(torch.tensor([30.0, -4.0])).round()
+        tensor([  0., 982.])
     """
-    return SOURCE_FAR * torch.sigmoid(-(SOURCE_LOGIT + SOURCE_GAIN * x))
+    return SOURCE_FAR * torch.sigmoid(-logits)
 
 
 def message_bytes(rounds: int, message_dim: int, gradients: int = 0, gradient_rounds: int | None = None) -> int:
@@ -363,8 +359,7 @@ class CommNet(nn.Module):
         self.source = nn.ModuleList(AgentLinear(obs_size, g, n_agents) for _ in range(1 if g else 0))
         self.cost = nn.ModuleList(AgentLinear(3, g, n_agents) for _ in range(1 if g else 0))
         for layer in self.source:  # own values start near FAR: no device is a source until it learns
-            nn.init.zeros_(cast(AgentLinear, layer).weight)
-            nn.init.zeros_(cast(AgentLinear, layer).bias)
+            nn.init.constant_(cast(AgentLinear, layer).bias, SOURCE_LOGIT)
         for layer in self.cost:  # links start near one unit each (softplus(ln(e - 1)) = 1): hop counts
             nn.init.constant_(cast(AgentLinear, layer).bias, math.log(math.e - 1))
         self.fuse = nn.ModuleList(AgentLinear(h + 3 * g, h, n_agents) for _ in range(1 if g else 0))

@@ -15,7 +15,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import step_mdp
 
 from scarlib.algorithms.base import message_budget
-from scarlib.algorithms.comm import SOURCE_FAR, SOURCE_GAIN, SOURCE_LOGIT, AgentLinear, CommNet, exchange
+from scarlib.algorithms.comm import SOURCE_FAR, AgentLinear, CommNet, exchange
 from scarlib.config.build import build_algorithm, build_env, validate_config
 from scarlib.envs.swarm_env import MEMORY, MEMORY_UPDATE, NEIGHBOUR_VECTORS, NEIGHBOURS
 from scarlib.runs.export import _reference_actions, export_policy, load_policy
@@ -76,7 +76,7 @@ def _dense(net: CommNet, obs: torch.Tensor, pos: torch.Tensor, idx: torch.Tensor
     new_gradients = None
     if net.gradients:  # Bellman-Ford over the dense matrix, every pair's link cost written out
         d = 1 / state[..., net.rep_size :].clamp(1e-6, 1) - 1
-        src = SOURCE_FAR * (1 - torch.sigmoid(SOURCE_LOGIT + SOURCE_GAIN * _linear(net.source[0], obs)))
+        src = SOURCE_FAR * (1 - torch.sigmoid(_linear(net.source[0], obs)))
         pair = torch.cat([vec, vec.norm(dim=-1, keepdim=True)], dim=-1)
         cost = F.softplus(_linear(net.cost[0], pair))  # [F, N(receiver), N(sender), G]
         tau, count = net.temperature, 1 + adj.sum(-1, keepdim=True)
@@ -597,8 +597,7 @@ def test_learned_gradients_match_the_dense_reference_in_outputs_and_gradients(n_
     )
     net = net.double()
     with torch.no_grad():  # own values of a few links (not FAR), competing with the relayed ones: both get gradients
-        net.source[0].bias += 1.0  # logit -4 + 10 (and the weights' part): 1000 x sigmoid(-6) = 2.5 links
-        net.source[0].weight.normal_(0.0, 0.1)
+        net.source[0].bias += 10.0
     posr = pos.clone().requires_grad_(True)
     vecr = torch.stack([posr[b][idx[b].clamp(min=0)] - posr[b][:, None, :] for b in range(3)])
     vecr = torch.where((idx >= 0).unsqueeze(-1), vecr, torch.zeros_like(vecr))
@@ -635,7 +634,7 @@ def test_a_learned_gradient_has_no_range_a_swarm_could_exceed():
     flag, idx, vec = _path(n)
     net = CommNet(1, 2, [4], 2, rounds=1, gradients=1, gradient_rounds=per_step, gradient_temperature=None)
     with torch.no_grad():  # learned: the flagged device a source (logit +30); links one unit (the initial metric)
-        net.source[0].weight.fill_(3.4)
+        net.source[0].weight.fill_(34.0)
         net.cost[0].weight.zero_()  # softplus(ln(e - 1)) = 1
     state = torch.zeros(1, n, 1)  # the env's reset value
     for _ in range(math.ceil(n / per_step)):  # carried step to step, per_step hops each
@@ -646,30 +645,13 @@ def test_a_learned_gradient_has_no_range_a_swarm_could_exceed():
     assert float(d.max()) < SOURCE_FAR  # the reset's "no route" is gone everywhere
 
 
-def test_a_fresh_learned_gradient_has_no_source_and_one_adam_step_moves_a_logit_by_the_gain():
-    flag, idx, vec = _path(5)
-    net = CommNet(1, 2, [4], 2, rounds=1, gradients=1, gradient_rounds=2, predict=2)
-    own = lambda: SOURCE_FAR * torch.sigmoid(-(SOURCE_LOGIT + SOURCE_GAIN * net.source[0](flag)))  # noqa: E731
-    torch.testing.assert_close(own(), torch.full((1, 5, 1), 1000 / (1 + math.exp(-4))))  # 982 links, flagged or not
-    opt = torch.optim.Adam(net.source.parameters(), lr=1e-3)
-    net(flag, idx, vec, torch.zeros(1, 5, 1))  # the env's reset value: no route known, the own values decide
-    assert net.prediction is not None
-    net.prediction.sum().backward()
-    w, b = net.source[0].weight.grad, net.source[0].bias.grad
-    assert w is not None and b is not None and bool(w.abs().sum() > 0) and bool(b.abs().sum() > 0)
-    opt.step()  # Adam's first step moves every parameter by lr x sign(gradient) (its eps aside)
-    step = -1e-3 * (w.sign() + b.sign())  # the flagged device's raw output moves by its weight's and bias's steps
-    logit = SOURCE_LOGIT + SOURCE_GAIN * net.source[0](flag)[0, 0, 0]
-    torch.testing.assert_close(logit.detach(), SOURCE_LOGIT + SOURCE_GAIN * step[0, 0], rtol=0, atol=1e-3 * 1e-2)
-
-
 def test_the_prediction_reads_the_learned_gradients_fields_directly():
     flag, idx, vec = _path(6)
     net = CommNet(1, 2, [4], 2, rounds=1, gradients=1, gradient_rounds=3, predict=2)
     assert net.predictor[0].weight.shape == (2, 4 + 3)  # the head's input and (1 / (1 + d), heading)
     with torch.no_grad():  # the fields reach the hidden state no longer: the prediction's own path is left
         net.fuse[0].weight[:, 4:].zero_()
-        net.source[0].weight.fill_(0.8)  # device 0's logit -4 + 8: own value 1000 x sigmoid(-4) = 18 links, it competes
+        net.source[0].weight.fill_(8.0)  # device 0's own value 1000 x sigmoid(-4) = 18 links: it competes
     net(flag, idx, vec, torch.rand(1, 6, 1) * 0.5)
     assert net.prediction is not None
     net.prediction.sum().backward()
